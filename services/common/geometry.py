@@ -1,0 +1,191 @@
+"""Geometry and kinematics used by every service (pure numpy, vectorised).
+
+Conventions: arrays of points have shape ``(..., T, 2)`` with time on axis -2; angles in
+radians; every derivative takes the real sample spacing ``dt_s`` (waypoints are 0.5 s apart:
+differentiating them as if they were 0.1 s apart scales jerk by 125x).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+# ----------------------------------------------------------------------------- derivatives
+def finite_diff(values: np.ndarray, dt_s: float, order: int = 1) -> np.ndarray:
+    """``order``-th forward difference along axis -2 (time), divided by ``dt_s**order``.
+
+    ``values`` (..., T, D) -> (..., T - order, D).
+    """
+    if dt_s <= 0:
+        raise ValueError(f"dt_s must be positive, got {dt_s}")
+    return np.diff(values, n=order, axis=-2) / dt_s**order
+
+
+def gradient(values: np.ndarray, dt_s: float) -> np.ndarray:
+    """Central differences (one-sided at the ends) along axis -2; shape preserved."""
+    if values.shape[-2] < 2:
+        return np.zeros_like(values)
+    return np.gradient(values, dt_s, axis=-2)
+
+
+def with_origin(points: np.ndarray) -> np.ndarray:
+    """Prepend the ego-frame origin (the vehicle's current position) to each trajectory.
+
+    (..., T, 2) -> (..., T + 1, 2)
+    """
+    origin = np.zeros(points.shape[:-2] + (1, 2), dtype=points.dtype)
+    return np.concatenate([origin, points], axis=-2)
+
+
+def segment_headings(points: np.ndarray) -> np.ndarray:
+    """Heading of each segment, (..., T, 2) -> (..., T - 1)."""
+    seg = np.diff(points, axis=-2)
+    return np.arctan2(seg[..., 1], seg[..., 0])
+
+
+def speeds(points: np.ndarray, dt_s: float) -> np.ndarray:
+    """Segment speeds |Δp|/dt, (..., T, 2) -> (..., T - 1)."""
+    return np.linalg.norm(finite_diff(points, dt_s), axis=-1)
+
+
+def curvature(points: np.ndarray, dt_s: float, eps: float = 1e-6) -> np.ndarray:
+    """Signed curvature κ = (x'y'' − y'x'') / |v|³ at each sample, (..., T, 2) -> (..., T)."""
+    vel = gradient(points, dt_s)
+    acc = gradient(vel, dt_s)
+    cross = vel[..., 0] * acc[..., 1] - vel[..., 1] * acc[..., 0]
+    speed = np.linalg.norm(vel, axis=-1)
+    return np.where(speed > eps, cross / np.maximum(speed, eps) ** 3, 0.0)
+
+
+def centripetal_accel(points: np.ndarray, dt_s: float, eps: float = 1e-6) -> np.ndarray:
+    """a_c = v²κ = (x'y'' − y'x'') / |v| at each sample, (..., T, 2) -> (..., T)."""
+    vel = gradient(points, dt_s)
+    acc = gradient(vel, dt_s)
+    cross = vel[..., 0] * acc[..., 1] - vel[..., 1] * acc[..., 0]
+    speed = np.linalg.norm(vel, axis=-1)
+    return np.where(speed > eps, cross / np.maximum(speed, eps), 0.0)
+
+
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
+    """Wrap to [-π, π)."""
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+# ----------------------------------------------------------------------------- frames
+def rotation(heading_rad: float) -> np.ndarray:
+    """2x2 matrix rotating ego-frame vectors into the world frame."""
+    c, s = np.cos(heading_rad), np.sin(heading_rad)
+    return np.array([[c, -s], [s, c]])
+
+
+def world_to_ego(points: np.ndarray, origin_xy: np.ndarray, heading_rad: float) -> np.ndarray:
+    """World points (..., 2) to the ego frame at ``origin_xy`` / ``heading_rad``."""
+    return (np.asarray(points, dtype=float) - np.asarray(origin_xy, dtype=float)) @ rotation(
+        heading_rad
+    )
+
+
+def ego_to_world(points: np.ndarray, origin_xy: np.ndarray, heading_rad: float) -> np.ndarray:
+    """Ego-frame points (..., 2) to the world frame."""
+    return np.asarray(points, dtype=float) @ rotation(heading_rad).T + np.asarray(
+        origin_xy, dtype=float
+    )
+
+
+# ----------------------------------------------------------------------------- lanes
+def project_to_polyline(
+    points: np.ndarray, polyline: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frenet coordinates of ``points`` (..., 2) against ``polyline`` (M, 2).
+
+    Returns (s, l): arc length along the polyline of the nearest point (extrapolated
+    linearly before the first and after the last segment) and the signed lateral offset
+    (positive on the +90° side of the polyline's direction).
+    """
+    poly = np.asarray(polyline, dtype=float)
+    if poly.ndim != 2 or poly.shape[0] < 2:
+        raise ValueError("polyline must have shape (M >= 2, 2)")
+    pts = np.asarray(points, dtype=float)
+    flat = pts.reshape(-1, 2)
+    a = poly[:-1]  # (S, 2)
+    seg = poly[1:] - a
+    seg_len = np.linalg.norm(seg, axis=-1)
+    seg_len = np.maximum(seg_len, 1e-9)
+    unit = seg / seg_len[:, None]
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    rel = flat[:, None, :] - a[None, :, :]  # (P, S, 2)
+    along = np.einsum("psk,sk->ps", rel, unit)  # (P, S)
+    n_seg = len(seg_len)
+    lo = np.zeros(n_seg)
+    hi = seg_len.copy()
+    lo[0] = -np.inf  # extrapolate before the start
+    hi[-1] = np.inf  # and after the end
+    t = np.clip(along, lo, hi)
+    nearest = a[None] + t[..., None] * unit[None]
+    dist = np.linalg.norm(flat[:, None, :] - nearest, axis=-1)
+    best = np.argmin(dist, axis=1)
+    idx = np.arange(flat.shape[0])
+    t_best = t[idx, best]
+    rel_best = rel[idx, best]
+    u = unit[best]
+    lateral = u[:, 0] * rel_best[:, 1] - u[:, 1] * rel_best[:, 0]
+    s = cum[best] + t_best
+    shape = pts.shape[:-1]
+    return s.reshape(shape), lateral.reshape(shape)
+
+
+def resample_polyline(polyline: np.ndarray, step_m: float) -> np.ndarray:
+    """Points every ``step_m`` along a polyline (keeps both ends)."""
+    poly = np.asarray(polyline, dtype=float)
+    seg_len = np.linalg.norm(np.diff(poly, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    total = cum[-1]
+    n = max(int(np.ceil(total / step_m)), 1)
+    s = np.linspace(0.0, total, n + 1)
+    return np.stack([np.interp(s, cum, poly[:, 0]), np.interp(s, cum, poly[:, 1])], axis=1)
+
+
+def point_along_polyline(polyline: np.ndarray, s_m: float) -> np.ndarray:
+    """The point at arc length ``s_m`` (clamped to the polyline)."""
+    poly = np.asarray(polyline, dtype=float)
+    seg_len = np.linalg.norm(np.diff(poly, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    s = float(np.clip(s_m, 0.0, cum[-1]))
+    return np.array([np.interp(s, cum, poly[:, 0]), np.interp(s, cum, poly[:, 1])])
+
+
+# ----------------------------------------------------------------------------- boxes
+def box_corners(
+    center: np.ndarray, heading_rad: np.ndarray, length_m: np.ndarray, width_m: np.ndarray
+) -> np.ndarray:
+    """Corners of oriented boxes: centre (..., 2), heading (...), sizes (...) -> (..., 4, 2)."""
+    center = np.asarray(center, dtype=float)
+    c, s = np.cos(heading_rad), np.sin(heading_rad)
+    hl = np.asarray(length_m, dtype=float) / 2
+    hw = np.asarray(width_m, dtype=float) / 2
+    signs = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], dtype=float)  # (4, 2)
+    lx = signs[:, 0] * hl[..., None]  # (..., 4)
+    ly = signs[:, 1] * hw[..., None]
+    x = center[..., 0, None] + lx * c[..., None] - ly * s[..., None]
+    y = center[..., 1, None] + lx * s[..., None] + ly * c[..., None]
+    return np.stack([x, y], axis=-1)
+
+
+def boxes_overlap(corners_a: np.ndarray, corners_b: np.ndarray) -> np.ndarray:
+    """Separating-axis test for oriented rectangles, broadcast over leading dims.
+
+    corners_a (..., 4, 2), corners_b (..., 4, 2) -> bool (...). Touching counts as overlap.
+    """
+    a = np.asarray(corners_a, dtype=float)
+    b = np.asarray(corners_b, dtype=float)
+    a, b = np.broadcast_arrays(a, b)
+    overlap = np.ones(a.shape[:-2], dtype=bool)
+    for poly in (a, b):
+        for k in range(2):  # a rectangle has two distinct edge normals
+            edge = poly[..., k + 1, :] - poly[..., k, :]
+            axis = np.stack([-edge[..., 1], edge[..., 0]], axis=-1)  # (..., 2)
+            pa = np.einsum("...ck,...k->...c", a, axis)
+            pb = np.einsum("...ck,...k->...c", b, axis)
+            separated = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
+            overlap &= ~separated
+    return overlap
