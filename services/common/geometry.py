@@ -189,3 +189,17 @@ def boxes_overlap(corners_a: np.ndarray, corners_b: np.ndarray) -> np.ndarray:
             separated = (pa.max(-1) < pb.min(-1)) | (pb.max(-1) < pa.min(-1))
             overlap &= ~separated
     return overlap
+
+
+def distance_to_polyline(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
+    """Euclidean distance from ``points`` (..., 2) to the polyline (M, 2), NOT extrapolated."""
+    poly = np.asarray(polyline, dtype=float)
+    pts = np.asarray(points, dtype=float)
+    flat = pts.reshape(-1, 2)
+    a = poly[:-1]
+    seg = poly[1:] - a
+    seg_len2 = np.maximum(np.einsum("sk,sk->s", seg, seg), 1e-12)
+    rel = flat[:, None, :] - a[None]
+    t = np.clip(np.einsum("psk,sk->ps", rel, seg) / seg_len2, 0.0, 1.0)
+    nearest = a[None] + t[..., None] * seg[None]
+    return np.linalg.norm(flat[:, None, :] - nearest, axis=-1).min(axis=1).reshape(pts.shape[:-1])

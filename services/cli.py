@@ -1,0 +1,87 @@
+"""`comdrive` command line: one entry point, one subcommand per service or tool."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+log = logging.getLogger("comdrive")
+
+
+def _setup_logging(verbose: bool) -> None:
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    # highway-env's pygame asks for XDG_RUNTIME_DIR when rendering; a private one is fine.
+    os.environ.setdefault("XDG_RUNTIME_DIR", f"/tmp/comdrive-xdg-{os.getuid()}")
+    Path(os.environ["XDG_RUNTIME_DIR"]).mkdir(mode=0o700, exist_ok=True)
+
+
+def _parse_seeds(args: argparse.Namespace) -> list[int]:
+    if args.seeds < 1:
+        raise SystemExit(f"comdrive: --seeds must be >= 1, got {args.seeds}")
+    return list(range(args.seed_start, args.seed_start + args.seeds))
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from services.eval.closed_loop import PLANNERS, evaluate
+    from services.eval.report import table
+    from services.sim.scenarios import ScenarioError, get_scenario
+
+    try:
+        get_scenario(args.scenario)
+    except ScenarioError as exc:
+        raise SystemExit(f"comdrive eval: {exc}") from None
+    if args.planner not in PLANNERS:
+        raise SystemExit(f"comdrive eval: unknown planner {args.planner!r}; valid: {', '.join(PLANNERS)}")
+    seeds = _parse_seeds(args)
+    if min(seeds) < 1000:
+        log.warning("seeds below 1000 are reserved for training data")
+    bar = tqdm(total=len(seeds), desc=f"{args.planner} on {args.scenario}", unit="ep", file=sys.stderr)
+
+    def progress(seed: int, summary: dict) -> None:
+        bar.update(1)
+        bar.set_postfix(seed=seed, ok=summary["success"], v=f"{summary['mean_speed_mps']:.1f}")
+
+    report = evaluate(args.scenario, args.planner, seeds, progress=progress)
+    bar.close()
+    print(table([report]))
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(report, indent=2))
+        print(f"wrote {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="comdrive", description=__doc__)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("eval", help="closed-loop evaluation of a planner (in-process, no bus)")
+    p.add_argument("--planner", default="fts", help="expert | fts | diffusion | diffusion-avg")
+    p.add_argument("--scenario", default="highway-4-2.0")
+    p.add_argument("--seeds", type=int, default=10, help="number of episodes")
+    p.add_argument("--seed-start", type=int, default=1000, help="first seed (< 1000 is training data)")
+    p.add_argument("--out", help="write the JSON report here")
+    p.set_defaults(func=cmd_eval)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _setup_logging(args.verbose)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,191 @@
+"""Bus message types beyond the scene and control (see :mod:`services.common.messages`).
+
+Same contract as ``messages.py``: frozen ``msgspec.Struct`` s, msgpack on the bus, the
+encoding tagged ``<TypeName>/v<SCHEMA_VERSION>``; ``__post_init__`` rejects non-finite
+floats and inconsistent shapes so that a decoded message can be trusted. Which topic
+carries which type is written down in :mod:`services.common.keyexprs`.
+
+Weight *semantics* (level ranges, ``w_coll`` never lowered) are not checked here: the
+planner runs every update through :func:`services.common.weights.apply`, the single gate,
+and reports its reason when it rejects one.
+"""
+
+from __future__ import annotations
+
+import math
+
+import msgspec
+
+from services.common.messages import _check_finite, _check_points
+from services.common.weights import STYLES, Adjustment
+
+#: JPEG files start with the SOI marker.
+_JPEG_SOI = b"\xff\xd8"
+
+
+def _check_weights(name: str, weights: dict[str, float]) -> None:
+    for weight, value in weights.items():
+        if not math.isfinite(value):
+            raise ValueError(f"{name}: weight {weight} must be finite, got {value!r}")
+
+
+def _check_adjustment_factors(name: str, adjustments: list[Adjustment]) -> None:
+    for adj in adjustments:
+        if not math.isfinite(adj.factor):
+            raise ValueError(f"{name}: factor for {adj.weight} must be finite, got {adj.factor!r}")
+
+
+class CameraFrame(msgspec.Struct, frozen=True):
+    """One rendered camera image of step ``step`` (sim, ~1 Hz), JPEG-encoded.
+
+    ``width``/``height`` are the image size in pixels (560×560 by default).
+    """
+
+    step: int
+    sim_time_s: float
+    jpeg: bytes
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        _check_finite("CameraFrame.sim_time_s", self.sim_time_s)
+        if self.width <= 0 or self.height <= 0:
+            raise ValueError(f"CameraFrame size must be positive, got {self.width}x{self.height}")
+        if not self.jpeg.startswith(_JPEG_SOI):
+            raise ValueError("CameraFrame.jpeg is not a JPEG (missing FF D8 start marker)")
+
+
+class EpisodeSummary(msgspec.Struct, frozen=True):
+    """Outcome of one closed-loop episode (sim, once at its end).
+
+    ``reason``: why it ended, e.g. ``"crashed"``, ``"time_limit"``, ``"offroad"``, ``"stopped"``.
+    """
+
+    scenario: str
+    seed: int
+    steps: int
+    sim_time_s: float
+    crashed: bool
+    offroad: bool
+    deadline_misses: int
+    reason: str
+
+    def __post_init__(self) -> None:
+        _check_finite("EpisodeSummary.sim_time_s", self.sim_time_s)
+        if self.steps < 0 or self.deadline_misses < 0:
+            raise ValueError("EpisodeSummary counts must be non-negative")
+
+
+class PlanMessage(msgspec.Struct, frozen=True):
+    """One planner cycle (10 Hz): every candidate, its cost breakdown and the choice.
+
+    ``candidates``: (n_anchors, T, 2) ego frame of ``step``, metres, points every ``dt_s``.
+    ``costs``: per cost term (``c_coll``, ``c_lat``, …, and ``C_total``) one value per
+    candidate. ``weights``: the scorer weights used. ``cycle_latency_ms``: scene received →
+    control published, wall clock.
+    """
+
+    step: int
+    sim_time_s: float
+    candidates: list[list[tuple[float, float]]]
+    costs: dict[str, list[float]]
+    selected: int
+    weights: dict[str, float]
+    style: str
+    cycle_latency_ms: float
+    planner: str
+    dt_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        _check_finite("PlanMessage", self.sim_time_s, self.cycle_latency_ms, self.dt_s)
+        n = len(self.candidates)
+        if n == 0:
+            raise ValueError("PlanMessage needs at least one candidate")
+        for points in self.candidates:
+            if not points:
+                raise ValueError("PlanMessage candidate has no points")
+            _check_points("PlanMessage candidate", points)
+        if not 0 <= self.selected < n:
+            raise ValueError(f"PlanMessage.selected {self.selected} out of range 0..{n - 1}")
+        if "C_total" not in self.costs:
+            raise ValueError("PlanMessage.costs must include C_total")
+        for term, values in self.costs.items():
+            if len(values) != n:
+                raise ValueError(
+                    f"PlanMessage.costs[{term!r}] has {len(values)} values for {n} candidates"
+                )
+            _check_finite(f"PlanMessage.costs[{term!r}]", *values)
+        _check_weights("PlanMessage", self.weights)
+        if self.dt_s <= 0:
+            raise ValueError("PlanMessage.dt_s must be positive")
+
+
+class WeightUpdate(msgspec.Struct, frozen=True):
+    """An accepted adjustment set for the scorer (style, every 5 s sim time).
+
+    Reset-then-adjust: the planner computes base × factors; ``seq`` grows by one per update.
+    ``source``: who produced it, e.g. ``"style/mock"`` or ``"manual"``.
+    """
+
+    seq: int
+    sim_time_s: float
+    style: str
+    adjustments: list[Adjustment]
+    source: str
+
+    def __post_init__(self) -> None:
+        _check_finite("WeightUpdate.sim_time_s", self.sim_time_s)
+        if self.style not in STYLES:
+            raise ValueError(f"WeightUpdate.style {self.style!r} not one of {', '.join(STYLES)}")
+        _check_adjustment_factors("WeightUpdate", self.adjustments)
+
+
+class StyleDecision(msgspec.Struct, frozen=True):
+    """Every style-stream answer, accepted or not (style, every 5 s sim time).
+
+    ``latency_s``: wall-clock time of the backend request. ``prompt_hash``: hash of the
+    rendered prompt (reproducibility). ``style`` is empty when the answer had none.
+    An accepted decision has a known style and an empty ``rejection_reason``.
+    """
+
+    seq: int
+    sim_time_s: float
+    style: str
+    adjustments: list[Adjustment]
+    rationale: str
+    backend: str
+    model: str
+    prompt_hash: str
+    latency_s: float
+    raw_answer: str
+    question: str
+    accepted: bool
+    rejection_reason: str = ""
+
+    def __post_init__(self) -> None:
+        _check_finite("StyleDecision", self.sim_time_s, self.latency_s)
+        if self.latency_s < 0:
+            raise ValueError("StyleDecision.latency_s must be non-negative")
+        _check_adjustment_factors("StyleDecision", self.adjustments)
+        if self.style and self.style not in STYLES:
+            raise ValueError(f"StyleDecision.style {self.style!r} not one of {', '.join(STYLES)}")
+        if self.accepted and (not self.style or self.rejection_reason):
+            raise ValueError("an accepted StyleDecision needs a style and no rejection_reason")
+
+
+class WeightsInForce(msgspec.Struct, frozen=True):
+    """The weights the planner applies now (planner queryable ``planner/weights``).
+
+    ``seq``/``style`` of the update in force; ``seq == -1`` and ``style == ""`` mean base
+    weights. ``age_s``: sim seconds since that update arrived, None when at base weights.
+    """
+
+    weights: dict[str, float]
+    style: str
+    seq: int
+    age_s: float | None = None
+
+    def __post_init__(self) -> None:
+        _check_weights("WeightsInForce", self.weights)
+        if self.age_s is not None:
+            _check_finite("WeightsInForce.age_s", self.age_s)

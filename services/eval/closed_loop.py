@@ -1,0 +1,200 @@
+"""In-process closed-loop runner (no bus): sim → planner cycle → tracker → sim.
+
+The same :class:`~services.planner.core.PlanningCycle` runs here and inside the planner
+service, so a lockstep stack run must reproduce these trajectories exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from services.common.messages import SceneState
+from services.eval import metrics as M
+from services.planner.core import PlanningCycle, make_proposer
+from services.sim.adapter import ExpertParams, HighwaySim
+from services.sim.scenarios import Scenario, get_scenario
+
+log = logging.getLogger(__name__)
+
+PLANNERS = ("expert", "fts", "diffusion", "diffusion-avg")
+
+#: Called every step before planning; returns (weights, style) in force, or None to keep them.
+StyleHook = Callable[[SceneState, HighwaySim], "tuple[dict[str, float], str | None] | None"]
+
+
+@dataclasses.dataclass
+class EpisodeRecord:
+    """Everything measured in one episode."""
+
+    scenario: str
+    seed: int
+    planner: str
+    dt_s: float
+    xs: list[float] = dataclasses.field(default_factory=list)
+    ys: list[float] = dataclasses.field(default_factory=list)
+    headings: list[float] = dataclasses.field(default_factory=list)
+    speeds: list[float] = dataclasses.field(default_factory=list)
+    plans: list[np.ndarray] = dataclasses.field(default_factory=list)  # (6, 2) ego frame
+    latencies_ms: list[float] = dataclasses.field(default_factory=list)
+    crashed: bool = False
+    offroad: bool = False
+    steps: int = 0
+    styles: list[str | None] = dataclasses.field(default_factory=list)
+
+    def kinematics(self) -> M.Kinematics:
+        return M.kinematics_from_states(np.array(self.speeds), np.array(self.headings), self.dt_s)
+
+    def progress_m(self) -> float:
+        xy = np.stack([self.xs, self.ys], axis=1)
+        return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
+
+
+def run_episode(
+    scenario: Scenario | str,
+    seed: int,
+    planner: str,
+    cycle: PlanningCycle | None = None,
+    style_hook: StyleHook | None = None,
+    expert_params: ExpertParams | None = None,
+    on_step: Callable[[SceneState], None] | None = None,
+) -> EpisodeRecord:
+    """Run one episode with ``planner`` ("expert" lets highway-env's IDM/MOBIL drive)."""
+    scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
+    expert = planner == "expert"
+    sim = HighwaySim(scenario, seed, expert=expert, expert_params=expert_params, render=style_hook is not None)
+    if not expert and cycle is None:
+        cycle = PlanningCycle(
+            make_proposer(planner), average_candidates=planner == "diffusion-avg"
+        )
+    record = EpisodeRecord(scenario=scenario.name, seed=seed, planner=planner, dt_s=sim.dt_s)
+    scene = sim.reset()
+    if cycle is not None:
+        cycle.reset()
+    weights, style = None, None
+    try:
+        while True:
+            record.xs.append(scene.ego.x_m)
+            record.ys.append(scene.ego.y_m)
+            record.headings.append(scene.ego.heading_rad)
+            record.speeds.append(scene.ego.speed_mps)
+            record.crashed |= scene.crashed
+            record.offroad |= not scene.on_road
+            if on_step is not None:
+                on_step(scene)
+            if sim.done:
+                break
+            if style_hook is not None:
+                update = style_hook(scene, sim)
+                if update is not None:
+                    weights, style = update
+            record.styles.append(style)
+            if cycle is None:
+                scene = sim.step(None)
+            else:
+                result = cycle.run(scene, weights, style)
+                record.plans.append(result.plan)
+                record.latencies_ms.append(result.latency_ms)
+                scene = sim.step(result.control)
+            record.steps += 1
+    finally:
+        sim.close()
+    return record
+
+
+def summarise_episode(record: EpisodeRecord, reference: EpisodeRecord | None) -> dict:
+    """Per-episode figures (same keys as the aggregate, plus the seed)."""
+    k = record.kinematics()
+    comfort_exec = float(M.within_comfort_bounds(k).mean()) if len(record.speeds) else float("nan")
+    if record.plans:
+        comfort_plans = float(np.mean([M.plan_is_comfortable(p) for p in record.plans]))
+        poses = list(zip(record.xs, record.ys, record.headings))
+        consistency = [
+            M.plan_shift_distance(record.plans[i - 1], record.plans[i], poses[i - 1], poses[i], record.dt_s)
+            for i in range(1, len(record.plans))
+        ]
+        consistency = [c for c in consistency if math.isfinite(c)]
+        tc = float(np.mean(consistency)) if consistency else float("nan")
+    else:
+        comfort_plans, tc = float("nan"), float("nan")
+    comfort = (
+        M.executed_comfort_metric(k, reference.kinematics()) if reference is not None else float("nan")
+    )
+    lat = M.percentiles(record.latencies_ms)
+    return {
+        "seed": record.seed,
+        "steps": record.steps,
+        "success": not record.crashed,
+        "collision": record.crashed,
+        "offroad": record.offroad,
+        "mean_speed_mps": float(np.mean(record.speeds)),
+        "progress_m": record.progress_m(),
+        "comfort_rate_executed": comfort_exec,
+        "comfort_rate_plans": comfort_plans,
+        "comfort_metric": comfort,
+        "temporal_consistency_m": tc,
+        "planner_latency_ms": lat,
+    }
+
+
+def _nanmean(values: list[float]) -> float:
+    arr = np.array([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    return float(arr.mean()) if arr.size else float("nan")
+
+
+def aggregate(scenario: str, planner: str, episodes: list[dict], latencies: list[float]) -> dict:
+    """The eval JSON: aggregate figures over episodes plus ``per_episode``."""
+    n = len(episodes)
+    return {
+        "scenario": scenario,
+        "planner": planner,
+        "episodes": n,
+        "success_rate": sum(e["success"] for e in episodes) / n if n else float("nan"),
+        "collision_rate": sum(e["collision"] for e in episodes) / n if n else float("nan"),
+        "offroad_rate": sum(e["offroad"] for e in episodes) / n if n else float("nan"),
+        "mean_speed_mps": _nanmean([e["mean_speed_mps"] for e in episodes]),
+        "progress_m": _nanmean([e["progress_m"] for e in episodes]),
+        "comfort_rate_executed": _nanmean([e["comfort_rate_executed"] for e in episodes]),
+        "comfort_rate_plans": _nanmean([e["comfort_rate_plans"] for e in episodes]),
+        "comfort_metric": _nanmean([e["comfort_metric"] for e in episodes]),
+        "temporal_consistency_m": _nanmean([e["temporal_consistency_m"] for e in episodes]),
+        "planner_latency_ms": M.percentiles(latencies),
+        "per_episode": episodes,
+    }
+
+
+def evaluate(
+    scenario: str,
+    planner: str,
+    seeds: list[int],
+    progress: Callable[[int, dict], None] | None = None,
+    style_hook_factory: Callable[[], StyleHook] | None = None,
+    cycle_factory: Callable[[], PlanningCycle] | None = None,
+) -> dict:
+    """Run ``planner`` on every seed (and the expert on the same seeds as the comfort
+    reference) and aggregate."""
+    if planner not in PLANNERS:
+        raise ValueError(f"unknown planner {planner!r}; valid: {', '.join(PLANNERS)}")
+    episodes, latencies = [], []
+    for seed in seeds:
+        reference = run_episode(scenario, seed, "expert")
+        if planner == "expert":
+            record = reference
+        else:
+            record = run_episode(
+                scenario,
+                seed,
+                planner,
+                cycle=cycle_factory() if cycle_factory else None,
+                style_hook=style_hook_factory() if style_hook_factory else None,
+            )
+        summary = summarise_episode(record, reference)
+        episodes.append(summary)
+        latencies.extend(record.latencies_ms)
+        if progress is not None:
+            progress(seed, summary)
+    return aggregate(scenario, planner, episodes, latencies)

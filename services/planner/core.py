@@ -1,0 +1,104 @@
+"""One planning cycle: propose candidates → score them (DATS) → track the winner.
+
+Both the planner service and the in-process evaluation runner call :class:`PlanningCycle`,
+so the bus path and the in-process path run the very same code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Mapping
+from typing import Protocol
+
+import numpy as np
+
+from services.common.messages import Control, SceneState
+from services.planner import fts
+from services.planner.scorer import ScoreResult, ScoringContext, score
+from services.planner.tracker import TrackerConfig, track
+
+
+class Proposer(Protocol):
+    """Makes candidate trajectories (N, 6, 2), ego frame, for one scene."""
+
+    name: str
+
+    def reset(self) -> None: ...
+
+    def propose(self, scene: SceneState, ctx: ScoringContext) -> np.ndarray: ...
+
+    def observe_selected(self, scene: SceneState, plan: np.ndarray) -> None:
+        """Told which plan was executed (history for temporally consistent planners)."""
+
+
+class FixedTrajectorySet:
+    """The FTS proposer (paper's ablation)."""
+
+    name = "fts"
+
+    def reset(self) -> None:
+        pass
+
+    def propose(self, scene: SceneState, ctx: ScoringContext) -> np.ndarray:
+        width = scene.lanes[scene.ego_lane].width_m if scene.lanes else 4.0
+        return fts.propose(ctx, scene.ego.speed_mps, lane_width_m=width)
+
+    def observe_selected(self, scene: SceneState, plan: np.ndarray) -> None:
+        pass
+
+
+@dataclasses.dataclass
+class CycleResult:
+    candidates: np.ndarray  # (N, 6, 2) ego frame
+    result: ScoreResult
+    plan: np.ndarray  # (6, 2) the selected candidate (or the average, see average_candidates)
+    control: Control
+    latency_ms: float
+
+
+class PlanningCycle:
+    """Proposer + scorer + tracker, with the weights and style currently in force."""
+
+    def __init__(
+        self,
+        proposer: Proposer,
+        tracker: TrackerConfig | None = None,
+        average_candidates: bool = False,
+    ) -> None:
+        self.proposer = proposer
+        self.tracker = tracker or TrackerConfig()
+        self.average_candidates = average_candidates  # the paper's "DDIM Avg." ablation
+
+    def reset(self) -> None:
+        self.proposer.reset()
+
+    def run(
+        self,
+        scene: SceneState,
+        weights: Mapping[str, float] | None = None,
+        style: str | None = None,
+    ) -> CycleResult:
+        start = time.perf_counter()
+        ctx = ScoringContext.from_scene(scene)
+        candidates = self.proposer.propose(scene, ctx)
+        result = score(candidates, ctx, weights, style)
+        if self.average_candidates:
+            plan = candidates.mean(axis=0)
+        else:
+            plan = candidates[result.selected]
+        control = track(plan, scene.ego.speed_mps, step=scene.step, config=self.tracker)
+        self.proposer.observe_selected(scene, plan)
+        latency_ms = (time.perf_counter() - start) * 1000.0
+        return CycleResult(candidates, result, plan, control, latency_ms)
+
+
+def make_proposer(name: str, **options) -> Proposer:
+    """Proposer by planner name; unknown names fail with the valid choices."""
+    if name == "fts":
+        return FixedTrajectorySet()
+    if name in ("diffusion", "diffusion-avg"):
+        from services.planner.diffusion_proposer import DiffusionProposer
+
+        return DiffusionProposer(**options)
+    raise ValueError(f"unknown planner {name!r}; valid: fts, diffusion, diffusion-avg, expert")

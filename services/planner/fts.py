@@ -1,0 +1,86 @@
+"""Fixed trajectory set (FTS): the paper's ablation and our first working planner.
+
+Eight candidates, built in the ego lane's Frenet frame and returned in the ego frame:
+keep lane at four speed profiles (hold, accelerate, ease off, emergency brake), and a
+change to each neighbouring lane at two speed profiles. A candidate towards a lane that does
+not exist leaves the road, and the scorer flags it (C_coll = 1).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.common import geometry as geo
+from services.planner.scorer import DT_S, ScoringContext
+
+HORIZON = 6  # waypoints at 0.5 s … 3 s
+
+#: (name, lateral target in lane widths, acceleration m/s²)
+PROFILES: tuple[tuple[str, int, float], ...] = (
+    ("keep", 0, 0.0),
+    ("keep_accel", 0, 1.5),
+    ("keep_ease", 0, -1.5),
+    ("keep_brake", 0, -4.5),
+    ("left", -1, 0.0),
+    ("left_accel", -1, 1.0),
+    ("right", 1, 0.0),
+    ("right_ease", 1, -1.0),
+)
+NAMES: tuple[str, ...] = tuple(p[0] for p in PROFILES)
+
+
+def quintic_lateral(
+    l0: float, dl0: float, l_target: float, duration_s: float, t: np.ndarray
+) -> np.ndarray:
+    """l(t) from (l0, l̇0, l̈=0) to (l_target, 0, 0) at ``duration_s``; constant after."""
+    T = duration_s
+    # l(t) = l0 + dl0 t + c3 t³ + c4 t⁴ + c5 t⁵ with the end conditions above
+    A = np.array([[T**3, T**4, T**5], [3 * T**2, 4 * T**3, 5 * T**4], [6 * T, 12 * T**2, 20 * T**3]])
+    b = np.array([l_target - l0 - dl0 * T, -dl0, 0.0])
+    c3, c4, c5 = np.linalg.solve(A, b)
+    tc = np.minimum(t, T)
+    return l0 + dl0 * tc + c3 * tc**3 + c4 * tc**4 + c5 * tc**5
+
+
+def frenet_to_ego(reference: np.ndarray, s: np.ndarray, l: np.ndarray) -> np.ndarray:
+    """Points at arc length ``s`` and offset ``l`` from ``reference`` (M, 2); any shape → (..., 2).
+
+    Beyond the reference's ends the last segment is extended straight.
+    """
+    seg = np.diff(reference, axis=0)
+    seg_len = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    idx = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg_len) - 1)
+    unit = seg[idx] / seg_len[idx][..., None]
+    base = reference[idx] + unit * (s - cum[idx])[..., None]
+    normal = np.stack([-unit[..., 1], unit[..., 0]], axis=-1)
+    return base + normal * l[..., None]
+
+
+def propose(
+    ctx: ScoringContext,
+    speed_mps: float,
+    lane_width_m: float = 4.0,
+    lane_change_s: float = 4.0,
+    dt_s: float = DT_S,
+) -> np.ndarray:
+    """The 8 FTS candidates, (8, HORIZON, 2) ego frame, metres."""
+    t = dt_s * np.arange(1, HORIZON + 1)  # (T,)
+    s0, l0 = geo.project_to_polyline(np.zeros(2), ctx.reference)
+    s0, l0 = float(s0), float(l0)
+    # lateral velocity now: the ego moves along +x of its own frame; the lane's direction
+    # at the projection gives the relative heading
+    s1, l1 = geo.project_to_polyline(np.array([1.0, 0.0]), ctx.reference)
+    dl0 = float(l1 - l0) * speed_mps  # (dl per metre of ego travel) × speed
+    out = np.empty((len(PROFILES), HORIZON, 2))
+    for k, (_, lane_shift, accel) in enumerate(PROFILES):
+        v_cap = ctx.speed_max_mps if accel > 0 else np.inf
+        v = np.clip(speed_mps + accel * t, 0.0, max(v_cap, speed_mps))
+        # distance = integral of the clipped speed profile (exact for piecewise-linear v)
+        v_all = np.concatenate([[speed_mps], v])
+        ds = 0.5 * (v_all[1:] + v_all[:-1]) * dt_s
+        s = s0 + np.cumsum(ds)
+        l_target = lane_shift * lane_width_m
+        l = quintic_lateral(l0, dl0, l_target, lane_change_s, t)
+        out[k] = frenet_to_ego(ctx.reference, s, l)
+    return out

@@ -1,0 +1,322 @@
+"""DATS rule stream: the rule-based trajectory scorer (paper §III-C, DESIGN.md "Scorer").
+
+    C_total = C_safety + C_comfort
+    C_safety  = w_coll·C_coll + w_dis·C_dis + w_dev·C_dev + w_speed·C_speed
+    C_comfort = w_lat·C_lat + w_lon·C_lon + w_cent·C_cent
+
+Every term is computed for all candidates at once, on waypoints 0.5 s apart with the ego's
+current position (the ego-frame origin) prepended as the t = 0 sample.
+
+Scale (DESIGN.md): with raw units a colliding candidate could win on distance alone, so
+(1) the non-binary terms are normalised to be O(1), each by the normaliser named below, and
+(2) selection is lexicographic like PDM-Closed: collision-free candidates first; only when
+every candidate collides does the latest first contact win (ties by C_total).
+
+Normalisers:
+* C_dis  — metres / (v_max · 1 s): 1.0 means the plan ends one second of travel short of
+  (or beside) the target.
+* C_dev  — radians / π.
+* C_speed — already relative (paper).
+* C_lat  — m/s² / A_LAT_MAX_MPS2 (nuPlan's lateral acceleration bound, 4.89 m/s²).
+* C_lon  — dimensionless (j / j_max with j_max = 5 m/s³, paper).
+* C_cent — m/s² / A_LAT_MAX_MPS2.
+
+C_lat is max|l''·ṡ² + l'·s̈| with l' = dl/ds, l'' = d²l/ds² in the ego lane's Frenet frame.
+By the chain rule that expression equals d²l/dt² exactly, which is what we evaluate (it stays
+defined when ṡ → 0, where dl/ds does not).
+
+Collision (C_coll ∈ {0, 1}): oriented-box overlap of the ego at each waypoint with every
+agent predicted at constant velocity, or a waypoint off the drivable road. The ego box is
+inflated forward by a speed-dependent margin ``d0 + τ·v`` (a time gap to the vehicle ahead):
+bare overlap inside a 3 s constant-velocity horizon flags a closing leader only when it is
+already too late to brake comfortably.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+import numpy as np
+
+from services.common import geometry as geo
+from services.common.messages import SceneState
+from services.common.weights import BASE_WEIGHTS, WEIGHT_NAMES
+
+DT_S = 0.5  # waypoint spacing: the real one (a public re-implementation used 0.1 s: a bug)
+J_MAX_MPS3 = 5.0
+A_LAT_MAX_MPS2 = 4.89
+EPS = 1e-6
+DIS_NORMALISER_S = 1.0
+
+#: Collision margin: forward inflation d0 + τ·v of the ego box, lateral inflation each side.
+MARGIN_D0_M = 2.0
+MARGIN_TIME_GAP_S = 1.0
+MARGIN_LATERAL_M = 0.2
+#: A waypoint whose centre is further than half a lane width + this from every lane is off-road.
+OFFROAD_TOLERANCE_M = 0.3
+
+COST_NAMES: tuple[str, ...] = ("c_coll", "c_dis", "c_dev", "c_speed", "c_lat", "c_lon", "c_cent")
+#: Which weight multiplies which cost.
+WEIGHT_OF: dict[str, str] = {
+    "c_coll": "w_coll",
+    "c_dis": "w_dis",
+    "c_dev": "w_dev",
+    "c_speed": "w_speed",
+    "c_lat": "w_lat",
+    "c_lon": "w_lon",
+    "c_cent": "w_cent",
+}
+
+
+@dataclasses.dataclass
+class ScoringContext:
+    """Everything the scorer needs about the world, in the ego frame of this cycle."""
+
+    target: np.ndarray  # (2,) navigation target, metres
+    reference: np.ndarray  # (M, 2) ego lane centreline: Frenet reference
+    lanes: list[np.ndarray]  # each (M_i, 2) lane centreline
+    lane_half_widths: np.ndarray  # (L,)
+    agents_future: np.ndarray  # (A, T, 2) agent centres at the waypoint times
+    agents_heading: np.ndarray  # (A,) heading in the ego frame, rad
+    agents_length: np.ndarray  # (A,)
+    agents_width: np.ndarray  # (A,)
+    ego_length_m: float = 5.0
+    ego_width_m: float = 2.0
+    speed_min_mps: float = 20.0
+    speed_max_mps: float = 30.0
+
+    @classmethod
+    def from_scene(cls, scene: SceneState, horizon: int = 6, dt_s: float = DT_S) -> ScoringContext:
+        ego = scene.ego
+        origin = np.array([ego.x_m, ego.y_m])
+        heading = ego.heading_rad
+        target = geo.world_to_ego(np.array([scene.target_x_m, scene.target_y_m]), origin, heading)
+        lanes = [
+            geo.world_to_ego(np.asarray(lane.centerline, dtype=float), origin, heading)
+            for lane in scene.lanes
+        ]
+        if lanes:
+            reference = lanes[scene.ego_lane]
+        else:
+            reference = np.array([[0.0, 0.0], [max(float(np.linalg.norm(target)), 1.0), 0.0]])
+        times = dt_s * np.arange(1, horizon + 1)  # (T,)
+        if scene.agents:
+            pos = np.array([[a.x_m, a.y_m] for a in scene.agents])  # (A, 2) world
+            vel = np.array([[a.vx_mps, a.vy_mps] for a in scene.agents])
+            future_world = pos[:, None, :] + vel[:, None, :] * times[None, :, None]
+            agents_future = geo.world_to_ego(future_world, origin, heading)
+            agents_heading = np.array([a.heading_rad for a in scene.agents]) - heading
+            agents_length = np.array([a.length_m for a in scene.agents])
+            agents_width = np.array([a.width_m for a in scene.agents])
+        else:
+            agents_future = np.zeros((0, horizon, 2))
+            agents_heading = agents_length = agents_width = np.zeros(0)
+        return cls(
+            target=target,
+            reference=reference,
+            lanes=lanes,
+            lane_half_widths=np.array([lane.width_m / 2 for lane in scene.lanes]),
+            agents_future=agents_future,
+            agents_heading=agents_heading,
+            agents_length=agents_length,
+            agents_width=agents_width,
+            ego_length_m=ego.length_m,
+            ego_width_m=ego.width_m,
+            speed_min_mps=scene.speed_min_mps,
+            speed_max_mps=scene.speed_max_mps,
+        )
+
+
+@dataclasses.dataclass
+class ScoreResult:
+    """Per-candidate breakdown (each (N,)), weighted total, and the winner."""
+
+    costs: dict[str, np.ndarray]
+    total: np.ndarray  # C_total (N,)
+    first_contact_s: np.ndarray  # (N,) time of first bare contact/off-road, inf if none
+    selected: int
+    weights: dict[str, float]
+
+    def as_lists(self) -> dict[str, list[float]]:
+        out = {name: [float(v) for v in values] for name, values in self.costs.items()}
+        out["C_total"] = [float(v) for v in self.total]
+        return out
+
+
+# ----------------------------------------------------------------------------- cost terms
+def c_dis(points: np.ndarray, target: np.ndarray, v_max: float = 30.0) -> np.ndarray:
+    """‖p_end − p_target‖ / (v_max · 1 s), floored at 10 m. (N,)"""
+    scale = max(v_max * DIS_NORMALISER_S, 10.0)
+    return np.linalg.norm(points[:, -1, :] - target[None, :], axis=-1) / scale
+
+
+def c_dev(points: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """mean over segments of the angle between the segment and the vector to the target, / π.
+
+    A segment shorter than 1 cm (standing still) points along the ego's heading (+x).
+    """
+    full = geo.with_origin(points)  # (N, T+1, 2)
+    seg = np.diff(full, axis=-2)  # (N, T, 2)
+    to_target = target[None, None, :] - full[:, :-1, :]
+    seg_norm = np.linalg.norm(seg, axis=-1)
+    seg = np.where(seg_norm[..., None] < 1e-2, np.array([1.0, 0.0]), seg)
+    seg_norm = np.linalg.norm(seg, axis=-1)
+    tgt_norm = np.maximum(np.linalg.norm(to_target, axis=-1), EPS)
+    cos = np.einsum("ntk,ntk->nt", seg, to_target) / (seg_norm * tgt_norm)
+    return np.arccos(np.clip(cos, -1.0, 1.0)).mean(axis=-1) / np.pi
+
+
+def mean_speed(points: np.ndarray, dt_s: float = DT_S) -> np.ndarray:
+    """v̄: path length over the horizon / horizon duration. (N,)"""
+    return geo.speeds(geo.with_origin(points), dt_s).mean(axis=-1)
+
+
+def c_speed(
+    points: np.ndarray, style: str | None, v_min: float, v_max: float, dt_s: float = DT_S
+) -> np.ndarray:
+    """Style-dependent speed cost (paper): aggressive penalises v̄ < v_min, conservative
+    penalises v̄ > v_max, relative to the band edge. No style decided yet → 0. (N,)"""
+    v_bar = mean_speed(points, dt_s)
+    if style == "aggressive":
+        return np.where(v_bar < v_min, (v_min - v_bar) / v_min, 0.0)
+    if style == "conservative":
+        return np.where(v_bar > v_max, (v_bar - v_max) / v_max, 0.0)
+    if style is None:
+        return np.zeros(points.shape[0])
+    raise ValueError(f"unknown style {style!r} (valid: aggressive, conservative, None)")
+
+
+def c_lat(points: np.ndarray, reference: np.ndarray, dt_s: float = DT_S) -> np.ndarray:
+    """max |l''ṡ² + l'·s̈| = max |d²l/dt²| in the reference lane's Frenet frame, / 4.89. (N,)"""
+    full = geo.with_origin(points)
+    _, lateral = geo.project_to_polyline(full, reference)  # (N, T+1)
+    l_dd = geo.finite_diff(lateral[..., None], dt_s, order=2)[..., 0]  # (N, T-1)
+    return np.abs(l_dd).max(axis=-1) / A_LAT_MAX_MPS2
+
+
+def c_lon(points: np.ndarray, dt_s: float = DT_S, j_max: float = J_MAX_MPS3) -> np.ndarray:
+    """Σ(j/j_max)² / (Σ|j/j_max| + ε) over the longitudinal jerk of the path. (N,)"""
+    v = geo.speeds(geo.with_origin(points), dt_s)  # (N, T)
+    jerk = geo.finite_diff(v[..., None], dt_s, order=2)[..., 0] / j_max  # (N, T-2)
+    return (jerk**2).sum(-1) / (np.abs(jerk).sum(-1) + EPS)
+
+
+def c_cent(points: np.ndarray, dt_s: float = DT_S) -> np.ndarray:
+    """Σa_c² / (Σ|a_c| + ε) with a_c = v²κ, / 4.89. (N,)"""
+    a_c = geo.centripetal_accel(geo.with_origin(points), dt_s)  # (N, T+1)
+    return (a_c**2).sum(-1) / (np.abs(a_c).sum(-1) + EPS) / A_LAT_MAX_MPS2
+
+
+def ego_boxes(
+    points: np.ndarray, length_m: float, width_m: float, dt_s: float = DT_S, inflate: bool = True
+) -> np.ndarray:
+    """Ego boxes at every waypoint, inflated by the collision margin unless told not: (N, T, 4, 2)."""
+    full = geo.with_origin(points)
+    seg = np.diff(full, axis=-2)  # (N, T, 2)
+    heading = np.arctan2(seg[..., 1], seg[..., 0])
+    still = np.linalg.norm(seg, axis=-1) < 1e-2
+    heading = np.where(still, 0.0, heading)
+    speed = np.linalg.norm(seg, axis=-1) / dt_s
+    front = MARGIN_D0_M + MARGIN_TIME_GAP_S * speed if inflate else np.zeros_like(speed)  # (N, T)
+    length = length_m + front
+    # shift the centre forward by half the margin so only the front grows
+    center = points + (front / 2)[..., None] * np.stack([np.cos(heading), np.sin(heading)], -1)
+    width = np.full_like(length, width_m + (2 * MARGIN_LATERAL_M if inflate else 0.0))
+    return geo.box_corners(center, heading, length, width)
+
+
+@dataclasses.dataclass
+class CollisionCheck:
+    """Per-waypoint collision facts for N candidates over T waypoints."""
+
+    margin_hit: np.ndarray  # (N, T) inflated ego box overlaps an agent
+    contact: np.ndarray  # (N, T) bare ego box overlaps an agent
+    offroad: np.ndarray  # (N, T) waypoint off the drivable road
+
+    @property
+    def c_coll(self) -> np.ndarray:
+        """C_coll (N,) ∈ {0, 1}: any margin violation, contact or off-road waypoint."""
+        return (self.margin_hit | self.contact | self.offroad).any(axis=1).astype(float)
+
+    def first_contact_s(self, dt_s: float = DT_S) -> np.ndarray:
+        """Time of the first bare contact or off-road waypoint (N,), inf when none."""
+        hard = self.contact | self.offroad
+        times = dt_s * np.arange(1, hard.shape[1] + 1)
+        return np.where(hard.any(axis=1), times[np.argmax(hard, axis=1)], np.inf)
+
+    def clear_waypoints(self) -> np.ndarray:
+        """Number of waypoints free of any violation (N,)."""
+        return (~(self.margin_hit | self.contact | self.offroad)).sum(axis=1)
+
+
+def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S) -> CollisionCheck:
+    """Box overlap (inflated and bare) against constant-velocity agents, and off-road test."""
+    n, t = points.shape[:2]
+    margin_hit = np.zeros((n, t), dtype=bool)
+    contact = np.zeros((n, t), dtype=bool)
+    offroad = np.zeros((n, t), dtype=bool)
+    if ctx.agents_future.shape[0]:
+        agent_heading = np.broadcast_to(ctx.agents_heading[:, None], ctx.agents_future.shape[:2])
+        agents = geo.box_corners(
+            ctx.agents_future,
+            agent_heading,
+            np.broadcast_to(ctx.agents_length[:, None], agent_heading.shape),
+            np.broadcast_to(ctx.agents_width[:, None], agent_heading.shape),
+        )[None]  # (1, A, T, 4, 2)
+        inflated = ego_boxes(points, ctx.ego_length_m, ctx.ego_width_m, dt_s)
+        bare = ego_boxes(points, ctx.ego_length_m, ctx.ego_width_m, dt_s, inflate=False)
+        margin_hit = geo.boxes_overlap(inflated[:, None], agents).any(axis=1)  # (N, T)
+        contact = geo.boxes_overlap(bare[:, None], agents).any(axis=1)
+    if ctx.lanes:
+        dist = np.stack(
+            [
+                geo.distance_to_polyline(points, lane) - hw
+                for lane, hw in zip(ctx.lanes, ctx.lane_half_widths)
+            ],
+            axis=0,
+        )  # (L, N, T)
+        offroad = dist.min(axis=0) > OFFROAD_TOLERANCE_M
+    return CollisionCheck(margin_hit=margin_hit, contact=contact, offroad=offroad)
+
+
+# ----------------------------------------------------------------------------- scorer
+def score(
+    points: np.ndarray,
+    ctx: ScoringContext,
+    weights: Mapping[str, float] | None = None,
+    style: str | None = None,
+    dt_s: float = DT_S,
+) -> ScoreResult:
+    """Score candidates ``points`` (N, T, 2) (ego frame, metres, ``dt_s`` apart)."""
+    points = np.asarray(points, dtype=float)
+    if points.ndim != 3 or points.shape[-1] != 2 or points.shape[0] == 0:
+        raise ValueError(f"candidates must have shape (N >= 1, T, 2), got {points.shape}")
+    w = dict(BASE_WEIGHTS if weights is None else weights)
+    missing = set(WEIGHT_NAMES) - set(w)
+    if missing:
+        raise ValueError(f"weights missing {sorted(missing)}")
+    check = collision_check(points, ctx, dt_s)
+    coll = check.c_coll
+    first = check.first_contact_s(dt_s)
+    costs = {
+        "c_coll": coll,
+        "c_dis": c_dis(points, ctx.target, ctx.speed_max_mps),
+        "c_dev": c_dev(points, ctx.target),
+        "c_speed": c_speed(points, style, ctx.speed_min_mps, ctx.speed_max_mps, dt_s),
+        "c_lat": c_lat(points, ctx.reference, dt_s),
+        "c_lon": c_lon(points, dt_s),
+        "c_cent": c_cent(points, dt_s),
+    }
+    total = sum(w[WEIGHT_OF[name]] * value for name, value in costs.items())
+    free = coll == 0
+    if free.any():
+        selected = int(np.argmin(np.where(free, total, np.inf)))
+    else:
+        # every candidate collides: the latest bare contact (inf when only the margin is
+        # violated), then the most violation-free waypoints, then the cheapest
+        clear = check.clear_waypoints()
+        latest = first == first.max()
+        most_clear = latest & (clear == clear[latest].max())
+        selected = int(np.argmin(np.where(most_clear, total, np.inf)))
+    return ScoreResult(costs=costs, total=total, first_contact_s=first, selected=selected, weights=w)

@@ -1,0 +1,125 @@
+"""Scenario presets by name (the benchmark settings of DESIGN.md).
+
+A preset is a highway-env environment id plus the config overrides that make it one of our
+benchmark scenarios. Every preset runs at 10 Hz (policy) with continuous actions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+POLICY_FREQUENCY_HZ = 10
+SIMULATION_FREQUENCY_HZ = 10  # one integration step per policy step: the scene is exact at 10 Hz
+
+#: Camera frame size sent to the style service (Llama 3.2 Vision tile: 560x560).
+CAMERA_SIZE_PX = 560
+CAMERA_SCALING_PX_PER_M = 5.5
+
+
+class ScenarioError(ValueError):
+    """Unknown scenario name or bad config value; the message is one line."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """One benchmark scenario."""
+
+    name: str
+    env_id: str
+    kind: str  # highway | merge | roundabout (used by the style prompt)
+    overrides: dict[str, Any]
+    speed_band_mps: tuple[float, float]  # (v_min, v_max) for the style speed cost
+    destination: str | None = None  # route goal node, where the road has one
+
+    def env_config(self) -> dict[str, Any]:
+        config: dict[str, Any] = {
+            "action": {"type": "ContinuousAction"},
+            "observation": {"type": "Kinematics"},
+            "policy_frequency": POLICY_FREQUENCY_HZ,
+            "simulation_frequency": SIMULATION_FREQUENCY_HZ,
+            "screen_width": CAMERA_SIZE_PX,
+            "screen_height": CAMERA_SIZE_PX,
+            "scaling": CAMERA_SCALING_PX_PER_M,
+            "centering_position": [0.3, 0.5],
+            "offroad_terminal": False,
+            "other_vehicles_type": "highway_env.vehicle.behavior.IDMVehicle",
+        }
+        config.update(self.overrides)
+        return config
+
+
+def _highway(lanes: int, density: float) -> Scenario:
+    return Scenario(
+        name=f"highway-{lanes}-{density:.1f}",
+        env_id="highway-v0",
+        kind="highway",
+        overrides={
+            "lanes_count": lanes,
+            "vehicles_density": density,
+            "vehicles_count": 50,
+            "duration": 30,
+            "ego_spacing": 4,
+        },
+        speed_band_mps=(20.0, 30.0),
+    )
+
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        _highway(4, 2.0),
+        _highway(5, 2.5),
+        _highway(5, 3.0),
+        Scenario(
+            name="merge",
+            env_id="merge-v0",
+            kind="merge",
+            overrides={"duration": 20},
+            speed_band_mps=(20.0, 30.0),
+        ),
+        Scenario(
+            name="roundabout",
+            env_id="roundabout-v0",
+            kind="roundabout",
+            overrides={"duration": 15},
+            speed_band_mps=(6.0, 12.0),
+            destination="nxs",
+        ),
+    )
+}
+
+#: Validated config keys a user may override (name -> (type, minimum, maximum)).
+TUNABLE: dict[str, tuple[type, float, float]] = {
+    "vehicles_density": (float, 0.1, 10.0),
+    "vehicles_count": (int, 0, 200),
+    "duration": (float, 1.0, 3600.0),
+    "lanes_count": (int, 1, 8),
+    "ego_spacing": (float, 0.1, 20.0),
+}
+
+
+def get_scenario(name: str, **overrides: Any) -> Scenario:
+    """Look up a preset; ``overrides`` (TUNABLE keys only) are validated and applied."""
+    if name not in SCENARIOS:
+        raise ScenarioError(
+            f"unknown scenario {name!r}; valid: {', '.join(sorted(SCENARIOS))}"
+        )
+    scenario = SCENARIOS[name]
+    if not overrides:
+        return scenario
+    merged = dict(scenario.overrides)
+    for key, value in overrides.items():
+        if key not in TUNABLE:
+            raise ScenarioError(
+                f"unknown scenario option {key!r}; valid: {', '.join(sorted(TUNABLE))}"
+            )
+        kind, low, high = TUNABLE[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ScenarioError(f"{key}={value!r} is not a number")
+        if kind is int and int(value) != value:
+            raise ScenarioError(f"{key}={value!r} must be an integer")
+        if not low <= value <= high:
+            raise ScenarioError(f"{key}={value!r} out of range [{low}, {high}]")
+        merged[key] = kind(value)
+    return dataclasses.replace(scenario, overrides=merged)
