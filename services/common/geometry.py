@@ -22,10 +22,10 @@ def finite_diff(values: np.ndarray, dt_s: float, order: int = 1) -> np.ndarray:
 
 
 def gradient(values: np.ndarray, dt_s: float) -> np.ndarray:
-    """Central differences (one-sided at the ends) along axis -2; shape preserved."""
+    """Central differences (second-order one-sided at the ends) along axis -2; shape kept."""
     if values.shape[-2] < 2:
         return np.zeros_like(values)
-    return np.gradient(values, dt_s, axis=-2)
+    return np.gradient(values, dt_s, axis=-2, edge_order=2 if values.shape[-2] >= 3 else 1)
 
 
 def with_origin(points: np.ndarray) -> np.ndarray:

@@ -1,0 +1,55 @@
+import numpy as np
+import pytest
+
+from services.planner import fts
+from services.planner.tracker import TrackerConfig, track
+from tests.test_scorer import road_ctx
+
+
+def test_fts_has_eight_candidates_of_six_waypoints_in_ego_frame():
+    cands = fts.propose(road_ctx(), speed_mps=25.0)
+    assert cands.shape == (8, 6, 2)
+    keep = cands[fts.NAMES.index("keep")]
+    np.testing.assert_allclose(keep[:, 0], 25.0 * 0.5 * np.arange(1, 7))
+    np.testing.assert_allclose(keep[:, 1], 0.0, atol=1e-9)
+    brake = cands[fts.NAMES.index("keep_brake")]
+    assert np.all(np.diff(brake[:, 0]) >= -1e-9) and brake[-1, 0] < keep[-1, 0]
+    # lane changes end towards the neighbouring lanes
+    assert cands[fts.NAMES.index("left"), -1, 1] < -3.0
+    assert cands[fts.NAMES.index("right"), -1, 1] > 3.0
+
+
+def test_fts_brake_stops_without_reversing():
+    cands = fts.propose(road_ctx(), speed_mps=3.0)
+    brake = cands[fts.NAMES.index("keep_brake")]
+    assert np.all(np.diff(np.concatenate([[0.0], brake[:, 0]])) >= -1e-9)
+
+
+def test_quintic_lateral_meets_end_conditions():
+    t = np.linspace(0, 4, 41)
+    l = fts.quintic_lateral(0.5, 0.2, 4.0, 4.0, t)
+    assert l[0] == pytest.approx(0.5) and l[-1] == pytest.approx(4.0)
+    assert (l[1] - l[0]) / 0.1 == pytest.approx(0.2, abs=0.05)
+
+
+def test_tracker_feeds_planned_deceleration_forward():
+    t = 0.5 * np.arange(1, 7)
+    plan = np.stack([20 * t - 0.5 * 3.0 * t**2, np.zeros(6)], -1)  # -3 m/s² from 20 m/s
+    ctl = track(plan, speed_mps=20.0)
+    assert ctl.accel_mps2 == pytest.approx(-3.0, abs=0.05)
+    assert ctl.steering_rad == pytest.approx(0.0, abs=1e-9)
+
+
+def test_tracker_corrects_speed_error_and_steers_towards_the_plan():
+    t = 0.5 * np.arange(1, 7)
+    plan = np.stack([20 * t, 0.3 * t**2], -1)  # curving to +y
+    ctl = track(plan, speed_mps=18.0, config=TrackerConfig(speed_gain_per_s=1.0))
+    assert ctl.accel_mps2 > 1.0
+    assert ctl.steering_rad > 0.0
+
+
+def test_tracker_output_within_action_ranges():
+    plan = np.stack([np.zeros(6), 30 * np.arange(1, 7)], -1)
+    ctl = track(plan, speed_mps=0.0)
+    assert -5.0 <= ctl.accel_mps2 <= 5.0
+    assert abs(ctl.steering_rad) <= np.pi / 4 + 1e-9

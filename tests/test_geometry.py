@@ -1,0 +1,52 @@
+import numpy as np
+import pytest
+
+from services.common import geometry as G
+
+
+def test_finite_diff_uses_dt():
+    x = np.array([[0.0], [1.0], [4.0], [9.0]])  # t² at dt = 1
+    np.testing.assert_allclose(G.finite_diff(x, 1.0, 2), [[2.0], [2.0]])
+    np.testing.assert_allclose(G.finite_diff(x, 0.5, 1), [[2.0], [6.0], [10.0]])
+    with pytest.raises(ValueError):
+        G.finite_diff(x, 0.0)
+
+
+def test_ego_frame_round_trip_and_orientation():
+    origin, heading = np.array([10.0, 5.0]), np.pi / 2
+    ahead_world = np.array([10.0, 8.0])  # 3 m along the heading
+    np.testing.assert_allclose(G.world_to_ego(ahead_world, origin, heading), [3.0, 0.0], atol=1e-12)
+    pts = np.random.default_rng(0).normal(size=(5, 2))
+    np.testing.assert_allclose(G.ego_to_world(G.world_to_ego(pts, origin, 0.7), origin, 0.7), pts)
+
+
+def test_project_to_polyline_signed_offset_and_extrapolation():
+    poly = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+    s, l = G.project_to_polyline(np.array([[5.0, 1.0], [11.0, 5.0], [-2.0, -1.0]]), poly)
+    np.testing.assert_allclose(s, [5.0, 15.0, -2.0])
+    np.testing.assert_allclose(l, [1.0, -1.0, -1.0])
+
+
+def test_heading_and_curvature_of_a_circle():
+    r = 20.0
+    ang = np.linspace(0, 1.0, 11)
+    pts = np.stack([r * np.sin(ang), r * (1 - np.cos(ang))], -1)
+    np.testing.assert_allclose(G.curvature(pts, 0.1)[2:-2], 1 / r, rtol=1e-2)
+    np.testing.assert_allclose(G.segment_headings(pts), (ang[1:] + ang[:-1]) / 2, rtol=1e-3)
+
+
+def test_box_overlap_touching_rotated_and_separate():
+    a = G.box_corners(np.array([0.0, 0.0]), np.array(0.0), np.array(4.0), np.array(2.0))
+    near = G.box_corners(np.array([3.9, 0.0]), np.array(0.0), np.array(4.0), np.array(2.0))
+    far = G.box_corners(np.array([4.1, 0.0]), np.array(0.0), np.array(4.0), np.array(2.0))
+    diag = G.box_corners(np.array([3.0, 2.0]), np.array(np.pi / 4), np.array(4.0), np.array(1.0))
+    assert G.boxes_overlap(a, near) and not G.boxes_overlap(a, far)
+    assert G.boxes_overlap(a, diag)
+    # a box rotated 45° whose AABB overlaps but the box does not
+    corner = G.box_corners(np.array([3.6, 2.6]), np.array(np.pi / 4), np.array(2.0), np.array(2.0))
+    assert not G.boxes_overlap(a, corner)
+
+
+def test_distance_to_polyline_is_clamped():
+    poly = np.array([[0.0, 0.0], [10.0, 0.0]])
+    np.testing.assert_allclose(G.distance_to_polyline(np.array([[15.0, 0.0], [5.0, -3.0]]), poly), [5.0, 3.0])

@@ -1,0 +1,177 @@
+"""Each DATS cost on hand-built trajectories; each test fails if its formula changes."""
+
+import numpy as np
+import pytest
+
+from services.common.weights import BASE_WEIGHTS
+from services.planner import scorer as S
+
+DT = 0.5
+T = DT * np.arange(1, 7)
+
+
+def straight(speed: float, accel: float = 0.0, y: float = 0.0) -> np.ndarray:
+    x = speed * T + 0.5 * accel * T**2
+    return np.stack([x, np.full_like(x, y)], axis=-1)
+
+
+def road_ctx(agents=(), lanes=(-4.0, 0.0, 4.0), target=(90.0, 0.0)) -> S.ScoringContext:
+    """Straight road of lanes centred at the given y, ego at the origin heading +x."""
+    xs = np.linspace(-50, 200, 60)
+    lane_lines = [np.stack([xs, np.full_like(xs, y)], -1) for y in lanes]
+    fut, head, length, width = [], [], [], []
+    for x, y, vx in agents:
+        fut.append(np.stack([x + vx * T, np.full_like(T, y)], -1))
+        head.append(0.0)
+        length.append(5.0)
+        width.append(2.0)
+    return S.ScoringContext(
+        target=np.array(target),
+        reference=lane_lines[list(lanes).index(0.0)] if 0.0 in lanes else lane_lines[0],
+        lanes=lane_lines,
+        lane_half_widths=np.full(len(lanes), 2.0),
+        agents_future=np.array(fut).reshape(-1, 6, 2),
+        agents_heading=np.array(head),
+        agents_length=np.array(length),
+        agents_width=np.array(width),
+        speed_min_mps=20.0,
+        speed_max_mps=30.0,
+    )
+
+
+def test_constant_speed_straight_line_has_zero_jerk_and_centripetal_cost():
+    pts = straight(25.0)[None]
+    assert S.c_lon(pts)[0] == pytest.approx(0.0, abs=1e-9)
+    assert S.c_cent(pts)[0] == pytest.approx(0.0, abs=1e-9)
+    assert S.c_lat(pts, road_ctx().reference)[0] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_c_lon_is_ratio_of_squared_to_absolute_normalised_jerk():
+    # speeds per segment: 10, 10, 12.5, 10, 10, 10 → one bump in v → jerk samples
+    v = np.array([10, 10, 12.5, 10, 10, 10.0])
+    x = np.cumsum(v * DT)
+    pts = np.stack([x, np.zeros(6)], -1)[None]
+    a = np.diff(v) / DT
+    j = np.diff(a) / DT / 5.0
+    expected = (j**2).sum() / (np.abs(j).sum() + S.EPS)
+    assert S.c_lon(pts)[0] == pytest.approx(expected, rel=1e-6)
+    assert expected > 0
+
+
+def test_c_cent_on_a_circle_equals_v_squared_over_r():
+    r, v = 50.0, 10.0
+    t = DT * np.arange(0, 7)
+    ang = v * t / r
+    pts = np.stack([r * np.sin(ang), r * (1 - np.cos(ang))], -1)[1:][None]
+    # central differences on a circle slightly underestimate v²/r; within 3 %
+    assert S.c_cent(pts)[0] * S.A_LAT_MAX_MPS2 == pytest.approx(v**2 / r, rel=0.03)
+
+
+def test_c_lat_is_lateral_acceleration_in_frenet_frame():
+    y = 0.5 * 1.0 * T**2  # constant 1 m/s² lateral acceleration
+    pts = np.stack([20 * T, y], -1)[None]
+    assert S.c_lat(pts, road_ctx().reference)[0] * S.A_LAT_MAX_MPS2 == pytest.approx(1.0, rel=1e-6)
+
+
+def test_c_dis_is_endpoint_distance_over_one_second_at_vmax():
+    ctx = road_ctx(target=(90.0, 0.0))
+    pts = straight(20.0)[None]  # ends at 60 m → 30 m short
+    assert S.c_dis(pts, ctx.target, 30.0)[0] == pytest.approx(30.0 / 30.0)
+    assert S.c_dis(straight(30.0)[None], ctx.target, 30.0)[0] == pytest.approx(0.0)
+
+
+def test_c_dev_zero_towards_target_and_positive_when_veering():
+    ctx = road_ctx(target=(90.0, 0.0))
+    assert S.c_dev(straight(25.0)[None], ctx.target)[0] == pytest.approx(0.0, abs=1e-9)
+    veer = np.stack([10 * T, 10 * T], -1)[None]  # 45° off a target straight ahead
+    dev = S.c_dev(veer, ctx.target)[0]
+    assert 0.05 < dev < 0.5
+
+
+def test_c_speed_aggressive_branch_penalises_slow_plans_only():
+    slow, fast = straight(10.0)[None], straight(35.0)[None]
+    assert S.c_speed(slow, "aggressive", 20, 30)[0] == pytest.approx((20 - 10) / 20)
+    assert S.c_speed(fast, "aggressive", 20, 30)[0] == 0.0
+
+
+def test_c_speed_conservative_branch_penalises_fast_plans_only():
+    slow, fast = straight(10.0)[None], straight(36.0)[None]
+    assert S.c_speed(fast, "conservative", 20, 30)[0] == pytest.approx((36 - 30) / 30)
+    assert S.c_speed(slow, "conservative", 20, 30)[0] == 0.0
+    assert S.c_speed(fast, None, 20, 30)[0] == 0.0
+    with pytest.raises(ValueError):
+        S.c_speed(fast, "sporty", 20, 30)
+
+
+def test_path_through_stopped_car_collides():
+    ctx = road_ctx(agents=[(30.0, 0.0, 0.0)])
+    check = S.collision_check(straight(20.0)[None], ctx)
+    assert check.c_coll[0] == 1.0
+    assert check.contact.any()
+    # the same car one lane over does not collide
+    ctx2 = road_ctx(agents=[(30.0, 4.0, 0.0)])
+    assert S.collision_check(straight(20.0)[None], ctx2).c_coll[0] == 0.0
+
+
+def test_leaving_the_road_collides():
+    ctx = road_ctx(lanes=(0.0,))
+    off = np.stack([20 * T, 1.2 * T**2], -1)[None]  # drifts 43 m sideways
+    check = S.collision_check(off, ctx)
+    assert check.c_coll[0] == 1.0 and check.offroad.any()
+    assert S.collision_check(straight(20.0)[None], ctx).c_coll[0] == 0.0
+
+
+def test_speed_dependent_margin_flags_closing_leader_before_contact():
+    # leader 25 m ahead (centre to centre) at 15 m/s; ego holds 25 m/s: bare contact only
+    # after ~1.5 s, but the time-gap margin flags it at the first waypoint
+    ctx = road_ctx(agents=[(25.0, 0.0, 15.0)])
+    check = S.collision_check(straight(25.0)[None], ctx)
+    assert check.margin_hit[0, 0]
+    assert S.collision_check(straight(12.0)[None], ctx).c_coll[0] == 0.0
+
+
+def test_colliding_candidate_never_beats_collision_free_one():
+    ctx = road_ctx(agents=[(40.0, 0.0, 0.0)], target=(90.0, 0.0))
+    fast = straight(30.0)  # reaches the target exactly but hits the stopped car
+    crawl = straight(2.0, accel=-0.5)  # far from the target, collision-free
+    res = S.score(np.stack([fast, crawl]), ctx)
+    assert res.costs["c_coll"].tolist() == [1.0, 0.0]
+    assert res.selected == 1
+
+
+def test_all_colliding_prefers_latest_contact():
+    ctx = road_ctx(agents=[(12.0, 0.0, 0.0)], lanes=(0.0,))
+    early = straight(20.0)  # contact at 0.5 s
+    brake = straight(4.0, accel=-1.0)  # contact later
+    res = S.score(np.stack([early, brake]), ctx)
+    assert (res.costs["c_coll"] == 1).all()
+    assert res.first_contact_s[1] > res.first_contact_s[0]
+    assert res.selected == 1
+
+
+def test_total_is_weighted_sum_and_breakdown_is_per_candidate():
+    ctx = road_ctx()
+    pts = np.stack([straight(25.0), straight(20.0, accel=1.0), straight(25.0, y=0.0)])
+    res = S.score(pts, ctx, style="aggressive")
+    manual = sum(BASE_WEIGHTS[S.WEIGHT_OF[k]] * v for k, v in res.costs.items())
+    np.testing.assert_allclose(res.total, manual)
+    assert set(res.costs) == set(S.COST_NAMES)
+    assert all(v.shape == (3,) for v in res.costs.values())
+    doubled = dict(BASE_WEIGHTS, w_dis=BASE_WEIGHTS["w_dis"] * 2)
+    res2 = S.score(pts, ctx, doubled, style="aggressive")
+    np.testing.assert_allclose(res2.total - res.total, BASE_WEIGHTS["w_dis"] * res.costs["c_dis"])
+
+
+def test_waypoint_spacing_is_half_a_second():
+    # the same geometry read at 0.1 s spacing would be 25x the acceleration
+    y = 0.5 * 1.0 * T**2
+    pts = np.stack([20 * T, y], -1)[None]
+    assert S.c_lat(pts, road_ctx().reference, dt_s=0.1)[0] == pytest.approx(
+        25 * S.c_lat(pts, road_ctx().reference)[0]
+    )
+    assert S.DT_S == 0.5
+
+
+def test_bad_candidate_shape_is_rejected():
+    with pytest.raises(ValueError, match="shape"):
+        S.score(np.zeros((6, 2)), road_ctx())
