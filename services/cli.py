@@ -61,6 +61,39 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_collect(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from services.eval.collect import SCENARIO_NAMES, collect
+
+    scenarios = args.scenarios.split(",") if args.scenarios else list(SCENARIO_NAMES)
+    bars: dict[str, tqdm] = {}
+
+    def progress(split: str, done: int, total: int) -> None:
+        if split not in bars:
+            bars[split] = tqdm(total=total, desc=f"collect {split}", unit="ep", file=sys.stderr)
+        bars[split].update(1)
+
+    try:
+        meta = collect(
+            Path(args.out),
+            scenarios,
+            {"train": args.train, "val": args.val, "test": args.test},
+            workers=args.workers,
+            progress=progress,
+        )
+    except ValueError as exc:
+        raise SystemExit(f"comdrive collect: {exc}") from None
+    for bar in bars.values():
+        bar.close()
+    from services.eval.report import table
+
+    rows = [{"split": k, **v} for k, v in meta["splits"].items()]
+    print(table(rows, [("split", "split", "s"), ("episodes", "episodes", "d"), ("samples", "samples", "d")]))
+    print(f"wrote {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="comdrive", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -73,6 +106,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed-start", type=int, default=1000, help="first seed (< 1000 is training data)")
     p.add_argument("--out", help="write the JSON report here")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("collect", help="expert rollouts → diffusion-planner dataset (seeds < 1000)")
+    p.add_argument("--out", default="data/expert", help="output directory")
+    p.add_argument("--scenarios", help="comma-separated (default: all five)")
+    p.add_argument("--train", type=int, default=80, help="train episodes per scenario (seeds 0-799)")
+    p.add_argument("--val", type=int, default=10, help="val episodes per scenario (seeds 800-899)")
+    p.add_argument("--test", type=int, default=10, help="test episodes per scenario (seeds 900-999)")
+    p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    p.set_defaults(func=cmd_collect)
     return parser
 
 

@@ -14,12 +14,13 @@ logged once per kind; it never raises into a service.
 Threading
 ---------
 zenoh-python runs each callback in its own Python thread fed by zenoh. Our callbacks never
-block and never call zenoh: they decode (bounded CPU work, proportional to the payload),
-then append to an in-process buffer under a lock held for O(1) work, and notify. Everything
-slower (user callbacks, queryable handlers, query replies) runs in a worker thread owned by
-this module. The zenoh ``RingChannel``/``FifoChannel`` handlers are not used because their
-``recv`` takes no timeout, which :meth:`Latest.wait` and :meth:`Queue.get` need;
-:class:`Latest` is the same ring of one, with a condition variable.
+block and never call zenoh beyond reading the sample: they decode (bounded CPU work,
+proportional to the payload), then append to an in-process buffer under a lock held for
+O(1) work, and notify. Everything slower (user callbacks, queryable handlers, query
+replies) runs in a worker thread owned by this module. The zenoh ``RingChannel`` /
+``FifoChannel`` handlers are not used because their ``recv`` takes no timeout, which
+:meth:`Latest.wait` and :meth:`Queue.get` need; :class:`Latest` is the same ring of one,
+with a condition variable.
 
 Transport
 ---------
@@ -35,6 +36,7 @@ Never fork a process after :func:`open_session`; start other processes with ``su
 from __future__ import annotations
 
 import argparse
+import atexit
 import collections
 import dataclasses
 import json
@@ -76,6 +78,23 @@ DROP_KINDS: tuple[str, ...] = (
 )
 
 _LISTEN_ANY_LOOPBACK = "tcp/127.0.0.1:0"
+
+#: Buses not yet closed. A process that exits with a session still open hangs: zenoh-python
+#: runs callbacks on non-daemon threads ("pyo3-closure"), which the interpreter joins at exit,
+#: *before* ``atexit`` handlers run (checked with eclipse-zenoh 1.10.2). So the safety net
+#: below closes leftover buses from ``threading._register_atexit``, which runs before that
+#: join (the hook concurrent.futures uses); services should still close their bus.
+_OPEN_BUSES: set[Bus] = set()
+
+
+def _close_open_buses() -> None:
+    for bus in list(_OPEN_BUSES):
+        log.debug("closing a bus left open at exit")
+        bus.close(join_timeout_s=0.2)
+
+
+_register_exit_hook = getattr(threading, "_register_atexit", atexit.register)
+_register_exit_hook(_close_open_buses)
 
 
 class BusError(RuntimeError):
@@ -131,7 +150,9 @@ class Codec(Generic[T]):
                 raise DecodeFailure("encoding", f"encoding {encoding!r}, expected {self.tag!r}")
             name, _, version = schema.rpartition("/v")
             if name != self.msg_type.__name__:
-                raise DecodeFailure("type", f"type {name or schema!r}, expected {self.msg_type.__name__}")
+                raise DecodeFailure(
+                    "type", f"type {name or schema!r}, expected {self.msg_type.__name__}"
+                )
             raise DecodeFailure("version", f"schema {schema!r}, expected v{SCHEMA_VERSION}")
         try:
             return self._decoder.decode(payload)
@@ -227,7 +248,9 @@ class Publisher(Generic[T]):
         Raises TypeError if ``msg`` is not of this publisher's type (a programming error).
         """
         if type(msg) is not self.msg_type:
-            raise TypeError(f"{self.key} publishes {self.msg_type.__name__}, got {type(msg).__name__}")
+            raise TypeError(
+                f"{self.key} publishes {self.msg_type.__name__}, got {type(msg).__name__}"
+            )
         if self._bus.closed:
             log.debug("not publishing on %s: bus closed", self.key)
             return False
@@ -403,7 +426,9 @@ class CallbackSubscription(Queue[T]):
             except Exception:  # noqa: BLE001 - a bad message handler must not stop delivery
                 self.callback_errors += 1
                 if self.callback_errors == 1:
-                    log.exception("callback for %s raised; later errors are only counted", self.key)
+                    log.exception(
+                        "callback for %s raised; later errors are only counted", self.key
+                    )
 
     def _join(self, timeout_s: float) -> None:
         if self._thread is not threading.current_thread():
@@ -553,7 +578,7 @@ class AliveWatch:
             return self._seen - self._alive
 
     def wait_for(self, services: Iterable[str], timeout_s: float) -> set[str]:
-        """Wait up to ``timeout_s`` s until all ``services`` are alive; return those still missing."""
+        """Wait up to ``timeout_s`` s for all ``services`` to be alive; return the missing ones."""
         wanted = set(services)
         with self._cond:
             self._cond.wait_for(lambda: wanted <= self._alive or self._closed, timeout_s)
@@ -673,7 +698,9 @@ def open_session(
     try:
         session = zenoh.open(zconfig)
     except zenoh.ZError as err:
-        raise BusError(f"cannot open zenoh session ({config.describe()}): {_one_line(err)}") from None
+        raise BusError(
+            f"cannot open zenoh session ({config.describe()}): {_one_line(err)}"
+        ) from None
     log.info("zenoh session %s open: %s", session.zid(), config.describe())
     return Bus(session, config)
 
@@ -684,7 +711,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--vehicle", default=keyexprs.DEFAULT_VEHICLE,
                        help="vehicle name in every key (default: %(default)s)")
     group.add_argument("--zenoh-config", metavar="FILE", default=None,
-                       help=f"zenoh JSON5 config file (default: ${ENV_CONFIG}, else peer on loopback)")
+                       help=f"zenoh JSON5 config file (default: ${ENV_CONFIG}, "
+                            "else peer on loopback)")
     group.add_argument("--zenoh-listen", metavar="ENDPOINT", default=None,
                        help="endpoint to listen on (the launcher's; others connect to it)")
     group.add_argument("--zenoh-connect", metavar="ENDPOINT", action="append", default=None,
@@ -715,7 +743,9 @@ class Bus:
         self._subs: list[Subscription[Any]] = []
         self._queryables: list[Queryable] = []
         self._watches: list[AliveWatch] = []
+        self._tokens: list[AliveToken] = []  # a dropped zenoh token is undeclared: keep them
         self._query_drops = DropCounter("query replies")
+        _OPEN_BUSES.add(self)
 
     # -- keys
     def key(self, service: str, topic: str) -> str:
@@ -742,7 +772,9 @@ class Bus:
             raise BusError("bus is closed")
 
     # -- pub/sub
-    def publisher(self, key_expr: str, msg_type: type[T], *, block: bool | None = None) -> Publisher[T]:
+    def publisher(
+        self, key_expr: str, msg_type: type[T], *, block: bool | None = None
+    ) -> Publisher[T]:
         """Typed publisher. ``block``: congestion control BLOCK (default: the registry's
         ``event`` flag, DROP for periodic state topics)."""
         self._check_open()
@@ -822,9 +854,12 @@ class Bus:
 
     # -- liveliness
     def declare_alive(self, service: str) -> AliveToken:
-        """Declare this process's liveliness token ``comdrive/@v1/<vehicle>/alive/<service>``."""
+        """Declare this process's liveliness token ``comdrive/@v1/<vehicle>/alive/<service>``.
+
+        The bus keeps the token until :meth:`AliveToken.undeclare` or :meth:`close`.
+        """
         self._check_open()
-        return AliveToken(self, service)
+        return self._register("_tokens", AliveToken(self, service))
 
     def watch_alive(self) -> AliveWatch:
         """Watch this vehicle's liveliness tokens (appear / go away)."""
@@ -865,7 +900,9 @@ class Bus:
             if self._closed:
                 return
             self._closed = True
-            subs, queryables, watches = list(self._subs), list(self._queryables), list(self._watches)
+            _OPEN_BUSES.discard(self)
+            subs, queryables = list(self._subs), list(self._queryables)
+            watches = list(self._watches)
         for item in (*subs, *queryables, *watches):
             item._close()
         try:

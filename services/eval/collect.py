@@ -1,0 +1,189 @@
+"""Expert data collection for the diffusion planner (`comdrive collect`).
+
+Rollouts of highway-env's IDM/MOBIL ego over the benchmark scenarios on seeds < 1000, with
+per-seed behaviour variation (desired speed, politeness, time gap) so the data is
+multi-modal. Each recorded step k (with a full 3 s future) yields one sample:
+
+* the planner's conditions at k (``featurize``): scene, kinematics, and as history the
+  expert's own earlier futures — the 3 s futures it went on to drive from steps
+  k − HISTORY_OFFSETS_STEPS — exactly as the closed-loop planner later feeds its own
+  earlier selected plans;
+* ``target`` (6, 2): the expert's future positions at +0.5 … +3 s, ego frame of k;
+* ``agents_future`` (12, 6, 2) and ``agents_future_mask`` (12, 6): the true future centres
+  of the same 12 agents, in the same slots as ``features["agents"]``, ego frame of k
+  (for the open-loop collision rate);
+* ``seed``, ``step``, ``scenario`` (index into SCENARIO_NAMES).
+
+On disk: ``DIR/{train,val,test}.npz`` (one dict of arrays per split) and ``DIR/meta.json``
+(scenarios, seed ranges, sample counts, the arrays' sha256). Splits are by seed: train
+0–799, val 800–899, test 900–999; evaluation uses seeds ≥ 1000. Deterministic per seed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from services.common.geometry import world_to_ego
+from services.sim.adapter import ExpertParams, HighwaySim
+from services.sim.scenarios import SCENARIOS
+
+log = logging.getLogger(__name__)
+
+SCENARIO_NAMES: tuple[str, ...] = tuple(SCENARIOS)
+SPLITS: dict[str, range] = {"train": range(0, 800), "val": range(800, 900), "test": range(900, 1000)}
+HORIZON = 6
+WAYPOINT_STEPS = 5  # 0.5 s at 10 Hz
+#: History = the expert's futures from this many steps ago (0.5 s and 1.0 s), most recent first.
+HISTORY_OFFSETS_STEPS: tuple[int, ...] = (5, 10)
+N_AGENTS = 12
+AGENT_RADIUS_M = 80.0
+
+
+def expert_params_for(scenario: str, seed: int) -> ExpertParams:
+    """Per-seed behaviour variation of the expert (deterministic)."""
+    rng = np.random.default_rng(10_000 + seed * 7 + SCENARIO_NAMES.index(scenario))
+    v_min, v_max = SCENARIOS[scenario].speed_band_mps
+    return ExpertParams(
+        target_speed_mps=float(rng.uniform(v_min + 0.3 * (v_max - v_min), v_max + 1.0)),
+        politeness=float(rng.uniform(0.0, 0.5)),
+        time_wanted_s=float(rng.uniform(1.0, 2.0)),
+    )
+
+
+def _future(poses: np.ndarray, k: int) -> np.ndarray:
+    """Expert positions at k+5 … k+30 in the ego frame of k: (6, 2)."""
+    idx = k + WAYPOINT_STEPS * np.arange(1, HORIZON + 1)
+    return world_to_ego(poses[idx, :2], poses[k, :2], poses[k, 2])
+
+
+def collect_episode(scenario: str, seed: int) -> dict[str, np.ndarray] | None:
+    """One expert episode → stacked samples (or None when it is too short)."""
+    from services.planner.diffusion.features import FeatureSpec, HistoryPlan, featurize, stack_features
+
+    spec = FeatureSpec()
+    sim = HighwaySim(scenario, seed, expert=True, expert_params=expert_params_for(scenario, seed), render=False)
+    scenes = [sim.reset()]
+    agent_tracks: list[dict[int, tuple[float, float, float]]] = [sim.agent_positions()]
+    while not sim.done:
+        scenes.append(sim.step(None))
+        agent_tracks.append(sim.agent_positions())
+    sim.close()
+    crashed_at = next((i for i, s in enumerate(scenes) if s.crashed), None)
+    last = (crashed_at if crashed_at is not None else len(scenes)) - 1
+    poses = np.array([[s.ego.x_m, s.ego.y_m, s.ego.heading_rad] for s in scenes])
+    span = WAYPOINT_STEPS * HORIZON
+    samples, targets, fut, fut_mask, steps = [], [], [], [], []
+    for k in range(0, last - span + 1):
+        scene = scenes[k]
+        history = []
+        for off in HISTORY_OFFSETS_STEPS:
+            j = k - off
+            history.append(
+                HistoryPlan(_future(poses, j), tuple(poses[j]), scenes[j].sim_time_s) if j >= 0 else None
+            )
+        samples.append(featurize(scene, history, spec))
+        targets.append(_future(poses, k))
+        # the same agent slots as featurize: nearest first within the radius, ties by id
+        ego_xy = poses[k, :2]
+        pos = np.array([(a.x_m, a.y_m) for a in scene.agents]) if scene.agents else np.zeros((0, 2))
+        dist = np.linalg.norm(pos - ego_xy, axis=1) if len(pos) else np.zeros(0)
+        ids = np.array([a.id for a in scene.agents])
+        order = [i for i in np.lexsort((ids, dist)) if dist[i] <= AGENT_RADIUS_M][:N_AGENTS]
+        af = np.zeros((N_AGENTS, HORIZON, 2), dtype=np.float32)
+        am = np.zeros((N_AGENTS, HORIZON), dtype=np.float32)
+        for slot, i in enumerate(order):
+            agent_id = scene.agents[i].id
+            for h in range(HORIZON):
+                track = agent_tracks[k + WAYPOINT_STEPS * (h + 1)]
+                if agent_id in track:
+                    x, y, _ = track[agent_id]
+                    af[slot, h] = world_to_ego(np.array([x, y]), poses[k, :2], poses[k, 2])
+                    am[slot, h] = 1.0
+        fut.append(af)
+        fut_mask.append(am)
+        steps.append(k)
+    if not samples:
+        return None
+    out = stack_features(samples)
+    out["target"] = np.stack(targets).astype(np.float32)
+    out["agents_future"] = np.stack(fut)
+    out["agents_future_mask"] = np.stack(fut_mask)
+    out["seed"] = np.full(len(steps), seed, dtype=np.int64)
+    out["step"] = np.array(steps, dtype=np.int64)
+    out["scenario"] = np.full(len(steps), SCENARIO_NAMES.index(scenario), dtype=np.int64)
+    return out
+
+
+def _job(args: tuple[str, int]) -> tuple[str, int, dict[str, np.ndarray] | None]:
+    os.environ.setdefault("XDG_RUNTIME_DIR", f"/tmp/comdrive-xdg-{os.getuid()}")
+    scenario, seed = args
+    return scenario, seed, collect_episode(scenario, seed)
+
+
+def _concat(chunks: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+
+
+def array_hash(arrays: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for key in sorted(arrays):
+        h.update(key.encode())
+        h.update(np.ascontiguousarray(arrays[key]).tobytes())
+    return h.hexdigest()
+
+
+def collect(
+    out_dir: Path,
+    scenarios: Iterable[str],
+    episodes_per_split: dict[str, int],
+    workers: int = 1,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> dict:
+    """Collect every split; returns the meta dict (also written to ``out_dir/meta.json``)."""
+    scenarios = list(scenarios)
+    for name in scenarios:
+        if name not in SCENARIOS:
+            raise ValueError(f"unknown scenario {name!r}; valid: {', '.join(SCENARIO_NAMES)}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    meta: dict = {"scenarios": scenarios, "history_offsets_steps": list(HISTORY_OFFSETS_STEPS), "splits": {}}
+    for split, n_eps in episodes_per_split.items():
+        seeds = list(SPLITS[split])[:n_eps]
+        jobs = [(sc, seed) for seed in seeds for sc in scenarios]
+        chunks: list[dict[str, np.ndarray]] = []
+        if workers > 1:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                for scenario, seed, data in pool.map(_job, jobs, chunksize=2):
+                    if data is not None:
+                        chunks.append(data)
+                    if progress:
+                        progress(split, len(chunks), len(jobs))
+        else:
+            for job in jobs:
+                _, _, data = _job(job)
+                if data is not None:
+                    chunks.append(data)
+                if progress:
+                    progress(split, len(chunks), len(jobs))
+        if not chunks:
+            raise RuntimeError(f"split {split}: no samples collected")
+        arrays = _concat(chunks)
+        tmp = out_dir / f".{split}.tmp.npz"
+        np.savez_compressed(tmp, **arrays)
+        tmp.replace(out_dir / f"{split}.npz")  # never leave a half-written split behind
+        meta["splits"][split] = {
+            "seeds": [seeds[0], seeds[-1]],
+            "episodes": len(jobs),
+            "samples": int(arrays["target"].shape[0]),
+            "sha256": array_hash(arrays),
+        }
+        log.info("%s: %d samples", split, arrays["target"].shape[0])
+    (out_dir / "meta.json").write_text(json.dumps(meta, indent=2))
+    return meta
