@@ -94,6 +94,28 @@ def cmd_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _missing(name: str, exc: Exception) -> int:
+    raise SystemExit(f"comdrive {name}: not available ({exc})")
+
+
+def _service(module: str):
+    """(add_arguments, run) of a service or tool module, imported on use."""
+    import importlib
+
+    mod = importlib.import_module(module)
+    return mod.add_arguments, mod.run
+
+
+#: subcommand -> (module with add_arguments/run, help)
+SERVICE_COMMANDS: dict[str, tuple[str, str]] = {
+    "up": ("services.launch.up", "start the whole stack, run a scenario, print the summary"),
+    "sim": ("services.sim.service", "sim service: highway-env on the bus"),
+    "planner": ("services.planner.service", "planner service: diffusion/FTS + DATS scorer + tracker, 10 Hz"),
+    "style": ("services.style.service", "style service: VLM every 5 s -> scorer weight updates"),
+    "viz": ("services.viz.service", "viz service: rerun recording / live viewer"),
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="comdrive", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -106,6 +128,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed-start", type=int, default=1000, help="first seed (< 1000 is training data)")
     p.add_argument("--out", help="write the JSON report here")
     p.set_defaults(func=cmd_eval)
+
+    for name, (module, help_text) in SERVICE_COMMANDS.items():
+        p = sub.add_parser(name, help=help_text)
+        try:
+            add_arguments, run = _service(module)
+        except ImportError as exc:  # a service whose module is missing still lists
+            p.set_defaults(func=lambda _a, _e=exc, _n=name: _missing(_n, _e))
+            continue
+        add_arguments(p)
+        p.set_defaults(func=run)
 
     p = sub.add_parser("collect", help="expert rollouts → diffusion-planner dataset (seeds < 1000)")
     p.add_argument("--out", default="data/expert", help="output directory")

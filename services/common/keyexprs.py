@@ -147,6 +147,8 @@ _ENTRIES: tuple[Topic, ...] = (
           "Every VLM answer, accepted or rejected, with prompt hash and latency.", event=True),
     Topic("style", "weights", "WeightUpdate", "0.2 Hz (every 5 s)", ("planner", "viz"),
           "Accepted adjustment set (reset-then-adjust from base weights).", event=True),
+    Topic("style", "status", "StyleStatus", "every tick (5 s)", ("eval", "viz"),
+          "Style-stream counters: ticks, requests, skipped ticks, abandoned requests."),
 )
 
 #: Registry of every topic, by ``<service>/<topic>`` name.

@@ -189,3 +189,28 @@ class WeightsInForce(msgspec.Struct, frozen=True):
         _check_weights("WeightsInForce", self.weights)
         if self.age_s is not None:
             _check_finite("WeightsInForce.age_s", self.age_s)
+
+
+class StyleStatus(msgspec.Struct, frozen=True):
+    """Counters of the style stream (style, every tick).
+
+    ``ticks``: periods elapsed; ``requests``: backend requests started; ``skipped``: ticks
+    that found a request still in flight; ``abandoned``: requests past their timeout;
+    ``accepted``/``rejected``: answers; ``rejections``: rejected answers by reason code.
+    """
+
+    sim_time_s: float
+    ticks: int
+    requests: int
+    skipped: int
+    abandoned: int
+    accepted: int
+    rejected: int
+    rejections: dict[str, int]
+    backend: str
+
+    def __post_init__(self) -> None:
+        _check_finite("StyleStatus.sim_time_s", self.sim_time_s)
+        counts = (self.ticks, self.requests, self.skipped, self.abandoned, self.accepted, self.rejected)
+        if min(counts) < 0 or min(self.rejections.values(), default=0) < 0:
+            raise ValueError("StyleStatus counters must be non-negative")

@@ -1,0 +1,215 @@
+"""Sim service (`comdrive sim`): highway-env on the bus.
+
+Lockstep (default): publish the scene of step k, wait for the control answering step k, then
+step. A control that misses its deadline (wall clock) is replaced by the last one and counted;
+after ``--fallback-after`` consecutive misses the sim applies a safe fallback instead (hold
+the lane, brake smoothly) — a dead planner must not keep the car on its last command.
+
+Real time: step on the wall clock at 10 Hz with the newest control; a step whose control
+did not arrive in time counts as a deadline miss.
+
+Publishes ``sim/scene`` every step, ``sim/camera`` at ``--camera-hz`` (sim time), answers
+``sim/camera_latest`` with the newest frame, and ``sim/episode`` at the end of each episode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import threading
+import time
+
+import numpy as np
+
+from services.common import bus as busmod
+from services.common.geometry import project_to_polyline, world_to_ego
+from services.common.messages import Control, SceneState
+from services.common.wire import CameraFrame, EpisodeSummary
+from services.sim.adapter import HighwaySim
+from services.sim.scenarios import ScenarioError, get_scenario
+
+log = logging.getLogger(__name__)
+
+FALLBACK_DECEL_MPS2 = -2.0
+
+
+def fallback_control(scene: SceneState) -> Control:
+    """Safe fallback: brake smoothly and steer back to the lane centre."""
+    steering = 0.0
+    if scene.lanes:
+        ego = scene.ego
+        lane = np.asarray(scene.lanes[scene.ego_lane].centerline)
+        local = world_to_ego(lane, np.array([ego.x_m, ego.y_m]), ego.heading_rad)
+        _, offset = project_to_polyline(np.zeros(2), local)
+        _, ahead = project_to_polyline(np.array([1.0, 0.0]), local)
+        heading_err = math.atan(float(ahead - offset))  # lane direction vs ego heading
+        steering = float(np.clip(-0.3 * float(offset) - 1.0 * heading_err, -0.3, 0.3))
+    accel = FALLBACK_DECEL_MPS2 if scene.ego.speed_mps > 0.5 else -scene.ego.speed_mps
+    return Control(step=scene.step, accel_mps2=accel, steering_rad=steering, fallback=True)
+
+
+class SimService:
+    def __init__(self, bus: busmod.Bus, args: argparse.Namespace) -> None:
+        self.bus = bus
+        self.args = args
+        self.scene_pub = bus.publisher(bus.topic_key("sim/scene"), SceneState)
+        self.camera_pub = bus.publisher(bus.topic_key("sim/camera"), CameraFrame)
+        self.episode_pub = bus.publisher(bus.topic_key("sim/episode"), EpisodeSummary)
+        self.controls = bus.queue(bus.topic_key("planner/control"), Control, maxsize=32)
+        self._latest_frame: CameraFrame | None = None
+        self._frame_lock = threading.Lock()
+        self.camera_q = bus.queryable(bus.topic_key("sim/camera_latest"), self._camera_latest)
+        self.stop = threading.Event()
+
+    def _camera_latest(self) -> CameraFrame | None:
+        with self._frame_lock:
+            return self._latest_frame
+
+    def _publish_camera(self, sim: HighwaySim, scene: SceneState) -> None:
+        frame = CameraFrame(
+            step=scene.step, sim_time_s=scene.sim_time_s, jpeg=sim.camera_jpeg(), width=560, height=560
+        )
+        with self._frame_lock:
+            self._latest_frame = frame
+        self.camera_pub.put(frame)
+
+    def _wait_control(self, step: int, deadline: float, scene: SceneState) -> Control | None:
+        """The control answering ``step``, re-publishing the scene until the deadline."""
+        resend_at = time.monotonic() + self.args.resend_s
+        while not self.stop.is_set():
+            now = time.monotonic()
+            if now >= deadline:
+                return None
+            control = self.controls.get(timeout_s=min(deadline, resend_at) - now)
+            if control is not None:
+                if control.step == step:
+                    return control
+                continue  # a stale answer to an earlier step
+            if time.monotonic() >= resend_at:
+                self.scene_pub.put(scene)
+                resend_at = time.monotonic() + self.args.resend_s
+        return None
+
+    def run_episode(self, seed: int) -> EpisodeSummary:
+        args = self.args
+        scenario = get_scenario(args.scenario, **({"duration": args.duration} if args.duration else {}))
+        sim = HighwaySim(scenario, seed, render=True)
+        scene = sim.reset()
+        camera_every = max(int(round(1.0 / (args.camera_hz * sim.dt_s))), 1) if args.camera_hz > 0 else 0
+        misses = consecutive = 0
+        last = Control(step=0, accel_mps2=0.0, steering_rad=0.0)
+        offroad = False
+        reason = "time_limit"
+        period = sim.dt_s
+        next_tick = time.monotonic()
+        log.info("episode %s seed %d (%s)", scenario.name, seed, args.mode)
+        try:
+            while not self.stop.is_set():
+                offroad |= not scene.on_road
+                if camera_every and scene.step % camera_every == 0:
+                    self._publish_camera(sim, scene)
+                self.scene_pub.put(scene)
+                if sim.done:
+                    reason = "crashed" if scene.crashed else ("terminated" if sim.terminated else "time_limit")
+                    break
+                if args.mode == "lockstep":
+                    deadline = time.monotonic() + (
+                        args.first_deadline_s if scene.step == 0 else args.deadline_s
+                    )
+                    control = self._wait_control(scene.step, deadline, scene)
+                else:
+                    next_tick += period
+                    control = None
+                    while (remaining := next_tick - time.monotonic()) > 0:
+                        got = self.controls.get(timeout_s=remaining)
+                        if got is not None and got.step == scene.step:
+                            control = got
+                    if next_tick < time.monotonic() - period:  # fell behind: do not burst
+                        next_tick = time.monotonic()
+                if control is None:
+                    misses += 1
+                    consecutive += 1
+                    if consecutive >= args.fallback_after:
+                        if consecutive == args.fallback_after:
+                            log.warning("no control for %d steps: safe fallback", consecutive)
+                        control = fallback_control(scene)
+                    else:
+                        control = last
+                else:
+                    consecutive = 0
+                    last = control
+                scene = sim.step(control)
+            else:
+                reason = "stopped"
+        finally:
+            sim.close()
+        summary = EpisodeSummary(
+            scenario=scenario.name,
+            seed=seed,
+            steps=scene.step,
+            sim_time_s=scene.sim_time_s,
+            crashed=scene.crashed,
+            offroad=offroad,
+            deadline_misses=misses,
+            reason=reason,
+        )
+        self.episode_pub.put(summary)
+        log.info("episode end: %s", summary)
+        return summary
+
+    def run(self) -> int:
+        args = self.args
+        if args.wait_for:
+            missing = self.bus.wait_alive(args.wait_for, args.wait_timeout_s)
+            if missing:
+                log.error("services not alive after %.0f s: %s", args.wait_timeout_s, sorted(missing))
+                return 1
+        for i in range(args.episodes):
+            if self.stop.is_set():
+                break
+            self.run_episode(args.seed + i)
+        return 0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="highway-4-2.0")
+    parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument("--episodes", type=int, default=1)
+    parser.add_argument("--duration", type=float, default=None, help="episode length, sim seconds")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    parser.add_argument("--deadline-s", type=float, default=1.0, help="lockstep control deadline (wall)")
+    parser.add_argument("--first-deadline-s", type=float, default=10.0, help="deadline of step 0")
+    parser.add_argument("--resend-s", type=float, default=0.2, help="re-publish an unanswered scene")
+    parser.add_argument("--fallback-after", type=int, default=3, help="misses before the safe fallback")
+    parser.add_argument("--camera-hz", type=float, default=1.0)
+    parser.add_argument("--wait-for", type=lambda s: [x for x in s.split(",") if x], default=[],
+                        help="comma-separated services whose liveliness to await first")
+    parser.add_argument("--wait-timeout-s", type=float, default=60.0)
+    busmod.add_bus_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        get_scenario(args.scenario)
+    except ScenarioError as exc:
+        raise SystemExit(f"comdrive sim: {exc}") from None
+    if args.episodes < 1:
+        raise SystemExit("comdrive sim: --episodes must be >= 1")
+    bus = busmod.open_from_args(args)
+    service = SimService(bus, args)
+    busmod.install_signal_handlers(service.stop)
+    bus.declare_alive("sim")
+    try:
+        return service.run()
+    finally:
+        bus.close()
+
+
+if __name__ == "__main__":
+    import sys
+
+    parser = argparse.ArgumentParser(prog="comdrive sim")
+    add_arguments(parser)
+    logging.basicConfig(level=logging.INFO)
+    sys.exit(run(parser.parse_args()))

@@ -1,0 +1,633 @@
+"""Build few-shot datasets from highway-env scenes: recipes, the labelling rule, the CLI.
+
+A dataset (format: :mod:`services.style.fewshot`) is built kind by kind. A *scene kind* is a
+recipe (:data:`RECIPES`): a scenario preset with overrides, a warm-up window of expert
+(IDM/MOBIL) driving and an acceptance test on the scene. For each example the builder tries
+seeds ``seed_start, seed_start + 1, ...``; per seed it drives the expert for a seed-dependent
+number of warm-up steps (drawn from the recipe's window), then keeps stepping until the scene
+passes the test or the recipe's last step is reached (then the next seed). The accepted scene
+gives the 560x560 camera JPEG, its :class:`SceneFacts` and the answer :func:`label` computes
+from those facts. Everything is deterministic in (kind, seed).
+
+Files written into the output directory, per example ``<id>.json`` + ``<id>.jpg`` with
+``id = <kind>-<seed>-<step:03d>`` (e.g. ``slow-leader-20004-037``), and one
+``manifest.csv`` (not ``*.json``, so :func:`load_examples` ignores it) recording how each
+built example was made: id, kind, scenario, overrides, seed, step.
+
+The ego is painted in highway-env's ego green before rendering: with continuous actions (and
+in expert mode) highway-env draws the ego like any other car, while the prompt and the mock
+backend expect a green ego.
+
+Labelling rule (:func:`label`, written out in ``fewshot_dataset/README.md``)
+-----------------------------------------------------------------------------
+risk = min(1, max(max(crowding, headway, closing) + boxed_in, kind_floor)) with
+
+* crowding = clip((n_vehicles_50m - 1) / 6, 0, 1)
+* headway  = clip((2.0 s - gap / max(speed, 1 m/s)) / 1.5 s, 0, 1); no leader -> 0
+* closing  = clip((10 s - gap / closing_speed) / 6 s, 0, 1) when the leader closes in
+  (relative speed < -0.5 m/s), else 0
+* boxed_in = 0.2 when neither neighbour lane is free, else 0
+* kind_floor = 0.6 roundabout, 0.3 merge, 0 highway
+
+risk >= 0.5 -> conservative with severity c = (risk - 0.5) / 0.5; else aggressive with
+freedom f = (0.5 - risk) / 0.5. Adjustments (factors rounded to 2 decimals):
+
+=================  =================================================================
+conservative       w_coll I 1.5 + 1.5 c; w_lon I 1.5 + 1.0 c; w_dis III 0.9 - 0.5 c;
+                   w_lat II 1.2 + 0.2 c if boxed in; w_cent I 1.5 + 1.0 c in a roundabout
+aggressive         w_speed I 1.5 + 1.5 f; w_dis II 1.0 + 0.4 f;
+                   w_lat III 0.9 - 0.4 f if there is a leader and a neighbour lane is free
+=================  =================================================================
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import logging
+import math
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.common import weights
+from services.common.geometry import project_to_polyline, world_to_ego
+from services.common.messages import SceneState
+from services.style.facts import GAP_HORIZON_M, SceneFacts, facts_from_scene
+from services.style.fewshot import FewShotError, load_examples
+
+log = logging.getLogger(__name__)
+
+#: The repository's few-shot dataset; the style service selects examples from ``curated``.
+DATASET_ROOT = Path(__file__).resolve().parents[2] / "fewshot_dataset"
+MANIFEST_NAME = "manifest.csv"
+MANIFEST_FIELDS = ("id", "kind", "scenario", "overrides", "seed", "step")
+JPEG_QUALITY = 80
+IMAGE_SIZE_PX = 560
+#: Version of :func:`label`; bump it when the rule changes (recorded in the README).
+LABEL_RULE_VERSION = 1
+
+# Acceptance thresholds of the recipes (metres, m/s).
+FREE_AHEAD_M = 60.0  # free road: no vehicle (any lane) this far ahead, bumper to bumper
+SLOW_LEADER_GAP_M = 40.0  # slow leader: gap below this ...
+SLOW_LEADER_CLOSING_MPS = 3.0  # ... and the leader slower than the ego by more than this
+DENSE_MIN_VEHICLES = 6  # dense: at least this many vehicles within 50 m ...
+DENSE_MAX_GAP_M = 30.0  # ... and a leader closer than this
+CUT_IN_AHEAD_M = 40.0  # cut-in: the vehicle is at most this far ahead (bumper to bumper)
+CUT_IN_LATERAL_MPS = 0.4  # ... and moves towards the ego lane faster than this
+MERGE_RAMP_RADIUS_M = 70.0  # merge: the ramp vehicle within this distance of the ego ...
+MERGE_ZONE_X_M = (80.0, 320.0)  # ... while the ego is in this stretch (world x)
+ROUNDABOUT_RADIUS_M = 45.0  # roundabout: ego within this distance of the ring centre ...
+ROUNDABOUT_NEAR_M = 30.0  # ... with another vehicle this close
+
+
+class BuildError(ValueError):
+    """A dataset could not be built; the message is one line."""
+
+
+# ============================================================================ labelling rule
+def _clip01(value: float) -> float:
+    return min(max(value, 0.0), 1.0)
+
+
+def _factor(level: str, value: float) -> float:
+    """``value`` rounded to 2 decimals and clamped into the level's range."""
+    low, high = weights.LEVEL_RANGES[level]
+    return round(min(max(value, low), high), 2)
+
+
+@dataclasses.dataclass(frozen=True)
+class Risk:
+    """The terms of the labelling rule for one fact set (all dimensionless in [0, 1])."""
+
+    crowding: float
+    headway: float
+    closing: float
+    boxed_in: float
+    kind_floor: float
+    time_gap_s: float | None  # gap / speed
+    ttc_s: float | None  # gap / closing speed, only while closing in
+
+    @property
+    def risk(self) -> float:
+        return min(1.0, max(max(self.crowding, self.headway, self.closing) + self.boxed_in,
+                            self.kind_floor))
+
+
+KIND_FLOOR: dict[str, float] = {"highway": 0.0, "merge": 0.3, "roundabout": 0.6}
+CONSERVATIVE_AT = 0.5
+
+
+def risk_terms(facts: SceneFacts) -> Risk:
+    """The labelling rule's risk terms (see module docstring)."""
+    crowding = _clip01((facts.n_vehicles_50m - 1) / 6.0)
+    gap = facts.nearest_ahead_gap_m
+    rel = facts.nearest_ahead_rel_speed_mps
+    time_gap = ttc = None
+    headway = closing = 0.0
+    if gap is not None:
+        time_gap = gap / max(facts.speed_mps, 1.0)
+        headway = _clip01((2.0 - time_gap) / 1.5)
+        if rel is not None and rel < -0.5:
+            ttc = gap / -rel
+            closing = _clip01((10.0 - ttc) / 6.0)
+    return Risk(
+        crowding=crowding,
+        headway=headway,
+        closing=closing,
+        boxed_in=0.0 if facts.left_lane_free or facts.right_lane_free else 0.2,
+        kind_floor=KIND_FLOOR.get(facts.kind, 0.0),
+        time_gap_s=time_gap,
+        ttc_s=ttc,
+    )
+
+
+def _rationale(facts: SceneFacts, terms: Risk, conservative: bool, overtake: bool) -> str:
+    n = facts.n_vehicles_50m
+    parts = [f"{n} vehicle{'' if n == 1 else 's'} within 50 m"]
+    if facts.nearest_ahead_gap_m is None:
+        parts.append(f"no leader within {GAP_HORIZON_M:g} m")
+    else:
+        leader = f"leader {facts.nearest_ahead_gap_m:.0f} m ahead ({terms.time_gap_s:.1f} s)"
+        if terms.ttc_s is not None:
+            leader += f" closing at {-(facts.nearest_ahead_rel_speed_mps or 0.0):.1f} m/s"
+        parts.append(leader)
+    if facts.left_lane_free and facts.right_lane_free:
+        parts.append("both neighbour lanes free")
+    elif facts.left_lane_free:
+        parts.append("left lane free")
+    elif facts.right_lane_free:
+        parts.append("right lane free")
+    elif facts.lane_count > 1:
+        parts.append("neighbour lanes blocked")
+    else:
+        parts.append("single lane")
+    where = {"merge": "At a merge, ", "roundabout": "In a roundabout, "}.get(facts.kind, "")
+    if conservative:
+        action = "keep a safe distance and drive smoothly"
+    else:
+        action = "overtake and make progress" if overtake else "make progress"
+    sentence = f"{where}{', '.join(parts)}: {action}."
+    return sentence[0].upper() + sentence[1:]
+
+
+def label(facts: SceneFacts) -> dict[str, Any]:
+    """The labelled answer for ``facts``: deterministic, valid for ``parse_answer``.
+
+    See the module docstring (and ``fewshot_dataset/README.md``) for the rule.
+    """
+    terms = risk_terms(facts)
+    risk = terms.risk
+    boxed = terms.boxed_in > 0
+    adjustments: list[dict[str, Any]] = []
+
+    def adjust(weight: str, level: str, value: float) -> None:
+        adjustments.append({"weight": weight, "level": level, "factor": _factor(level, value)})
+
+    overtake = False
+    if risk >= CONSERVATIVE_AT:
+        style = "conservative"
+        c = (risk - CONSERVATIVE_AT) / (1.0 - CONSERVATIVE_AT)
+        adjust("w_coll", "I", 1.5 + 1.5 * c)
+        adjust("w_lon", "I", 1.5 + 1.0 * c)
+        adjust("w_dis", "III", 0.9 - 0.5 * c)
+        if boxed:
+            adjust("w_lat", "II", 1.2 + 0.2 * c)
+        if facts.kind == "roundabout":
+            adjust("w_cent", "I", 1.5 + 1.0 * c)
+    else:
+        style = "aggressive"
+        f = (CONSERVATIVE_AT - risk) / CONSERVATIVE_AT
+        adjust("w_speed", "I", 1.5 + 1.5 * f)
+        adjust("w_dis", "II", 1.0 + 0.4 * f)
+        overtake = facts.nearest_ahead_gap_m is not None and (
+            facts.left_lane_free or facts.right_lane_free
+        )
+        if overtake:
+            adjust("w_lat", "III", 0.9 - 0.4 * f)
+    return {
+        "style": style,
+        "adjustments": adjustments,
+        "rationale": _rationale(facts, terms, style == "conservative", overtake),
+    }
+
+
+# ============================================================================ scene recipes
+class _Probe:
+    """Per-episode state an acceptance test may keep (previous lateral offsets)."""
+
+    def __init__(self) -> None:
+        self.prev_lateral: dict[int, float] = {}
+        self.prev_lane: str | None = None
+
+
+def _frenet(scene: SceneState) -> tuple[np.ndarray, np.ndarray, float, float, float]:
+    """Agents' (s - s_ego) and l on the ego lane, the lane width and the ego's s, l."""
+    lane = scene.lanes[scene.ego_lane]
+    poly = np.asarray(lane.centerline, dtype=float)  # (M, 2) world, metres
+    s_ego, l_ego = project_to_polyline(np.array([scene.ego.x_m, scene.ego.y_m]), poly)
+    xy = np.array([[a.x_m, a.y_m] for a in scene.agents]).reshape(-1, 2)  # (N, 2)
+    if len(xy):
+        s, l_ = project_to_polyline(xy, poly)
+    else:
+        s, l_ = np.zeros(0), np.zeros(0)
+    return np.asarray(s) - float(s_ego), np.asarray(l_), float(lane.width_m), float(s_ego), float(l_ego)
+
+
+def _bumper_gap(ds: float, agent_length_m: float, ego_length_m: float) -> float:
+    return ds - (agent_length_m + ego_length_m) / 2.0
+
+
+def accept_free_road(sim: Any, scene: SceneState, facts: SceneFacts, probe: _Probe) -> bool:
+    """No vehicle in any lane within FREE_AHEAD_M ahead; at most one within 50 m."""
+    if facts.n_vehicles_50m > 1:
+        return False
+    if not scene.agents:
+        return True
+    xy = np.array([[a.x_m, a.y_m] for a in scene.agents])  # (N, 2) world
+    rel = world_to_ego(xy, np.array([scene.ego.x_m, scene.ego.y_m]), scene.ego.heading_rad)
+    lengths = np.array([a.length_m for a in scene.agents])
+    gap = rel[:, 0] - (lengths + scene.ego.length_m) / 2.0  # bumper to bumper, metres
+    return not np.any((rel[:, 0] > 0) & (gap < FREE_AHEAD_M))
+
+
+def accept_dense(sim: Any, scene: SceneState, facts: SceneFacts, probe: _Probe) -> bool:
+    gap = facts.nearest_ahead_gap_m
+    return facts.n_vehicles_50m >= DENSE_MIN_VEHICLES and gap is not None and gap < DENSE_MAX_GAP_M
+
+
+def accept_slow_leader(sim: Any, scene: SceneState, facts: SceneFacts, probe: _Probe) -> bool:
+    gap, rel = facts.nearest_ahead_gap_m, facts.nearest_ahead_rel_speed_mps
+    return (gap is not None and rel is not None and gap < SLOW_LEADER_GAP_M
+            and rel < -SLOW_LEADER_CLOSING_MPS)
+
+
+def accept_cut_in(sim: Any, scene: SceneState, facts: SceneFacts, probe: _Probe) -> bool:
+    """A vehicle ahead in a neighbour lane moving laterally towards the ego lane.
+
+    Lateral speed is the change of the agent's offset ``l`` from the ego lane's centreline
+    over one step; the test needs the same ego lane (and a steady ego) on both steps.
+    """
+    if not scene.lanes or not scene.agents:
+        probe.prev_lateral.clear()
+        return False
+    lane_id = scene.lanes[scene.ego_lane].id
+    ds, lat, width, _, l_ego = _frenet(scene)
+    current = {a.id: float(lat[i]) for i, a in enumerate(scene.agents)}
+    previous = probe.prev_lateral if probe.prev_lane == lane_id else {}
+    probe.prev_lateral, probe.prev_lane = current, lane_id
+    if abs(l_ego) > 0.25 * width:  # the ego itself is changing lanes
+        return False
+    for i, agent in enumerate(scene.agents):
+        if agent.id not in previous:
+            continue
+        gap = _bumper_gap(float(ds[i]), agent.length_m, scene.ego.length_m)
+        offset = abs(current[agent.id])
+        v_towards = (abs(previous[agent.id]) - offset) / scene.dt_s
+        if (0.0 < gap <= CUT_IN_AHEAD_M and 0.3 * width <= offset < 1.5 * width
+                and v_towards > CUT_IN_LATERAL_MPS):
+            return True
+    return False
+
+
+def accept_merge(sim: Any, scene: SceneState, facts: SceneFacts, probe: _Probe) -> bool:
+    """The ego in the merge stretch with a vehicle on the ramp (or its converging lane) near."""
+    ego = sim.ego_vehicle
+    if not MERGE_ZONE_X_M[0] <= float(ego.position[0]) <= MERGE_ZONE_X_M[1]:
+        return False
+    for vehicle in sim.unwrapped.road.vehicles:
+        if vehicle is ego:
+            continue
+        on_ramp = vehicle.lane_index[0] in ("j", "k") or tuple(vehicle.lane_index) == ("b", "c", 2)
+        if on_ramp and np.linalg.norm(vehicle.position - ego.position) <= MERGE_RAMP_RADIUS_M:
+            return True
+    return False
+
+
+def accept_roundabout(sim: Any, scene: SceneState, facts: SceneFacts, probe: _Probe) -> bool:
+    """The ego near the ring (centre at the origin) with another vehicle close by."""
+    ego_xy = np.array([scene.ego.x_m, scene.ego.y_m])
+    if np.linalg.norm(ego_xy) > ROUNDABOUT_RADIUS_M or not scene.agents:
+        return False
+    xy = np.array([[a.x_m, a.y_m] for a in scene.agents])
+    return bool(np.min(np.linalg.norm(xy - ego_xy, axis=1)) <= ROUNDABOUT_NEAR_M)
+
+
+Accept = Callable[[Any, SceneState, SceneFacts, _Probe], bool]
+
+
+@dataclasses.dataclass(frozen=True)
+class Recipe:
+    """How to find scenes of one kind.
+
+    Per seed the warm-up is drawn uniformly from ``warmup_steps`` (inclusive, seeded by the
+    seed); the scene is accepted at the first step >= warm-up that passes ``accept``, up to
+    ``last_step``.
+    """
+
+    kind: str
+    description: str
+    scenario: str
+    overrides: dict[str, Any]
+    warmup_steps: tuple[int, int]
+    last_step: int
+    accept: Accept
+
+
+RECIPES: dict[str, Recipe] = {
+    r.kind: r
+    for r in (
+        Recipe("free-road", f"no vehicle within {FREE_AHEAD_M:g} m ahead in any lane",
+               "highway-4-2.0", {"vehicles_density": 0.5, "vehicles_count": 6},
+               (5, 60), 150, accept_free_road),
+        Recipe("dense", f">= {DENSE_MIN_VEHICLES} vehicles within 50 m and a leader closer "
+               f"than {DENSE_MAX_GAP_M:g} m", "highway-5-3.0", {}, (15, 100), 200, accept_dense),
+        Recipe("slow-leader", f"leader closer than {SLOW_LEADER_GAP_M:g} m and slower than the "
+               f"ego by > {SLOW_LEADER_CLOSING_MPS:g} m/s", "highway-4-2.0",
+               {"vehicles_density": 1.5}, (0, 60), 200, accept_slow_leader),
+        Recipe("cut-in", f"a vehicle <= {CUT_IN_AHEAD_M:g} m ahead in a neighbour lane moving "
+               f"towards the ego lane at > {CUT_IN_LATERAL_MPS:g} m/s", "highway-5-2.5", {},
+               (10, 100), 280, accept_cut_in),
+        Recipe("merge", f"ego at the on-ramp with the ramp vehicle within "
+               f"{MERGE_RAMP_RADIUS_M:g} m", "merge", {}, (20, 110), 180, accept_merge),
+        Recipe("roundabout", f"ego within {ROUNDABOUT_RADIUS_M:g} m of the ring centre, another "
+               f"vehicle within {ROUNDABOUT_NEAR_M:g} m", "roundabout", {}, (5, 60), 140,
+               accept_roundabout),
+    )
+}
+KINDS: tuple[str, ...] = tuple(RECIPES)
+
+
+def example_id(kind: str, seed: int, step: int) -> str:
+    return f"{kind}-{seed}-{step:03d}"
+
+
+def _overrides_text(overrides: dict[str, Any]) -> str:
+    return ";".join(f"{k}={v}" for k, v in sorted(overrides.items()))
+
+
+def _paint_ego(sim: Any) -> None:
+    from highway_env.vehicle.graphics import VehicleGraphics
+
+    sim.ego_vehicle.color = VehicleGraphics.EGO_COLOR
+
+
+def _encode_jpeg(rgb: np.ndarray) -> bytes:
+    import cv2
+
+    if rgb.shape[:2] != (IMAGE_SIZE_PX, IMAGE_SIZE_PX):
+        rgb = cv2.resize(rgb, (IMAGE_SIZE_PX, IMAGE_SIZE_PX), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(
+        ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
+    )
+    if not ok:
+        raise BuildError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+@dataclasses.dataclass(frozen=True)
+class Found:
+    """One accepted scene."""
+
+    id: str
+    kind: str
+    scenario: str
+    overrides: dict[str, Any]
+    seed: int
+    step: int
+    facts: SceneFacts
+    jpeg: bytes
+
+    def record(self) -> dict[str, Any]:
+        """The example file's content (format of :mod:`services.style.fewshot`)."""
+        return {
+            "id": self.id,
+            "kind": self.facts.kind,
+            "facts": self.facts.to_dict(),
+            "answer": label(self.facts),
+            "image": f"{self.id}.jpg",
+        }
+
+
+def find_scene(recipe: Recipe, seed: int) -> Found | None:
+    """Drive one seed of ``recipe``; the first accepted scene, or ``None``."""
+    from services.sim.adapter import HighwaySim
+    from services.sim.scenarios import get_scenario
+
+    scenario = get_scenario(recipe.scenario, **recipe.overrides)
+    rng = np.random.default_rng([seed, KINDS.index(recipe.kind)])
+    warmup = int(rng.integers(recipe.warmup_steps[0], recipe.warmup_steps[1] + 1))
+    sim = HighwaySim(scenario, seed, expert=True, render=True)
+    try:
+        scene = sim.reset()
+        _paint_ego(sim)
+        probe = _Probe()
+        while True:
+            if scene.crashed or not scene.on_road:
+                return None
+            facts = facts_from_scene(scene)
+            # every step feeds the probe (lateral speeds need the previous step)
+            accepted = recipe.accept(sim, scene, facts, probe)
+            if accepted and scene.step >= warmup:
+                return Found(
+                    id=example_id(recipe.kind, seed, scene.step),
+                    kind=recipe.kind,
+                    scenario=recipe.scenario,
+                    overrides=dict(recipe.overrides),
+                    seed=seed,
+                    step=scene.step,
+                    facts=facts,
+                    jpeg=_encode_jpeg(sim.camera_rgb()),
+                )
+            if scene.step >= recipe.last_step or sim.done:
+                return None
+            scene = sim.step(None)
+    finally:
+        sim.close()
+
+
+def read_manifest(directory: Path) -> dict[str, dict[str, str]]:
+    """Rows of ``directory/manifest.csv`` by id (empty when there is none)."""
+    path = Path(directory) / MANIFEST_NAME
+    if not path.is_file():
+        return {}
+    with path.open(newline="") as fh:
+        return {row["id"]: row for row in csv.DictReader(fh)}
+
+
+def _write_manifest(directory: Path, rows: dict[str, dict[str, Any]]) -> None:
+    path = directory / MANIFEST_NAME
+    with path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=MANIFEST_FIELDS, lineterminator="\n")
+        writer.writeheader()
+        for key in sorted(rows):
+            writer.writerow({k: rows[key][k] for k in MANIFEST_FIELDS})
+
+
+def build(
+    out_dir: Path | str,
+    kinds: Sequence[str],
+    per_kind: int,
+    seed_start: int,
+    progress: Callable[[Found], None] | None = None,
+    max_seeds_per_example: int = 25,
+) -> list[Found]:
+    """Build ``per_kind`` examples of each kind into ``out_dir``; return what was written.
+
+    Seeds ``seed_start, seed_start + 1, ...`` are tried per kind (the same seed numbers for
+    every kind); at most ``max_seeds_per_example * per_kind`` seeds per kind, then
+    :class:`BuildError`. Existing files of the same ids are overwritten; the manifest keeps
+    rows of other ids. ``progress`` is called once per example written.
+    """
+    unknown = [k for k in kinds if k not in RECIPES]
+    if unknown:
+        raise BuildError(f"unknown kind {unknown[0]!r} (valid: {', '.join(KINDS)})")
+    if per_kind < 1:
+        raise BuildError(f"per_kind must be >= 1, got {per_kind}")
+    if seed_start < 0:
+        raise BuildError(f"seed_start must be >= 0, got {seed_start}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: dict[str, dict[str, Any]] = dict(read_manifest(out))
+    written: list[Found] = []
+    for kind in kinds:
+        recipe = RECIPES[kind]
+        count = 0
+        limit = max_seeds_per_example * per_kind
+        for seed in range(seed_start, seed_start + limit):
+            found = find_scene(recipe, seed)
+            if found is None:
+                log.debug("%s: seed %d gave no scene", kind, seed)
+                continue
+            (out / f"{found.id}.jpg").write_bytes(found.jpeg)
+            (out / f"{found.id}.json").write_text(json.dumps(found.record(), indent=2) + "\n")
+            rows[found.id] = {
+                "id": found.id, "kind": kind, "scenario": found.scenario,
+                "overrides": _overrides_text(found.overrides), "seed": seed, "step": found.step,
+            }
+            _write_manifest(out, rows)
+            written.append(found)
+            if progress is not None:
+                progress(found)
+            count += 1
+            if count == per_kind:
+                break
+        else:
+            raise BuildError(
+                f"kind {kind!r}: only {count} of {per_kind} scenes in seeds "
+                f"{seed_start}-{seed_start + limit - 1}"
+            )
+    load_examples(out)  # what we wrote must load
+    return written
+
+
+# ============================================================================ CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``comdrive fewshot build``."""
+    parser.add_argument("--out", required=True, help="output dataset directory")
+    parser.add_argument("--per-kind", type=int, default=5, help="examples per kind (default 5)")
+    parser.add_argument("--seed-start", type=int, default=20000,
+                        help="first seed tried (default 20000; held-out sets use another range)")
+    parser.add_argument("--kinds", default=",".join(KINDS),
+                        help=f"comma-separated scene kinds (default: all: {','.join(KINDS)})")
+
+
+def _table(rows: list[dict[str, Any]], columns: list[tuple[str, str, str]]) -> str:
+    from services.eval.report import table
+
+    return table(rows, columns)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``comdrive fewshot build``: build, show a bar, end with a (kind, count) table."""
+    from tqdm import tqdm
+
+    kinds = [k.strip() for k in str(args.kinds).split(",") if k.strip()]
+    bar = tqdm(total=len(kinds) * max(args.per_kind, 0), desc="fewshot build", unit="ex",
+               file=sys.stderr)
+
+    def progress(found: Found) -> None:
+        bar.update(1)
+        bar.set_postfix(kind=found.kind, seed=found.seed)
+
+    try:
+        written = build(Path(args.out), kinds, args.per_kind, args.seed_start, progress=progress)
+    except (BuildError, FewShotError) as exc:
+        bar.close()
+        print(f"comdrive fewshot build: {exc}", file=sys.stderr)
+        return 2
+    bar.close()
+    rows = []
+    for kind in kinds:
+        mine = [f for f in written if f.kind == kind]
+        styles = {f.record()["answer"]["style"] for f in mine}
+        rows.append({"kind": kind, "count": len(mine),
+                     "seeds": f"{min(f.seed for f in mine)}-{max(f.seed for f in mine)}",
+                     "styles": "/".join(sorted(styles))})
+    rows.append({"kind": "total", "count": len(written), "seeds": "", "styles": ""})
+    print(_table(rows, [("kind", "kind", "s"), ("count", "count", "d"), ("seeds", "seeds", "s"),
+                        ("styles", "styles", "s")]))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def add_check_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``comdrive fewshot check``."""
+    parser.add_argument("directory", help="dataset directory to validate")
+
+
+def run_check(args: argparse.Namespace) -> int:
+    """Validate a dataset (every file must load) and list it by kind; exit 2 when invalid.
+
+    Examples whose answer differs from :func:`label` are counted (not an error: a hand-written
+    example may disagree with the rule on purpose).
+    """
+    directory = Path(args.directory)
+    try:
+        examples = load_examples(directory)
+    except FewShotError as exc:
+        print(f"comdrive fewshot check: {exc}", file=sys.stderr)
+        return 2
+    if not examples:
+        print(f"comdrive fewshot check: {directory}: no examples (*.json)", file=sys.stderr)
+        return 2
+    manifest = read_manifest(directory)
+    by_kind: dict[str, dict[str, int]] = {}
+    for example in examples:
+        kind = manifest.get(example.id, {}).get("kind") or f"({example.kind}, hand-made)"
+        row = by_kind.setdefault(kind, {"count": 0, "images": 0, "off_rule": 0})
+        row["count"] += 1
+        row["images"] += example.image is not None
+        row["off_rule"] += label(example.facts) != example.answer
+    rows = [{"kind": k, **v} for k, v in sorted(by_kind.items())]
+    rows.append({"kind": "total", "count": len(examples),
+                 "images": sum(r["images"] for r in rows),
+                 "off_rule": sum(r["off_rule"] for r in rows)})
+    print(_table(rows, [("kind", "kind", "s"), ("count", "count", "d"),
+                        ("images", "with image", "d"), ("off_rule", "differs from rule", "d")]))
+    print(f"{directory}: {len(examples)} valid examples")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m services.style.fewshot_build {build,check} ...`` (until the CLI is wired)."""
+    import os
+
+    parser = argparse.ArgumentParser(prog="python -m services.style.fewshot_build")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_arguments(sub.add_parser("build", help="render and label a few-shot dataset"))
+    add_check_arguments(sub.add_parser("check", help="validate a few-shot dataset"))
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    os.environ.setdefault("XDG_RUNTIME_DIR", f"/tmp/comdrive-xdg-{os.getuid()}")
+    Path(os.environ["XDG_RUNTIME_DIR"]).mkdir(mode=0o700, exist_ok=True)
+    return run(args) if args.command == "build" else run_check(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,133 @@
+"""Style service (`comdrive style --backend URL`): the VLM-guided weight adjuster on the bus.
+
+Every ``--period-s`` (sim time in lockstep, wall time in real-time mode) it takes the newest
+camera frame (asking the sim's ``sim/camera_latest`` queryable when it has none) and the
+newest scene, renders the prompt with k few-shot examples, and asks the backend in a worker
+thread. It publishes every answer on ``style/decision`` (accepted or rejected, with the
+reason), each accepted one as a reset-then-adjust ``style/weights`` update, and its counters
+on ``style/status``. It never blocks the planner: the planner only ever sees updates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import threading
+import time
+
+from services.common import bus as busmod
+from services.common.messages import SceneState
+from services.common.wire import CameraFrame, StyleDecision, StyleStatus, WeightUpdate
+from services.style.backends import make_backend
+from services.style.fewshot import FewShotError
+from services.style.prompting import PromptBuilder, PromptTemplateError
+from services.style.stream import (
+    DEFAULT_PERIOD_S,
+    DEFAULT_SHOTS,
+    DEFAULT_TIMEOUT_S,
+    StyleStream,
+    load_default_examples,
+)
+
+log = logging.getLogger(__name__)
+
+
+class StyleService:
+    def __init__(self, bus: busmod.Bus, stream: StyleStream, mode: str) -> None:
+        self.bus = bus
+        self.stream = stream
+        self.mode = mode
+        self.scenes = bus.latest(bus.topic_key("sim/scene"), SceneState)
+        self.frames = bus.latest(bus.topic_key("sim/camera"), CameraFrame)
+        self.decision_pub = bus.publisher(bus.topic_key("style/decision"), StyleDecision)
+        self.weights_pub = bus.publisher(bus.topic_key("style/weights"), WeightUpdate)
+        self.status_pub = bus.publisher(bus.topic_key("style/status"), StyleStatus)
+        self.stop = threading.Event()
+        self._frame: CameraFrame | None = None
+        self._scene: SceneState | None = None
+        self._wall0 = time.monotonic()
+
+    def _now_s(self) -> float:
+        if self.mode == "realtime":
+            return time.monotonic() - self._wall0
+        return self._scene.sim_time_s if self._scene is not None else 0.0
+
+    def _camera(self) -> bytes | None:
+        frame = self.frames.get()
+        if frame is not None:
+            self._frame = frame
+        if self._frame is None:
+            self._frame = self.bus.query(self.bus.topic_key("sim/camera_latest"), CameraFrame, timeout_s=1.0)
+        return self._frame.jpeg if self._frame is not None else None
+
+    def run(self) -> int:
+        while not self.stop.is_set():
+            scene = self.scenes.wait(timeout_s=0.05)
+            if scene is not None:
+                if self._scene is not None and scene.sim_time_s < self._scene.sim_time_s:
+                    self.stream.reset_clock()  # new episode
+                    self._frame = None
+                self._scene = scene
+            result = self.stream.poll()
+            if result is not None:
+                decision, update = result
+                self.decision_pub.put(decision)
+                if update is not None:
+                    self.weights_pub.put(update)
+                self.status_pub.put(self.stream.status(self._now_s()))
+            if self._scene is None:
+                continue
+            now = self._now_s()
+            if self.stream.due(now):
+                self.stream.tick(now, self._scene, self._camera())
+                self.status_pub.put(self.stream.status(now))
+        log.info(
+            "style stopping: %d ticks, %d requests, %d skipped, %d abandoned, %d accepted, rejections %s",
+            self.stream.ticks, self.stream.requests, self.stream.skipped, self.stream.abandoned,
+            self.stream.accepted, dict(self.stream.rejections),
+        )
+        return 0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--backend", default="mock://",
+                        help="mock://[?faults] | ollama://HOST:PORT/MODEL | openai+http://HOST:PORT/v1?model=NAME")
+    parser.add_argument("--period-s", type=float, default=DEFAULT_PERIOD_S)
+    parser.add_argument("--timeout-s", type=float, default=DEFAULT_TIMEOUT_S, help="abandon a request after this")
+    parser.add_argument("--shots", type=int, default=DEFAULT_SHOTS, help="few-shot examples per prompt")
+    parser.add_argument("--examples", default=None, help="few-shot example dir (default: fewshot_dataset/curated)")
+    parser.add_argument("--templates", default=None, help="prompt template dir (default: prompts/)")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                        help="lockstep: the period is sim time; realtime: wall time")
+    busmod.add_bus_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        backend = make_backend(args.backend)
+        examples = load_default_examples(args.examples)
+        templates = PromptBuilder(args.templates)
+        stream = StyleStream(
+            backend, args.backend, period_s=args.period_s, timeout_s=args.timeout_s,
+            shots=args.shots, examples=examples, templates=templates,
+        )
+    except (ValueError, FewShotError, PromptTemplateError) as exc:
+        raise SystemExit(f"comdrive style: {exc}") from None
+    bus = busmod.open_from_args(args)
+    service = StyleService(bus, stream, args.mode)
+    busmod.install_signal_handlers(service.stop)
+    bus.declare_alive("style")
+    try:
+        return service.run()
+    finally:
+        backend.close()
+        bus.close()
+
+
+if __name__ == "__main__":
+    import sys
+
+    parser = argparse.ArgumentParser(prog="comdrive style")
+    add_arguments(parser)
+    logging.basicConfig(level=logging.INFO)
+    sys.exit(run(parser.parse_args()))

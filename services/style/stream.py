@@ -1,0 +1,223 @@
+"""The style stream: every period, ask the VLM backend once, turn the answer into a decision.
+
+Pure logic (no bus): the service feeds it the clock, the latest scene and camera frame, and
+publishes what :meth:`StyleStream.poll` returns. The backend request runs in a worker
+thread, so the caller never waits on the VLM; a tick that finds a request in flight is
+skipped and counted (requests never overlap); a request past its timeout is abandoned (its
+late answer, if any, is discarded) and counted.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import threading
+import time
+from pathlib import Path
+
+from services.common.messages import SceneState
+from services.common.wire import StyleDecision, StyleStatus, WeightUpdate
+from services.style.answer import Decision, Rejection, answer_schema, parse_answer
+from services.style.backends import Backend, BackendError
+from services.style.facts import facts_from_scene
+from services.style.fewshot import Example, load_examples, select_examples
+from services.style.prompting import PromptBuilder
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PERIOD_S = 5.0
+DEFAULT_TIMEOUT_S = 10.0
+DEFAULT_SHOTS = 3
+DEFAULT_EXAMPLES = Path(__file__).resolve().parents[2] / "fewshot_dataset" / "curated"
+
+
+@dataclasses.dataclass
+class _Request:
+    seq: int
+    sim_time_s: float
+    started_wall: float
+    question: str
+    prompt_hash: str
+    thread: threading.Thread
+    result: object = None  # BackendAnswer | BackendError | Exception, set by the worker
+    done: threading.Event = dataclasses.field(default_factory=threading.Event)
+
+
+class StyleStream:
+    def __init__(
+        self,
+        backend: Backend,
+        backend_url: str,
+        period_s: float = DEFAULT_PERIOD_S,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+        shots: int = DEFAULT_SHOTS,
+        examples: list[Example] | None = None,
+        templates: PromptBuilder | None = None,
+    ) -> None:
+        if period_s <= 0 or timeout_s <= 0 or shots < 0:
+            raise ValueError("period_s and timeout_s must be positive, shots >= 0")
+        self.backend = backend
+        self.backend_url = backend_url
+        self.period_s = period_s
+        self.timeout_s = timeout_s
+        self.shots = shots
+        self.examples = examples or []
+        self.prompts = templates or PromptBuilder()
+        self.schema = answer_schema()
+        self.next_tick_s: float | None = None
+        self.seq = 0
+        self.update_seq = 0
+        self.request: _Request | None = None
+        self.ticks = self.requests = self.skipped = self.abandoned = 0
+        self.accepted = self.rejected = 0
+        self.rejections: collections.Counter[str] = collections.Counter()
+
+    # -------------------------------------------------------------------- clock
+    def reset_clock(self) -> None:
+        """A new episode (sim time went backwards): tick again at its start."""
+        self.next_tick_s = None
+
+    def due(self, now_s: float) -> bool:
+        if self.next_tick_s is None or now_s + 1e-9 < self.next_tick_s - self.period_s:
+            self.next_tick_s = now_s  # first tick, or the clock restarted
+        return now_s + 1e-9 >= self.next_tick_s
+
+    def tick(self, now_s: float, scene: SceneState, jpeg: bytes | None) -> bool:
+        """Called when :meth:`due`; starts a request unless one is in flight. True if started."""
+        self.ticks += 1
+        while self.next_tick_s is not None and self.next_tick_s <= now_s + 1e-9:
+            self.next_tick_s += self.period_s
+        if self.request is not None:
+            self.skipped += 1
+            log.info("tick at %.1f s skipped: request %d still in flight", now_s, self.request.seq)
+            return False
+        if jpeg is None:
+            self.skipped += 1
+            log.warning("tick at %.1f s skipped: no camera frame yet", now_s)
+            return False
+        facts = facts_from_scene(scene)
+        shots = select_examples(self.examples, facts, self.shots) if self.shots and self.examples else []
+        prompt = self.prompts.build(facts, shots)
+        self.seq += 1
+        request = _Request(
+            seq=self.seq,
+            sim_time_s=now_s,
+            started_wall=time.monotonic(),
+            question=prompt.messages[-1]["content"],
+            prompt_hash=prompt.prompt_hash,
+            thread=None,  # type: ignore[arg-type]
+        )
+
+        def work() -> None:
+            try:
+                request.result = self.backend.ask(jpeg, prompt.messages, self.schema, self.timeout_s)
+            except BackendError as err:
+                request.result = err
+            except Exception as err:  # a backend bug must not kill the service
+                log.exception("backend %s failed", self.backend_url)
+                request.result = err
+            request.done.set()
+
+        request.thread = threading.Thread(target=work, name=f"style-request-{self.seq}", daemon=True)
+        self.request = request
+        self.requests += 1
+        request.thread.start()
+        return True
+
+    # -------------------------------------------------------------------- results
+    def poll(self) -> tuple[StyleDecision, WeightUpdate | None] | None:
+        """A finished (or abandoned) request's decision and, if accepted, its weight update."""
+        request = self.request
+        if request is None:
+            return None
+        elapsed = time.monotonic() - request.started_wall
+        if not request.done.is_set():
+            if elapsed <= self.timeout_s + 0.5:
+                return None
+            self.request = None
+            self.abandoned += 1
+            return self._reject(request, "timeout", f"abandoned after {elapsed:.1f} s", "", elapsed), None
+        self.request = None
+        result = request.result
+        if isinstance(result, BackendError):
+            if result.code == "timeout":
+                self.abandoned += 1
+            return self._reject(request, result.code, result.reason, "", elapsed), None
+        if isinstance(result, Exception):
+            return self._reject(request, "backend", str(result), "", elapsed), None
+        parsed = parse_answer(result.text)
+        if isinstance(parsed, Rejection):
+            return self._reject(request, parsed.code, parsed.reason, result.text, result.latency_s, result.model), None
+        return self._accept(request, parsed, result.text, result.latency_s, result.model)
+
+    def _reject(
+        self, request: _Request, code: str, reason: str, raw: str, latency_s: float, model: str = ""
+    ) -> StyleDecision:
+        self.rejected += 1
+        self.rejections[code] += 1
+        log.warning("style answer %d rejected (%s): %s", request.seq, code, reason)
+        return StyleDecision(
+            seq=request.seq,
+            sim_time_s=request.sim_time_s,
+            style="",
+            adjustments=[],
+            rationale="",
+            backend=self.backend_url,
+            model=model,
+            prompt_hash=request.prompt_hash,
+            latency_s=max(latency_s, 0.0),
+            raw_answer=raw[:4000],
+            question=request.question,
+            accepted=False,
+            rejection_reason=f"{code}: {reason}",
+        )
+
+    def _accept(
+        self, request: _Request, decision: Decision, raw: str, latency_s: float, model: str
+    ) -> tuple[StyleDecision, WeightUpdate]:
+        self.accepted += 1
+        self.update_seq += 1
+        message = StyleDecision(
+            seq=request.seq,
+            sim_time_s=request.sim_time_s,
+            style=decision.style,
+            adjustments=list(decision.adjustments),
+            rationale=decision.rationale,
+            backend=self.backend_url,
+            model=model,
+            prompt_hash=request.prompt_hash,
+            latency_s=max(latency_s, 0.0),
+            raw_answer=raw[:4000],
+            question=request.question,
+            accepted=True,
+        )
+        update = WeightUpdate(
+            seq=self.update_seq,
+            sim_time_s=request.sim_time_s,
+            style=decision.style,
+            adjustments=list(decision.adjustments),
+            source=f"style/{self.backend.name}",
+        )
+        return message, update
+
+    def status(self, now_s: float) -> StyleStatus:
+        return StyleStatus(
+            sim_time_s=now_s,
+            ticks=self.ticks,
+            requests=self.requests,
+            skipped=self.skipped,
+            abandoned=self.abandoned,
+            accepted=self.accepted,
+            rejected=self.rejected,
+            rejections=dict(self.rejections),
+            backend=self.backend_url,
+        )
+
+
+def load_default_examples(directory: Path | str | None) -> list[Example]:
+    path = Path(directory) if directory else DEFAULT_EXAMPLES
+    if directory is None and not path.is_dir():
+        log.warning("no few-shot examples at %s: asking zero-shot", path)
+        return []
+    return load_examples(path)

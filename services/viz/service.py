@@ -1,0 +1,224 @@
+"""Viz service (`comdrive viz`): records the bus into a rerun recording and/or a live viewer.
+
+Subscribes (queue hand-off, nothing else) to ``sim/scene``, ``sim/camera``, ``planner/plan``,
+``style/decision`` and ``sim/episode``; publishes nothing and answers no query, so a slow
+viz never slows the others: a full queue evicts its oldest message (counted, see
+``Bus.dropped``) and zenoh never waits on it. Its main loop drains the queues every
+:data:`POLL_S` seconds and hands each message to :class:`services.viz.recording.Recorder`.
+
+Each plan is drawn at the ego pose of the scene it answers (same ``step``), looked up in the
+last :data:`POSE_HISTORY` scenes; without that scene the newest pose is used, and without
+any scene only the plan's time series are recorded.
+
+Stops on SIGINT/SIGTERM, or after an ``EpisodeSummary`` with ``--exit-on-episode-end``;
+then drains the queues once more, finalises the recording and closes the bus.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from services.common import bus as busmod
+from services.common.messages import SceneState
+from services.common.wire import CameraFrame, EpisodeSummary, PlanMessage, StyleDecision
+from services.viz.recording import (
+    DEFAULT_GRPC_URL, DEFAULT_VIEWER_PORT, Pose2D, Recorder, RecorderError,
+)
+
+log = logging.getLogger(__name__)
+
+#: Main-loop period: how often the queues are drained (wall clock, seconds).
+POLL_S = 0.05
+
+#: Scene poses kept to place plans (10 Hz scenes: 5 s).
+POSE_HISTORY = 50
+
+#: Queue sizes per topic (the camera carries ~50 kB JPEGs: keep few).
+QUEUE_SIZES = {
+    "sim/scene": 256, "planner/plan": 256, "sim/camera": 8,
+    "style/decision": 64, "sim/episode": 16,
+}
+
+
+def default_save_path(now: float | None = None) -> Path:
+    """``runs/<YYYYmmdd-HHMMSS>/recording.rrd`` (relative to the working directory)."""
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(now))
+    return Path("runs") / stamp / "recording.rrd"
+
+
+class PoseBook:
+    """Recent scene poses by step, to place each plan in the world frame of its scene."""
+
+    def __init__(self, size: int = POSE_HISTORY) -> None:
+        self._poses: collections.OrderedDict[int, Pose2D] = collections.OrderedDict()
+        self._size = size
+        self.latest: Pose2D | None = None
+        self.misses = 0  # plans placed with another step's pose
+
+    def add(self, scene: SceneState) -> None:
+        pose = Pose2D.of_scene(scene)
+        if self.latest is not None and scene.step < self.latest.step:
+            self._poses.clear()  # a new episode restarts the step count
+        self._poses[scene.step] = pose
+        self._poses.move_to_end(scene.step)
+        while len(self._poses) > self._size:
+            self._poses.popitem(last=False)
+        self.latest = pose
+
+    def pose_for(self, step: int) -> Pose2D | None:
+        pose = self._poses.get(step)
+        if pose is None and self.latest is not None:
+            self.misses += 1
+            if self.misses == 1:
+                log.info("plan of step %d has no scene of that step; using step %d's pose "
+                         "(further misses are only counted)", step, self.latest.step)
+            return self.latest
+        return pose
+
+
+class VizService:
+    """Wires the bus subscriptions to a :class:`Recorder`; run :meth:`run` in the main thread."""
+
+    def __init__(
+        self, bus: busmod.Bus, recorder: Recorder, *, exit_on_episode_end: bool = False,
+        stop: threading.Event | None = None,
+    ) -> None:
+        self.bus = bus
+        self.recorder = recorder
+        self.exit_on_episode_end = exit_on_episode_end
+        self.stop = stop or threading.Event()
+        self.poses = PoseBook()
+        self.errors: collections.Counter[str] = collections.Counter()
+
+        def q(name: str, msg_type: type) -> busmod.Queue:
+            return bus.queue(bus.topic_key(name), msg_type, maxsize=QUEUE_SIZES[name])
+
+        self.scenes = q("sim/scene", SceneState)
+        self.plans = q("planner/plan", PlanMessage)
+        self.cameras = q("sim/camera", CameraFrame)
+        self.decisions = q("style/decision", StyleDecision)
+        self.episodes = q("sim/episode", EpisodeSummary)
+
+    def _safely(self, kind: str, fn: Callable[..., Any], *args: Any) -> None:
+        """One bad message (or a rerun hiccup) is logged once per kind, never fatal."""
+        try:
+            fn(*args)
+        except Exception:  # noqa: BLE001
+            self.errors[kind] += 1
+            if self.errors[kind] == 1:
+                log.exception("recording a %s failed; further failures are only counted", kind)
+
+    def drain_once(self) -> int:
+        """Record everything queued now (scenes first, so plans find their pose)."""
+        n = 0
+        for scene in self.scenes.drain():
+            self.poses.add(scene)
+            self._safely("scene", self.recorder.log_scene, scene)
+            n += 1
+        for plan in self.plans.drain():
+            self._safely("plan", self.recorder.log_plan, plan, self.poses.pose_for(plan.step))
+            n += 1
+        for frame in self.cameras.drain():
+            self._safely("camera", self.recorder.log_camera, frame)
+            n += 1
+        for decision in self.decisions.drain():
+            self._safely("decision", self.recorder.log_decision, decision)
+            n += 1
+        for summary in self.episodes.drain():
+            self._safely("episode", self.recorder.log_episode, summary)
+            log.info("episode ended: %s seed %d, %s after %d steps",
+                     summary.scenario, summary.seed, summary.reason, summary.steps)
+            n += 1
+            if self.exit_on_episode_end:
+                self.stop.set()
+        return n
+
+    def run(self) -> int:
+        while not self.stop.is_set():
+            self.drain_once()
+            self.stop.wait(POLL_S)
+        self.drain_once()  # whatever arrived while stopping
+        log.info(
+            "viz stopping: recorded %s; plans without their scene's pose: %d; "
+            "recording errors: %s; dropped: %s",
+            self.recorder.counts, self.poses.misses, dict(self.errors) or "none",
+            self.bus.dropped() or "none",
+        )
+        return 0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("viz")
+    group.add_argument("--save", metavar="FILE.rrd", default=None,
+                       help="write the recording here (default: runs/<YYYYmmdd-HHMMSS>/recording.rrd)")
+    group.add_argument("--no-save", action="store_true",
+                       help="write no file (only with --connect or --spawn)")
+    viewer = group.add_mutually_exclusive_group()
+    viewer.add_argument("--connect", metavar="URL", nargs="?", const=DEFAULT_GRPC_URL, default=None,
+                        help=f"also stream to a running rerun viewer (default URL: {DEFAULT_GRPC_URL})")
+    viewer.add_argument("--spawn", action="store_true",
+                        help=f"also start a rerun viewer (port {DEFAULT_VIEWER_PORT}) and stream to it")
+    group.add_argument("--exit-on-episode-end", action="store_true",
+                       help="stop after the sim's end-of-episode summary")
+    busmod.add_bus_arguments(parser)
+
+
+def open_recorder(args: argparse.Namespace) -> Recorder:
+    """The :class:`Recorder` the options ask for; SystemExit with one line if impossible."""
+    if args.no_save and args.save:
+        raise SystemExit("comdrive viz: --save and --no-save contradict each other")
+    if args.no_save and not (args.connect or args.spawn):
+        raise SystemExit("comdrive viz: --no-save needs --connect or --spawn (nothing to record to)")
+    save_path = None if args.no_save else Path(args.save) if args.save else default_save_path()
+    try:
+        return Recorder.open(
+            save_path=save_path, connect_url=args.connect, spawn=args.spawn,
+            recording_name=f"comdrive {args.vehicle} {time.strftime('%Y-%m-%d %H:%M:%S')}",
+        )
+    except RecorderError as err:
+        raise SystemExit(f"comdrive viz: {err}") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    stop = threading.Event()
+    busmod.install_signal_handlers(stop)  # first: a signal while starting up still stops cleanly
+    recorder = open_recorder(args)
+    if recorder.save_path is not None:
+        log.info("recording to %s", recorder.save_path.resolve())
+    if args.connect or args.spawn:
+        log.info("streaming to the rerun viewer at %s",
+                 args.connect or f"rerun+http://127.0.0.1:{DEFAULT_VIEWER_PORT}/proxy")
+    try:
+        try:
+            bus = busmod.open_from_args(args)
+        except busmod.BusError as err:
+            log.error("%s", err)
+            return 2
+        try:
+            service = VizService(
+                bus, recorder, exit_on_episode_end=args.exit_on_episode_end, stop=stop
+            )
+            bus.declare_alive("viz")  # after the subscriptions: alive means listening
+            return service.run()
+        finally:
+            bus.close()
+    finally:
+        recorder.close()
+        if recorder.save_path is not None:
+            log.info("recording saved: %s", recorder.save_path.resolve())
+
+
+if __name__ == "__main__":
+    import sys
+
+    parser = argparse.ArgumentParser(prog="comdrive viz", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    sys.exit(run(parser.parse_args()))
