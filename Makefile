@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 up: install
-	$(BIN)/comdrive eval --planner fts --scenario highway-4-2.0 --seeds 1
+	$(BIN)/comdrive up --scenario highway-4-2.0 --duration 30
 
 test: install
 	$(BIN)/python -m pytest -q

@@ -142,7 +142,9 @@ class Pose2D:
 
 
 # ------------------------------------------------------------------------- pure helpers
-def candidates_to_world(candidates: Sequence[Sequence[tuple[float, float]]], pose: Pose2D) -> np.ndarray:
+def candidates_to_world(
+    candidates: Sequence[Sequence[tuple[float, float]]], pose: Pose2D
+) -> np.ndarray:
     """Candidates in the ego frame → world frame, each starting at the ego's position.
 
     ``candidates``: (n_anchors, T, 2) ego frame of ``pose.step``, metres;
@@ -186,7 +188,9 @@ def box_outlines(
     return np.concatenate([corners, corners[:, :1]], axis=1)
 
 
-def lane_edges(centerline: Sequence[tuple[float, float]], width_m: float) -> tuple[np.ndarray, np.ndarray]:
+def lane_edges(
+    centerline: Sequence[tuple[float, float]], width_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Both edges of a lane: its centreline (M, 2) offset by ±width/2 along the normals."""
     line = np.asarray(centerline, dtype=float)  # (M, 2)
     tangent = np.gradient(line, axis=0)
@@ -342,7 +346,8 @@ class Recorder:
                 sinks.append(rr.GrpcSink(connect_url))
             stream.set_sinks(*sinks, default_blueprint=blueprint or default_blueprint())
         except (OSError, ValueError, RuntimeError) as err:
-            raise RecorderError(f"cannot open the recording: {' '.join(str(err).split())}") from None
+            detail = " ".join(str(err).split())
+            raise RecorderError(f"cannot open the recording: {detail}") from None
         if recording_name:
             stream.send_recording_name(recording_name)
         return cls(stream, path)
@@ -501,7 +506,7 @@ class Recorder:
         self.counts["episode"] += 1
 
     # -- lifetime
-    def flush(self, timeout_s: float = 5.0) -> None:
+    def flush(self, timeout_s: float = 2.0) -> None:
         try:
             self.stream.flush(timeout_sec=timeout_s)
         except Exception as err:  # noqa: BLE001 - a viewer gone away must not stop the service

@@ -72,6 +72,10 @@ class PoseBook:
             self._poses.popitem(last=False)
         self.latest = pose
 
+    def is_ahead(self, step: int) -> bool:
+        """Whether ``step`` is newer than every scene seen (its scene may be in flight)."""
+        return self.latest is None or step > self.latest.step
+
     def pose_for(self, step: int) -> Pose2D | None:
         pose = self._poses.get(step)
         if pose is None and self.latest is not None:
@@ -93,9 +97,10 @@ class VizService:
         self.bus = bus
         self.recorder = recorder
         self.exit_on_episode_end = exit_on_episode_end
-        self.stop = stop or threading.Event()
+        self.stop = stop if stop is not None else threading.Event()
         self.poses = PoseBook()
         self.errors: collections.Counter[str] = collections.Counter()
+        self._held: list[PlanMessage] = []  # plans waiting one round for their scene
 
         def q(name: str, msg_type: type) -> busmod.Queue:
             return bus.queue(bus.topic_key(name), msg_type, maxsize=QUEUE_SIZES[name])
@@ -115,14 +120,27 @@ class VizService:
             if self.errors[kind] == 1:
                 log.exception("recording a %s failed; further failures are only counted", kind)
 
-    def drain_once(self) -> int:
-        """Record everything queued now (scenes first, so plans find their pose)."""
+    def drain_once(self, final: bool = False) -> int:
+        """Record everything queued now; returns how many messages were handled.
+
+        Plans are taken off their queue *before* scenes, so the scene a plan answers (sent
+        first) is in this batch. A plan newer than every scene seen is held back for one
+        more round (its scene may still be on its way from the sim) unless ``final``.
+        """
+        held, self._held = self._held, []
+        plans = self.plans.drain()
         n = 0
         for scene in self.scenes.drain():
             self.poses.add(scene)
             self._safely("scene", self.recorder.log_scene, scene)
             n += 1
-        for plan in self.plans.drain():
+        for plan in held:  # held once already: place it with the best pose there is
+            self._safely("plan", self.recorder.log_plan, plan, self.poses.pose_for(plan.step))
+            n += 1
+        for plan in plans:
+            if not final and self.poses.is_ahead(plan.step):
+                self._held.append(plan)
+                continue
             self._safely("plan", self.recorder.log_plan, plan, self.poses.pose_for(plan.step))
             n += 1
         for frame in self.cameras.drain():
@@ -144,7 +162,7 @@ class VizService:
         while not self.stop.is_set():
             self.drain_once()
             self.stop.wait(POLL_S)
-        self.drain_once()  # whatever arrived while stopping
+        self.drain_once(final=True)  # whatever arrived while stopping
         log.info(
             "viz stopping: recorded %s; plans without their scene's pose: %d; "
             "recording errors: %s; dropped: %s",
@@ -157,14 +175,17 @@ class VizService:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("viz")
     group.add_argument("--save", metavar="FILE.rrd", default=None,
-                       help="write the recording here (default: runs/<YYYYmmdd-HHMMSS>/recording.rrd)")
+                       help="write the recording here "
+                            "(default: runs/<YYYYmmdd-HHMMSS>/recording.rrd)")
     group.add_argument("--no-save", action="store_true",
                        help="write no file (only with --connect or --spawn)")
     viewer = group.add_mutually_exclusive_group()
-    viewer.add_argument("--connect", metavar="URL", nargs="?", const=DEFAULT_GRPC_URL, default=None,
-                        help=f"also stream to a running rerun viewer (default URL: {DEFAULT_GRPC_URL})")
+    viewer.add_argument("--connect", metavar="URL", nargs="?", const=DEFAULT_GRPC_URL,
+                        default=None, help="also stream to a running rerun viewer "
+                                           f"(default URL: {DEFAULT_GRPC_URL})")
     viewer.add_argument("--spawn", action="store_true",
-                        help=f"also start a rerun viewer (port {DEFAULT_VIEWER_PORT}) and stream to it")
+                        help=f"also start a rerun viewer (port {DEFAULT_VIEWER_PORT}) "
+                             "and stream to it")
     group.add_argument("--exit-on-episode-end", action="store_true",
                        help="stop after the sim's end-of-episode summary")
     busmod.add_bus_arguments(parser)
@@ -175,7 +196,9 @@ def open_recorder(args: argparse.Namespace) -> Recorder:
     if args.no_save and args.save:
         raise SystemExit("comdrive viz: --save and --no-save contradict each other")
     if args.no_save and not (args.connect or args.spawn):
-        raise SystemExit("comdrive viz: --no-save needs --connect or --spawn (nothing to record to)")
+        raise SystemExit(
+            "comdrive viz: --no-save needs --connect or --spawn (nothing to record to)"
+        )
     save_path = None if args.no_save else Path(args.save) if args.save else default_save_path()
     try:
         return Recorder.open(
@@ -220,5 +243,7 @@ if __name__ == "__main__":
 
     parser = argparse.ArgumentParser(prog="comdrive viz", description=__doc__.splitlines()[0])
     add_arguments(parser)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
     sys.exit(run(parser.parse_args()))

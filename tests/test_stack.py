@@ -1,0 +1,155 @@
+"""The services as real processes on loopback zenoh."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.common import bus as busmod
+from services.common.messages import SceneState
+from services.common.wire import EpisodeSummary, WeightsInForce
+from services.eval.closed_loop import run_episode
+from services.sim.scenarios import get_scenario
+
+pytestmark = pytest.mark.slow
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def spawn(name: str, endpoint: str, *args: str, log_path: Path) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.cli", name, *args, "--zenoh-connect", endpoint],
+        cwd=REPO, stdout=open(log_path, "wb"), stderr=subprocess.STDOUT, start_new_session=True,
+    )
+
+
+def stop(proc: subprocess.Popen) -> int:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            return proc.wait(15)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            return proc.wait()
+    return proc.returncode
+
+
+def leftover_services() -> list[str]:
+    out = subprocess.run(["pgrep", "-af", "services.cli"], capture_output=True, text=True).stdout
+    return [line for line in out.splitlines() if "pytest" not in line and "pgrep" not in line]
+
+
+def test_lockstep_stack_reproduces_the_in_process_run(tmp_path):
+    """The bus must change nothing: same seed, same ego trajectory to 1e-6 m."""
+    duration = 6.0
+    endpoint = free_endpoint()
+    bus = busmod.open_session(listen=endpoint, connect=[])
+    scenes: dict[int, SceneState] = {}
+    episodes: list[EpisodeSummary] = []
+    bus.subscribe(bus.topic_key("sim/scene"), SceneState, lambda s: scenes.setdefault(s.step, s), maxsize=4096)
+    bus.subscribe(bus.topic_key("sim/episode"), EpisodeSummary, episodes.append)
+    planner = spawn("planner", endpoint, "--planner", "fts", log_path=tmp_path / "planner.log")
+    sim = None
+    try:
+        assert not bus.wait_alive(["planner"], 60), (tmp_path / "planner.log").read_text()
+        # junk on the scene and weights topics while the run goes on: dropped and counted
+        for payload in (b"\x00junk", b"\xc1", b""):
+            bus.put_raw(bus.topic_key("sim/scene"), payload, "application/msgpack;SceneState/v1")
+            bus.put_raw(bus.topic_key("style/weights"), payload, "application/msgpack;WeightUpdate/v1")
+        sim = spawn("sim", endpoint, "--scenario", "highway-4-2.0", "--seed", "1003",
+                    "--duration", str(duration), "--camera-hz", "0", log_path=tmp_path / "sim.log")
+        deadline = time.monotonic() + 120
+        while not episodes and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert episodes, (tmp_path / "sim.log").read_text()[-2000:]
+        weights = bus.query(bus.topic_key("planner/weights"), WeightsInForce, timeout_s=5.0)
+        assert weights is not None and weights.seq == -1  # no style: base weights
+        assert episodes[0].deadline_misses == 0
+    finally:
+        if sim is not None:
+            assert sim.wait(30) == 0
+        assert stop(planner) == 0
+        bus.close()
+    planner_log = (tmp_path / "planner.log").read_text()
+    assert "dropped:" in planner_log and "'malformed'" in planner_log, planner_log[-1500:]
+
+    record = run_episode(get_scenario("highway-4-2.0", duration=duration), 1003, "fts")
+    stack_xy = np.array([[scenes[k].ego.x_m, scenes[k].ego.y_m] for k in sorted(scenes)])
+    local_xy = np.stack([record.xs, record.ys], axis=1)
+    assert stack_xy.shape == local_xy.shape == (int(duration * 10) + 1, 2)
+    assert np.abs(stack_xy - local_xy).max() < 1e-6
+
+
+def test_up_runs_the_stack_and_leaves_no_process(tmp_path):
+    summary = tmp_path / "summary.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.cli", "up", "--duration", "11", "--no-viz", "--no-reference",
+         "--zenoh-listen", free_endpoint(), "--run-dir", str(tmp_path / "run"), "--summary", str(summary)],
+        cwd=REPO, capture_output=True, text=True, timeout=240,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(summary.read_text())
+    assert report["episodes"] == 1 and report["deadline_misses"] == 0
+    assert len(report["style_decisions"]) >= 2  # t = 0, 5, 10 s
+    times = [d["sim_time_s"] for d in report["style_decisions"]]
+    assert times[:2] == [0.0, 5.0]
+    assert "style_ticks_skipped" in report and "style_rejections" in report
+    assert "success" in proc.stdout and "style decisions" in proc.stdout
+    assert not leftover_services()
+
+
+def test_up_names_the_service_that_failed(tmp_path):
+    stack = tmp_path / "stack.toml"
+    stack.write_text(
+        '[[service]]\nname = "planner"\nargs = ["--weights-ttl-s", "-1"]\n\n'
+        '[[service]]\nname = "sim"\n'
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.cli", "up", "--stack", str(stack),
+         "--zenoh-listen", free_endpoint(), "--run-dir", str(tmp_path / "run"), "--duration", "3"],
+        cwd=REPO, capture_output=True, text=True, timeout=240,
+    )
+    assert proc.returncode == 1
+    assert "service 'planner' exited with code 1" in proc.stderr
+    assert "weights-ttl-s" in proc.stderr  # the service's own message comes along
+    assert not leftover_services()
+
+
+def test_bad_stack_file_fails_with_one_line(tmp_path):
+    stack = tmp_path / "stack.toml"
+    stack.write_text('[[service]]\nname = "radar"\n')
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "up", "--stack", str(stack)],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.returncode != 0
+    assert "unknown service 'radar'" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_ctrl_c_stops_everything(tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "up", "--duration", "300", "--no-reference",
+         "--zenoh-listen", free_endpoint(), "--run-dir", str(tmp_path / "run")],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (tmp_path / "run" / "sim.log").exists():
+        time.sleep(0.2)
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted" in err
+    assert not leftover_services()
