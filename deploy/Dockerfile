@@ -1,0 +1,11 @@
+# One image for every ComDrive service (`comdrive <service>` picks which).
+FROM python:3.11-slim
+RUN apt-get update && apt-get install -y --no-install-recommends libgl1 libglib2.0-0 \
+    && rm -rf /var/lib/apt/lists/*
+WORKDIR /app
+COPY . /app
+# CPU build of torch first, pinned, so no dependency pulls a CUDA build.
+RUN pip install --no-cache-dir torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu \
+    && pip install --no-cache-dir .
+ENV XDG_RUNTIME_DIR=/tmp/xdg
+ENTRYPOINT ["comdrive"]
