@@ -97,7 +97,7 @@ def test_lockstep_stack_reproduces_the_in_process_run(tmp_path):
 def test_up_runs_the_stack_and_leaves_no_process(tmp_path):
     summary = tmp_path / "summary.json"
     proc = subprocess.run(
-        [sys.executable, "-m", "services.cli", "up", "--duration", "11", "--no-viz", "--no-reference",
+        [sys.executable, "-m", "services.cli", "up", "--duration", "11", "--no-reference",
          "--zenoh-listen", free_endpoint(), "--run-dir", str(tmp_path / "run"), "--summary", str(summary)],
         cwd=REPO, capture_output=True, text=True, timeout=240,
     )
@@ -110,6 +110,40 @@ def test_up_runs_the_stack_and_leaves_no_process(tmp_path):
     assert "style_ticks_skipped" in report and "style_rejections" in report
     assert "success" in proc.stdout and "style decisions" in proc.stdout
     assert not leftover_services()
+    # the recording, read back: every part of the picture is there, one plan per step
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(report["recording"]).stream():
+        if not chunk.is_static:
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.to_record_batch().num_rows
+    for path in ("/world/ego", "/world/agents", "/world/lanes/centerlines", "/world/plan/candidates",
+                 "/world/plan/selected", "/camera", "/metrics/weights/w_coll", "/metrics/cost/C_total",
+                 "/style/log"):
+        assert rows.get(path, 0) > 0, (path, sorted(rows))
+    assert rows["/world/plan/selected"] >= 100
+    assert rows["/style/log"] == len(report["style_decisions"])
+
+
+def test_killing_the_viz_does_not_stop_the_run(tmp_path):
+    summary = tmp_path / "summary.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "up", "--duration", "20", "--no-reference", "--no-style",
+         "--zenoh-listen", free_endpoint(), "--run-dir", str(tmp_path / "run"), "--summary", str(summary)],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (tmp_path / "run" / "sim.log").exists():
+        time.sleep(0.2)
+    out = subprocess.run(["pgrep", "-f", "services.cli viz"], capture_output=True, text=True).stdout.split()
+    assert out, "viz process not found"
+    for pid in out:
+        os.kill(int(pid), signal.SIGKILL)
+    stdout, stderr = proc.communicate(timeout=240)
+    assert proc.returncode == 0, stderr[-2000:]
+    assert "'viz' exited" in stderr and "the run goes on" in stderr
+    report = json.loads(summary.read_text())
+    assert report["episodes"] == 1 and report["per_episode"][0]["steps"] == 200
 
 
 def test_up_names_the_service_that_failed(tmp_path):
