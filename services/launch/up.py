@@ -112,9 +112,12 @@ class Collector:
             bus.subscribe(bus.topic_key("style/status"), StyleStatus, self._on_status),
         ]
         self.style_status: StyleStatus | None = None
+        self.first_scene_wall: dict[int, float] = {}
+        self.episode_wall: dict[int, float] = {}
 
     def _on_scene(self, scene: SceneState) -> None:
         with self._lock:
+            self.first_scene_wall.setdefault(scene.seed, time.monotonic())
             self.scenes.setdefault((scene.seed, scene.step), scene)
             self.latest_scene = scene
 
@@ -135,6 +138,7 @@ class Collector:
 
     def _on_episode(self, summary: EpisodeSummary) -> None:
         with self._lock:
+            self.episode_wall[summary.seed] = time.monotonic() - self.first_scene_wall.get(summary.seed, time.monotonic())
             self.episodes.append(summary)
 
     def take_episode(self, seed: int) -> tuple[list[SceneState], list[PlanMessage]]:
@@ -270,6 +274,9 @@ def run(args: argparse.Namespace) -> int:
                 time.sleep(0.2)  # let the last plan and scene arrive
                 scenes, plans = collector.take_episode(summary.seed)
                 report = episode_report(scenes, plans, summary, reference=not args.no_reference)
+                wall = collector.episode_wall.get(summary.seed, float("nan"))
+                report["wall_s"] = wall
+                report["steps_per_s"] = summary.steps / wall if wall and wall > 0 else float("nan")
                 reports.append(report)
                 latencies.extend(p.cycle_latency_ms for p in plans)
                 done += 1

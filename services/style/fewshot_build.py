@@ -20,14 +20,14 @@ backend expect a green ego.
 
 Labelling rule (:func:`label`, written out in ``fewshot_dataset/README.md``)
 -----------------------------------------------------------------------------
-risk = min(1, max(max(crowding, headway, closing) + boxed_in, kind_floor)) with
+risk = min(1, max(crowding, headway, closing) + boxed_in + kind_bonus) with
 
-* crowding = clip((n_vehicles_50m - 1) / 6, 0, 1)
+* crowding = clip((n_vehicles_50m - 2) / 6, 0, 1)
 * headway  = clip((2.0 s - gap / max(speed, 1 m/s)) / 1.5 s, 0, 1); no leader -> 0
 * closing  = clip((10 s - gap / closing_speed) / 6 s, 0, 1) when the leader closes in
   (relative speed < -0.5 m/s), else 0
 * boxed_in = 0.2 when neither neighbour lane is free, else 0
-* kind_floor = 0.6 roundabout, 0.3 merge, 0 highway
+* kind_bonus = 0.5 roundabout (always conservative), 0.3 merge, 0 highway
 
 risk >= 0.5 -> conservative with severity c = (risk - 0.5) / 0.5; else aggressive with
 freedom f = (0.5 - risk) / 0.5. Adjustments (factors rounded to 2 decimals):
@@ -63,8 +63,6 @@ from services.style.fewshot import FewShotError, load_examples
 
 log = logging.getLogger(__name__)
 
-#: The repository's few-shot dataset; the style service selects examples from ``curated``.
-DATASET_ROOT = Path(__file__).resolve().parents[2] / "fewshot_dataset"
 MANIFEST_NAME = "manifest.csv"
 MANIFEST_FIELDS = ("id", "kind", "scenario", "overrides", "seed", "step")
 JPEG_QUALITY = 80
@@ -109,23 +107,24 @@ class Risk:
     headway: float
     closing: float
     boxed_in: float
-    kind_floor: float
+    kind_bonus: float
     time_gap_s: float | None  # gap / speed
     ttc_s: float | None  # gap / closing speed, only while closing in
 
     @property
     def risk(self) -> float:
-        return min(1.0, max(max(self.crowding, self.headway, self.closing) + self.boxed_in,
-                            self.kind_floor))
+        return min(1.0, max(self.crowding, self.headway, self.closing) + self.boxed_in
+                   + self.kind_bonus)
 
 
-KIND_FLOOR: dict[str, float] = {"highway": 0.0, "merge": 0.3, "roundabout": 0.6}
+#: Risk added per scenario kind: merges and roundabouts bring conflicts the facts do not show.
+KIND_BONUS: dict[str, float] = {"highway": 0.0, "merge": 0.3, "roundabout": 0.5}
 CONSERVATIVE_AT = 0.5
 
 
 def risk_terms(facts: SceneFacts) -> Risk:
     """The labelling rule's risk terms (see module docstring)."""
-    crowding = _clip01((facts.n_vehicles_50m - 1) / 6.0)
+    crowding = _clip01((facts.n_vehicles_50m - 2) / 6.0)
     gap = facts.nearest_ahead_gap_m
     rel = facts.nearest_ahead_rel_speed_mps
     time_gap = ttc = None
@@ -141,7 +140,7 @@ def risk_terms(facts: SceneFacts) -> Risk:
         headway=headway,
         closing=closing,
         boxed_in=0.0 if facts.left_lane_free or facts.right_lane_free else 0.2,
-        kind_floor=KIND_FLOOR.get(facts.kind, 0.0),
+        kind_bonus=KIND_BONUS.get(facts.kind, 0.0),
         time_gap_s=time_gap,
         ttc_s=ttc,
     )
@@ -149,7 +148,7 @@ def risk_terms(facts: SceneFacts) -> Risk:
 
 def _rationale(facts: SceneFacts, terms: Risk, conservative: bool, overtake: bool) -> str:
     n = facts.n_vehicles_50m
-    parts = [f"{n} vehicle{'' if n == 1 else 's'} within 50 m"]
+    parts = [f"{n or 'no'} vehicle{'' if n == 1 else 's'} within 50 m"]
     if facts.nearest_ahead_gap_m is None:
         parts.append(f"no leader within {GAP_HORIZON_M:g} m")
     else:
@@ -343,20 +342,20 @@ RECIPES: dict[str, Recipe] = {
     r.kind: r
     for r in (
         Recipe("free-road", f"no vehicle within {FREE_AHEAD_M:g} m ahead in any lane",
-               "highway-4-2.0", {"vehicles_density": 0.5, "vehicles_count": 6},
-               (5, 60), 150, accept_free_road),
+               "highway-4-2.0", {"vehicles_density": 0.3, "vehicles_count": 3},
+               (0, 12), 150, accept_free_road),
         Recipe("dense", f">= {DENSE_MIN_VEHICLES} vehicles within 50 m and a leader closer "
-               f"than {DENSE_MAX_GAP_M:g} m", "highway-5-3.0", {}, (15, 100), 200, accept_dense),
+               f"than {DENSE_MAX_GAP_M:g} m", "highway-5-3.0", {}, (15, 100), 160, accept_dense),
         Recipe("slow-leader", f"leader closer than {SLOW_LEADER_GAP_M:g} m and slower than the "
-               f"ego by > {SLOW_LEADER_CLOSING_MPS:g} m/s", "highway-4-2.0",
-               {"vehicles_density": 1.5}, (0, 60), 200, accept_slow_leader),
+               f"ego by > {SLOW_LEADER_CLOSING_MPS:g} m/s", "highway-4-2.0", {},
+               (0, 40), 150, accept_slow_leader),
         Recipe("cut-in", f"a vehicle <= {CUT_IN_AHEAD_M:g} m ahead in a neighbour lane moving "
                f"towards the ego lane at > {CUT_IN_LATERAL_MPS:g} m/s", "highway-5-2.5", {},
-               (10, 100), 280, accept_cut_in),
+               (5, 60), 200, accept_cut_in),
         Recipe("merge", f"ego at the on-ramp with the ramp vehicle within "
                f"{MERGE_RAMP_RADIUS_M:g} m", "merge", {}, (20, 110), 180, accept_merge),
         Recipe("roundabout", f"ego within {ROUNDABOUT_RADIUS_M:g} m of the ring centre, another "
-               f"vehicle within {ROUNDABOUT_NEAR_M:g} m", "roundabout", {}, (5, 60), 140,
+               f"vehicle within {ROUNDABOUT_NEAR_M:g} m", "roundabout", {}, (3, 30), 100,
                accept_roundabout),
     )
 }
@@ -553,7 +552,7 @@ def run(args: argparse.Namespace) -> int:
 
     def progress(found: Found) -> None:
         bar.update(1)
-        bar.set_postfix(kind=found.kind, seed=found.seed)
+        bar.set_postfix(kind=found.kind, seed=str(found.seed))
 
     try:
         written = build(Path(args.out), kinds, args.per_kind, args.seed_start, progress=progress)

@@ -86,14 +86,15 @@ def run_planner_bench(n_iters: int = 200, threads: int = 1, warmup: int = 10,
         cond = featurize(scene, history, spec)
         n_a = model.config.n_anchors
         gen = torch.Generator().manual_seed(seed)
+        ddim = f"ddim{model.config.ddim_steps}x{n_a}"
+        trunc = f"truncated{model.config.truncated_steps}x{n_a}"
         cases: dict[str, Callable[[], object]] = {
             "featurize": lambda: featurize(scene, history, spec),
-            f"ddim{model.config.ddim_steps}x{n_a} fast": lambda: model.predict(cond, mode="ddim", generator=gen),
-            f"truncated{model.config.truncated_steps}x{n_a} fast":
-                lambda: model.predict(cond, mode="truncated", generator=gen),
-            f"ddim{model.config.ddim_steps}x{n_a} eager reference":
+            f"{ddim} fast": lambda: model.predict(cond, mode="ddim", generator=gen),
+            f"{trunc} fast": lambda: model.predict(cond, mode="truncated", generator=gen),
+            f"{ddim} eager reference":
                 lambda: model.predict_eager_reference(cond, mode="ddim", generator=gen),
-            f"truncated{model.config.truncated_steps}x{n_a} eager reference":
+            f"{trunc} eager reference":
                 lambda: model.predict_eager_reference(cond, mode="truncated", generator=gen),
         }
         for fn in cases.values():

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import os
 from pathlib import Path
 from typing import Any
@@ -90,13 +91,23 @@ def save_checkpoint(path: str | os.PathLike, model: DiffusionPlanner, config: Pl
         "metrics": plain_metrics,
         "content_sha256": _content_hash(cfg, str(data_hash), plain_metrics,
                                         {"model": state, "normalizer": norm_state}),
-        "torch_version": torch.__version__,
+        "torch_version": str(torch.__version__),
     }
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(payload, tmp)
     os.replace(tmp, path)  # never leave a half-written checkpoint under the real name
+
+
+def _one_line(exc: BaseException) -> str:
+    """The informative part of a (possibly multi-line, ANSI-coloured) exception message."""
+    text = " ".join(re.sub(r"\x1b\[[0-9;]*m", "", str(exc)).split())
+    marker = "WeightsUnpickler error:"
+    if marker in text:  # torch's weights_only refusal: keep the reason, drop the allow-list advice
+        text = "refused by weights_only: " + text.split(marker, 1)[1].split(" Please use", 1)[0].strip()
+        text = text.split(" Check the documentation", 1)[0]
+    return f"{type(exc).__name__}: {text[:300]}"
 
 
 def _check_tensors(where: str, group: str, got: Any, expected: dict[str, torch.Tensor]) -> None:
@@ -134,8 +145,7 @@ def load_checkpoint(path: str | os.PathLike) -> DiffusionPlanner:
     except FileNotFoundError:
         raise CheckpointError(f"{where}: no such file") from None
     except Exception as exc:  # unpickling refused (weights_only), truncated zip, not a torch file
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise CheckpointError(f"{where}: not a readable checkpoint ({type(exc).__name__}: {first[:200]})") from None
+        raise CheckpointError(f"{where}: not a readable checkpoint ({_one_line(exc)})") from None
     if not isinstance(payload, dict):
         raise CheckpointError(f"{where}: expected a dict, got {type(payload).__name__}")
     missing = [k for k in REQUIRED if k not in payload]

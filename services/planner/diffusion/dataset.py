@@ -15,6 +15,7 @@ step (x along the ego heading, metres), every time axis is 0.5 s … 3 s::
     agents_future      float32 (N, 12, 6, 2) true future positions of the agents in ``agents``
                                              (same rows, same order), current ego frame
     agents_future_mask bool    (N, 12, 6)    True where that agent exists at that future time
+                                             (0/1 numbers are accepted and read as bool)
     seed               int64   (N,)          episode seed (splits are by seed)
     step               int64   (N,)          sim step within the episode
 
@@ -91,9 +92,11 @@ def validate_dataset(arrays: dict[str, np.ndarray], spec: FeatureSpec = FeatureS
                 arr = arr.astype(want, copy=False)
                 if not np.all(np.isfinite(arr)):
                     raise DatasetError(f"{name}: key {key!r} contains NaN or inf")
-            elif want.kind == "b":
-                if arr.dtype.kind not in "biu":
-                    raise DatasetError(f"{name}: key {key!r} has dtype {arr.dtype}, expected bool")
+            elif want.kind == "b":  # bool, or numbers that are all 0/1
+                if arr.dtype.kind not in "biuf" or (
+                    arr.dtype.kind != "b" and not np.all((arr == 0) | (arr == 1))
+                ):
+                    raise DatasetError(f"{name}: key {key!r} has dtype {arr.dtype}, expected bool (or 0/1)")
                 arr = arr.astype(bool, copy=False)
             else:
                 if arr.dtype.kind not in "iu":

@@ -29,7 +29,7 @@ def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
 
 
 class SceneEncoder(nn.Module):
-    """Θ: agents (B, N, 9) + lane (B, 8) + lane_centerline (B, P, 2) + target_point (B, 2) -> (B, scene_dim)."""
+    """Θ: agents (B, N, 9), lane (B, 8), lane_centerline (B, P, 2), target_point (B, 2) -> (B, scene_dim)."""
 
     def __init__(self, config: PlannerConfig):
         super().__init__()

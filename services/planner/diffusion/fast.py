@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from services.planner.diffusion.unet import ConditionalResidualBlock1D, Conv1dBlock, ConditionalUnet1D
+from services.planner.diffusion.unet import ConditionalResidualBlock1D, ConditionalUnet1D
 
 
 # ----------------------------------------------------------------------------- DDIM maths

@@ -1,0 +1,49 @@
+"""`comdrive bench [bus|planner|all] [--out FILE.json]`: benchmarks that print figures.
+
+Every comparison (stack vs in-process, optimised vs eager) runs side by side in one run on
+this machine; nothing here asserts a time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+from pathlib import Path
+
+import os
+
+BENCHES = ("bus", "planner", "all")
+
+
+def machine() -> dict:
+    return {"cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("which", choices=BENCHES, nargs="?", default="all")
+    parser.add_argument("--out", help="write the figures as JSON")
+    parser.add_argument("--messages", type=int, default=2000, help="bus hop messages")
+    parser.add_argument("--duration", type=float, default=30.0, help="sim seconds for stack vs in-process")
+    parser.add_argument("--iters", type=int, default=300, help="planner cycles per variant")
+
+
+def run(args: argparse.Namespace) -> int:
+    result: dict = {"machine": machine()}
+    if args.which in ("bus", "all"):
+        from services.bench.bus import print_report, run_bus_bench
+
+        bus = run_bus_bench(args.messages, args.duration)
+        print_report(bus)
+        result.update(bus)
+    if args.which in ("planner", "all"):
+        from services.bench.planner import print_report as print_planner, run_planner_bench
+
+        planner = run_planner_bench(args.iters)
+        print_planner(planner)
+        result.update(planner)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(result, indent=2))
+        print(f"wrote {args.out}")
+    return 0
