@@ -117,6 +117,18 @@ SERVICE_COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def _add_group(sub, name: str, help_text: str, commands: dict[str, tuple[str, str, str, str]]) -> None:
+    """A subcommand with sub-subcommands: {verb: (module, add_fn, run_fn, help)}."""
+    import importlib
+
+    group = sub.add_parser(name, help=help_text).add_subparsers(dest="verb", required=True)
+    for verb, (module, add_fn, run_fn, verb_help) in commands.items():
+        p = group.add_parser(verb, help=verb_help)
+        mod = importlib.import_module(module)
+        getattr(mod, add_fn)(p)
+        p.set_defaults(func=getattr(mod, run_fn))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="comdrive", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -139,6 +151,14 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         add_arguments(p)
         p.set_defaults(func=run)
+
+    _add_group(sub, "fewshot", "few-shot dataset tools", {
+        "build": ("services.style.fewshot_build", "add_arguments", "run", "render and label few-shot examples"),
+        "check": ("services.style.fewshot_build", "add_check_arguments", "run_check", "validate an example set"),
+    })
+    _add_group(sub, "prompts", "prompt tools", {
+        "eval": ("services.style.prompt_eval", "add_arguments", "run", "score templates on a labelled set"),
+    })
 
     p = sub.add_parser("collect", help="expert rollouts → diffusion-planner dataset (seeds < 1000)")
     p.add_argument("--out", default="data/expert", help="output directory")

@@ -1,8 +1,8 @@
 """Fixed trajectory set (FTS): the paper's ablation and our first working planner.
 
 Eight candidates, built in the ego lane's Frenet frame and returned in the ego frame:
-keep lane at four speed profiles (hold, accelerate, ease off, emergency brake), and a
-change to each neighbouring lane at two speed profiles. A candidate towards a lane that does
+keep lane at five speed profiles (hold, accelerate, ease off, brake, emergency brake), a
+change to the left lane at two speed profiles and to the right lane at one. A candidate towards a lane that does
 not exist leaves the road, and the scorer flags it (C_coll = 1).
 """
 
@@ -20,11 +20,11 @@ PROFILES: tuple[tuple[str, int, float], ...] = (
     ("keep", 0, 0.0),
     ("keep_accel", 0, 1.5),
     ("keep_ease", 0, -1.5),
-    ("keep_brake", 0, -4.5),
+    ("keep_brake", 0, -4.0),
+    ("emergency", 0, -7.0),
     ("left", -1, 0.0),
     ("left_accel", -1, 1.0),
     ("right", 1, 0.0),
-    ("right_ease", 1, -1.0),
 )
 NAMES: tuple[str, ...] = tuple(p[0] for p in PROFILES)
 

@@ -103,7 +103,9 @@ class ScoringContext:
         times = dt_s * np.arange(1, horizon + 1)  # (T,)
         if scene.agents:
             pos = np.array([[a.x_m, a.y_m] for a in scene.agents])  # (A, 2) world
-            vel = np.array([[a.vx_mps, a.vy_mps] for a in scene.agents])
+            # a vehicle reported with negative speed (highway-env's crashed cars settle that
+            # way) is predicted standing still, not driving backwards into the ego
+            vel = np.array([[a.vx_mps, a.vy_mps] if a.speed_mps >= 0 else [0.0, 0.0] for a in scene.agents])
             future_world = pos[:, None, :] + vel[:, None, :] * times[None, :, None]
             agents_future = geo.world_to_ego(future_world, origin, heading)
             agents_heading = np.array([a.heading_rad for a in scene.agents]) - heading

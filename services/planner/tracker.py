@@ -16,7 +16,7 @@ import numpy as np
 from services.common import geometry as geo
 from services.common.messages import Control
 
-ACCEL_RANGE_MPS2 = (-5.0, 5.0)  # highway-env ContinuousAction defaults
+ACCEL_RANGE_MPS2 = (-8.0, 5.0)  # the sim's ContinuousAction range (emergency braking to -8)
 STEERING_RANGE_RAD = (-np.pi / 4, np.pi / 4)
 
 
@@ -26,6 +26,7 @@ class TrackerConfig:
     lookahead_time_s: float = 0.9
     lookahead_min_m: float = 6.0
     wheelbase_m: float = 5.0
+    min_path_m: float = 1.0  # shorter plans (standing still) are tracked with zero steering
     dt_s: float = 0.5  # plan waypoint spacing
 
 
@@ -45,8 +46,8 @@ def track(
     seg_len = np.linalg.norm(np.diff(full, axis=0), axis=1)
     cum = np.concatenate([[0.0], np.cumsum(seg_len)])
     lookahead = max(cfg.lookahead_min_m, speed_mps * cfg.lookahead_time_s)
-    if cum[-1] < 1e-3:
-        steering = 0.0
+    if cum[-1] < cfg.min_path_m:
+        steering = 0.0  # (nearly) standing still: a plan this short has no usable direction
     else:
         if lookahead > cum[-1]:  # extend the last segment
             direction = (full[-1] - full[-2]) / max(seg_len[-1], 1e-9)

@@ -17,6 +17,7 @@ from highway_env.envs.highway_env import HighwayEnv
 from highway_env.envs.merge_env import MergeEnv
 from highway_env.envs.roundabout_env import RoundaboutEnv
 from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.graphics import VehicleGraphics
 
 from services.common.geometry import point_along_polyline
 from services.common.messages import AgentState, Control, EgoState, LaneGeometry, SceneState
@@ -118,6 +119,10 @@ class HighwaySim:
         if self.expert:
             self._install_expert()
         ego = self.ego_vehicle
+        # the camera shows the ego in highway-env's ego green whatever drives it (with
+        # continuous actions it would be drawn yellow like traffic; the style backends and
+        # the few-shot images rely on finding it by colour)
+        ego.color = VehicleGraphics.EGO_COLOR
         self._prev_speed = float(ego.speed)
         self._prev_heading = float(ego.heading)
         self._accel = 0.0

@@ -13,6 +13,7 @@ POLICY_FREQUENCY_HZ = 10
 SIMULATION_FREQUENCY_HZ = 10  # one integration step per policy step: the scene is exact at 10 Hz
 
 #: Camera frame size sent to the style service (Llama 3.2 Vision tile: 560x560).
+ACCEL_RANGE_MPS2 = (-8.0, 5.0)
 CAMERA_SIZE_PX = 560
 CAMERA_SCALING_PX_PER_M = 5.5
 
@@ -34,7 +35,9 @@ class Scenario:
 
     def env_config(self) -> dict[str, Any]:
         config: dict[str, Any] = {
-            "action": {"type": "ContinuousAction"},
+            # emergency braking down to -8 m/s² (highway-env's default range stops at -5,
+            # while its IDM traffic and expert brake without limit)
+            "action": {"type": "ContinuousAction", "acceleration_range": list(ACCEL_RANGE_MPS2)},
             "observation": {"type": "Kinematics"},
             "policy_frequency": POLICY_FREQUENCY_HZ,
             "simulation_frequency": SIMULATION_FREQUENCY_HZ,

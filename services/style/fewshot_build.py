@@ -47,7 +47,6 @@ import csv
 import dataclasses
 import json
 import logging
-import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -235,7 +234,8 @@ def _frenet(scene: SceneState) -> tuple[np.ndarray, np.ndarray, float, float, fl
         s, l_ = project_to_polyline(xy, poly)
     else:
         s, l_ = np.zeros(0), np.zeros(0)
-    return np.asarray(s) - float(s_ego), np.asarray(l_), float(lane.width_m), float(s_ego), float(l_ego)
+    ds = np.asarray(s) - float(s_ego)  # (N,) metres along the lane, positive ahead
+    return ds, np.asarray(l_), float(lane.width_m), float(s_ego), float(l_ego)
 
 
 def _bumper_gap(ds: float, agent_length_m: float, ego_length_m: float) -> float:
@@ -341,7 +341,8 @@ class Recipe:
 RECIPES: dict[str, Recipe] = {
     r.kind: r
     for r in (
-        Recipe("free-road", f"no vehicle within {FREE_AHEAD_M:g} m ahead in any lane",
+        Recipe("free-road", f"no vehicle within {FREE_AHEAD_M:g} m ahead in any lane, at most "
+               "one within 50 m",
                "highway-4-2.0", {"vehicles_density": 0.3, "vehicles_count": 3},
                (0, 12), 150, accept_free_road),
         Recipe("dense", f">= {DENSE_MIN_VEHICLES} vehicles within 50 m and a leader closer "
@@ -352,8 +353,9 @@ RECIPES: dict[str, Recipe] = {
         Recipe("cut-in", f"a vehicle <= {CUT_IN_AHEAD_M:g} m ahead in a neighbour lane moving "
                f"towards the ego lane at > {CUT_IN_LATERAL_MPS:g} m/s", "highway-5-2.5", {},
                (5, 60), 200, accept_cut_in),
-        Recipe("merge", f"ego at the on-ramp with the ramp vehicle within "
-               f"{MERGE_RAMP_RADIUS_M:g} m", "merge", {}, (20, 110), 180, accept_merge),
+        Recipe("merge", f"ego in the merge stretch (x {MERGE_ZONE_X_M[0]:g}-"
+               f"{MERGE_ZONE_X_M[1]:g} m), the ramp vehicle within {MERGE_RAMP_RADIUS_M:g} m",
+               "merge", {}, (20, 110), 180, accept_merge),
         Recipe("roundabout", f"ego within {ROUNDABOUT_RADIUS_M:g} m of the ring centre, another "
                f"vehicle within {ROUNDABOUT_NEAR_M:g} m", "roundabout", {}, (3, 30), 100,
                accept_roundabout),

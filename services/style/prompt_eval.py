@@ -52,6 +52,7 @@ log = logging.getLogger(__name__)
 #: The level of a weight an answer leaves out.
 ABSENT = "absent"
 DEFAULT_TIMEOUT_S = 60.0
+#: The figures reported per template (keys of each ``templates`` entry of the JSON).
 METRIC_KEYS = ("valid_rate", "style_accuracy", "level_agreement", "latency_ms", "rejections")
 
 
@@ -170,7 +171,9 @@ def load_inputs(
                         len(overlap), overlap[0])
             pool = [e for e in pool if e.id not in ids]
         if not pool:
-            raise EvalError(f"{examples_dir}: no few-shot examples to select from (--shots {shots})")
+            raise EvalError(
+                f"{examples_dir}: no few-shot examples to select from (--shots {shots})"
+            )
     builders: list[tuple[str, PromptBuilder]] = []
     for name, directory in zip(_template_names(template_dirs), template_dirs):
         try:
@@ -230,10 +233,13 @@ def evaluate(
 # ============================================================================ CLI
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``comdrive prompts eval``."""
-    parser.add_argument("--backend", required=True, help="backend URL, e.g. mock:// or ollama://HOST:PORT/MODEL")
-    parser.add_argument("--set", required=True, dest="set_dir", help="labelled set to evaluate (e.g. fewshot_dataset/heldout)")
+    parser.add_argument("--backend", required=True,
+                        help="backend URL, e.g. mock:// or ollama://HOST:PORT/MODEL")
+    parser.add_argument("--set", required=True, dest="set_dir", metavar="DIR",
+                        help="labelled set to evaluate (e.g. fewshot_dataset/heldout)")
     parser.add_argument("--template", action="append", dest="templates", metavar="DIR",
-                        help="prompt template dir; repeat to compare (default: the repo's prompts/)")
+                        help="prompt template dir; repeat to compare "
+                        "(default: the repo's prompts/)")
     parser.add_argument("--shots", type=int, default=DEFAULT_SHOTS,
                         help=f"few-shot examples per prompt (default {DEFAULT_SHOTS})")
     parser.add_argument("--examples", default=None,
@@ -263,11 +269,13 @@ def side_by_side(reports: dict[str, dict[str, Any]]) -> str:
     header = ["metric", *names]
     body = [[label, *cells] for label, cells in rows]
     widths = [max(len(h), *(len(r[i]) for r in body)) for i, h in enumerate(header)]
-    lines = ["  ".join(h.ljust(w) if i == 0 else h.rjust(w) for i, (h, w) in enumerate(zip(header, widths)))]
-    lines.append("  ".join("-" * w for w in widths))
-    for r in body:
-        lines.append("  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))))
-    return "\n".join(lines)
+
+    def line(cells: Sequence[str]) -> str:  # metric names left, figures right aligned
+        return "  ".join(
+            c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths))
+        )
+
+    return "\n".join([line(header), line(["-" * w for w in widths]), *map(line, body)])
 
 
 def run(args: argparse.Namespace) -> int:

@@ -43,12 +43,19 @@ def _generator(gen: GeneratorLike) -> torch.Generator | None:
     return gen
 
 
-def kmeans(points: torch.Tensor, k: int, iters: int = 50, seed: int = 0) -> torch.Tensor:
-    """Deterministic k-means (k-means++ init): points (N, D) -> centres (k, D)."""
+def kmeans(points: torch.Tensor, k: int, iters: int = 50, seed: int = 0,
+           max_points: int = 20_000) -> torch.Tensor:
+    """Deterministic k-means (k-means++ init): points (N, D) -> centres (k, D).
+
+    Fits on a seeded random subset of at most ``max_points`` points.
+    """
     n = points.shape[0]
     if n < k:
         raise ValueError(f"k-means needs at least k={k} points, got {n}")
     gen = torch.Generator().manual_seed(seed)
+    if n > max_points:
+        points = points[torch.randperm(n, generator=gen)[:max_points]]
+        n = max_points
     centres = points[torch.randint(n, (1,), generator=gen)]
     for _ in range(1, k):
         d2 = torch.cdist(points, centres).min(dim=1).values ** 2

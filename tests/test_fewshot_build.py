@@ -1,0 +1,198 @@
+"""Few-shot builder: the labelling rule, a tiny build, and the committed curated/heldout sets."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from services.common.weights import LEVEL_RANGES
+from services.style.answer import Decision, parse_answer
+from services.style.facts import SceneFacts
+from services.style.fewshot import load_examples
+from services.style.fewshot_build import (
+    KINDS,
+    MANIFEST_NAME,
+    RECIPES,
+    add_arguments,
+    label,
+    read_manifest,
+    risk_terms,
+    run,
+    run_check,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+CURATED = REPO / "fewshot_dataset" / "curated"
+HELDOUT = REPO / "fewshot_dataset" / "heldout"
+
+BASE: dict[str, Any] = {
+    "kind": "highway", "speed_mps": 25.0, "lane_index": 1, "lane_count": 4,
+    "n_vehicles_50m": 0, "nearest_ahead_gap_m": None, "nearest_ahead_rel_speed_mps": None,
+    "nearest_behind_gap_m": None, "left_lane_free": True, "right_lane_free": True,
+    "speed_min_mps": 20.0, "speed_max_mps": 30.0,
+}
+
+
+def facts(**changes: Any) -> SceneFacts:
+    return SceneFacts(**{**BASE, **changes})
+
+
+def levels(answer: dict[str, Any]) -> dict[str, tuple[str, float]]:
+    return {a["weight"]: (a["level"], a["factor"]) for a in answer["adjustments"]}
+
+
+# ----------------------------------------------------------------------------- labelling rule
+def test_dense_traffic_is_conservative() -> None:
+    answer = label(facts(n_vehicles_50m=10, nearest_ahead_gap_m=12.0,
+                         nearest_ahead_rel_speed_mps=-2.0, speed_mps=15.0,
+                         left_lane_free=False, right_lane_free=False))
+    adj = levels(answer)
+    assert answer["style"] == "conservative"
+    assert adj["w_coll"] == ("I", 3.0) and adj["w_lon"] == ("I", 2.5)
+    assert adj["w_dis"][0] == "III" and adj["w_lat"][0] == "II"  # boxed in: no swerving
+    assert "w_speed" not in adj and "w_cent" not in adj
+    assert "10 vehicles within 50 m" in answer["rationale"]
+
+
+def test_free_road_is_aggressive() -> None:
+    answer = label(facts())
+    assert answer["style"] == "aggressive"
+    assert levels(answer) == {"w_speed": ("I", 3.0), "w_dis": ("II", 1.4)}
+    assert answer["rationale"].startswith("No vehicles within 50 m, no leader within 100 m")
+
+
+def test_slow_leader_overtake_or_follow_depends_on_free_lane() -> None:
+    slow = {"n_vehicles_50m": 2, "nearest_ahead_gap_m": 35.0, "nearest_ahead_rel_speed_mps": -3.5}
+    overtake = label(facts(**slow, right_lane_free=False))
+    assert overtake["style"] == "aggressive"
+    assert levels(overtake)["w_lat"][0] == "III"  # lane change made cheaper
+    assert "overtake" in overtake["rationale"]
+    follow = label(facts(**slow, left_lane_free=False, right_lane_free=False))
+    assert follow["style"] == "conservative" and levels(follow)["w_lat"][0] == "II"
+    assert "closing at 3.5 m/s" in follow["rationale"]
+
+
+def test_closing_fast_is_conservative_even_on_an_empty_road() -> None:
+    answer = label(facts(n_vehicles_50m=1, nearest_ahead_gap_m=30.0,
+                         nearest_ahead_rel_speed_mps=-10.0))  # time to collision 3 s
+    assert risk_terms(facts(n_vehicles_50m=1, nearest_ahead_gap_m=30.0,
+                            nearest_ahead_rel_speed_mps=-10.0)).closing == 1.0
+    assert answer["style"] == "conservative"
+
+
+def test_roundabout_always_conservative_and_merge_raises_risk() -> None:
+    ring = label(facts(kind="roundabout", speed_mps=10.0, speed_min_mps=6.0, speed_max_mps=12.0,
+                       lane_count=2, lane_index=0))
+    assert ring["style"] == "conservative" and levels(ring)["w_cent"][0] == "I"
+    assert ring["rationale"].startswith("In a roundabout, ")
+    assert label(facts(kind="merge", lane_count=2))["style"] == "aggressive"
+    blocked = label(facts(kind="merge", lane_count=2, n_vehicles_50m=2, left_lane_free=False,
+                          right_lane_free=False))
+    assert blocked["style"] == "conservative" and blocked["rationale"].startswith("At a merge, ")
+
+
+def test_every_label_is_a_valid_answer() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        gap = None if rng.random() < 0.3 else float(rng.uniform(0, 100))
+        rel = None if gap is None else float(rng.uniform(-15, 10))
+        kind = str(rng.choice(["highway", "merge", "roundabout"]))
+        f = facts(kind=kind, speed_mps=float(rng.uniform(0, 35)),
+                  n_vehicles_50m=int(rng.integers(0, 16)), nearest_ahead_gap_m=gap,
+                  nearest_ahead_rel_speed_mps=rel, left_lane_free=bool(rng.random() < 0.5),
+                  right_lane_free=bool(rng.random() < 0.5))
+        answer = label(f)
+        assert label(f) == answer  # deterministic
+        decision = parse_answer(json.dumps(answer))
+        assert isinstance(decision, Decision), decision
+        for adj in answer["adjustments"]:
+            low, high = LEVEL_RANGES[adj["level"]]
+            assert low <= adj["factor"] <= high and round(adj["factor"], 2) == adj["factor"]
+        text = answer["rationale"]
+        assert text.endswith(".") and text.count(". ") == 0 and "\n" not in text
+
+
+# ----------------------------------------------------------------------------- tiny build
+def _args(**values: Any) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    argv = [f"--out={values.pop('out')}"]
+    argv += [f"--{key.replace('_', '-')}={value}" for key, value in values.items()]
+    return parser.parse_args(argv)
+
+
+def test_tiny_build_loads_and_matches_the_curated_set(tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "set"
+    assert run(_args(out=out, per_kind=1, seed_start=20001, kinds="free-road,roundabout")) == 0
+    table = capsys.readouterr().out
+    assert "free-road" in table and "roundabout" in table and "total" in table
+    examples = load_examples(out)
+    assert len(examples) == 2
+    assert {e.kind for e in examples} == {"highway", "roundabout"}
+    manifest = read_manifest(out)
+    assert set(manifest) == {e.id for e in examples}
+    assert {row["kind"] for row in manifest.values()} == {"free-road", "roundabout"}
+    for example in examples:
+        image = cv2.imdecode(np.frombuffer((out / example.image).read_bytes(), np.uint8),
+                             cv2.IMREAD_COLOR)
+        assert image.shape == (560, 560, 3) and image.std() > 1.0
+        # deterministic: the same (kind, seed) gives the committed example byte for byte
+        assert (out / f"{example.id}.json").read_bytes() == (
+            CURATED / f"{example.id}.json").read_bytes()
+        assert example.answer == label(example.facts)
+
+
+def test_build_rejects_unknown_kind(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert run(_args(out=tmp_path, kinds="free-road,rush-hour")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("comdrive fewshot build: unknown kind 'rush-hour'")
+
+
+# ----------------------------------------------------------------------------- committed sets
+def _seeds(directory: Path) -> set[int]:
+    with (directory / MANIFEST_NAME).open(newline="") as fh:
+        return {int(row["seed"]) for row in csv.DictReader(fh)}
+
+
+@pytest.mark.parametrize(("directory", "minimum"), [(CURATED, 30), (HELDOUT, 20)])
+def test_committed_set_loads_with_all_kinds(directory: Path, minimum: int) -> None:
+    examples = load_examples(directory)
+    assert len(examples) >= minimum
+    manifest = read_manifest(directory)
+    assert set(manifest) == {e.id for e in examples}
+    assert {row["kind"] for row in manifest.values()} == set(KINDS)
+    for example in examples:
+        row = manifest[example.id]
+        assert example.id.startswith(row["kind"] + "-")
+        assert RECIPES[row["kind"]].scenario == row["scenario"]
+        assert example.answer == label(example.facts), example.id
+        assert example.image == f"{example.id}.jpg"
+    styles = {e.answer["style"] for e in examples}
+    assert styles == {"aggressive", "conservative"}
+
+
+def test_committed_sets_are_disjoint_and_small() -> None:
+    curated, heldout = _seeds(CURATED), _seeds(HELDOUT)
+    assert not curated & heldout
+    assert max(curated) < min(heldout)  # one seed range each
+    assert not {e.id for e in load_examples(CURATED)} & {e.id for e in load_examples(HELDOUT)}
+    total = sum(p.stat().st_size for p in (REPO / "fewshot_dataset").rglob("*") if p.is_file())
+    assert total < 5 * 1024 * 1024
+
+
+def test_check_command(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert run_check(argparse.Namespace(directory=str(HELDOUT))) == 0
+    out = capsys.readouterr().out
+    assert f"{len(load_examples(HELDOUT))} valid examples" in out and "differs from rule" in out
+    (tmp_path / "bad.json").write_text("{not json")
+    assert run_check(argparse.Namespace(directory=str(tmp_path))) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "bad.json" in err[0]
