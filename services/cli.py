@@ -50,7 +50,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
         bar.update(1)
         bar.set_postfix(seed=seed, ok=summary["success"], v=f"{summary['mean_speed_mps']:.1f}")
 
-    report = evaluate(args.scenario, args.planner, seeds, progress=progress)
+    style_factory = None
+    if args.style:
+        from services.eval.style_hook import InProcessStyle
+        from services.style.backends import make_backend
+
+        try:
+            make_backend(args.style).close()
+        except ValueError as exc:
+            raise SystemExit(f"comdrive eval: {exc}") from None
+        style_factory = lambda: InProcessStyle(args.style)  # noqa: E731
+    report = evaluate(args.scenario, args.planner, seeds, progress=progress, style_hook_factory=style_factory)
+    if args.style:
+        report["style_backend"] = args.style
     bar.close()
     print(table([report]))
     if args.out:
@@ -140,6 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=10, help="number of episodes")
     p.add_argument("--seed-start", type=int, default=1000, help="first seed (< 1000 is training data)")
     p.add_argument("--out", help="write the JSON report here")
+    p.add_argument("--style", metavar="BACKEND_URL", default=None,
+                   help="run the style stream in-process with this backend (e.g. mock://)")
     p.set_defaults(func=cmd_eval)
 
     for name, (module, help_text) in SERVICE_COMMANDS.items():

@@ -180,21 +180,41 @@ def evaluate(
     if planner not in PLANNERS:
         raise ValueError(f"unknown planner {planner!r}; valid: {', '.join(PLANNERS)}")
     episodes, latencies = [], []
+    style_summaries: list[dict] = []
     for seed in seeds:
         reference = run_episode(scenario, seed, "expert")
         if planner == "expert":
             record = reference
         else:
+            hook = style_hook_factory() if style_hook_factory else None
             record = run_episode(
                 scenario,
                 seed,
                 planner,
                 cycle=cycle_factory() if cycle_factory else None,
-                style_hook=style_hook_factory() if style_hook_factory else None,
+                style_hook=hook,
             )
+            if hook is not None and hasattr(hook, "summary"):
+                style_summaries.append(hook.summary())
         summary = summarise_episode(record, reference)
         episodes.append(summary)
         latencies.extend(record.latencies_ms)
         if progress is not None:
             progress(seed, summary)
-    return aggregate(scenario, planner, episodes, latencies)
+    report = aggregate(scenario, planner, episodes, latencies)
+    if style_summaries:
+        report["style"] = {
+            "decisions": sum(s["style_decisions"] for s in style_summaries),
+            "accepted": sum(s["style_accepted"] for s in style_summaries),
+            "rejections": _sum_counts(s["style_rejections"] for s in style_summaries),
+            "styles": _sum_counts(s["style_styles"] for s in style_summaries),
+        }
+    return report
+
+
+def _sum_counts(dicts) -> dict[str, int]:
+    total: dict[str, int] = {}
+    for d in dicts:
+        for k, v in d.items():
+            total[k] = total.get(k, 0) + v
+    return total
