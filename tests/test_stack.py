@@ -187,3 +187,54 @@ def test_ctrl_c_stops_everything(tmp_path):
     assert proc.returncode == 130, err[-2000:]
     assert "interrupted" in err
     assert not leftover_services()
+
+
+def test_style_decisions_reach_the_planner_and_expire_when_style_dies(tmp_path):
+    """Decisions every 5 s sim time, each followed by those weights in force; SIGKILL the
+    style service and the planner keeps driving, back on base weights after the TTL."""
+    from services.common import weights as W
+    from services.common.wire import PlanMessage, StyleDecision
+
+    ttl = 3.0
+    endpoint = free_endpoint()
+    bus = busmod.open_session(listen=endpoint, connect=[])
+    plans: dict[int, PlanMessage] = {}
+    decisions: list[StyleDecision] = []
+    latest: list[SceneState] = []
+    bus.subscribe(bus.topic_key("planner/plan"), PlanMessage, lambda p: plans.setdefault(p.step, p), maxsize=4096)
+    bus.subscribe(bus.topic_key("style/decision"), StyleDecision, decisions.append)
+    bus.subscribe(bus.topic_key("sim/scene"), SceneState, lambda s: latest.append(s), maxsize=4096)
+    planner = spawn("planner", endpoint, "--weights-ttl-s", str(ttl), log_path=tmp_path / "planner.log")
+    style = spawn("style", endpoint, "--backend", "mock://", log_path=tmp_path / "style.log")
+    sim = None
+    killed_at = None
+    try:
+        assert not bus.wait_alive(["planner", "style"], 60)
+        sim = spawn("sim", endpoint, "--duration", "25", log_path=tmp_path / "sim.log")
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and sim.poll() is None:
+            if killed_at is None and latest and latest[-1].sim_time_s >= 11.0:
+                os.killpg(style.pid, signal.SIGKILL)
+                killed_at = latest[-1].sim_time_s
+            time.sleep(0.02)
+        assert sim.wait(30) == 0
+    finally:
+        stop(style)
+        assert stop(planner) == 0
+        bus.close()
+    assert killed_at is not None
+    accepted = [d for d in decisions if d.accepted]
+    times = [d.sim_time_s for d in accepted]
+    assert times[:3] == [0.0, 5.0, 10.0], times
+    for d in accepted:
+        expected = W.apply(W.BASE_WEIGHTS, d.adjustments)
+        step = int(round(d.sim_time_s * 10))
+        # the planner runs on: within 1 s of sim time those weights are in force
+        later = [plans[k] for k in range(step, step + 10) if k in plans]
+        assert any(p.weights == expected and p.style == d.style for p in later), d
+    last = max(times)
+    steps = sorted(plans)
+    assert steps == list(range(steps[0], steps[-1] + 1)), "planner missed a cycle"
+    after = [plans[k] for k in steps if plans[k].sim_time_s > last + ttl + 0.2]
+    assert after and all(p.weights == W.BASE_WEIGHTS and p.style == "" for p in after)
+    assert plans[steps[-1]].sim_time_s >= 24.9
