@@ -33,23 +33,23 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     from services.eval.closed_loop import PLANNERS, evaluate
     from services.eval.report import table
-    from services.sim.scenarios import ScenarioError, get_scenario
+    from services.sim.scenarios import SCENARIOS, ScenarioError, get_scenario
 
+    if args.open_loop:
+        return _cmd_open_loop(args)
+    scenarios = list(SCENARIOS) if args.scenario == "all" else args.scenario.split(",")
+    planners = args.planner.split(",")
     try:
-        get_scenario(args.scenario)
+        for name in scenarios:
+            get_scenario(name)
     except ScenarioError as exc:
         raise SystemExit(f"comdrive eval: {exc}") from None
-    if args.planner not in PLANNERS:
-        raise SystemExit(f"comdrive eval: unknown planner {args.planner!r}; valid: {', '.join(PLANNERS)}")
+    for planner in planners:
+        if planner not in PLANNERS:
+            raise SystemExit(f"comdrive eval: unknown planner {planner!r}; valid: {', '.join(PLANNERS)}")
     seeds = _parse_seeds(args)
     if min(seeds) < 1000:
         log.warning("seeds below 1000 are reserved for training data")
-    bar = tqdm(total=len(seeds), desc=f"{args.planner} on {args.scenario}", unit="ep", file=sys.stderr)
-
-    def progress(seed: int, summary: dict) -> None:
-        bar.update(1)
-        bar.set_postfix(seed=seed, ok=summary["success"], v=f"{summary['mean_speed_mps']:.1f}")
-
     style_factory = None
     if args.style:
         from services.eval.style_hook import InProcessStyle
@@ -60,15 +60,56 @@ def cmd_eval(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise SystemExit(f"comdrive eval: {exc}") from None
         style_factory = lambda: InProcessStyle(args.style)  # noqa: E731
-    report = evaluate(args.scenario, args.planner, seeds, progress=progress, style_hook_factory=style_factory)
-    if args.style:
-        report["style_backend"] = args.style
-    bar.close()
-    print(table([report]))
+    cycle_factory = _diffusion_cycle_factory(args)
+    reports = []
+    for scenario in scenarios:
+        for planner in planners:
+            bar = tqdm(total=len(seeds), desc=f"{planner} on {scenario}", unit="ep", file=sys.stderr)
+
+            def progress(seed: int, summary: dict) -> None:
+                bar.update(1)
+                bar.set_postfix(seed=seed, ok=summary["success"], v=f"{summary['mean_speed_mps']:.1f}")
+
+            report = evaluate(
+                scenario, planner, seeds, progress=progress, style_hook_factory=style_factory,
+                cycle_factory=(lambda p=planner: cycle_factory(p)) if planner.startswith("diffusion") else None,
+            )
+            bar.close()
+            if args.style:
+                report["style_backend"] = args.style
+            reports.append(report)
+    print(table(reports))
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(report, indent=2))
+        out.write_text(json.dumps(reports[0] if len(reports) == 1 else {"runs": reports}, indent=2))
+        print(f"wrote {out}")
+    return 0
+
+
+def _diffusion_cycle_factory(args: argparse.Namespace):
+    """planner name -> PlanningCycle, for the diffusion planners with this command's options."""
+    from services.planner.core import PlanningCycle, make_proposer
+
+    def factory(planner: str):
+        proposer = make_proposer("diffusion", checkpoint=args.checkpoint, n_anchors=args.n_anchors, mode=args.sampler)
+        return PlanningCycle(proposer, average_candidates=planner == "diffusion-avg")
+
+    return factory
+
+
+def _cmd_open_loop(args: argparse.Namespace) -> int:
+    from services.eval.open_loop import print_table, run_open_loop
+
+    reports = []
+    for planner in args.planner.split(","):
+        reports.append(run_open_loop(planner, args.data, checkpoint=args.checkpoint, n_anchors=args.n_anchors,
+                                     mode=args.sampler, stride=args.stride))
+    print_table(reports)
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(reports[0] if len(reports) == 1 else {"runs": reports}, indent=2))
         print(f"wrote {out}")
     return 0
 
@@ -147,13 +188,19 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("eval", help="closed-loop evaluation of a planner (in-process, no bus)")
-    p.add_argument("--planner", default="fts", help="expert | fts | diffusion | diffusion-avg")
-    p.add_argument("--scenario", default="highway-4-2.0")
+    p.add_argument("--planner", default="fts", help="expert | fts | diffusion | diffusion-avg (comma-separated for several)")
+    p.add_argument("--scenario", default="highway-4-2.0", help="a preset, several comma-separated, or 'all'")
     p.add_argument("--seeds", type=int, default=10, help="number of episodes")
     p.add_argument("--seed-start", type=int, default=1000, help="first seed (< 1000 is training data)")
     p.add_argument("--out", help="write the JSON report here")
     p.add_argument("--style", metavar="BACKEND_URL", default=None,
                    help="run the style stream in-process with this backend (e.g. mock://)")
+    p.add_argument("--checkpoint", default=None, help="diffusion checkpoint (default: the shipped one)")
+    p.add_argument("--n-anchors", type=int, default=8, help="diffusion candidates per cycle")
+    p.add_argument("--sampler", choices=("ddim", "truncated"), default="ddim")
+    p.add_argument("--open-loop", action="store_true", help="open-loop metrics on the test split of --data")
+    p.add_argument("--data", default="data/expert", help="dataset directory (open loop)")
+    p.add_argument("--stride", type=int, default=5, help="open loop: every K-th step of the test episodes")
     p.set_defaults(func=cmd_eval)
 
     for name, (module, help_text) in SERVICE_COMMANDS.items():

@@ -167,6 +167,17 @@ def aggregate(scenario: str, planner: str, episodes: list[dict], latencies: list
     }
 
 
+_REFERENCES: dict[tuple[str, int], EpisodeRecord] = {}
+
+
+def _reference(scenario: str, seed: int) -> EpisodeRecord:
+    """The expert's episode on ``seed`` (cached: several planners share one reference)."""
+    key = (scenario, seed)
+    if key not in _REFERENCES:
+        _REFERENCES[key] = run_episode(scenario, seed, "expert")
+    return _REFERENCES[key]
+
+
 def evaluate(
     scenario: str,
     planner: str,
@@ -182,7 +193,7 @@ def evaluate(
     episodes, latencies = [], []
     style_summaries: list[dict] = []
     for seed in seeds:
-        reference = run_episode(scenario, seed, "expert")
+        reference = _reference(scenario, seed)
         if planner == "expert":
             record = reference
         else:

@@ -14,6 +14,9 @@ multi-modal. Each recorded step k (with a full 3 s future) yields one sample:
   (for the open-loop collision rate);
 * ``seed``, ``step``, ``scenario`` (index into SCENARIO_NAMES).
 
+:func:`expert_samples` yields these per step (with the SceneState, which the open-loop
+evaluation needs for the scorer's context); :func:`collect_episode` stacks them.
+
 On disk: ``DIR/{train,val,test}.npz`` (one dict of arrays per split) and ``DIR/meta.json``
 (scenarios, seed ranges, sample counts, the arrays' sha256). Splits are by seed: train
 0–799, val 800–899, test 900–999; evaluation uses seeds ≥ 1000. Deterministic per seed.
@@ -21,19 +24,21 @@ On disk: ``DIR/{train,val,test}.npz`` (one dict of arrays per split) and ``DIR/m
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
 import os
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
-from services.common.geometry import world_to_ego
+from services.common.geometry import world_to_ego, wrap_angle
+from services.common.messages import SceneState
 from services.sim.adapter import ExpertParams, HighwaySim
-from services.sim.scenarios import SCENARIOS
+from services.sim.scenarios import SCENARIOS, Scenario, get_scenario
 
 log = logging.getLogger(__name__)
 
@@ -64,12 +69,48 @@ def _future(poses: np.ndarray, k: int) -> np.ndarray:
     return world_to_ego(poses[idx, :2], poses[k, :2], poses[k, 2])
 
 
-def collect_episode(scenario: str, seed: int) -> dict[str, np.ndarray] | None:
-    """One expert episode → stacked samples (or None when it is too short)."""
-    from services.planner.diffusion.features import FeatureSpec, HistoryPlan, featurize, stack_features
+@dataclasses.dataclass
+class ExpertSample:
+    """One recorded step k of an expert episode (everything in the ego frame of k).
+
+    ``features`` is what the planner is conditioned on (``featurize`` with the expert's own
+    earlier futures as history); the rest are labels: ``target`` (6, 2), ``agents_future``
+    (12, 6, 2) / ``agents_future_mask`` (12, 6) (the same slots as ``features["agents"]``) and
+    ``agents_future_heading_rad`` (12, 6), relative to the ego heading at k (for the open-loop
+    collision boxes; not stored in the dataset). ``scene`` is the full SceneState of k.
+    """
+
+    scenario: str
+    seed: int
+    step: int
+    scene: SceneState
+    features: dict[str, np.ndarray]
+    target: np.ndarray
+    agents_future: np.ndarray
+    agents_future_mask: np.ndarray
+    agents_future_heading_rad: np.ndarray
+
+
+def _scenario_with_duration(scenario: str, duration_s: float | None) -> Scenario | str:
+    return scenario if duration_s is None else get_scenario(scenario, duration=float(duration_s))
+
+
+def expert_samples(
+    scenario: str, seed: int, duration_s: float | None = None
+) -> Iterator[ExpertSample]:
+    """Roll out one expert episode and yield every step that has a full 3 s future, in order.
+
+    Deterministic per (scenario, seed): the open-loop evaluation re-runs the test seeds with it
+    to get back the scenes the dataset was made from. ``duration_s`` overrides the scenario's
+    episode length (short episodes for tests).
+    """
+    from services.planner.diffusion.features import FeatureSpec, HistoryPlan, featurize
 
     spec = FeatureSpec()
-    sim = HighwaySim(scenario, seed, expert=True, expert_params=expert_params_for(scenario, seed), render=False)
+    sim = HighwaySim(
+        _scenario_with_duration(scenario, duration_s), seed, expert=True,
+        expert_params=expert_params_for(scenario, seed), render=False,
+    )
     scenes = [sim.reset()]
     agent_tracks: list[dict[int, tuple[float, float, float]]] = [sim.agent_positions()]
     while not sim.done:
@@ -80,7 +121,6 @@ def collect_episode(scenario: str, seed: int) -> dict[str, np.ndarray] | None:
     last = (crashed_at if crashed_at is not None else len(scenes)) - 1
     poses = np.array([[s.ego.x_m, s.ego.y_m, s.ego.heading_rad] for s in scenes])
     span = WAYPOINT_STEPS * HORIZON
-    samples, targets, fut, fut_mask, steps = [], [], [], [], []
     for k in range(0, last - span + 1):
         scene = scenes[k]
         history = []
@@ -89,8 +129,7 @@ def collect_episode(scenario: str, seed: int) -> dict[str, np.ndarray] | None:
             history.append(
                 HistoryPlan(_future(poses, j), tuple(poses[j]), scenes[j].sim_time_s) if j >= 0 else None
             )
-        samples.append(featurize(scene, history, spec))
-        targets.append(_future(poses, k))
+        features = featurize(scene, history, spec)
         # the same agent slots as featurize: nearest first within the radius, ties by id
         ego_xy = poses[k, :2]
         pos = np.array([(a.x_m, a.y_m) for a in scene.agents]) if scene.agents else np.zeros((0, 2))
@@ -99,26 +138,39 @@ def collect_episode(scenario: str, seed: int) -> dict[str, np.ndarray] | None:
         order = [i for i in np.lexsort((ids, dist)) if dist[i] <= AGENT_RADIUS_M][:N_AGENTS]
         af = np.zeros((N_AGENTS, HORIZON, 2), dtype=np.float32)
         am = np.zeros((N_AGENTS, HORIZON), dtype=np.float32)
+        ah = np.zeros((N_AGENTS, HORIZON), dtype=np.float64)
         for slot, i in enumerate(order):
             agent_id = scene.agents[i].id
             for h in range(HORIZON):
                 track = agent_tracks[k + WAYPOINT_STEPS * (h + 1)]
                 if agent_id in track:
-                    x, y, _ = track[agent_id]
+                    x, y, heading = track[agent_id]
                     af[slot, h] = world_to_ego(np.array([x, y]), poses[k, :2], poses[k, 2])
                     am[slot, h] = 1.0
-        fut.append(af)
-        fut_mask.append(am)
-        steps.append(k)
+                    ah[slot, h] = wrap_angle(heading - poses[k, 2])
+        yield ExpertSample(
+            scenario=scenario, seed=seed, step=k, scene=scene, features=features,
+            target=_future(poses, k), agents_future=af, agents_future_mask=am,
+            agents_future_heading_rad=ah,
+        )
+
+
+def collect_episode(
+    scenario: str, seed: int, duration_s: float | None = None
+) -> dict[str, np.ndarray] | None:
+    """One expert episode → stacked samples (or None when it is too short)."""
+    from services.planner.diffusion.features import stack_features
+
+    samples = list(expert_samples(scenario, seed, duration_s))
     if not samples:
         return None
-    out = stack_features(samples)
-    out["target"] = np.stack(targets).astype(np.float32)
-    out["agents_future"] = np.stack(fut)
-    out["agents_future_mask"] = np.stack(fut_mask)
-    out["seed"] = np.full(len(steps), seed, dtype=np.int64)
-    out["step"] = np.array(steps, dtype=np.int64)
-    out["scenario"] = np.full(len(steps), SCENARIO_NAMES.index(scenario), dtype=np.int64)
+    out = stack_features([s.features for s in samples])
+    out["target"] = np.stack([s.target for s in samples]).astype(np.float32)
+    out["agents_future"] = np.stack([s.agents_future for s in samples])
+    out["agents_future_mask"] = np.stack([s.agents_future_mask for s in samples])
+    out["seed"] = np.full(len(samples), seed, dtype=np.int64)
+    out["step"] = np.array([s.step for s in samples], dtype=np.int64)
+    out["scenario"] = np.full(len(samples), SCENARIO_NAMES.index(scenario), dtype=np.int64)
     return out
 
 

@@ -1,0 +1,167 @@
+"""``DiffusionProposer``: the diffusion planner behind the :class:`~services.planner.core.Proposer`
+protocol (``comdrive eval --planner diffusion``, ``comdrive planner --planner diffusion``).
+
+Per cycle::
+
+    history  = its own selected plans from HISTORY_OFFSETS_STEPS (5, 10) steps earlier
+    features = featurize(scene, history, checkpoint's FeatureSpec)
+    plans    = model.predict(features, n_anchors, mode, generator(seed, scene.seed, scene.step))
+             -> (n_anchors, 6, 2) float64, ego frame, metres
+
+History is what the data collector feeds in training (the expert's futures from 5 and 10 steps
+back, ``services.eval.collect.HISTORY_OFFSETS_STEPS``), made here from the plans the planning
+cycle reports through :meth:`DiffusionProposer.observe_selected`, each with the ego pose and sim
+time of the cycle that made it (``featurize`` reprojects and time-shifts them).
+
+Determinism: the start noise comes from a generator seeded by (proposer seed, episode seed,
+step) only, so the planner service in a lockstep stack and the in-process evaluation produce
+the same candidates for the same scenes (same torch thread count assumed).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.common.messages import SceneState
+from services.planner.diffusion.checkpoint import CheckpointError, load_checkpoint
+from services.planner.diffusion.features import HistoryPlan, featurize
+from services.planner.diffusion.policy import DiffusionPlanner
+from services.planner.scorer import ScoringContext
+
+log = logging.getLogger(__name__)
+
+#: Where the shipped checkpoint lives; ``COMDRIVE_CHECKPOINT`` overrides it.
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "diffusion" / "weights" / "comdrive-diffusion.pt"
+CHECKPOINT_ENV = "COMDRIVE_CHECKPOINT"
+#: Same offsets as the training data (services.eval.collect.HISTORY_OFFSETS_STEPS), most recent first.
+HISTORY_OFFSETS_STEPS: tuple[int, ...] = (5, 10)
+#: A history slot takes the latest plan made at most this many steps before its offset
+#: (a skipped cycle in real-time mode); the time shift in ``featurize`` corrects the gap.
+HISTORY_TOLERANCE_STEPS = 2
+MODES = ("ddim", "truncated")
+TRAIN_HINT = "train one with `comdrive train --data DIR --out FILE.pt` (data from `comdrive collect`)"
+
+
+def default_checkpoint_path() -> Path:
+    """``$COMDRIVE_CHECKPOINT`` if set, else the shipped file."""
+    env = os.environ.get(CHECKPOINT_ENV)
+    return Path(env) if env else DEFAULT_CHECKPOINT
+
+
+def load_planner(checkpoint: str | os.PathLike | None = None) -> DiffusionPlanner:
+    """Load a checkpoint (default :func:`default_checkpoint_path`); one ``CheckpointError`` line
+    naming the path (and how to make one) when it is missing or invalid."""
+    path = Path(checkpoint) if checkpoint is not None else default_checkpoint_path()
+    if not path.is_file():
+        raise CheckpointError(f"diffusion checkpoint not found: {path}; {TRAIN_HINT}, then pass "
+                              f"--checkpoint FILE.pt or set {CHECKPOINT_ENV}")
+    try:
+        return load_checkpoint(path)
+    except CheckpointError as exc:
+        raise CheckpointError(f"invalid diffusion checkpoint ({exc}); {TRAIN_HINT}") from None
+
+
+def cycle_seed(seed: int, episode_seed: int, step: int) -> int:
+    """Seed of one cycle's start noise: a function of (proposer seed, episode seed, step) only."""
+    mask = (1 << 63) - 1
+    entropy = [seed & mask, episode_seed & mask, step & mask]
+    return int(np.random.SeedSequence(entropy).generate_state(1, dtype=np.uint64)[0])
+
+
+class DiffusionProposer:
+    """Candidates from the diffusion planner (paper §III-B); ``name`` is "diffusion".
+
+    ``checkpoint``: a path (default ``$COMDRIVE_CHECKPOINT``, else the shipped file) or an already
+    loaded :class:`DiffusionPlanner`. ``mode``: "ddim" (DDIM-10 from noise) or "truncated" (2 steps
+    from noised k-means anchors). ``threads``: torch intra-op threads, set once here (None: leave
+    torch's setting alone). ``reference``: run the eager reference path instead of the fast one
+    (same candidates, slower; for benchmarks).
+    """
+
+    name = "diffusion"
+
+    def __init__(
+        self,
+        checkpoint: str | os.PathLike | DiffusionPlanner | None = None,
+        n_anchors: int = 8,
+        mode: str = "ddim",
+        seed: int = 0,
+        threads: int | None = 1,
+        reference: bool = False,
+    ) -> None:
+        if mode not in MODES:
+            raise ValueError(f"diffusion sampler must be one of {', '.join(MODES)}, got {mode!r}")
+        if not isinstance(n_anchors, int) or n_anchors < 1:
+            raise ValueError(f"n_anchors must be a positive integer, got {n_anchors!r}")
+        if threads is not None:
+            torch.set_num_threads(max(int(threads), 1))
+        if isinstance(checkpoint, DiffusionPlanner):
+            self.model = checkpoint.eval()
+            self.checkpoint_path = getattr(checkpoint, "checkpoint_info", {}).get("path", "<in memory>")
+        else:
+            self.model = load_planner(checkpoint)
+            self.checkpoint_path = self.model.checkpoint_info["path"]
+        if mode == "truncated" and not bool(self.model.anchors_fitted):
+            raise CheckpointError(f"{self.checkpoint_path}: has no k-means anchors, so the "
+                                  "truncated sampler cannot run; use --sampler ddim")
+        self.spec = self.model.config.feature_spec()
+        self.n_anchors = n_anchors
+        self.mode = mode
+        self.seed = int(seed)
+        self.reference = reference
+        self._plans: dict[int, HistoryPlan] = {}  # step -> the plan selected at that step
+        self._last_step: int | None = None
+
+    # ------------------------------------------------------------------ Proposer protocol
+    def reset(self) -> None:
+        """Forget the history (a new episode)."""
+        self._plans.clear()
+        self._last_step = None
+
+    def propose(self, scene: SceneState, ctx: ScoringContext | None = None) -> np.ndarray:
+        """Candidates (n_anchors, 6, 2) float64, ego frame of ``scene``, metres."""
+        if self._last_step is not None and scene.step < self._last_step:
+            self.reset()  # the steps went back: a new episode nobody told us about
+        self._last_step = scene.step
+        return self.propose_from_features(featurize(scene, self.history_for(scene), self.spec), scene)
+
+    def observe_selected(self, scene: SceneState, plan: np.ndarray) -> None:
+        """Remember the executed plan (6, 2), ego frame of ``scene``, with that cycle's pose and time."""
+        ego = scene.ego
+        self._plans[scene.step] = HistoryPlan(
+            np.array(plan, dtype=np.float64), (ego.x_m, ego.y_m, ego.heading_rad), scene.sim_time_s
+        )
+        oldest = scene.step - max(HISTORY_OFFSETS_STEPS) - HISTORY_TOLERANCE_STEPS
+        for step in [s for s in self._plans if s < oldest]:
+            del self._plans[step]
+
+    # ------------------------------------------------------------------ pieces
+    def history_for(self, scene: SceneState) -> list[HistoryPlan | None]:
+        """H for this cycle: the plans selected HISTORY_OFFSETS_STEPS steps ago, most recent first."""
+        out: list[HistoryPlan | None] = []
+        for off in HISTORY_OFFSETS_STEPS[: self.spec.n_history]:
+            want = scene.step - off
+            found = None
+            for step in range(want, want - HISTORY_TOLERANCE_STEPS - 1, -1):
+                if step in self._plans:
+                    found = self._plans[step]
+                    break
+            out.append(found)
+        return out
+
+    def generator(self, scene: SceneState) -> torch.Generator:
+        """The start-noise generator of this cycle (depends on seed, scene.seed, scene.step only)."""
+        return torch.Generator().manual_seed(cycle_seed(self.seed, scene.seed, scene.step))
+
+    def propose_from_features(self, features: Mapping[str, np.ndarray], scene: SceneState) -> np.ndarray:
+        """Candidates for precomputed ``featurize`` output (the open-loop eval feeds the expert's
+        history this way); the noise is still this cycle's (``scene.seed``, ``scene.step``)."""
+        predict = self.model.predict_eager_reference if self.reference else self.model.predict
+        plans = predict(features, n_anchors=self.n_anchors, mode=self.mode, generator=self.generator(scene))
+        return plans[0].numpy().astype(np.float64)  # (n_anchors, 6, 2)
