@@ -61,6 +61,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
             raise SystemExit(f"comdrive eval: {exc}") from None
         style_factory = lambda: InProcessStyle(args.style)  # noqa: E731
     cycle_factory = _diffusion_cycle_factory(args)
+    for planner in planners:
+        if planner.startswith("diffusion"):
+            cycle_factory(planner)  # fail on a bad checkpoint before any episode runs
     reports = []
     for scenario in scenarios:
         for planner in planners:
@@ -88,30 +91,28 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _diffusion_cycle_factory(args: argparse.Namespace):
-    """planner name -> PlanningCycle, for the diffusion planners with this command's options."""
+    """planner name -> PlanningCycle for the diffusion planners (loaded once, reused: the
+    runner resets it every episode); a bad checkpoint is one line."""
     from services.planner.core import PlanningCycle, make_proposer
 
+    cycles: dict = {}
+
     def factory(planner: str):
-        proposer = make_proposer("diffusion", checkpoint=args.checkpoint, n_anchors=args.n_anchors, mode=args.sampler)
-        return PlanningCycle(proposer, average_candidates=planner == "diffusion-avg")
+        if planner not in cycles:
+            try:
+                proposer = make_proposer(planner, checkpoint=args.checkpoint, n_anchors=args.n_anchors, mode=args.sampler)
+            except ValueError as exc:  # CheckpointError is a ValueError
+                raise SystemExit(f"comdrive eval: {exc}") from None
+            cycles[planner] = PlanningCycle(proposer, average_candidates=planner == "diffusion-avg")
+        return cycles[planner]
 
     return factory
 
 
 def _cmd_open_loop(args: argparse.Namespace) -> int:
-    from services.eval.open_loop import print_table, run_open_loop
+    from services.eval.open_loop import run_from_args
 
-    reports = []
-    for planner in args.planner.split(","):
-        reports.append(run_open_loop(planner, args.data, checkpoint=args.checkpoint, n_anchors=args.n_anchors,
-                                     mode=args.sampler, stride=args.stride))
-    print_table(reports)
-    if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(reports[0] if len(reports) == 1 else {"runs": reports}, indent=2))
-        print(f"wrote {out}")
-    return 0
+    return run_from_args(args)
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
@@ -167,6 +168,7 @@ SERVICE_COMMANDS: dict[str, tuple[str, str]] = {
     "style": ("services.style.service", "style service: VLM every 5 s -> scorer weight updates"),
     "viz": ("services.viz.service", "viz service: rerun recording / live viewer"),
     "bench": ("services.bench.cli", "benchmarks: bus hop, stack vs in-process, planner cycle"),
+    "train": ("services.planner.diffusion.cli_train", "train the diffusion planner on collected expert data"),
 }
 
 

@@ -31,7 +31,8 @@ from services.common.messages import (
 )
 from services.common.weights import Adjustment, base_weights
 from services.common.wire import (
-    CameraFrame, EpisodeSummary, PlanMessage, StyleDecision, WeightsInForce, WeightUpdate,
+    CameraFrame, EpisodeSummary, PlanMessage, StyleDecision, StyleStatus, WeightsInForce,
+    WeightUpdate,
 )
 
 REPO = Path(__file__).resolve().parents[1]
@@ -111,6 +112,8 @@ SAMPLES: dict[str, msgspec.Struct] = {
     ),
     "WeightsInForce": WeightsInForce(weights=base_weights(), style="conservative", seq=4,
                                      age_s=1.5),
+    "StyleStatus": StyleStatus(sim_time_s=20.0, ticks=5, requests=4, skipped=1, abandoned=0,
+                               accepted=3, rejected=1, rejections={"out_of_range": 1}, backend="mock://"),
 }
 TYPES = {name: type(msg) for name, msg in SAMPLES.items()}
 

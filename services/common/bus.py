@@ -114,10 +114,24 @@ class DecodeFailure(ValueError):
         self.detail = detail
 
 
+#: serde's rendering of a JSON5 error inside a zenoh error: the message and its location.
+_SERDE_ERROR = re.compile(
+    r'(?:JSON error: |Json5Err\()?Message \{ msg: "(?P<msg>(?:[^"\\]|\\.)*)", '
+    r"location: (?:Some\(Location \{ line: (?P<line>\d+), column: (?P<col>\d+) \}\)|None) \}\)?"
+)
+
+
 def _one_line(error: BaseException | str) -> str:
-    """zenoh errors span lines and end with a Rust source path: keep the useful part."""
+    """zenoh errors span lines, wrap serde's ``Message { msg, location }`` and cite a Rust
+    source path: keep the useful part (``line L, column C: msg``)."""
     text = " ".join(str(error).split())
-    return re.sub(r"\s+at \S+\.rs:\d+\.?$", "", text)
+
+    def serde(match: re.Match[str]) -> str:
+        msg = match["msg"].replace('\\"', '"')
+        return f"line {match['line']}, column {match['col']}: {msg}" if match["line"] else msg
+
+    text = _SERDE_ERROR.sub(serde, text)
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", text).rstrip()
 
 
 # --------------------------------------------------------------------------------- codec

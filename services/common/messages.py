@@ -138,6 +138,11 @@ class SceneState(msgspec.Struct, frozen=True):
             raise ValueError(f"SceneState.ego_lane {self.ego_lane} out of range")
         if not 0 < self.speed_min_mps <= self.speed_max_mps:
             raise ValueError("SceneState speed band must satisfy 0 < min <= max")
+        if self.lane_count < 1 or not 0 <= self.lane_index < self.lane_count:
+            raise ValueError(
+                f"SceneState lane_index {self.lane_index} / lane_count {self.lane_count} "
+                "must satisfy 0 <= index < count"
+            )
 
 
 class Trajectory(msgspec.Struct, frozen=True):

@@ -63,21 +63,27 @@ def check_adjustments(adjustments: Iterable[Adjustment]) -> list[Adjustment]:
     """Validate a whole adjustment set; return it as a list or raise WeightUpdateError."""
     checked: list[Adjustment] = []
     seen: set[str] = set()
-    for adj in adjustments:
-        if adj.weight not in BASE_WEIGHTS:
+    if isinstance(adjustments, (str, bytes)) or not isinstance(adjustments, Iterable):
+        raise WeightUpdateError(f"adjustments must be a list, got {type(adjustments).__name__}")
+    for i, adj in enumerate(adjustments):
+        if not isinstance(adj, Adjustment):
+            raise WeightUpdateError(f"adjustment #{i} is a {type(adj).__name__}, not an Adjustment")
+        if not isinstance(adj.weight, str) or adj.weight not in BASE_WEIGHTS:
             raise WeightUpdateError(
                 f"unknown weight {adj.weight!r} (valid: {', '.join(WEIGHT_NAMES)})"
             )
         if adj.weight in seen:
             raise WeightUpdateError(f"weight {adj.weight!r} adjusted twice")
         seen.add(adj.weight)
-        if adj.level not in LEVEL_RANGES:
+        if not isinstance(adj.level, str) or adj.level not in LEVEL_RANGES:
             raise WeightUpdateError(
                 f"unknown level {adj.level!r} for {adj.weight} (valid: I, II, III)"
             )
         factor = adj.factor
         if isinstance(factor, bool) or not isinstance(factor, (int, float)):
             raise WeightUpdateError(f"factor for {adj.weight} is not a number: {factor!r}")
+        if isinstance(factor, int) and not -1e300 < factor < 1e300:  # float() would overflow
+            raise WeightUpdateError(f"factor for {adj.weight} is not finite: an integer too large")
         if not math.isfinite(factor):
             raise WeightUpdateError(f"factor for {adj.weight} is not finite: {factor!r}")
         low, high = LEVEL_RANGES[adj.level]

@@ -6,6 +6,7 @@ A bad file fails with one line naming the file, the entry and the problem.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from pathlib import Path
 
@@ -58,10 +59,12 @@ def parse(text: str, source: str = "<stack>") -> Stack:
     if not isinstance(listen, str) or "/" not in listen:
         raise StackError(f"{source}: [launcher] listen must be an endpoint like tcp/127.0.0.1:7447, got {listen!r}")
     timeout = launcher.get("ready_timeout_s", 60)
-    if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or timeout <= 0:
+    if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not 0 < timeout < math.inf:
         raise StackError(f"{source}: [launcher] ready_timeout_s must be a positive number, got {timeout!r}")
     entries = data.get("service", [])
-    if not isinstance(entries, list) or not entries:
+    if not isinstance(entries, list):
+        raise StackError(f"{source}: service must be [[service]] tables, got {type(entries).__name__}")
+    if not entries:
         raise StackError(f"{source}: needs at least one [[service]] entry")
     services: list[ServiceSpec] = []
     for i, entry in enumerate(entries):

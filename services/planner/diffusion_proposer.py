@@ -116,19 +116,16 @@ class DiffusionProposer:
         self.seed = int(seed)
         self.reference = reference
         self._plans: dict[int, HistoryPlan] = {}  # step -> the plan selected at that step
-        self._last_step: int | None = None
 
     # ------------------------------------------------------------------ Proposer protocol
     def reset(self) -> None:
         """Forget the history (a new episode)."""
         self._plans.clear()
-        self._last_step = None
 
     def propose(self, scene: SceneState, ctx: ScoringContext | None = None) -> np.ndarray:
         """Candidates (n_anchors, 6, 2) float64, ego frame of ``scene``, metres."""
-        if self._last_step is not None and scene.step < self._last_step:
-            self.reset()  # the steps went back: a new episode nobody told us about
-        self._last_step = scene.step
+        if self._plans and max(self._plans) > scene.step:
+            self.reset()  # plans from later steps: a new episode nobody told us about
         return self.propose_from_features(featurize(scene, self.history_for(scene), self.spec), scene)
 
     def observe_selected(self, scene: SceneState, plan: np.ndarray) -> None:

@@ -117,7 +117,8 @@ def build_cycle(args: argparse.Namespace) -> PlanningCycle:
         import torch
 
         torch.set_num_threads(max(args.threads, 1))
-        options = {"checkpoint": args.checkpoint, "n_anchors": args.n_anchors, "mode": args.sampler}
+        options = {"checkpoint": args.checkpoint, "n_anchors": args.n_anchors, "mode": args.sampler,
+                   "threads": args.threads}
     proposer = make_proposer(args.planner, **options)
     return PlanningCycle(proposer, average_candidates=args.planner == "diffusion-avg")
 
@@ -125,8 +126,17 @@ def build_cycle(args: argparse.Namespace) -> PlanningCycle:
 def run(args: argparse.Namespace) -> int:
     if args.weights_ttl_s <= 0:
         raise SystemExit("comdrive planner: --weights-ttl-s must be positive")
-    cycle = build_cycle(args)  # load the model before joining the bus
-    bus = busmod.open_from_args(args)
+    try:
+        try:
+        cycle = build_cycle(args)  # load the model before joining the bus
+    except ValueError as exc:  # a missing or invalid checkpoint: one line
+        raise SystemExit(f"comdrive planner: {exc}") from None
+    except ValueError as exc:  # CheckpointError (a bad or tampered checkpoint), bad options
+        raise SystemExit(f"comdrive planner: {exc}") from None
+    try:
+        bus = busmod.open_from_args(args)
+    except busmod.BusError as exc:  # a bad --zenoh-config or endpoint: one line, no traceback
+        raise SystemExit(f"comdrive planner: {exc}") from None
     service = PlannerService(bus, cycle, args.planner, args.weights_ttl_s)
     busmod.install_signal_handlers(service.stop)
     bus.declare_alive("planner")

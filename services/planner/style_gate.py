@@ -41,20 +41,23 @@ class StyleGate:
 
     def apply(self, update: WeightUpdate, now_s: float) -> str | None:
         """Apply ``update`` at sim time ``now_s``; returns None or the rejection reason."""
-        if update.style not in W.STYLES:
-            reason = f"unknown style {update.style!r}"
-        else:
-            try:
-                new = W.apply(W.BASE_WEIGHTS, update.adjustments)
-            except W.WeightUpdateError as err:
-                reason = err.reason
+        try:
+            if not isinstance(update.style, str) or update.style not in W.STYLES:
+                reason = f"unknown style {update.style!r}"
             else:
-                self.weights, self.style, self.seq = new, update.style, update.seq
-                self.updated_at_s = now_s
-                self.accepted += 1
-                return None
+                try:
+                    new = W.apply(W.BASE_WEIGHTS, update.adjustments)
+                except W.WeightUpdateError as err:
+                    reason = err.reason
+                else:
+                    self.weights, self.style, self.seq = new, update.style, update.seq
+                    self.updated_at_s = now_s
+                    self.accepted += 1
+                    return None
+        except Exception as err:  # noqa: BLE001 - a malformed update is rejected, never raised
+            reason = f"malformed update ({type(err).__name__}: {err})"
         self.rejected[reason.split(" (")[0]] += 1
-        log.warning("weight update %d rejected: %s", update.seq, reason)
+        log.warning("weight update %r rejected: %s", getattr(update, "seq", None), reason)
         return reason
 
     def tick(self, now_s: float) -> None:

@@ -120,9 +120,9 @@ def get_scenario(name: str, **overrides: Any) -> Scenario:
         kind, low, high = TUNABLE[key]
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ScenarioError(f"{key}={value!r} is not a number")
+        if not low <= value <= high:  # before int(): int(inf) and int(nan) raise
+            raise ScenarioError(f"{key}={value!r} out of range [{low}, {high}]")
         if kind is int and int(value) != value:
             raise ScenarioError(f"{key}={value!r} must be an integer")
-        if not low <= value <= high:
-            raise ScenarioError(f"{key}={value!r} out of range [{low}, {high}]")
         merged[key] = kind(value)
     return dataclasses.replace(scenario, overrides=merged)

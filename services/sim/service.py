@@ -190,13 +190,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        get_scenario(args.scenario)
+    try:  # the same call as run_episode's, so a bad --duration fails here, in one line
+        get_scenario(args.scenario, **({"duration": args.duration} if args.duration else {}))
     except ScenarioError as exc:
         raise SystemExit(f"comdrive sim: {exc}") from None
     if args.episodes < 1:
         raise SystemExit("comdrive sim: --episodes must be >= 1")
-    bus = busmod.open_from_args(args)
+    try:
+        bus = busmod.open_from_args(args)
+    except busmod.BusError as exc:  # a bad --zenoh-config or endpoint: one line, no traceback
+        raise SystemExit(f"comdrive sim: {exc}") from None
     service = SimService(bus, args)
     busmod.install_signal_handlers(service.stop)
     bus.declare_alive("sim")

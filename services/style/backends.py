@@ -14,6 +14,11 @@ URL forms (:func:`make_backend`)::
 
 Timeouts: ``timeout_s`` is httpx's per-operation timeout (connect, write, each read), which
 for a non-streaming request bounds the wait for the answer.
+
+Secrets: an API key is read only from the environment variable named by ``api_key_env``
+(default ``OPENAI_API_KEY``); a key or credentials in the URL are refused, and no key appears
+in a log line, an error message or a repr. Images: one JPEG of at most
+``wire.MAX_IMAGE_BYTES`` and ``wire.MAX_IMAGE_SIDE_PX`` a side, else ``BackendError("image")``.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import logging
 import math
 import os
 import random
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -36,6 +42,7 @@ import msgspec
 import numpy as np
 
 from services.common import weights
+from services.common.wire import check_image_size
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +102,10 @@ def _check_request(image_jpeg: bytes, messages: list[dict], timeout_s: float) ->
     """Validate the caller's request; return the index of the last user message."""
     if not isinstance(image_jpeg, (bytes, bytearray)) or bytes(image_jpeg[:3]) != b"\xff\xd8\xff":
         raise ValueError("image_jpeg must be the bytes of one JPEG image")
+    try:
+        check_image_size("image_jpeg", bytes(image_jpeg))
+    except ValueError as exc:
+        raise BackendError("image", str(exc)) from None
     if not math.isfinite(timeout_s) or timeout_s <= 0:
         raise ValueError(f"timeout_s must be a positive number of seconds, got {timeout_s!r}")
     last_user = -1
@@ -230,6 +241,19 @@ class OpenAIBackend(_HttpBackend):
     def __init__(self, base_url: str, model: str, api_key: str | None = None) -> None:
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         super().__init__(base_url, model, headers)
+        self._api_key = api_key or None
+
+    def __repr__(self) -> str:
+        key = "set" if self._api_key else "none"
+        return f"OpenAIBackend(base_url={self.base_url!r}, model={self.model!r}, api_key={key})"
+
+    def _post(self, path: str, body: dict[str, Any], timeout_s: float) -> tuple[Any, float]:
+        try:
+            return super()._post(path, body, timeout_s)
+        except BackendError as exc:  # a server may echo the key back in its error text
+            if self._api_key and self._api_key in exc.reason:
+                raise BackendError(exc.code, exc.reason.replace(self._api_key, "[redacted]")) from None
+            raise
 
     def request_body(self, image_jpeg: bytes, messages: list[dict], schema: dict,
                      last_user: int) -> dict[str, Any]:
@@ -504,18 +528,62 @@ class MockBackend:
 
 
 # ----------------------------------------------------------------------------- factory
+_ENV_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+#: Option names that may carry a secret: their values are masked in every message.
+_SECRET_WORDS = ("key", "token", "secret", "pass", "auth", "credential")
+_SECRET_HINT = (
+    "API keys are never read from the URL: export the key in an environment variable and "
+    "name it with ?api_key_env=VAR (default OPENAI_API_KEY)"
+)
+
+
+def _secret_option(key: str, value: str = "x") -> bool:
+    """Whether ``key=value`` may hold a secret (a bare ``?token`` counts unless option-like)."""
+    if not value and not re.fullmatch(r"[a-z_]{1,24}", key):
+        return True
+    return key != "api_key_env" and any(word in key.lower() for word in _SECRET_WORDS)
+
+
+def _redact(url: str) -> str:
+    """``url`` as shown in messages: credentials and secret-looking option values masked."""
+    if "://" not in url:
+        return url if len(url) <= 32 else url[:8] + "***"
+    try:
+        parts = urlsplit(url)
+        netloc = parts.netloc
+        if "@" in netloc:
+            netloc = "***@" + netloc.rsplit("@", 1)[1]
+        pairs = parse_qsl(parts.query, keep_blank_values=True)
+    except ValueError:
+        return "<unparseable URL>"
+    if netloc == parts.netloc and not any(
+        _secret_option(k, v) or (k == "api_key_env" and not _ENV_NAME.fullmatch(v)) for k, v in pairs
+    ):
+        return url
+    shown = [
+        ("***" if not value else f"{key}=***")
+        if _secret_option(key, value) or (key == "api_key_env" and not _ENV_NAME.fullmatch(value))
+        else f"{key}={value}"
+        for key, value in pairs
+    ]
+    query = ("?" + "&".join(shown)) if shown else ""
+    return f"{parts.scheme}://{netloc}{parts.path}{query}"
+
+
 def _bad(url: str, why: str) -> ValueError:
-    return ValueError(f"invalid backend {url!r}: {why}; valid forms: {VALID_FORMS}")
+    return ValueError(f"invalid backend {_redact(url)!r}: {why}; valid forms: {VALID_FORMS}")
 
 
 def _query(url: str, query: str, allowed: tuple[str, ...]) -> dict[str, str]:
     try:
         pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
     except ValueError:
-        raise _bad(url, f"cannot parse query {query!r}") from None
+        raise _bad(url, "cannot parse the query (expected ?option=value&...)") from None
     params: dict[str, str] = {}
     for key, value in pairs:
         if key not in allowed:
+            if _secret_option(key):
+                raise _bad(url, f"option {key!r}: {_SECRET_HINT}")
             raise _bad(url, f"unknown option {key!r} (valid: {', '.join(allowed)})")
         if key in params:
             raise _bad(url, f"option {key!r} given twice")
@@ -578,12 +646,17 @@ def make_backend(url: str) -> Backend:
             f"http://{host}:{port}", model, params.get("keep_alive", OLLAMA_KEEP_ALIVE)
         )
     if scheme in ("openai+http", "openai+https"):
+        if "@" in parts.netloc:
+            raise _bad(url, f"credentials in the URL: {_SECRET_HINT}")
         host, port = _host_port(url, parts, 443 if scheme.endswith("s") else 80)
         params = _query(url, parts.query, ("model", "api_key_env"))
         model = params.get("model", "")
         if not model:
             raise _bad(url, "missing ?model=NAME")
         key_env = params.get("api_key_env", "OPENAI_API_KEY")
+        if not _ENV_NAME.fullmatch(key_env):
+            raise _bad(url, "api_key_env must be the NAME of an environment variable holding "
+                            "the key (e.g. OPENAI_API_KEY), not the key itself")
         api_key = os.environ.get(key_env) or None
         path = parts.path.rstrip("/") or "/v1"
         base = f"{scheme.split('+', 1)[1]}://{host}:{port}{path}"

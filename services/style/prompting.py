@@ -164,6 +164,12 @@ class PromptBuilder:
             raise PromptTemplateError(
                 filename, _template_line(exc, filename), f"undefined: {exc}"
             ) from None
+        except jinja2.TemplateNotFound as exc:  # include/import of a file outside the directory
+            raise PromptTemplateError(
+                filename, _template_line(exc, filename),
+                f"template {exc.name!r} not found: include and import may only name files "
+                f"inside {self.template_dir}",
+            ) from None
         except jinja2.TemplateError as exc:
             raise PromptTemplateError(
                 filename, getattr(exc, "lineno", None) or _template_line(exc, filename), str(exc)

@@ -113,7 +113,10 @@ def run(args: argparse.Namespace) -> int:
         )
     except (ValueError, FewShotError, PromptTemplateError) as exc:
         raise SystemExit(f"comdrive style: {exc}") from None
-    bus = busmod.open_from_args(args)
+    try:
+        bus = busmod.open_from_args(args)
+    except busmod.BusError as exc:  # a bad --zenoh-config or endpoint: one line, no traceback
+        raise SystemExit(f"comdrive style: {exc}") from None
     service = StyleService(bus, stream, args.mode)
     busmod.install_signal_handlers(service.stop)
     bus.declare_alive("style")

@@ -1,0 +1,189 @@
+"""DiffusionProposer: shapes, determinism, history offsets, checkpoint errors (tiny checkpoint)."""
+
+from __future__ import annotations
+
+import msgspec
+import numpy as np
+import pytest
+import torch
+
+from services.planner import diffusion_proposer as dp
+from services.planner.core import PlanningCycle, make_proposer
+from services.planner.diffusion.bench import demo_scene
+from services.planner.diffusion.checkpoint import CheckpointError, save_checkpoint
+from services.planner.diffusion.config import PlannerConfig
+from services.planner.diffusion.features import FeatureSpec
+from services.planner.diffusion.train import train
+from services.planner.diffusion_proposer import DiffusionProposer
+
+TINY = PlannerConfig(down_dims=(16, 32), time_embed_dim=32, agent_embed_dim=16, attn_heads=2,
+                     scene_dim=32, history_dim=16, kinematics_dim=16)
+
+
+def synthetic_data(n: int, seed: int, spec: FeatureSpec = FeatureSpec()) -> dict[str, np.ndarray]:
+    """Dataset-format arrays: straight plans at the speed in ``kinematics``."""
+    rng = np.random.default_rng(seed)
+    out = {k: rng.normal(size=(n, *s)).astype(np.float32) for k, s in spec.shapes().items()}
+    out["agents"][..., 8] = rng.random((n, spec.n_agents)) < 0.5
+    out["history_mask"][:] = 1.0
+    speed = rng.uniform(15, 30, n).astype(np.float32)
+    out["kinematics"][:, 0] = speed
+    t = 0.5 * np.arange(1, 7)
+    out["target"] = np.stack([speed[:, None] * t, rng.normal(0, 0.3, (n, 6))], -1).astype(np.float32)
+    out["agents_future"] = np.zeros((n, spec.n_agents, 6, 2), np.float32)
+    out["agents_future_mask"] = np.zeros((n, spec.n_agents, 6), bool)
+    out["seed"] = np.full(n, seed, np.int64)
+    out["step"] = np.arange(n, dtype=np.int64)
+    return out
+
+
+def train_tiny_checkpoint(path, epochs: int = 2) -> None:
+    """A tiny trained checkpoint (a couple of seconds on one thread)."""
+    arrays = synthetic_data(128, 0)
+    model, metrics = train(arrays, TINY, epochs=epochs, batch_size=64, progress=False)
+    save_checkpoint(path, model, data_hash="synthetic", metrics=metrics)
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(prev)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.pt"
+    train_tiny_checkpoint(path)
+    torch.set_num_threads(prev)
+    return path
+
+
+def scenes(n: int, seed: int = 0):
+    """A short sequence of scenes of one episode (steps 0 … n-1, 10 Hz)."""
+    return [msgspec.structs.replace(demo_scene(step=k), seed=seed) for k in range(n)]
+
+
+def test_propose_shapes_dtype_and_modes(checkpoint):
+    scene = demo_scene()
+    for mode, n in (("ddim", 8), ("truncated", 3)):
+        p = DiffusionProposer(checkpoint, n_anchors=n, mode=mode)
+        plans = p.propose(scene, None)
+        assert plans.shape == (n, 6, 2) and plans.dtype == np.float64
+        assert np.all(np.isfinite(plans))
+    assert DiffusionProposer.name == "diffusion"
+
+
+def test_same_seed_same_candidates_different_seed_differs(checkpoint):
+    seq = scenes(12)
+
+    def run(seed: int) -> list[np.ndarray]:
+        cycle = PlanningCycle(DiffusionProposer(checkpoint, seed=seed))
+        cycle.reset()
+        return [cycle.run(s).candidates for s in seq]
+
+    a, b, c = run(0), run(0), run(1)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))  # two processes in lockstep agree
+    assert not np.allclose(a[0], c[0])
+    # the noise depends on (seed, episode seed, step) only, not on the call history
+    p = DiffusionProposer(checkpoint)
+    assert np.array_equal(p.propose(seq[11], None), DiffusionProposer(checkpoint).propose(seq[11], None))
+    assert dp.cycle_seed(0, 1, 2) != dp.cycle_seed(0, 2, 1)
+
+
+def test_history_is_own_plans_from_5_and_10_steps_back(checkpoint, monkeypatch):
+    p = DiffusionProposer(checkpoint)
+    seq = scenes(13)
+    seen: list[list] = []
+    real = dp.featurize
+
+    def spy(scene, history, spec):
+        seen.append(list(history))
+        return real(scene, history, spec)
+
+    monkeypatch.setattr(dp, "featurize", spy)
+    for s in seq:
+        p.propose(s, None)
+        p.observe_selected(s, np.full((6, 2), float(s.step)))  # plan k is all k
+    hist = seen[12]  # the cycle at step 12 sees the plans of steps 7 and 2
+    assert [float(h.points[0, 0]) for h in hist] == [7.0, 2.0]
+    assert hist[0].pose == (seq[7].ego.x_m, seq[7].ego.y_m, seq[7].ego.heading_rad)
+    assert hist[0].sim_time_s == pytest.approx(seq[7].sim_time_s)
+    assert seen[7][0].points[0, 0] == 2.0 and seen[7][1] is None
+    assert seen[4] == [None, None]
+
+    # a skipped cycle: the latest plan up to 2 steps older fills the slot
+    p.reset()
+    for s in seq[:6]:
+        p.observe_selected(s, np.full((6, 2), float(s.step)))
+    later = msgspec.structs.replace(seq[12], step=13, sim_time_s=1.3)
+    slots = p.history_for(later)  # wants 8 and 3: nothing within 2 steps of 8
+    assert slots[0] is None and float(slots[1].points[0, 0]) == 3.0
+    assert float(p.history_for(seq[11])[0].points[0, 0]) == 5.0  # wants 6, takes 5
+    # a new episode (steps go back) forgets the history without being told
+    p.propose(seq[0], None)
+    assert p.history_for(seq[10]) == [None, None]
+
+
+def test_reset_clears_history_and_replays_identically(checkpoint):
+    seq = scenes(12)
+    cycle = PlanningCycle(DiffusionProposer(checkpoint))
+    first = [cycle.run(s).candidates for s in seq]
+    cycle.reset()
+    assert cycle.proposer.history_for(seq[11]) == [None, None]
+    again = [cycle.run(s).candidates for s in seq]
+    assert all(np.array_equal(x, y) for x, y in zip(first, again))
+
+
+def test_make_proposer_and_average(checkpoint):
+    proposer = make_proposer("diffusion-avg", checkpoint=checkpoint, n_anchors=4, mode="truncated")
+    result = PlanningCycle(proposer, average_candidates=True).run(demo_scene())
+    assert result.candidates.shape == (4, 6, 2)
+    assert np.allclose(result.plan, result.candidates.mean(axis=0))
+
+
+def test_missing_checkpoint_names_path_and_how_to_train(tmp_path, monkeypatch):
+    missing = tmp_path / "nope.pt"
+    with pytest.raises(CheckpointError) as err:
+        DiffusionProposer(missing)
+    msg = str(err.value)
+    assert "\n" not in msg and str(missing) in msg and "comdrive train" in msg
+    monkeypatch.setenv(dp.CHECKPOINT_ENV, str(tmp_path / "env.pt"))
+    with pytest.raises(CheckpointError, match="env.pt"):
+        DiffusionProposer()
+
+
+def test_default_path_from_environment(checkpoint, monkeypatch):
+    monkeypatch.setenv(dp.CHECKPOINT_ENV, str(checkpoint))
+    assert dp.default_checkpoint_path() == checkpoint
+    assert DiffusionProposer().checkpoint_path == str(checkpoint)
+    monkeypatch.delenv(dp.CHECKPOINT_ENV)
+    assert dp.default_checkpoint_path() == dp.DEFAULT_CHECKPOINT
+
+
+def test_tampered_checkpoint_is_one_clear_error(checkpoint, tmp_path):
+    payload = torch.load(checkpoint, weights_only=True)
+    key = next(k for k, v in payload["model"].items() if v.is_floating_point() and v.numel())
+    payload["model"][key].view(-1)[0] += 1.0
+    bad = tmp_path / "tampered.pt"
+    torch.save(payload, bad)
+    with pytest.raises(CheckpointError) as err:
+        DiffusionProposer(bad)
+    msg = str(err.value)
+    assert "\n" not in msg and str(bad) in msg and "modified" in msg
+
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError) as err:
+        DiffusionProposer(junk)
+    assert "\n" not in str(err.value) and str(junk) in str(err.value)
+
+
+def test_bad_options(checkpoint):
+    with pytest.raises(ValueError, match="sampler"):
+        DiffusionProposer(checkpoint, mode="ddpm")
+    with pytest.raises(ValueError, match="n_anchors"):
+        DiffusionProposer(checkpoint, n_anchors=0)
