@@ -19,7 +19,6 @@ import collections
 import json
 import logging
 import math
-import os
 import random
 import socket
 import string
@@ -670,7 +669,7 @@ def random_msgpack_value(rng: random.Random, depth: int = 0) -> Any:
     if pick == 4:
         return random_text(rng, rng.randint(0, 10))
     if pick == 5:
-        return os.urandom(rng.randint(0, 16))
+        return rng.randbytes(rng.randint(0, 16))
     if pick == 6:
         return rng.choice(["", "aggressive", "C_total", "w_coll"])
     if pick == 7:
@@ -687,7 +686,7 @@ def bit_mutate(rng: random.Random, data: bytes) -> bytes:
         if op == 0 and buf:
             buf[pos] ^= 1 << rng.randrange(8)
         elif op == 1:
-            buf[pos:pos] = os.urandom(rng.randint(1, 8))
+            buf[pos:pos] = rng.randbytes(rng.randint(1, 8))
         elif op == 2 and buf:
             del buf[pos : pos + rng.randint(1, 8)]
         else:
@@ -732,7 +731,7 @@ def build_plan(rng: random.Random, msg_type: type, n: int, huge_mb: int) -> Plan
     if msg_type is StyleStatus:
         plan.add(enc({**base, "rejections": {"schema": -3}}), tag, "invalid:negative_count")
     # Big payloads: garbage of 1-8 MB under the right tag (a valid huge one is interleaved).
-    plan.add(os.urandom(huge_mb * 2**20), tag, "garbage:huge")
+    plan.add(rng.randbytes(huge_mb * 2**20), tag, "garbage:huge")
     if msg_type is CameraFrame:
         plan.add(enc({**base, "jpeg": JPEG + bytes(MAX_IMAGE_BYTES)}), tag, "invalid:image_too_big")
         plan.add(enc({**base, "width": 8192}), tag, "invalid:image_too_big")
@@ -750,7 +749,7 @@ def build_plan(rng: random.Random, msg_type: type, n: int, huge_mb: int) -> Plan
             continue
         pick = rng.randrange(13)
         if pick == 0:
-            plan.add(os.urandom(rng.randint(0, 512)), tag, "garbage:random_bytes")
+            plan.add(rng.randbytes(rng.randint(0, 512)), tag, "garbage:random_bytes")
         elif pick == 1:
             plan.add(enc(random_msgpack_value(rng)), tag, "garbage:wrong_shape")
         elif pick == 2:  # a map of made-up keys, or the fields as an array
@@ -946,7 +945,7 @@ def test_fuzz_query_replies(pair: tuple[Bus, Bus]) -> None:
             if pick == 0:
                 item = (good, tag, True)
             elif pick == 1:
-                item = (os.urandom(rng.randint(0, 64)), tag, False)
+                item = (rng.randbytes(rng.randint(0, 64)), tag, False)
             elif pick == 2:
                 item = (good, busmod.encoding_tag(Control), False)
             elif pick == 3:

@@ -238,3 +238,39 @@ def test_style_decisions_reach_the_planner_and_expire_when_style_dies(tmp_path):
     after = [plans[k] for k in steps if plans[k].sim_time_s > last + ttl + 0.2]
     assert after and all(p.weights == W.BASE_WEIGHTS and p.style == "" for p in after)
     assert plans[steps[-1]].sim_time_s >= 24.9
+
+
+def test_faulty_backend_never_applies_an_invalid_update(tmp_path):
+    """A mock that answers malformed, unknown-weight and out-of-range answers: every such
+    answer is rejected and counted with its reason, and no plan ever carries invalid weights."""
+    from services.common import weights as W
+    from services.common.wire import PlanMessage, StyleDecision
+
+    endpoint = free_endpoint()
+    bus = busmod.open_session(listen=endpoint, connect=[])
+    plans: list[PlanMessage] = []
+    decisions: list[StyleDecision] = []
+    bus.subscribe(bus.topic_key("planner/plan"), PlanMessage, plans.append, maxsize=8192)
+    bus.subscribe(bus.topic_key("style/decision"), StyleDecision, decisions.append)
+    faults = "mock://?malformed=0.3&unknown_weight=0.2&out_of_range=0.2&seed=3"
+    planner = spawn("planner", endpoint, log_path=tmp_path / "planner.log")
+    style = spawn("style", endpoint, "--backend", faults, "--period-s", "1", log_path=tmp_path / "style.log")
+    try:
+        assert not bus.wait_alive(["planner", "style"], 60)
+        sim = spawn("sim", endpoint, "--duration", "20", log_path=tmp_path / "sim.log")
+        assert sim.wait(180) == 0
+        time.sleep(0.5)
+    finally:
+        stop(style)
+        stop(planner)
+        bus.close()
+    rejected = [d for d in decisions if not d.accepted]
+    accepted = [d for d in decisions if d.accepted]
+    assert len(decisions) >= 15 and rejected and accepted
+    codes = {d.rejection_reason.split(":")[0] for d in rejected}
+    assert codes <= {"malformed_json", "unknown_weight", "out_of_range", "schema"} and len(codes) >= 2
+    allowed = [W.BASE_WEIGHTS] + [W.apply(W.BASE_WEIGHTS, d.adjustments) for d in accepted]
+    for plan in plans:  # every set of weights ever in force was an accepted one (or base)
+        assert plan.weights in allowed
+        assert plan.weights["w_coll"] >= W.BASE_WEIGHTS["w_coll"]
+    assert "rejections" in (tmp_path / "style.log").read_text()

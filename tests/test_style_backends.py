@@ -395,7 +395,9 @@ def test_make_backend_invalid(url: str, why: str) -> None:
     with pytest.raises(ValueError) as info:
         make_backend(url)
     message = str(info.value)
-    assert why in message and repr(url) in message and "valid forms" in message
+    assert why in message and "valid forms" in message
+    # the URL is quoted back, with any secret-looking value masked
+    assert repr(url) in message or ("***" in message and "key=x" not in message)
     assert "\n" not in message
 
 

@@ -68,6 +68,14 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 #: Environment variable naming a zenoh JSON5 configuration file.
 ENV_CONFIG = "ZENOH_CONFIG"
 
+#: Environment variable the launcher sets for its children: its own pid. A service started
+#: with it stops (as on SIGTERM) once its parent is no longer that process, so a launcher
+#: killed with SIGKILL leaves no service running (see :func:`watch_parent`).
+ENV_PARENT_PID = "COMDRIVE_PARENT_PID"
+
+#: How often :func:`watch_parent` looks at the parent pid (seconds).
+PARENT_POLL_S = 0.5
+
 #: Why a received sample was dropped:
 #: ``encoding`` not application/msgpack with a schema; ``type`` schema names another type;
 #: ``version`` other schema version; ``malformed`` not msgpack; ``invalid`` msgpack but not a
@@ -940,7 +948,8 @@ def install_signal_handlers(stop_event: threading.Event) -> None:
     """SIGINT/SIGTERM set ``stop_event`` (the service's main loop then closes the bus).
 
     A second signal while stopping restores the default action and re-raises it, so a
-    stuck process can still be interrupted. Call from the main thread.
+    stuck process can still be interrupted. Call from the main thread. Also starts
+    :func:`watch_parent`: a child of the launcher stops the same way when the launcher dies.
     """
 
     def _handler(signum: int, _frame: object) -> None:
@@ -952,3 +961,38 @@ def install_signal_handlers(stop_event: threading.Event) -> None:
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, _handler)
+    watch_parent(stop_event)
+
+
+def watch_parent(stop_event: threading.Event, poll_s: float = PARENT_POLL_S) -> threading.Thread | None:
+    """Set ``stop_event`` once the parent named by ``$COMDRIVE_PARENT_PID`` is gone.
+
+    The launcher (`comdrive up`) sets the variable to its pid for every child. A launcher
+    killed by SIGKILL cannot stop its children, and they do not notice by themselves: the
+    peers stay connected to each other and a lockstep run would go on without anyone
+    listening. When the parent dies the child is re-parented, ``os.getppid()`` changes, and
+    this daemon thread sets the event within ``poll_s`` seconds (the main loop then closes
+    the bus). Without the variable (a service started by hand) nothing is watched; returns
+    the thread, or None.
+    """
+    value = os.environ.get(ENV_PARENT_PID)
+    if not value:
+        return None
+    try:
+        parent = int(value)
+    except ValueError:
+        log.warning("ignoring %s=%r: not a pid", ENV_PARENT_PID, value)
+        return None
+
+    def _watch() -> None:
+        while not stop_event.is_set():
+            now = os.getppid()
+            if now != parent:
+                log.warning("parent process %d is gone (parent now %d): stopping", parent, now)
+                stop_event.set()
+                return
+            stop_event.wait(poll_s)
+
+    thread = threading.Thread(target=_watch, name="comdrive-parent-watch", daemon=True)
+    thread.start()
+    return thread

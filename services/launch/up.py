@@ -5,7 +5,9 @@ open), connected to the launcher's listening endpoint. The launcher waits for ev
 liveliness token, starts the sim last, shows a one-line live status, and ends with a summary
 table and JSON. A required service that dies stops the run with its name and exit code;
 Ctrl-C stops everything. No process is left behind: every child runs in its own process
-group, gets SIGTERM, then SIGKILL after a grace period.
+group, gets SIGTERM, then SIGKILL after a grace period; and a launcher killed outright
+(SIGKILL, no chance to stop anything) takes its children along: each child gets
+``COMDRIVE_PARENT_PID`` and stops once it is re-parented (:func:`services.common.bus.watch_parent`).
 """
 
 from __future__ import annotations
@@ -56,6 +58,8 @@ class Child:
             stderr=subprocess.STDOUT,
             stdin=subprocess.DEVNULL,
             start_new_session=True,  # own process group: signals reach its children too
+            # the child stops by itself if this launcher dies without stopping it (SIGKILL)
+            env={**os.environ, busmod.ENV_PARENT_PID: str(os.getpid())},
         )
         self.reported = False
 

@@ -127,10 +127,7 @@ def run(args: argparse.Namespace) -> int:
     if args.weights_ttl_s <= 0:
         raise SystemExit("comdrive planner: --weights-ttl-s must be positive")
     try:
-        try:
         cycle = build_cycle(args)  # load the model before joining the bus
-    except ValueError as exc:  # a missing or invalid checkpoint: one line
-        raise SystemExit(f"comdrive planner: {exc}") from None
     except ValueError as exc:  # CheckpointError (a bad or tampered checkpoint), bad options
         raise SystemExit(f"comdrive planner: {exc}") from None
     try:

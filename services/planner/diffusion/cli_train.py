@@ -45,6 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-scene", action="store_true", help="ablation: no scene encoding Θ")
     parser.add_argument("--no-history", action="store_true", help="ablation: no history H")
     parser.add_argument("--no-kinematics", action="store_true", help="ablation: no kinematics K")
+    parser.add_argument("--channels", default=None,
+                        help="U-Net channels per level, e.g. 48,96 (default: the config's 64,128)")
     parser.add_argument("--tiny", action="store_true",
                         help=f"small fast network for smoke tests ({TINY_EPOCHS} epochs, "
                              f"at most {TINY_MAX_SAMPLES} samples unless told otherwise)")
@@ -104,6 +106,11 @@ def run(args: argparse.Namespace) -> int:
     overrides = dict(TINY_OVERRIDES) if args.tiny else {}
     overrides.update(use_scene=not args.no_scene, use_history=not args.no_history,
                      use_kinematics=not args.no_kinematics)
+    if args.channels:
+        try:
+            overrides["down_dims"] = tuple(int(c) for c in args.channels.split(","))
+        except ValueError:
+            raise _fail(f"--channels must be comma-separated integers, got {args.channels!r}") from None
     try:
         config = PlannerConfig(**overrides)
     except ConfigError as exc:
