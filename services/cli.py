@@ -167,6 +167,7 @@ SERVICE_COMMANDS: dict[str, tuple[str, str]] = {
     "planner": ("services.planner.service", "planner service: diffusion/FTS + DATS scorer + tracker, 10 Hz"),
     "style": ("services.style.service", "style service: VLM every 5 s -> scorer weight updates"),
     "viz": ("services.viz.service", "viz service: rerun recording / live viewer"),
+    "ablate": ("services.eval.ablation", "ablation tables: open (and closed) loop per planner variant"),
     "bench": ("services.bench.cli", "benchmarks: bus hop, stack vs in-process, planner cycle"),
     "train": ("services.planner.diffusion.cli_train", "train the diffusion planner on collected expert data"),
 }

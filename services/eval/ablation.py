@@ -1,0 +1,182 @@
+"""`comdrive ablate`: the paper's ablation tables in our simulator, in one run.
+
+Open loop: the test samples are regenerated once (as in ``open_loop``) and every variant is
+scored on exactly the same samples. Closed loop (optional, ``--closed-loop-seeds N``): each
+variant drives the same evaluation seeds of one scenario. Variants are given as
+``NAME=PLANNER[:CHECKPOINT][@ANCHORS][+truncated]``, e.g. ``full=diffusion``,
+``no-history=diffusion:ckpt/nohist.pt``, ``fts=fts``, ``avg=diffusion-avg``,
+``anchors-4=diffusion@4``, ``trunc-2=diffusion+truncated``. A PNG plots L2 and comfort per
+variant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from services.eval.collect import expert_samples
+from services.eval.open_loop import _Totals, read_test_split, sample_metrics
+from services.planner.scorer import ScoringContext, score
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    name: str
+    planner: str  # fts | diffusion | diffusion-avg
+    checkpoint: str | None = None
+    n_anchors: int = 8
+    mode: str = "ddim"
+
+    @classmethod
+    def parse(cls, text: str) -> Variant:
+        if "=" not in text:
+            raise ValueError(f"variant {text!r} must look like NAME=PLANNER[:CHECKPOINT][@ANCHORS][+truncated]")
+        name, spec = text.split("=", 1)
+        mode = "ddim"
+        if spec.endswith("+truncated"):
+            spec, mode = spec[: -len("+truncated")], "truncated"
+        anchors = 8
+        if "@" in spec:
+            spec, a = spec.rsplit("@", 1)
+            anchors = int(a)
+        checkpoint = None
+        if ":" in spec:
+            spec, checkpoint = spec.split(":", 1)
+        if spec not in ("fts", "diffusion", "diffusion-avg"):
+            raise ValueError(f"variant {name!r}: unknown planner {spec!r} (fts, diffusion, diffusion-avg)")
+        return cls(name, spec, checkpoint, anchors, mode)
+
+    def proposer(self):
+        from services.planner.core import make_proposer
+
+        if self.planner == "fts":
+            return make_proposer("fts")
+        return make_proposer("diffusion", checkpoint=self.checkpoint, n_anchors=self.n_anchors, mode=self.mode)
+
+
+def open_loop(variants: list[Variant], data_dir: str, stride: int, progress=None) -> list[dict]:
+    scenarios, seeds = read_test_split(data_dir)
+    jobs = [(sc, seed) for seed in seeds for sc in scenarios]
+    proposers = {v.name: v.proposer() for v in variants}
+    totals = {v.name: _Totals() for v in variants}
+    for done, (scenario, seed) in enumerate(jobs, start=1):
+        for p in proposers.values():
+            p.reset()
+        for sample in expert_samples(scenario, seed):
+            if sample.step % stride:
+                continue
+            ctx = ScoringContext.from_scene(sample.scene)
+            expert = sample_metrics(sample.target, sample)["collision"]
+            for v in variants:
+                p = proposers[v.name]
+                if v.planner == "fts":
+                    candidates = p.propose(sample.scene, ctx)
+                else:
+                    candidates = p.propose_from_features(sample.features, sample.scene)
+                result = score(candidates, ctx)
+                plan = candidates.mean(axis=0) if v.planner == "diffusion-avg" else candidates[result.selected]
+                totals[v.name].add(sample_metrics(plan, sample), expert)
+        if progress:
+            progress(done, len(jobs))
+    return [{"variant": v.name, **dataclasses.asdict(v), **totals[v.name].report()} for v in variants]
+
+
+def closed_loop(variants: list[Variant], scenario: str, seeds: list[int], progress=None) -> list[dict]:
+    from services.eval.closed_loop import evaluate
+    from services.planner.core import PlanningCycle
+
+    rows = []
+    for v in variants:
+        proposer = v.proposer()
+        cycle = PlanningCycle(proposer, average_candidates=v.planner == "diffusion-avg")
+        report = evaluate(scenario, v.planner, seeds, cycle_factory=lambda c=cycle: c)
+        report.pop("per_episode", None)
+        rows.append({"variant": v.name, **report})
+        if progress:
+            progress(v.name)
+    return rows
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [r["variant"] for r in rows]
+    l2 = [r["l2_m"]["avg"] for r in rows]
+    comfort = [r["comfort_metric"] for r in rows]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    axes[0].bar(names, l2, color="#4c72b0")
+    axes[0].set_ylabel("open-loop L2 avg (m)")
+    axes[1].bar(names, comfort, color="#dd8452")
+    axes[1].set_ylabel("comfort metric vs expert (lower is better)")
+    for ax in axes:
+        ax.tick_params(axis="x", rotation=45)
+        for label in ax.get_xticklabels():
+            label.set_horizontalalignment("right")
+    fig.suptitle("ComDrive ablations (highway-env test split)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("variants", nargs="+", help="NAME=PLANNER[:CHECKPOINT][@ANCHORS][+truncated]")
+    parser.add_argument("--data", default="data/expert")
+    parser.add_argument("--stride", type=int, default=10, help="every K-th test step")
+    parser.add_argument("--closed-loop-seeds", type=int, default=0)
+    parser.add_argument("--scenario", default="highway-4-2.0", help="closed-loop scenario")
+    parser.add_argument("--out", required=True, help="JSON report")
+    parser.add_argument("--plot", default=None, help="PNG of L2 and comfort per variant")
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from services.eval.report import EVAL_COLUMNS, table
+
+    try:
+        variants = [Variant.parse(v) for v in args.variants]
+    except ValueError as exc:
+        raise SystemExit(f"comdrive ablate: {exc}") from None
+    t0 = time.perf_counter()
+    bar = tqdm(desc="open loop", unit="ep", file=sys.stderr)
+
+    def ol_progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.update(1)
+
+    rows = open_loop(variants, args.data, args.stride, ol_progress)
+    bar.close()
+    columns = (
+        ("variant", "variant", "s"), ("samples", "n", "d"),
+        ("l2_m.1s", "L2 1s", ".3f"), ("l2_m.2s", "L2 2s", ".3f"), ("l2_m.3s", "L2 3s", ".3f"),
+        ("l2_m.avg", "L2 avg", ".3f"), ("collision_rate_pct.avg", "coll% avg", ".2f"),
+        ("comfort_metric", "comfort", ".2f"),
+    )
+    print("open loop (test split)")
+    print(table(rows, columns))
+    report = {"open_loop": rows, "seconds": 0.0}
+    if args.closed_loop_seeds:
+        seeds = list(range(1000, 1000 + args.closed_loop_seeds))
+        cl = closed_loop(variants, args.scenario, seeds)
+        print(f"closed loop ({args.scenario}, seeds {seeds[0]}-{seeds[-1]})")
+        print(table(cl, (("variant", "variant", "s"),) + tuple(c for c in EVAL_COLUMNS if c[0] not in ("scenario", "planner"))))
+        report["closed_loop"] = cl
+    report["seconds"] = time.perf_counter() - t0
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(report, indent=2, default=float))
+    if args.plot:
+        plot(rows, Path(args.plot))
+        print(f"plot: {args.plot}")
+    print(f"wrote {args.out}")
+    return 0
