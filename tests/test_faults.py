@@ -429,7 +429,7 @@ def test_peers_reconnect_when_the_listener_restarts(tmp_path):
     the lockstep run goes on while the listener is away (no deadline miss), and both
     re-connect to the configured endpoint when it is back (zenoh retries connect endpoints):
     the new session sees the scenes, the plans and the episode's end."""
-    gap_s = 2.0
+    gap_s, duration = 2.0, 30.0
     endpoint = free_endpoint()
     bus = busmod.open_session(listen=endpoint, connect=[])
     tap = Tap(bus)
@@ -438,7 +438,8 @@ def test_peers_reconnect_when_the_listener_restarts(tmp_path):
     bus2 = None
     try:
         assert not bus.wait_alive(["planner"], 60), log_tail(tmp_path / "planner.log")
-        sim = spawn("sim", endpoint, "--duration", "12", "--camera-hz", "0", log_path=tmp_path / "sim.log")
+        # long enough to outlast the gap: lockstep runs at 20-40 steps/s here
+        sim = spawn("sim", endpoint, "--duration", str(duration), "--camera-hz", "0", log_path=tmp_path / "sim.log")
         wait_until(lambda: tap.sim_time_s() >= 3.0, 120, "t = 3 s")
         closed_step = tap.latest.step
         bus.close()
@@ -453,7 +454,7 @@ def test_peers_reconnect_when_the_listener_restarts(tmp_path):
         watch = bus2.watch_alive()
         alive_after = watch.wait_for(["planner", "sim"], 5.0)
         assert sim.wait(120) == 0, log_tail(tmp_path / "sim.log")
-        wait_until(lambda: tap2.episodes, 5, "the episode summary on the new session")
+        time.sleep(0.5)  # the summary is published just before the sim exits
     finally:
         if sim is not None:
             stop(sim)
@@ -461,6 +462,7 @@ def test_peers_reconnect_when_the_listener_restarts(tmp_path):
         bus.close()
         if bus2 is not None:
             bus2.close()
+    assert tap2.episodes, f"no episode summary on the new session; scenes seen {len(tap2.scenes)}"
     summary = tap2.episodes[0]
     first_step = min(tap2.scenes) if tap2.scenes else None
     print(
@@ -472,5 +474,5 @@ def test_peers_reconnect_when_the_listener_restarts(tmp_path):
     assert reconnected and reconnect_s <= 10.0
     assert first_step is not None and first_step > closed_step + 10
     assert not alive_after
-    assert summary.deadline_misses == 0 and summary.reason == "time_limit" and summary.steps == 120
-    assert max(tap2.plans) >= summary.steps - 1
+    assert summary.deadline_misses == 0 and summary.reason == "time_limit"
+    assert summary.steps == int(duration * 10) and max(tap2.plans) >= summary.steps - 1

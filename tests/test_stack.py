@@ -212,7 +212,13 @@ def test_style_decisions_reach_the_planner_and_expire_when_style_dies(tmp_path):
         assert not bus.wait_alive(["planner", "style"], 60)
         sim = spawn("sim", endpoint, "--duration", "25", log_path=tmp_path / "sim.log")
         deadline = time.monotonic() + 180
+        frame = None
         while time.monotonic() < deadline and sim.poll() is None:
+            if frame is None and latest and latest[-1].sim_time_s >= 2.0:
+                from services.common.wire import CameraFrame
+
+                frame = bus.query(bus.topic_key("sim/camera_latest"), CameraFrame, timeout_s=5.0)
+                assert frame is not None and frame.jpeg[:2] == b"\xff\xd8" and frame.width == 560
             if killed_at is None and latest and latest[-1].sim_time_s >= 11.0:
                 os.killpg(style.pid, signal.SIGKILL)
                 killed_at = latest[-1].sim_time_s
@@ -229,8 +235,9 @@ def test_style_decisions_reach_the_planner_and_expire_when_style_dies(tmp_path):
     for d in accepted:
         expected = W.apply(W.BASE_WEIGHTS, d.adjustments)
         step = int(round(d.sim_time_s * 10))
-        # the planner runs on: within 1 s of sim time those weights are in force
-        later = [plans[k] for k in range(step, step + 10) if k in plans]
+        # the planner never waits: the answer lands after its wall-clock latency, which in
+        # lockstep is a few sim steps later; within 3 s of sim time those weights are in force
+        later = [plans[k] for k in range(step, step + 30) if k in plans]
         assert any(p.weights == expected and p.style == d.style for p in later), d
     last = max(times)
     steps = sorted(plans)
