@@ -114,12 +114,11 @@ def running(pid: int) -> bool:
 
 def processes_using(endpoint: str) -> list[str]:
     """Processes (other than this one) whose command line names ``endpoint``: one test's stack."""
-    port_arg = endpoint
     found = []
     for entry in os.listdir("/proc"):
         if entry.isdigit() and int(entry) != os.getpid() and running(int(entry)):
             argv = cmdline(int(entry))
-            if port_arg in argv:
+            if endpoint in argv:
                 found.append(f"{entry}: {' '.join(argv)}")
     return found
 

@@ -242,7 +242,7 @@ def test_style_decisions_reach_the_planner_and_expire_when_style_dies(tmp_path):
     last = max(times)
     steps = sorted(plans)
     assert steps == list(range(steps[0], steps[-1] + 1)), "planner missed a cycle"
-    after = [plans[k] for k in steps if plans[k].sim_time_s > last + ttl + 0.2]
+    after = [plans[k] for k in steps if plans[k].sim_time_s > last + ttl + 1.0]  # TTL runs from receipt
     assert after and all(p.weights == W.BASE_WEIGHTS and p.style == "" for p in after)
     assert plans[steps[-1]].sim_time_s >= 24.9
 

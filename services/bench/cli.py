@@ -13,7 +13,7 @@ from pathlib import Path
 
 import os
 
-BENCHES = ("bus", "planner", "all")
+BENCHES = ("bus", "planner", "all", "soak")  # soak is long: not part of "all"
 
 
 def machine() -> dict:
@@ -26,6 +26,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--messages", type=int, default=2000, help="bus hop messages")
     parser.add_argument("--duration", type=float, default=30.0, help="sim seconds for stack vs in-process")
     parser.add_argument("--iters", type=int, default=300, help="planner cycles per variant")
+    parser.add_argument("--minutes", type=float, default=10.0, help="soak: wall minutes")
+    parser.add_argument("--realtime", action="store_true", help="soak: sim in real-time mode")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -42,6 +44,12 @@ def run(args: argparse.Namespace) -> int:
         planner = run_planner_bench(args.iters)
         print_planner(planner)
         result.update(planner)
+    if args.which == "soak":
+        from services.bench.soak import print_report as print_soak, run_soak
+
+        soak = run_soak(args.minutes, args.realtime)
+        print_soak(soak)
+        result["soak"] = soak
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(result, indent=2))

@@ -8,8 +8,8 @@ listening session on the launcher's endpoint sums the sim's episode summaries (t
 launcher prints none when it is stopped early), so the deadline misses counted include the
 episode cut short at the end. The launcher is then stopped with SIGINT, as with Ctrl-C.
 
-Per service the report gives RSS at the first sample after a warm-up (imports, the first
-episode's caches), at the end, the growth in % and its linear trend in MB/min, and fds at
+Per service the report gives RSS at the first sample (t0), at the first sample after a
+warm-up (imports, the first episodes' caches: "start"), at the end, the growth in % and its linear trend in MB/min, and fds at
 start and end. Figures from a loaded machine vary; nothing here asserts.
 """
 
@@ -37,6 +37,10 @@ REPO = Path(__file__).resolve().parents[2]
 
 #: Episode length (sim s); the launcher gets more episodes than the run can finish.
 EPISODE_S = 30.0
+
+#: Default warm-up (wall s) before the "start" sample: the launcher's first episode reports
+#: import the evaluation code and its memory settles after about three lockstep episodes.
+WARMUP_S = 30.0
 
 
 def _free_endpoint() -> str:
@@ -144,12 +148,13 @@ def run_soak(
 ) -> dict:
     """Run the stack for ``duration_min`` minutes of wall time and sample it; see the module doc.
 
-    ``warmup_s`` (default ``sample_s``): the "start" figures are the first sample taken at
-    least this long after the sim started. Returns the report as a dict.
+    ``warmup_s`` (default :data:`WARMUP_S`, at least ``sample_s``): the "start" figures are
+    the first sample taken at least this long after the sim started. Returns the report as a
+    dict (with every sample).
     """
     if duration_min <= 0 or sample_s <= 0:
         raise ValueError("duration_min and sample_s must be positive")
-    warmup_s = sample_s if warmup_s is None else warmup_s
+    warmup_s = max(WARMUP_S, sample_s) if warmup_s is None else warmup_s
     duration_s = duration_min * 60.0
     mode = "realtime" if realtime else "lockstep"
     endpoint = _free_endpoint()
@@ -201,9 +206,8 @@ def run_soak(
                     done = tally.snapshot()
                     bar.set_postfix(episodes=len(done), misses=sum(e["deadline_misses"] for e in done),
                                     rss_mb=f"{sum(s['rss_kb'] for s in services.values()) / 1024:.0f}")
-            if bar is not None:
-                bar.n = min(round(now - t0), bar.total)
-                bar.refresh()
+            if bar is not None and min(int(now - t0), bar.total) > bar.n:
+                bar.update(min(int(now - t0), bar.total) - bar.n)
             time.sleep(min(0.5, max(next_at - time.monotonic(), 0.01)))
         if failed is None:
             samples.append({"t_s": round(time.monotonic() - t0, 1), "services": sample(proc.pid)})
