@@ -50,3 +50,24 @@ def test_box_overlap_touching_rotated_and_separate():
 def test_distance_to_polyline_is_clamped():
     poly = np.array([[0.0, 0.0], [10.0, 0.0]])
     np.testing.assert_allclose(G.distance_to_polyline(np.array([[15.0, 0.0], [5.0, -3.0]]), poly), [5.0, 3.0])
+
+
+def test_sparse_box_overlap_equals_the_dense_test():
+    rng = np.random.default_rng(0)
+    centers = rng.uniform(-10, 10, size=(400, 2))
+    a = G.box_corners(centers, rng.uniform(-3, 3, 400), rng.uniform(1, 8, 400), rng.uniform(1, 3, 400))
+    b = G.box_corners(rng.uniform(-10, 10, size=(400, 2)), rng.uniform(-3, 3, 400),
+                      rng.uniform(1, 8, 400), rng.uniform(1, 3, 400))
+    dense = G.boxes_overlap(a, b)
+    assert 0 < dense.sum() < 400
+    np.testing.assert_array_equal(G.boxes_overlap_sparse(a, b), dense)
+
+
+def test_distance_to_polylines_matches_one_at_a_time():
+    rng = np.random.default_rng(1)
+    lines = [np.cumsum(rng.normal(size=(n, 2)) * 5, axis=0) for n in (5, 12, 2)]
+    pts = rng.uniform(-20, 20, size=(7, 3, 2))
+    many = G.distance_to_polylines(pts, lines)
+    assert many.shape == (3, 7, 3)
+    for i, line in enumerate(lines):
+        np.testing.assert_allclose(many[i], G.distance_to_polyline(pts, line), atol=1e-9)

@@ -203,3 +203,43 @@ def distance_to_polyline(points: np.ndarray, polyline: np.ndarray) -> np.ndarray
     t = np.clip(np.einsum("psk,sk->ps", rel, seg) / seg_len2, 0.0, 1.0)
     nearest = a[None] + t[..., None] * seg[None]
     return np.linalg.norm(flat[:, None, :] - nearest, axis=-1).min(axis=1).reshape(pts.shape[:-1])
+
+
+def boxes_overlap_sparse(corners_a: np.ndarray, corners_b: np.ndarray) -> np.ndarray:
+    """:func:`boxes_overlap` with a bounding-circle pre-filter: the separating-axis test runs
+    only on pairs whose circumscribed circles intersect (same result, far fewer pairs).
+    Only the centres and radii are broadcast; the corners of the near pairs are gathered."""
+    a = np.asarray(corners_a, dtype=float)
+    b = np.asarray(corners_b, dtype=float)
+    ca, cb = a.mean(axis=-2), b.mean(axis=-2)  # (..., 2)
+    ra = np.linalg.norm(a - ca[..., None, :], axis=-1).max(axis=-1)
+    rb = np.linalg.norm(b - cb[..., None, :], axis=-1).max(axis=-1)
+    near = np.linalg.norm(ca - cb, axis=-1) <= ra + rb  # broadcast shape
+    out = np.zeros(near.shape, dtype=bool)
+    if near.any():
+        shape = near.shape + (4, 2)
+        out[near] = boxes_overlap(np.broadcast_to(a, shape)[near], np.broadcast_to(b, shape)[near])
+    return out
+
+
+def distance_to_polylines(points: np.ndarray, polylines: list[np.ndarray]) -> np.ndarray:
+    """:func:`distance_to_polyline` for several polylines at once: (L, ...) distances.
+
+    Shorter polylines are padded by repeating their last point (a zero-length segment adds
+    no closer point), so all are evaluated in one vectorised pass.
+    """
+    if not polylines:
+        raise ValueError("need at least one polyline")
+    pts = np.asarray(points, dtype=float)
+    flat = pts.reshape(-1, 2)  # (P, 2)
+    m = max(len(p) for p in polylines)
+    poly = np.stack([np.concatenate([p, np.repeat(p[-1:], m - len(p), axis=0)]) for p in
+                     (np.asarray(q, dtype=float) for q in polylines)])  # (L, M, 2)
+    a = poly[:, :-1]  # (L, S, 2)
+    seg = poly[:, 1:] - a
+    seg_len2 = np.maximum(np.einsum("lsk,lsk->ls", seg, seg), 1e-12)
+    rel = flat[None, :, None, :] - a[:, None, :, :]  # (L, P, S, 2)
+    t = np.clip(np.einsum("lpsk,lsk->lps", rel, seg) / seg_len2[:, None, :], 0.0, 1.0)
+    diff = rel - t[..., None] * seg[:, None, :, :]
+    dist = np.sqrt(np.einsum("lpsk,lpsk->lps", diff, diff)).min(axis=-1)  # (L, P)
+    return dist.reshape((len(polylines),) + pts.shape[:-1])

@@ -266,18 +266,18 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S)
             np.broadcast_to(ctx.agents_length[:, None], agent_heading.shape),
             np.broadcast_to(ctx.agents_width[:, None], agent_heading.shape),
         )[None]  # (1, A, T, 4, 2)
-        inflated = ego_boxes(points, ctx.ego_length_m, ctx.ego_width_m, dt_s)
-        bare = ego_boxes(points, ctx.ego_length_m, ctx.ego_width_m, dt_s, inflate=False)
-        margin_hit = geo.boxes_overlap(inflated[:, None], agents).any(axis=1)  # (N, T)
-        contact = geo.boxes_overlap(bare[:, None], agents).any(axis=1)
+        inflated = ego_boxes(points, ctx.ego_length_m, ctx.ego_width_m, dt_s)[:, None]  # (N, 1, T, 4, 2)
+        bare = ego_boxes(points, ctx.ego_length_m, ctx.ego_width_m, dt_s, inflate=False)[:, None]
+        hit = geo.boxes_overlap_sparse(inflated, agents)  # (N, A, T)
+        # the bare box lies inside the inflated one: test it only where the inflated one hit
+        touch = np.zeros_like(hit)
+        if hit.any():
+            bare_b, agents_b = np.broadcast_arrays(bare, agents)
+            touch[hit] = geo.boxes_overlap(bare_b[hit], agents_b[hit])
+        margin_hit = hit.any(axis=1)  # (N, T)
+        contact = touch.any(axis=1)
     if ctx.lanes:
-        dist = np.stack(
-            [
-                geo.distance_to_polyline(points, lane) - hw
-                for lane, hw in zip(ctx.lanes, ctx.lane_half_widths)
-            ],
-            axis=0,
-        )  # (L, N, T)
+        dist = geo.distance_to_polylines(points, ctx.lanes) - ctx.lane_half_widths[:, None, None]  # (L, N, T)
         offroad = dist.min(axis=0) > OFFROAD_TOLERANCE_M
     return CollisionCheck(margin_hit=margin_hit, contact=contact, offroad=offroad)
 
