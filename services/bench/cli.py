@@ -13,7 +13,7 @@ from pathlib import Path
 
 import os
 
-BENCHES = ("bus", "planner", "all", "soak")  # soak is long: not part of "all"
+BENCHES = ("bus", "planner", "style", "all", "soak")  # soak is long: not part of "all"
 
 
 def machine() -> dict:
@@ -44,6 +44,12 @@ def run(args: argparse.Namespace) -> int:
         planner = run_planner_bench(args.iters)
         print_planner(planner)
         result.update(planner)
+    if args.which in ("style", "all"):
+        from services.bench.style import print_report as print_style, run_style_bench
+
+        style = run_style_bench()
+        print_style(style)
+        result.update(style)
     if args.which == "soak":
         from services.bench.soak import print_report as print_soak, run_soak
 
