@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import os
 import sys
@@ -32,7 +31,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from services.eval.closed_loop import PLANNERS, evaluate
-    from services.eval.report import table
+    from services.eval.report import table, write_reports
     from services.sim.scenarios import SCENARIOS, ScenarioError, get_scenario
 
     if args.open_loop:
@@ -83,10 +82,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             reports.append(report)
     print(table(reports))
     if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(reports[0] if len(reports) == 1 else {"runs": reports}, indent=2))
-        print(f"wrote {out}")
+        print(f"wrote {write_reports(reports, args.out)}")
     return 0
 
 

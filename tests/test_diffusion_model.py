@@ -20,12 +20,7 @@ TINY = dict(down_dims=(16, 32), time_embed_dim=16, scene_dim=16, history_dim=16,
             agent_embed_dim=16, attn_heads=2)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def random_arrays(n: int, seed: int = 0, spec: FeatureSpec = FeatureSpec()) -> dict[str, np.ndarray]:

@@ -44,12 +44,7 @@ def train_tiny_checkpoint(path, epochs: int = 2) -> None:
     save_checkpoint(path, model, data_hash="synthetic", metrics=metrics)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

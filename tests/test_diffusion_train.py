@@ -26,12 +26,7 @@ CONFIG = PlannerConfig(down_dims=(16, 32), time_embed_dim=32, history_dim=16, ki
                        use_scene=False)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def straight_line_data(n: int, seed: int, spec: FeatureSpec = FeatureSpec()) -> dict[str, np.ndarray]:

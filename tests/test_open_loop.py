@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from services.eval.collect import collect_episode
 from services.eval.open_loop import (
@@ -22,12 +21,7 @@ T = 0.5 * np.arange(1, 7)
 STRAIGHT = np.stack([20.0 * T, np.zeros(6)], axis=1)  # 20 m/s straight ahead, (6, 2)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_l2_zero_for_the_target_and_measured_at_waypoints_2_4_6():

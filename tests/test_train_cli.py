@@ -7,7 +7,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from services.cli import main
 from services.eval.collect import collect_episode
@@ -17,12 +16,7 @@ from services.planner.diffusion.dataset import dataset_hash, load_npz_dataset
 from services.planner.diffusion.features import FEATURE_KEYS
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -748,6 +748,24 @@ def open_from_args(args: argparse.Namespace) -> Bus:
     )
 
 
+def run_service(args: argparse.Namespace, name: str, build: Callable[[Bus], Any]) -> int:
+    """A service's life on the bus, the same for every service: open the session (a bad
+    config or endpoint is one line), ``build(bus)`` the service (it has ``stop``, a
+    threading.Event, and ``run() -> int``), stop on SIGINT/SIGTERM (or when the launcher that
+    started it is gone), declare its liveliness token, run it, and close the session."""
+    try:
+        bus = open_from_args(args)
+    except BusError as exc:
+        raise SystemExit(f"comdrive {name}: {exc}") from None
+    try:
+        service = build(bus)
+        install_signal_handlers(service.stop)
+        bus.declare_alive(name)
+        return service.run()
+    finally:
+        bus.close()
+
+
 # ----------------------------------------------------------------------------------- bus
 class Bus:
     """A zenoh session with typed helpers. Create with :func:`open_session`; close it.

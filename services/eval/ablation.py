@@ -19,7 +19,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 from services.eval.collect import expert_samples
 from services.eval.open_loop import _Totals, read_test_split, sample_metrics

@@ -46,6 +46,15 @@ class EpisodeRecord:
     steps: int = 0
     styles: list[str | None] = dataclasses.field(default_factory=list)
 
+    def add_scene(self, scene: SceneState) -> None:
+        """Record the ego's state of one step."""
+        self.xs.append(scene.ego.x_m)
+        self.ys.append(scene.ego.y_m)
+        self.headings.append(scene.ego.heading_rad)
+        self.speeds.append(scene.ego.speed_mps)
+        self.crashed |= scene.crashed
+        self.offroad |= not scene.on_road
+
     def kinematics(self) -> M.Kinematics:
         return M.kinematics_from_states(np.array(self.speeds), np.array(self.headings), self.dt_s)
 
@@ -78,12 +87,7 @@ def run_episode(
     weights, style = None, None
     try:
         while True:
-            record.xs.append(scene.ego.x_m)
-            record.ys.append(scene.ego.y_m)
-            record.headings.append(scene.ego.heading_rad)
-            record.speeds.append(scene.ego.speed_mps)
-            record.crashed |= scene.crashed
-            record.offroad |= not scene.on_road
+            record.add_scene(scene)
             if on_step is not None:
                 on_step(scene)
             if sim.done:

@@ -330,6 +330,7 @@ def run_from_args(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from services.planner.diffusion.checkpoint import CheckpointError
+    from services.eval.report import write_reports
 
     if not getattr(args, "data", None):
         raise SystemExit("comdrive eval --open-loop: --data DIR is required (a `comdrive collect` output)")
@@ -354,8 +355,5 @@ def run_from_args(args: argparse.Namespace) -> int:
                 bar.close()
     print_table(reports)
     if args.out:
-        out = Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(reports[0] if len(reports) == 1 else {"runs": reports}, indent=2))
-        print(f"wrote {out}")
+        print(f"wrote {write_reports(reports, args.out)}")
     return 0

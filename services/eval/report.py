@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Sequence
+from pathlib import Path
 
 EVAL_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("scenario", "scenario", "s"),
@@ -57,3 +59,11 @@ def table(
     lines = [fmt_row(header), fmt_row(["-" * w for w in widths])]
     lines += [fmt_row(r) for r in body]
     return "\n".join(lines)
+
+
+def write_reports(reports: Sequence[dict], path: str | Path) -> Path:
+    """Write one report as itself, several as ``{"runs": [...]}``; returns the path."""
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(reports[0] if len(reports) == 1 else {"runs": list(reports)}, indent=2))
+    return out

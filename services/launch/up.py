@@ -189,12 +189,7 @@ def episode_report(
         dt_s=scenes[1].sim_time_s - scenes[0].sim_time_s if len(scenes) > 1 else 0.1,
     )
     for scene in scenes:
-        record.xs.append(scene.ego.x_m)
-        record.ys.append(scene.ego.y_m)
-        record.headings.append(scene.ego.heading_rad)
-        record.speeds.append(scene.ego.speed_mps)
-        record.crashed |= scene.crashed
-        record.offroad |= not scene.on_road
+        record.add_scene(scene)
     record.steps = summary.steps
     record.plans = [np.asarray(p.candidates[p.selected], dtype=float) for p in plans]
     record.latencies_ms = [p.cycle_latency_ms for p in plans]

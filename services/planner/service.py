@@ -130,23 +130,6 @@ def run(args: argparse.Namespace) -> int:
         cycle = build_cycle(args)  # load the model before joining the bus
     except ValueError as exc:  # CheckpointError (a bad or tampered checkpoint), bad options
         raise SystemExit(f"comdrive planner: {exc}") from None
-    try:
-        bus = busmod.open_from_args(args)
-    except busmod.BusError as exc:  # a bad --zenoh-config or endpoint: one line, no traceback
-        raise SystemExit(f"comdrive planner: {exc}") from None
-    service = PlannerService(bus, cycle, args.planner, args.weights_ttl_s)
-    busmod.install_signal_handlers(service.stop)
-    bus.declare_alive("planner")
-    try:
-        return service.run()
-    finally:
-        bus.close()
-
-
-if __name__ == "__main__":
-    import sys
-
-    parser = argparse.ArgumentParser(prog="comdrive planner")
-    add_arguments(parser)
-    logging.basicConfig(level=logging.INFO)
-    sys.exit(run(parser.parse_args()))
+    return busmod.run_service(
+        args, "planner", lambda bus: PlannerService(bus, cycle, args.planner, args.weights_ttl_s)
+    )

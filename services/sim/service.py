@@ -196,23 +196,4 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"comdrive sim: {exc}") from None
     if args.episodes < 1:
         raise SystemExit("comdrive sim: --episodes must be >= 1")
-    try:
-        bus = busmod.open_from_args(args)
-    except busmod.BusError as exc:  # a bad --zenoh-config or endpoint: one line, no traceback
-        raise SystemExit(f"comdrive sim: {exc}") from None
-    service = SimService(bus, args)
-    busmod.install_signal_handlers(service.stop)
-    bus.declare_alive("sim")
-    try:
-        return service.run()
-    finally:
-        bus.close()
-
-
-if __name__ == "__main__":
-    import sys
-
-    parser = argparse.ArgumentParser(prog="comdrive sim")
-    add_arguments(parser)
-    logging.basicConfig(level=logging.INFO)
-    sys.exit(run(parser.parse_args()))
+    return busmod.run_service(args, "sim", lambda bus: SimService(bus, args))

@@ -114,23 +114,6 @@ def run(args: argparse.Namespace) -> int:
     except (ValueError, FewShotError, PromptTemplateError) as exc:
         raise SystemExit(f"comdrive style: {exc}") from None
     try:
-        bus = busmod.open_from_args(args)
-    except busmod.BusError as exc:  # a bad --zenoh-config or endpoint: one line, no traceback
-        raise SystemExit(f"comdrive style: {exc}") from None
-    service = StyleService(bus, stream, args.mode)
-    busmod.install_signal_handlers(service.stop)
-    bus.declare_alive("style")
-    try:
-        return service.run()
+        return busmod.run_service(args, "style", lambda bus: StyleService(bus, stream, args.mode))
     finally:
         backend.close()
-        bus.close()
-
-
-if __name__ == "__main__":
-    import sys
-
-    parser = argparse.ArgumentParser(prog="comdrive style")
-    add_arguments(parser)
-    logging.basicConfig(level=logging.INFO)
-    sys.exit(run(parser.parse_args()))

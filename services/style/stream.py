@@ -157,20 +157,23 @@ class StyleStream:
         self.rejected += 1
         self.rejections[code] += 1
         log.warning("style answer %d rejected (%s): %s", request.seq, code, reason)
+        return self._message(
+            request, raw, latency_s, model, style="", adjustments=[], rationale="",
+            accepted=False, rejection_reason=f"{code}: {reason}",
+        )
+
+    def _message(self, request: _Request, raw: str, latency_s: float, model: str, **verdict) -> StyleDecision:
+        """The decision message of ``request``; ``verdict`` holds the answer-dependent fields."""
         return StyleDecision(
             seq=request.seq,
             sim_time_s=request.sim_time_s,
-            style="",
-            adjustments=[],
-            rationale="",
             backend=self.backend_url,
             model=model,
             prompt_hash=request.prompt_hash,
             latency_s=max(latency_s, 0.0),
             raw_answer=raw[:4000],
             question=request.question,
-            accepted=False,
-            rejection_reason=f"{code}: {reason}",
+            **verdict,
         )
 
     def _accept(
@@ -178,19 +181,9 @@ class StyleStream:
     ) -> tuple[StyleDecision, WeightUpdate]:
         self.accepted += 1
         self.update_seq += 1
-        message = StyleDecision(
-            seq=request.seq,
-            sim_time_s=request.sim_time_s,
-            style=decision.style,
-            adjustments=list(decision.adjustments),
-            rationale=decision.rationale,
-            backend=self.backend_url,
-            model=model,
-            prompt_hash=request.prompt_hash,
-            latency_s=max(latency_s, 0.0),
-            raw_answer=raw[:4000],
-            question=request.question,
-            accepted=True,
+        message = self._message(
+            request, raw, latency_s, model, style=decision.style,
+            adjustments=list(decision.adjustments), rationale=decision.rationale, accepted=True,
         )
         update = WeightUpdate(
             seq=self.update_seq,
