@@ -248,6 +248,21 @@ ESCAPES = {
                                                "only name files inside"),
     "include_parent": ("{% include '../pyproject.toml' %}", "template '../pyproject.toml' not found"),
     "include_abs": ("{% include '/etc/passwd' %}", "template '/etc/passwd' not found"),
+    # resource exhaustion: each would allocate a gigabyte or spin for minutes
+    "repeat_string": ("{{ 'a' * 10**9 }}", "sandbox violation: repetition longer than 100000"),
+    "repeat_list": ("{{ ([1] * 10**8)|length }}", "sandbox violation: repetition longer than 100000"),
+    "huge_power": ("{{ 2 ** 100000000 }}", "sandbox violation: exponents above 64"),
+    "center_filter": ("{{ 'a'|center(10**9) }}", "sandbox violation: numbers above 100000"),
+    "center_method": ("{{ 'a'.center(10**9) }}", "sandbox violation: numbers above 100000"),
+    "doubling": ("{% set s = namespace(v='ab') %}{% for i in range(40) %}{% set s.v = s.v ~ s.v %}"
+                 "{% endfor %}{{ s.v|length }}", "sandbox violation: "),
+    "doubling_set": ("{% set a = 'ab' %}" + "{% set a = a ~ a %}" * 40 + "{{ a|length }}",
+                     "sandbox violation: values longer than 100000"),
+    "format_width": ("{{ '%01000000000d' % 1 }}", "sandbox violation: format widths above 100000"),
+    "format_method": ("{{ '{:>1000000000}'.format(1) }}", "sandbox violation: format widths above"),
+    "format_filter": ("{{ '%01000000000d'|format(1) }}", "sandbox violation: format widths above"),
+    "nested_ranges": ("{% for i in range(100000) %}{% for j in range(100000) %}{% endfor %}{% endfor %}",
+                      "sandbox violation: range() calls of one render may yield at most 100000"),
 }
 INJECT_AT_LINE = 7  # a plain-text line of prompts/system.md.j2
 
@@ -269,6 +284,17 @@ def test_prompt_template_cannot_escape_the_sandbox(case: str, tmp_path: Path) ->
     assert err.value.file == str(system) and err.value.line == INJECT_AT_LINE
     assert expected in message, message
     assert not marker.exists()
+
+
+def test_prompt_longer_than_the_limit_is_one_line(tmp_path: Path) -> None:
+    directory = tmp_path / "prompts"
+    shutil.copytree(DEFAULT_TEMPLATE_DIR, directory)
+    system = directory / "system.md.j2"
+    system.write_text(system.read_text() + "{% for i in range(20000) %}0123456789{% endfor %}\n")
+    with pytest.raises(PromptTemplateError) as err:
+        PromptBuilder(directory).render_system()
+    assert one_line(str(err.value)) == (
+        f"{system}: sandbox violation: rendered prompt has more than 100000 characters")
 
 
 # ---------------------------------------------------------------------- image limits

@@ -121,6 +121,33 @@ def test_leaving_the_road_collides():
     assert S.collision_check(straight(20.0)[None], ctx).c_coll[0] == 0.0
 
 
+def test_outer_road_edge_keeps_a_margin_but_shared_lane_edges_do_not():
+    ctx = road_ctx(lanes=(0.0, 4.0))  # two lanes: outer edges at y = -2 and y = 6, shared at 2
+    ys = [0.0, -1.6, -1.8, -2.1, 2.0, 1.9, 5.8]
+    check = S.collision_check(np.stack([straight(20.0, y=y) for y in ys]), ctx)
+    edge, off = check.edge_hit.all(axis=1), check.offroad.all(axis=1)
+    assert list(edge) == [False, False, True, False, False, False, True]
+    assert list(off) == [False, False, False, True, False, False, False]
+    assert list(check.c_coll) == [0, 0, 1, 1, 0, 0, 1]
+    # the margin is soft: a candidate inside it beats one off the road when both collide
+    assert np.isinf(check.first_contact_s()[2]) and check.first_contact_s()[3] == DT
+
+
+def test_fallback_candidates_win_only_when_every_own_candidate_collides():
+    ctx = road_ctx(agents=[(30.0, 0.0, 0.0)])  # a stopped car 30 m ahead in the ego lane
+    brake = straight(10.0, accel=-3.3)  # stops within ~15 m
+    smooth_left = straight(20.0, y=-4.0)  # next lane, free
+    # the brake is cheaper than the free own candidate, but a fallback: the own one wins
+    pts = np.stack([straight(20.0), smooth_left, brake])
+    plain = S.score(pts, ctx)
+    withfb = S.score(pts, ctx, fallback_count=1)
+    assert plain.selected == 2 and withfb.selected == 1 and plain.costs["c_coll"][1] == 0
+    # every own candidate collides: the free fallback wins
+    assert S.score(np.stack([straight(20.0), straight(22.0), brake]), ctx, fallback_count=1).selected == 2
+    with pytest.raises(ValueError, match="fallback_count"):
+        S.score(pts, ctx, fallback_count=3)
+
+
 def test_speed_dependent_margin_flags_closing_leader_before_contact():
     # leader 25 m ahead (centre to centre) at 15 m/s; ego holds 25 m/s: bare contact only
     # after ~1.5 s, but the time-gap margin flags it at the first waypoint

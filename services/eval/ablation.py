@@ -59,7 +59,7 @@ class Variant:
 
         if self.planner == "fts":
             return make_proposer("fts")
-        return make_proposer("diffusion", checkpoint=self.checkpoint, n_anchors=self.n_anchors, mode=self.mode)
+        return make_proposer(self.planner, checkpoint=self.checkpoint, n_anchors=self.n_anchors, mode=self.mode)
 
 
 def open_loop(variants: list[Variant], data_dir: str, stride: int, progress=None) -> list[dict]:
@@ -80,8 +80,8 @@ def open_loop(variants: list[Variant], data_dir: str, stride: int, progress=None
                 if v.planner == "fts":
                     candidates = p.propose(sample.scene, ctx)
                 else:
-                    candidates = p.propose_from_features(sample.features, sample.scene)
-                result = score(candidates, ctx)
+                    candidates = p.propose_from_features(sample.features, sample.scene, ctx)
+                result = score(candidates, ctx, fallback_count=p.fallback_count)
                 plan = candidates.mean(axis=0) if v.planner == "diffusion-avg" else candidates[result.selected]
                 totals[v.name].add(sample_metrics(plan, sample), expert)
         if progress:

@@ -190,7 +190,8 @@ def _make_proposer(planner: str, checkpoint, n_anchors: int, mode: str):
         return FixedTrajectorySet()
     from services.planner.diffusion_proposer import DiffusionProposer
 
-    return DiffusionProposer(checkpoint, n_anchors=n_anchors, mode=mode)
+    return DiffusionProposer(checkpoint, n_anchors=n_anchors, mode=mode,
+                             safety_candidates=planner != "diffusion-avg")
 
 
 def run_open_loop(
@@ -244,8 +245,8 @@ def run_open_loop(
             if planner == "fts":
                 candidates = proposer.propose(sample.scene, ctx)
             else:
-                candidates = proposer.propose_from_features(sample.features, sample.scene)
-            result = score(candidates, ctx)
+                candidates = proposer.propose_from_features(sample.features, sample.scene, ctx)
+            result = score(candidates, ctx, fallback_count=proposer.fallback_count)
             plan = candidates.mean(axis=0) if average else candidates[result.selected]
             m = sample_metrics(plan, sample)
             expert = sample_metrics(sample.target, sample)["collision"]

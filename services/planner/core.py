@@ -23,6 +23,9 @@ class Proposer(Protocol):
     """Makes candidate trajectories (N, 6, 2), ego frame, for one scene."""
 
     name: str
+    #: The last ``fallback_count`` candidates are fallbacks (braking members): the scorer takes
+    #: one only when every other candidate collides.
+    fallback_count: int
 
     def reset(self) -> None: ...
 
@@ -36,6 +39,7 @@ class FixedTrajectorySet:
     """The FTS proposer (paper's ablation)."""
 
     name = "fts"
+    fallback_count = 0
 
     def reset(self) -> None:
         pass
@@ -82,12 +86,13 @@ class PlanningCycle:
         start = time.perf_counter()
         ctx = ScoringContext.from_scene(scene)
         candidates = self.proposer.propose(scene, ctx)
-        result = score(candidates, ctx, weights, style)
+        result = score(candidates, ctx, weights, style, fallback_count=self.proposer.fallback_count)
         if self.average_candidates:
             plan = candidates.mean(axis=0)
         else:
             plan = candidates[result.selected]
-        control = track(plan, scene.ego.speed_mps, step=scene.step, config=self.tracker)
+        control = track(plan, scene.ego.speed_mps, step=scene.step, config=self.tracker,
+                        accel_now_mps2=scene.ego.accel_mps2, yaw_rate_now_radps=scene.ego.yaw_rate_radps)
         self.proposer.observe_selected(scene, plan)
         latency_ms = (time.perf_counter() - start) * 1000.0
         return CycleResult(candidates, result, plan, control, latency_ms)
@@ -100,5 +105,7 @@ def make_proposer(name: str, **options) -> Proposer:
     if name in ("diffusion", "diffusion-avg"):
         from services.planner.diffusion_proposer import DiffusionProposer
 
+        if name == "diffusion-avg":  # the mean of the model's candidates only
+            options.setdefault("safety_candidates", False)
         return DiffusionProposer(**options)
     raise ValueError(f"unknown planner {name!r}; valid: fts, diffusion, diffusion-avg, expert")

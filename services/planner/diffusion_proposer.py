@@ -7,6 +7,10 @@ Per cycle::
     features = featurize(scene, history, checkpoint's FeatureSpec)
     plans    = model.predict(features, n_anchors, mode, generator(seed, scene.seed, scene.step))
              -> (n_anchors, 6, 2) float64, ego frame, metres
+    + the FTS braking members (lane keeping at -4 and -7 m/s², ``fts.SAFETY_PROFILES``) unless
+      ``safety_candidates=False``: the scorer always has a way out when every learned candidate
+      collides (DESIGN.md, scorer). They are the proposer's ``fallback_count`` last candidates, which
+      the scorer takes only then; the selected one becomes history like any other plan.
 
 History is what the data collector feeds in training (the expert's futures from 5 and 10 steps
 back, ``services.eval.collect.HISTORY_OFFSETS_STEPS``), made here from the plans the planning
@@ -32,6 +36,7 @@ from services.common.messages import SceneState
 from services.planner.diffusion.checkpoint import CheckpointError, load_checkpoint
 from services.planner.diffusion.features import HistoryPlan, featurize
 from services.planner.diffusion.policy import DiffusionPlanner
+from services.planner import fts
 from services.planner.scorer import ScoringContext
 
 log = logging.getLogger(__name__)
@@ -81,7 +86,8 @@ class DiffusionProposer:
     loaded :class:`DiffusionPlanner`. ``mode``: "ddim" (DDIM-10 from noise) or "truncated" (2 steps
     from noised k-means anchors). ``threads``: torch intra-op threads, set once here (None: leave
     torch's setting alone). ``reference``: run the eager reference path instead of the fast one
-    (same candidates, slower; for benchmarks).
+    (same candidates, slower; for benchmarks). ``safety_candidates``: append the FTS braking
+    members to the model's candidates (see the module docstring).
     """
 
     name = "diffusion"
@@ -94,6 +100,7 @@ class DiffusionProposer:
         seed: int = 0,
         threads: int | None = 1,
         reference: bool = False,
+        safety_candidates: bool = True,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"diffusion sampler must be one of {', '.join(MODES)}, got {mode!r}")
@@ -115,6 +122,8 @@ class DiffusionProposer:
         self.mode = mode
         self.seed = int(seed)
         self.reference = reference
+        self.safety_candidates = safety_candidates
+        self.fallback_count = len(fts.SAFETY_PROFILES) if safety_candidates else 0
         self._plans: dict[int, HistoryPlan] = {}  # step -> the plan selected at that step
 
     # ------------------------------------------------------------------ Proposer protocol
@@ -123,10 +132,10 @@ class DiffusionProposer:
         self._plans.clear()
 
     def propose(self, scene: SceneState, ctx: ScoringContext | None = None) -> np.ndarray:
-        """Candidates (n_anchors, 6, 2) float64, ego frame of ``scene``, metres."""
+        """Candidates (n_anchors [+ 2 safety], 6, 2) float64, ego frame of ``scene``, metres."""
         if self._plans and max(self._plans) > scene.step:
             self.reset()  # plans from later steps: a new episode nobody told us about
-        return self.propose_from_features(featurize(scene, self.history_for(scene), self.spec), scene)
+        return self.propose_from_features(featurize(scene, self.history_for(scene), self.spec), scene, ctx)
 
     def observe_selected(self, scene: SceneState, plan: np.ndarray) -> None:
         """Remember the executed plan (6, 2), ego frame of ``scene``, with that cycle's pose and time."""
@@ -156,9 +165,16 @@ class DiffusionProposer:
         """The start-noise generator of this cycle (depends on seed, scene.seed, scene.step only)."""
         return torch.Generator().manual_seed(cycle_seed(self.seed, scene.seed, scene.step))
 
-    def propose_from_features(self, features: Mapping[str, np.ndarray], scene: SceneState) -> np.ndarray:
+    def propose_from_features(self, features: Mapping[str, np.ndarray], scene: SceneState,
+                              ctx: ScoringContext | None = None) -> np.ndarray:
         """Candidates for precomputed ``featurize`` output (the open-loop eval feeds the expert's
         history this way); the noise is still this cycle's (``scene.seed``, ``scene.step``)."""
         predict = self.model.predict_eager_reference if self.reference else self.model.predict
         plans = predict(features, n_anchors=self.n_anchors, mode=self.mode, generator=self.generator(scene))
-        return plans[0].numpy().astype(np.float64)  # (n_anchors, 6, 2)
+        plans = plans[0].numpy().astype(np.float64)  # (n_anchors, 6, 2)
+        if not self.safety_candidates:
+            return plans
+        ctx = ctx if ctx is not None else ScoringContext.from_scene(scene)
+        width = scene.lanes[scene.ego_lane].width_m if scene.lanes else 4.0
+        brakes = fts.propose(ctx, scene.ego.speed_mps, lane_width_m=width, profiles=fts.SAFETY_PROFILES)
+        return np.concatenate([plans, brakes], axis=0)

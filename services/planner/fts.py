@@ -27,6 +27,11 @@ PROFILES: tuple[tuple[str, int, float], ...] = (
     ("right", 1, 0.0),
 )
 NAMES: tuple[str, ...] = tuple(p[0] for p in PROFILES)
+#: The braking members, appended to every learned candidate set (DESIGN: keep an emergency-braking
+#: candidate in every set) so that the scorer always has a way out when the model proposes none.
+SAFETY_PROFILES: tuple[tuple[str, int, float], ...] = tuple(
+    p for p in PROFILES if p[0] in ("keep_brake", "emergency")
+)
 
 
 def quintic_lateral(
@@ -63,8 +68,9 @@ def propose(
     lane_width_m: float = 4.0,
     lane_change_s: float = 4.0,
     dt_s: float = DT_S,
+    profiles: tuple[tuple[str, int, float], ...] = PROFILES,
 ) -> np.ndarray:
-    """The 8 FTS candidates, (8, HORIZON, 2) ego frame, metres."""
+    """One candidate per profile (default the 8 FTS ones), (len(profiles), HORIZON, 2) ego frame, m."""
     t = dt_s * np.arange(1, HORIZON + 1)  # (T,)
     s0, l0 = geo.project_to_polyline(np.zeros(2), ctx.reference)
     s0, l0 = float(s0), float(l0)
@@ -72,8 +78,8 @@ def propose(
     # at the projection gives the relative heading
     s1, l1 = geo.project_to_polyline(np.array([1.0, 0.0]), ctx.reference)
     dl0 = float(l1 - l0) * speed_mps  # (dl per metre of ego travel) × speed
-    out = np.empty((len(PROFILES), HORIZON, 2))
-    for k, (_, lane_shift, accel) in enumerate(PROFILES):
+    out = np.empty((len(profiles), HORIZON, 2))
+    for k, (_, lane_shift, accel) in enumerate(profiles):
         v_cap = ctx.speed_max_mps if accel > 0 else np.inf
         v = np.clip(speed_mps + accel * t, 0.0, max(v_cap, speed_mps))
         # distance = integral of the clipped speed profile (exact for piecewise-linear v)

@@ -26,7 +26,9 @@ By the chain rule that expression equals d²l/dt² exactly, which is what we eva
 defined when ṡ → 0, where dl/ds does not).
 
 Collision (C_coll ∈ {0, 1}): oriented-box overlap of the ego at each waypoint with every
-agent predicted at constant velocity, or a waypoint off the drivable road. The ego box is
+agent predicted at constant velocity, or a waypoint off the drivable road or within
+``EDGE_MARGIN_M`` of its outer edge (the sim counts the ego off-road once its centre leaves every
+lane; without the margin, tracking error takes a plan that grazes the edge off). The ego box is
 inflated forward by a speed-dependent margin ``d0 + τ·v`` (a time gap to the vehicle ahead):
 bare overlap inside a 3 s constant-velocity horizon flags a closing leader only when it is
 already too late to brake comfortably.
@@ -53,8 +55,11 @@ DIS_NORMALISER_S = 1.0
 MARGIN_D0_M = 2.0
 MARGIN_TIME_GAP_S = 1.0
 MARGIN_LATERAL_M = 0.2
-#: A waypoint whose centre is further than half a lane width + this from every lane is off-road.
-OFFROAD_TOLERANCE_M = 0.3
+#: Off-road, as the sim counts it: the ego centre further than half a lane width from every lane
+#: centreline (highway-env's ``on_road``). Edge margin: a waypoint whose centre lies within this of
+#: the road's OUTER edge violates the margin (C_coll = 1), as the inflated box does for agents. An
+#: edge shared by two lanes is not an outer edge: a point there is within half a width + this of both.
+EDGE_MARGIN_M = 0.3
 
 COST_NAMES: tuple[str, ...] = ("c_coll", "c_dis", "c_dev", "c_speed", "c_lat", "c_lon", "c_cent")
 #: Which weight multiplies which cost.
@@ -234,12 +239,18 @@ class CollisionCheck:
 
     margin_hit: np.ndarray  # (N, T) inflated ego box overlaps an agent
     contact: np.ndarray  # (N, T) bare ego box overlaps an agent
-    offroad: np.ndarray  # (N, T) waypoint off the drivable road
+    offroad: np.ndarray  # (N, T) waypoint centre off the drivable road
+    edge_hit: np.ndarray  # (N, T) waypoint centre within EDGE_MARGIN_M of the outer road edge
+
+    @property
+    def violations(self) -> np.ndarray:
+        """(N, T): any margin violation (agents or road edge), contact or off-road waypoint."""
+        return self.margin_hit | self.contact | self.offroad | self.edge_hit
 
     @property
     def c_coll(self) -> np.ndarray:
         """C_coll (N,) ∈ {0, 1}: any margin violation, contact or off-road waypoint."""
-        return (self.margin_hit | self.contact | self.offroad).any(axis=1).astype(float)
+        return self.violations.any(axis=1).astype(float)
 
     def first_contact_s(self, dt_s: float = DT_S) -> np.ndarray:
         """Time of the first bare contact or off-road waypoint (N,), inf when none."""
@@ -249,7 +260,7 @@ class CollisionCheck:
 
     def clear_waypoints(self) -> np.ndarray:
         """Number of waypoints free of any violation (N,)."""
-        return (~(self.margin_hit | self.contact | self.offroad)).sum(axis=1)
+        return (~self.violations).sum(axis=1)
 
 
 def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S) -> CollisionCheck:
@@ -258,6 +269,7 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S)
     margin_hit = np.zeros((n, t), dtype=bool)
     contact = np.zeros((n, t), dtype=bool)
     offroad = np.zeros((n, t), dtype=bool)
+    edge_hit = np.zeros((n, t), dtype=bool)
     if ctx.agents_future.shape[0]:
         agent_heading = np.broadcast_to(ctx.agents_heading[:, None], ctx.agents_future.shape[:2])
         agents = geo.box_corners(
@@ -278,8 +290,11 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S)
         contact = touch.any(axis=1)
     if ctx.lanes:
         dist = geo.distance_to_polylines(points, ctx.lanes) - ctx.lane_half_widths[:, None, None]  # (L, N, T)
-        offroad = dist.min(axis=0) > OFFROAD_TOLERANCE_M
-    return CollisionCheck(margin_hit=margin_hit, contact=contact, offroad=offroad)
+        offroad = dist.min(axis=0) > 0.0
+        deep_inside = (dist <= -EDGE_MARGIN_M).any(axis=0)
+        near_shared_edge = (dist <= EDGE_MARGIN_M).sum(axis=0) >= 2
+        edge_hit = ~offroad & ~deep_inside & ~near_shared_edge
+    return CollisionCheck(margin_hit=margin_hit, contact=contact, offroad=offroad, edge_hit=edge_hit)
 
 
 # ----------------------------------------------------------------------------- scorer
@@ -289,8 +304,15 @@ def score(
     weights: Mapping[str, float] | None = None,
     style: str | None = None,
     dt_s: float = DT_S,
+    fallback_count: int = 0,
 ) -> ScoreResult:
-    """Score candidates ``points`` (N, T, 2) (ego frame, metres, ``dt_s`` apart)."""
+    """Score candidates ``points`` (N, T, 2) (ego frame, metres, ``dt_s`` apart).
+
+    Selection is lexicographic: the cheapest collision-free candidate among the first
+    N - ``fallback_count`` (the proposer's own), else the cheapest collision-free fallback (the
+    last ``fallback_count``: braking members appended to a learned set), else the tie-break over
+    all of them (latest bare contact, then most violation-free waypoints, then the cheapest).
+    """
     points = np.asarray(points, dtype=float)
     if points.ndim != 3 or points.shape[-1] != 2 or points.shape[0] == 0:
         raise ValueError(f"candidates must have shape (N >= 1, T, 2), got {points.shape}")
@@ -311,8 +333,13 @@ def score(
         "c_cent": c_cent(points, dt_s),
     }
     total = sum(w[WEIGHT_OF[name]] * value for name, value in costs.items())
+    if not 0 <= fallback_count < len(points):
+        raise ValueError(f"fallback_count must be in [0, {len(points)}), got {fallback_count}")
     free = coll == 0
-    if free.any():
+    own = np.arange(len(points)) < len(points) - fallback_count
+    if (free & own).any():
+        selected = int(np.argmin(np.where(free & own, total, np.inf)))
+    elif free.any():
         selected = int(np.argmin(np.where(free, total, np.inf)))
     else:
         # every candidate collides: the latest bare contact (inf when only the margin is

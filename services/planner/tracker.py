@@ -5,6 +5,14 @@ the speed error (DESIGN.md: chasing only the first segment's mean speed commands
 the planned deceleration, and a 10 Hz replanner then never brakes as hard as it plans).
 Lateral: pure pursuit on the plan, for highway-env's bicycle model whose reference point is
 the vehicle centre (wheelbase = vehicle length).
+
+Rate limits (when the caller passes the ego's measured acceleration and yaw rate, as the planning
+cycle does): the command may change the acceleration by at most ``max_jerk_mps3``·dt and the yaw
+rate by at most ``max_yaw_accel_radps2``·dt per control step, inside nuPlan's comfort bounds
+(4.13 m/s³, 1.93 rad/s²). A plan is replanned 10 times a second, and a learned planner's
+waypoints carry a few centimetres of noise; without the limits that noise becomes a jerk of
+several m/s³ at every step. Braking harder than ``hard_brake_mps2`` is safety, not comfort: the
+acceleration limit does not hold it back.
 """
 
 from __future__ import annotations
@@ -28,12 +36,37 @@ class TrackerConfig:
     wheelbase_m: float = 5.0
     min_path_m: float = 1.0  # shorter plans (standing still) are tracked with zero steering
     dt_s: float = 0.5  # plan waypoint spacing
+    control_dt_s: float = 0.1  # one control step (the sim's 10 Hz)
+    max_jerk_mps3: float = 4.0
+    max_yaw_accel_radps2: float = 1.8
+    hard_brake_mps2: float = -4.0  # a command below this is never rate-limited
+
+
+def yaw_rate_of_steering(steering_rad: float, speed_mps: float, wheelbase_m: float) -> float:
+    """highway-env's bicycle model: yaw rate = v·sin β / (L/2) with β = atan(tan δ / 2)."""
+    beta = np.arctan(0.5 * np.tan(steering_rad))
+    return float(speed_mps * np.sin(beta) / (wheelbase_m / 2))
+
+
+def steering_of_yaw_rate(yaw_rate_radps: float, speed_mps: float, wheelbase_m: float) -> float:
+    """Inverse of :func:`yaw_rate_of_steering` (speed > 0; |sin β| clipped to 1)."""
+    sin_beta = np.clip(yaw_rate_radps * (wheelbase_m / 2) / speed_mps, -1.0, 1.0)
+    return float(np.arctan(2.0 * np.tan(np.arcsin(sin_beta))))
 
 
 def track(
-    plan: np.ndarray, speed_mps: float, step: int = 0, config: TrackerConfig | None = None
+    plan: np.ndarray,
+    speed_mps: float,
+    step: int = 0,
+    config: TrackerConfig | None = None,
+    accel_now_mps2: float | None = None,
+    yaw_rate_now_radps: float | None = None,
 ) -> Control:
-    """Control for ``plan`` (T, 2) ego frame, metres, waypoints ``config.dt_s`` apart."""
+    """Control for ``plan`` (T, 2) ego frame, metres, waypoints ``config.dt_s`` apart.
+
+    ``accel_now_mps2`` / ``yaw_rate_now_radps``: the ego's measured acceleration and yaw rate;
+    each one given switches on its rate limit (see the module docstring).
+    """
     cfg = config or TrackerConfig()
     plan = np.asarray(plan, dtype=float)
     full = geo.with_origin(plan[None])[0]  # (T+1, 2)
@@ -57,8 +90,16 @@ def track(
         alpha = np.arctan2(point[1], point[0])
         dist = max(float(np.linalg.norm(point)), 1e-3)
         steering = float(np.arctan(2.0 * cfg.wheelbase_m * np.sin(alpha) / dist))
-    return Control(
-        step=step,
-        accel_mps2=float(np.clip(accel, *ACCEL_RANGE_MPS2)),
-        steering_rad=float(np.clip(steering, *STEERING_RANGE_RAD)),
-    )
+    accel = float(np.clip(accel, *ACCEL_RANGE_MPS2))
+    steering = float(np.clip(steering, *STEERING_RANGE_RAD))
+    if accel_now_mps2 is not None and accel >= cfg.hard_brake_mps2:
+        step_a = cfg.max_jerk_mps3 * cfg.control_dt_s
+        accel = float(np.clip(accel, accel_now_mps2 - step_a, accel_now_mps2 + step_a))
+    if yaw_rate_now_radps is not None and speed_mps > 0.5:
+        step_w = cfg.max_yaw_accel_radps2 * cfg.control_dt_s
+        wanted = yaw_rate_of_steering(steering, speed_mps, cfg.wheelbase_m)
+        limited = float(np.clip(wanted, yaw_rate_now_radps - step_w, yaw_rate_now_radps + step_w))
+        if limited != wanted:
+            steering = float(np.clip(steering_of_yaw_rate(limited, speed_mps, cfg.wheelbase_m),
+                                     *STEERING_RANGE_RAD))
+    return Control(step=step, accel_mps2=accel, steering_rad=steering)

@@ -19,9 +19,11 @@ last user message. A template that does not compile or render raises
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
+import re
 import traceback
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -29,6 +31,9 @@ from pathlib import Path
 from typing import Any
 
 import jinja2
+import jinja2.compiler
+import jinja2.filters
+import jinja2.nodes
 import jinja2.sandbox
 
 from services.common import weights
@@ -42,6 +47,114 @@ log = logging.getLogger(__name__)
 DEFAULT_TEMPLATE_DIR = Path(__file__).resolve().parents[2] / "prompts"
 SYSTEM_TEMPLATE = "system.md.j2"
 QUESTION_TEMPLATE = "question.md.j2"
+
+#: Resource limits of the sandbox (the stock one bounds only ``range`` at 100,000 items): no
+#: string or list longer than MAX_PROMPT_CHARS may be built, by ``*``, ``+``, ``~``, ``%``, a
+#: filter or a method (``'a' * 10**9``, 40 doublings of ``s ~ s``); no number above
+#: MAX_TEMPLATE_INT may be passed to a filter or method (``'a'|center(10**9)``) nor written as a
+#: format width (``'%01000000000d' % 1``); no exponent above MAX_TEMPLATE_EXPONENT; all ``range``
+#: calls of one render share MAX_RANGE_ITEMS items (nested loops); the rendered prompt is cut off
+#: with an error once it passes MAX_PROMPT_CHARS. Each is a "sandbox violation" naming the file
+#: and line. (Prompt templates are the user's own files; the limits are for shared ones.)
+MAX_PROMPT_CHARS = 100_000
+MAX_TEMPLATE_INT = 100_000
+MAX_TEMPLATE_EXPONENT = 64
+MAX_RANGE_ITEMS = 100_000
+_BIG_FORMAT_WIDTH = re.compile(r"[%{:][^%{}:]{0,8}?\d{6,}")
+
+
+def _too_long(value: Any) -> bool:
+    return isinstance(value, (str, bytes, list, tuple)) and len(value) > MAX_PROMPT_CHARS
+
+
+def _violation(reason: str) -> jinja2.exceptions.SecurityError:
+    return jinja2.exceptions.SecurityError(reason)
+
+
+def _check_result(value: Any) -> Any:
+    if _too_long(value):
+        raise _violation(f"values longer than {MAX_PROMPT_CHARS} are not allowed")
+    return value
+
+
+def _check_numbers(args: Sequence[Any], kwargs: dict[str, Any]) -> None:
+    for value in (*args, *kwargs.values()):
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and abs(value) > MAX_TEMPLATE_INT:
+            raise _violation(f"numbers above {MAX_TEMPLATE_INT} may not be passed to a filter or method")
+
+
+def _check_format(fmt: Any) -> None:
+    if isinstance(fmt, str) and _BIG_FORMAT_WIDTH.search(fmt):
+        raise _violation(f"format widths above {MAX_TEMPLATE_INT} are not allowed")
+
+
+class _BoundedCodeGenerator(jinja2.compiler.CodeGenerator):
+    """Compiles ``a ~ b`` to a size-checked join (jinja2 calls ``str.join`` directly)."""
+
+    def visit_Concat(self, node: jinja2.nodes.Concat, frame: jinja2.compiler.Frame) -> None:
+        self.write("environment.bounded_concat((")
+        for arg in node.nodes:
+            self.visit(arg, frame)
+            self.write(", ")
+        self.write("))")
+
+
+class BoundedSandbox(jinja2.sandbox.SandboxedEnvironment):
+    """jinja2's sandbox plus the resource limits above."""
+
+    code_generator_class = _BoundedCodeGenerator
+    intercepted_binops = frozenset({"*", "**", "+", "%"})
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.filters = {name: _bounded_filter(fn) for name, fn in self.filters.items()}
+        self.globals["range"] = self._range
+        self.range_left = MAX_RANGE_ITEMS
+
+    def _range(self, *args: int) -> range:
+        rng = jinja2.sandbox.safe_range(*args)
+        self.range_left -= len(rng)
+        if self.range_left < 0:
+            raise _violation(f"range() calls of one render may yield at most {MAX_RANGE_ITEMS} items in all")
+        return rng
+
+    def bounded_concat(self, parts: Sequence[Any]) -> str:
+        return _check_result("".join(map(str, parts)))
+
+    def call_binop(self, context: Any, operator: str, left: Any, right: Any) -> Any:
+        if operator == "*":
+            seq, n = (left, right) if isinstance(right, int) else (right, left)
+            if isinstance(n, int) and isinstance(seq, (str, bytes, list, tuple)) and \
+                    len(seq) * max(n, 0) > MAX_PROMPT_CHARS:
+                raise _violation(f"repetition longer than {MAX_PROMPT_CHARS} items is not allowed")
+        elif operator == "**":
+            if isinstance(right, (int, float)) and abs(right) > MAX_TEMPLATE_EXPONENT and \
+                    isinstance(left, (int, float)) and abs(left) > 1:
+                raise _violation(f"exponents above {MAX_TEMPLATE_EXPONENT} are not allowed")
+        elif operator == "%":
+            _check_format(left)
+        return _check_result(super().call_binop(context, operator, left, right))
+
+    def getattr(self, obj: Any, attribute: str) -> Any:
+        if isinstance(obj, str) and attribute in ("format", "format_map"):
+            _check_format(obj)
+        return super().getattr(obj, attribute)
+
+    def call(__self, __context: Any, __obj: Any, *args: Any, **kwargs: Any) -> Any:  # noqa: N805
+        _check_numbers(args, kwargs)
+        return _check_result(super().call(__context, __obj, *args, **kwargs))
+
+
+def _bounded_filter(fn: Any) -> Any:
+    @functools.wraps(fn)  # keeps jinja_pass_arg (@pass_context / @pass_environment)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        _check_numbers(args[1:], kwargs)
+        if fn is jinja2.filters.do_format and args:
+            _check_format(args[0])
+        return _check_result(fn(*args, **kwargs))
+
+    return wrapper
+
 
 #: What each scorer term measures (DESIGN.md, "Scorer"); keyed by weight name.
 WEIGHT_MEANINGS: dict[str, str] = {
@@ -128,7 +241,7 @@ class PromptBuilder:
         self.template_dir = Path(template_dir) if template_dir is not None else DEFAULT_TEMPLATE_DIR
         if not self.template_dir.is_dir():
             raise PromptTemplateError(str(self.template_dir), None, "template directory not found")
-        self._env = jinja2.sandbox.SandboxedEnvironment(
+        self._env = BoundedSandbox(
             loader=jinja2.FileSystemLoader(str(self.template_dir)),
             undefined=jinja2.StrictUndefined,
             autoescape=False,
@@ -155,7 +268,14 @@ class PromptBuilder:
         template = self._templates[name]
         filename = template.filename or self._path(name)
         try:
-            return template.render(context).strip() + "\n"
+            self._env.range_left = MAX_RANGE_ITEMS
+            parts, size = [], 0
+            for part in template.generate(context):
+                parts.append(part)
+                size += len(part)
+                if size > MAX_PROMPT_CHARS:
+                    raise _violation(f"rendered prompt has more than {MAX_PROMPT_CHARS} characters")
+            return "".join(parts).strip() + "\n"
         except jinja2.exceptions.SecurityError as exc:
             raise PromptTemplateError(
                 filename, _template_line(exc, filename), f"sandbox violation: {exc}"

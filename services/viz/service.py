@@ -36,6 +36,10 @@ log = logging.getLogger(__name__)
 
 #: Main-loop period: how often the queues are drained (wall clock, seconds).
 POLL_S = 0.05
+#: The recording is flushed this often. rerun's batcher otherwise keeps what it has not yet
+#: written in memory for long stretches (RSS grew ~22 MB/min in a 10-minute soak, in step with
+#: the .rrd file); flushing once a second keeps the RSS flat for a small loss of compression.
+FLUSH_EVERY_S = 1.0
 
 #: Scene poses kept to place plans (10 Hz scenes: 5 s).
 POSE_HISTORY = 50
@@ -159,8 +163,12 @@ class VizService:
         return n
 
     def run(self) -> int:
+        last_flush = time.monotonic()
         while not self.stop.is_set():
             self.drain_once()
+            if time.monotonic() - last_flush >= FLUSH_EVERY_S:
+                self.recorder.flush(timeout_s=FLUSH_EVERY_S)
+                last_flush = time.monotonic()
             self.stop.wait(POLL_S)
         self.drain_once(final=True)  # whatever arrived while stopping
         log.info(

@@ -45,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-scene", action="store_true", help="ablation: no scene encoding Θ")
     parser.add_argument("--no-history", action="store_true", help="ablation: no history H")
     parser.add_argument("--no-kinematics", action="store_true", help="ablation: no kinematics K")
+    parser.add_argument("--no-augment", action="store_true",
+                        help="train on the raw history and kinematics (no corruption; the model "
+                             "then copies H and oscillates in closed loop, see augment.py)")
     parser.add_argument("--channels", default=None,
                         help="U-Net channels per level, e.g. 48,96 (default: the config's 64,128)")
     parser.add_argument("--tiny", action="store_true",
@@ -97,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
+    from services.planner.diffusion.augment import Augment
     from services.planner.diffusion.checkpoint import save_checkpoint
     from services.planner.diffusion.config import ConfigError, PlannerConfig
     from services.planner.diffusion.dataset import DatasetError, dataset_hash, load_npz_dataset
@@ -135,7 +139,8 @@ def run(args: argparse.Namespace) -> int:
              n_total, len(val_arrays["target"]), epochs,
              {k: v for k, v in dataclasses.asdict(config).items() if k in overrides})
     model, metrics = train(train_arrays, config, epochs=epochs, batch_size=args.batch_size,
-                           val_arrays=val_arrays, progress=not args.no_progress, seed=args.seed, lr=args.lr)
+                           val_arrays=val_arrays, progress=not args.no_progress, seed=args.seed, lr=args.lr,
+                           augment=Augment.off() if args.no_augment else Augment())
     meta = _meta(data)
     params = sum(p.numel() for p in model.parameters())
     metrics.update(

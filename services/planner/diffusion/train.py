@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from services.planner.diffusion.augment import Augment, augment_batch
 from services.planner.diffusion.config import PlannerConfig
 from services.planner.diffusion.dataset import (  # noqa: F401  (re-exported: the format lives there)
     DatasetError,
@@ -45,8 +46,9 @@ def _tensors(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
 
 @torch.no_grad()
 def evaluate_loss(model: DiffusionPlanner, tensors: dict[str, torch.Tensor], batch_size: int,
-                  seed: int = 12345) -> float:
-    """Mean denoising loss over a split with fixed noise/timesteps (comparable across epochs)."""
+                  seed: int = 12345, augment: Augment | None = None) -> float:
+    """Mean denoising loss over a split with fixed noise/timesteps (comparable across epochs);
+    with ``augment`` the conditions are corrupted as in training (with the same fixed seed)."""
     was_training = model.training
     model.eval()
     gen = torch.Generator().manual_seed(seed)
@@ -54,6 +56,8 @@ def evaluate_loss(model: DiffusionPlanner, tensors: dict[str, torch.Tensor], bat
     total = 0.0
     for start in range(0, n, batch_size):
         batch = {k: v[start:start + batch_size] for k, v in tensors.items()}
+        if augment is not None:
+            batch = augment_batch(batch, augment, gen)
         total += float(model.compute_loss(batch, generator=gen)) * len(batch["target"])
     model.train(was_training)
     return total / n
@@ -80,15 +84,19 @@ def train(
     weight_decay: float = 0.01,
     warmup_steps: int | None = None,
     grad_clip: float = 1.0,
+    augment: Augment | None = None,
 ) -> tuple[DiffusionPlanner, dict[str, Any]]:
     """Train a planner; returns (EMA model in eval mode, metrics).
 
     ``dataset_arrays`` / ``val_arrays``: dicts in the ``dataset.py`` format (only the feature keys
     and ``target`` are used here). LR: linear warm-up (default 5 % of the steps, at most 500)
     then cosine decay. metrics: per-epoch ``train_loss`` / ``val_loss`` lists, their final and
-    best values, ``steps``, ``epochs``, sample counts and wall ``seconds``.
+    best values, ``steps``, ``epochs``, sample counts and wall ``seconds``. ``augment``: the
+    corruption of H and K (default :class:`Augment`; ``Augment.off()`` for none), applied to
+    training and validation batches alike and recorded as the ``augment_*`` metrics.
     """
     config = config or PlannerConfig()
+    aug = augment if augment is not None else Augment()
     spec = config.feature_spec()
     arrays = validate_dataset(dataset_arrays, spec, name="train")
     val = validate_dataset(val_arrays, spec, name="val") if val_arrays is not None else None
@@ -121,7 +129,7 @@ def train(
         running = 0.0
         for start in range(0, n, batch_size):
             idx = perm[start:start + batch_size]
-            batch = {k: v[idx] for k, v in data.items()}
+            batch = augment_batch({k: v[idx] for k, v in data.items()}, aug, gen)
             loss = model.compute_loss(batch, generator=gen)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -137,7 +145,7 @@ def train(
         metrics["train_loss"].append(train_loss)
         msg = f"epoch {epoch + 1}/{epochs}: train loss {train_loss:.4f}"
         if val_data is not None:
-            val_loss = evaluate_loss(ema.averaged, val_data, batch_size)
+            val_loss = evaluate_loss(ema.averaged, val_data, batch_size, augment=aug)
             metrics["val_loss"].append(val_loss)
             msg += f", val loss (EMA) {val_loss:.4f}"
             bar.set_postfix(epoch=epoch + 1, loss=f"{train_loss:.4f}", val=f"{val_loss:.4f}")
@@ -155,6 +163,7 @@ def train(
         seed=seed,
         lr=lr,
         weight_decay=weight_decay,
+        **{f"augment_{k}": v for k, v in aug.to_dict().items()},
     )
     if metrics["val_loss"]:
         metrics.update(final_val_loss=metrics["val_loss"][-1], best_val_loss=min(metrics["val_loss"]))
