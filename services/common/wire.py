@@ -147,7 +147,8 @@ class PlanMessage(msgspec.Struct, frozen=True):
     ``candidates``: (n_anchors, T, 2) ego frame of ``step``, metres, points every ``dt_s``.
     ``costs``: per cost term (``c_coll``, ``c_lat``, …, and ``C_total``) one value per
     candidate. ``weights``: the scorer weights used. ``cycle_latency_ms``: scene received →
-    control published, wall clock.
+    control published, wall clock. ``fallback_count``: the last that many candidates are the
+    proposer's fallbacks (braking members appended to a learned set; 0 for FTS).
     """
 
     step: int
@@ -160,6 +161,12 @@ class PlanMessage(msgspec.Struct, frozen=True):
     cycle_latency_ms: float
     planner: str
     dt_s: float = 0.5
+    fallback_count: int = 0
+
+    @property
+    def fallback(self) -> bool:
+        """The selected candidate is a fallback."""
+        return self.fallback_count > 0 and self.selected >= len(self.candidates) - self.fallback_count
 
     def __post_init__(self) -> None:
         _check_finite("PlanMessage", self.sim_time_s, self.cycle_latency_ms, self.dt_s)
@@ -172,6 +179,8 @@ class PlanMessage(msgspec.Struct, frozen=True):
             _check_points("PlanMessage candidate", points)
         if not 0 <= self.selected < n:
             raise ValueError(f"PlanMessage.selected {self.selected} out of range 0..{n - 1}")
+        if not 0 <= self.fallback_count < n:
+            raise ValueError(f"PlanMessage.fallback_count {self.fallback_count} out of range 0..{n - 1}")
         if "C_total" not in self.costs:
             raise ValueError("PlanMessage.costs must include C_total")
         for term, values in self.costs.items():

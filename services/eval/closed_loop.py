@@ -41,6 +41,7 @@ class EpisodeRecord:
     speeds: list[float] = dataclasses.field(default_factory=list)
     plans: list[np.ndarray] = dataclasses.field(default_factory=list)  # (6, 2) ego frame
     latencies_ms: list[float] = dataclasses.field(default_factory=list)
+    fallbacks: int = 0  # cycles whose selected plan was a fallback (braking member)
     crashed: bool = False
     offroad: bool = False
     steps: int = 0
@@ -103,6 +104,7 @@ def run_episode(
                 result = cycle.run(scene, weights, style)
                 record.plans.append(result.plan)
                 record.latencies_ms.append(result.latency_ms)
+                record.fallbacks += result.fallback
                 scene = sim.step(result.control)
             record.steps += 1
     finally:
@@ -141,6 +143,7 @@ def summarise_episode(record: EpisodeRecord, reference: EpisodeRecord | None) ->
         "comfort_rate_plans": comfort_plans,
         "comfort_metric": comfort,
         "temporal_consistency_m": tc,
+        "fallback_rate": record.fallbacks / len(record.plans) if record.plans else float("nan"),
         "planner_latency_ms": lat,
     }
 
@@ -166,6 +169,7 @@ def aggregate(scenario: str, planner: str, episodes: list[dict], latencies: list
         "comfort_rate_plans": _nanmean([e["comfort_rate_plans"] for e in episodes]),
         "comfort_metric": _nanmean([e["comfort_metric"] for e in episodes]),
         "temporal_consistency_m": _nanmean([e["temporal_consistency_m"] for e in episodes]),
+        "fallback_rate": _nanmean([e.get("fallback_rate", float("nan")) for e in episodes]),
         "planner_latency_ms": M.percentiles(latencies),
         "per_episode": episodes,
     }

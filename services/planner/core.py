@@ -59,6 +59,7 @@ class CycleResult:
     plan: np.ndarray  # (6, 2) the selected candidate (or the average, see average_candidates)
     control: Control
     latency_ms: float
+    fallback: bool = False  # the selected candidate is one of the proposer's fallbacks
 
 
 class PlanningCycle:
@@ -95,7 +96,9 @@ class PlanningCycle:
                         accel_now_mps2=scene.ego.accel_mps2, yaw_rate_now_radps=scene.ego.yaw_rate_radps)
         self.proposer.observe_selected(scene, plan)
         latency_ms = (time.perf_counter() - start) * 1000.0
-        return CycleResult(candidates, result, plan, control, latency_ms)
+        fallback = result.selected >= len(candidates) - self.proposer.fallback_count
+        return CycleResult(candidates, result, plan, control, latency_ms,
+                           fallback=bool(fallback and not self.average_candidates))
 
 
 def make_proposer(name: str, **options) -> Proposer:

@@ -86,6 +86,7 @@ class PlannerService:
                 style=style or "",
                 cycle_latency_ms=latency_ms,
                 planner=self.planner_name,
+                fallback_count=int(self.cycle.proposer.fallback_count),
             )
         )
 
