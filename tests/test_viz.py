@@ -154,6 +154,36 @@ def test_recorder_needs_a_sink() -> None:
 
 
 # --------------------------------------------------------------------------- recorder
+def test_recorder_rolls_over_to_segments_of_one_recording(tmp_path: Path) -> None:
+    path = tmp_path / "rec.rrd"
+    with Recorder.open(save_path=path, segment_mb=0.02) as recorder:
+        for step in range(60):
+            scene = make_scene(step, n_agents=8)
+            recorder.log_scene(scene)
+            recorder.log_plan(make_plan(step), Pose2D.of_scene(scene))
+            if step % 10 == 9:
+                recorder.flush()
+                recorder.maybe_rotate()
+    segments = rec.segment_files(path)
+    assert segments == recorder.segment_paths and len(segments) >= 3
+    assert segments[1] == tmp_path / "rec.1.rrd"
+    steps = []
+    for segment in segments:  # every segment is a complete, readable .rrd
+        steps += [r["step"] for r in read_rows(segment).get(rec.SPEED, [])]
+    assert sorted(steps) == list(range(60))  # nothing lost, nothing twice
+    assert recorder.recorded_bytes() == sum(p.stat().st_size for p in segments)
+    # 0 / None: one file however much is written
+    single = tmp_path / "one.rrd"
+    with Recorder.open(save_path=single, segment_mb=0) as recorder:
+        for step in range(60):
+            recorder.log_scene(make_scene(step, n_agents=8))
+        recorder.flush()
+        assert not recorder.maybe_rotate()
+    assert rec.segment_files(single) == [single]
+    with pytest.raises(RecorderError, match="segment size"):
+        Recorder.open(save_path=single, segment_mb=-1)
+
+
 def test_recorder_writes_expected_entities(tmp_path: Path) -> None:
     path = tmp_path / "sub" / "rec.rrd"
     jpeg = make_jpeg()

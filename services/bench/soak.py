@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from services.viz.segments import segment_files
+
 log = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parents[2]
@@ -229,7 +231,9 @@ def run_soak(
         out_log.close()
     report = summarise(samples, done, warmup_s=warmup_s)
     recording = run_dir / "run" / "recording.rrd"
-    report["recording_mb"] = round(recording.stat().st_size / 2**20, 1) if recording.exists() else None
+    segments = segment_files(recording)
+    report["recording_mb"] = round(sum(p.stat().st_size for p in segments) / 2**20, 1) if segments else None
+    report["recording_segments"] = len(segments)
     report.update({
         "mode": mode, "minutes": duration_min, "wall_s": round(wall_s, 1), "sample_s": sample_s,
         "warmup_s": warmup_s, "episode_s": episode_s, "run_dir": str(run_dir),
@@ -292,7 +296,7 @@ def print_report(report: dict) -> None:
           f"steps {report['steps']}, deadline misses {report['deadline_misses']}"
           + (f" ({1000 * rate:.2f} per 1000 steps)" if rate is not None else ""))
     if report.get("recording_mb") is not None:
-        print(f"viz recording: {report['recording_mb']:.1f} MB")
+        print(f"viz recording: {report['recording_mb']:.1f} MB in {report['recording_segments']} segment(s)")
     if report.get("failed"):
         print(f"FAILED: {report['failed']} (logs: {report['run_dir']})")
 

@@ -62,6 +62,7 @@ from services.common import geometry
 from services.common.messages import EgoState, SceneState
 from services.common.weights import Adjustment
 from services.common.wire import CameraFrame, EpisodeSummary, PlanMessage, StyleDecision
+from services.viz.segments import segment_files, segment_path  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +71,9 @@ APPLICATION_ID = "comdrive"
 
 #: rerun's default viewer proxy URL (``rerun`` listens there; ``--connect`` without a URL).
 DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
+
+#: Default size of one recording segment file (see :meth:`Recorder.maybe_rotate`).
+DEFAULT_SEGMENT_MB = 16.0
 
 #: Port of a viewer started with ``--spawn``.
 DEFAULT_VIEWER_PORT = 9876
@@ -299,9 +303,18 @@ class Recorder:
     finalises the file (an .rrd without its footer is still readable but slow to index).
     """
 
-    def __init__(self, stream: rr.RecordingStream, save_path: Path | None = None) -> None:
+    def __init__(self, stream: rr.RecordingStream, save_path: Path | None = None, *,
+                 segment_bytes: int | None = None, connect_url: str | None = None,
+                 blueprint: rrb.Blueprint | None = None, recording_name: str | None = None,
+                 recording_id: str | None = None) -> None:
         self.stream = stream
         self.save_path = save_path
+        self.segment_paths: list[Path] = [save_path] if save_path is not None else []
+        self.segment_bytes = segment_bytes
+        self._connect_url = connect_url
+        self._blueprint = blueprint
+        self._recording_name = recording_name
+        self._recording_id = recording_id
         self.counts: dict[str, int] = {
             "scene": 0, "plan": 0, "plan_unplaced": 0, "camera": 0, "decision": 0, "episode": 0,
         }
@@ -320,37 +333,87 @@ class Recorder:
         viewer_port: int = DEFAULT_VIEWER_PORT,
         recording_name: str | None = None,
         blueprint: rrb.Blueprint | None = None,
+        segment_mb: float | None = DEFAULT_SEGMENT_MB,
     ) -> Recorder:
         """A recorder streaming to any of: an .rrd file, a running viewer, a spawned viewer.
 
         ``connect_url``: a viewer's gRPC proxy URL (e.g. :data:`DEFAULT_GRPC_URL`).
         ``spawn``: start a ``rerun`` viewer on ``viewer_port`` and stream to it.
+        ``segment_mb``: once the file holds this much, the recording goes on in the next segment
+        (:meth:`maybe_rotate`); ``None`` or 0: one file however long the run.
         Raises :class:`RecorderError` (one line) when no sink is given or one fails.
         """
         if save_path is None and connect_url is None and not spawn:
             raise RecorderError("nothing to record to: give a file, a viewer URL or spawn")
         if spawn and connect_url is not None:
             raise RecorderError("spawn a viewer or connect to one, not both")
-        stream = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
-        sinks: list[object] = []
-        path: Path | None = None
+        if segment_mb is not None and segment_mb < 0:
+            raise RecorderError(f"segment size must be >= 0 MB, got {segment_mb}")
+        recording_id = str(uuid.uuid4())
+        path = Path(save_path) if save_path is not None else None
         try:
-            if save_path is not None:
-                path = Path(save_path)
+            if path is not None:
                 path.parent.mkdir(parents=True, exist_ok=True)
-                sinks.append(rr.FileSink(str(path)))
             if spawn:
-                rr.spawn(port=viewer_port, connect=False, recording=stream)
+                rr.spawn(port=viewer_port, connect=False)
                 connect_url = f"rerun+http://127.0.0.1:{viewer_port}/proxy"
-            if connect_url is not None:
-                sinks.append(rr.GrpcSink(connect_url))
-            stream.set_sinks(*sinks, default_blueprint=blueprint or default_blueprint())
         except (OSError, ValueError, RuntimeError) as err:
             detail = " ".join(str(err).split())
             raise RecorderError(f"cannot open the recording: {detail}") from None
-        if recording_name:
-            stream.send_recording_name(recording_name)
-        return cls(stream, path)
+        recorder = cls(
+            None, path, segment_bytes=int(segment_mb * 1e6) if segment_mb else None,  # type: ignore[arg-type]
+            connect_url=connect_url, blueprint=blueprint, recording_name=recording_name,
+            recording_id=recording_id,
+        )
+        recorder.stream = recorder._new_stream(path)
+        return recorder
+
+    def _new_stream(self, path: Path | None) -> rr.RecordingStream:
+        """A stream of this recording (same id: the viewer joins the segments) to ``path`` and
+        the viewer, if any."""
+        stream = rr.RecordingStream(APPLICATION_ID, recording_id=self._recording_id or uuid.uuid4())
+        sinks: list[object] = []
+        try:
+            if path is not None:
+                sinks.append(rr.FileSink(str(path)))
+            if self._connect_url is not None:
+                sinks.append(rr.GrpcSink(self._connect_url))
+            stream.set_sinks(*sinks, default_blueprint=self._blueprint or default_blueprint())
+        except (OSError, ValueError, RuntimeError) as err:
+            detail = " ".join(str(err).split())
+            raise RecorderError(f"cannot open the recording: {detail}") from None
+        if self._recording_name:
+            stream.send_recording_name(self._recording_name)
+        return stream
+
+    # -- segments
+    def maybe_rotate(self) -> bool:
+        """Go on in a new segment file once the current one holds ``segment_bytes``.
+
+        Why: rerun 0.41's stream keeps memory in step with what it has written (a 10-minute
+        soak grew the viz by ~20 MB/min, as fast as its .rrd); a new stream starts from
+        nothing. Segments are ``recording.rrd``, ``recording.1.rrd``, … with one recording id,
+        so ``rerun runs/<dir>/recording*.rrd`` shows them as one recording.
+        """
+        if not self.segment_bytes or not self.segment_paths or self._closed:
+            return False
+        try:
+            size = self.segment_paths[-1].stat().st_size
+        except OSError:
+            return False
+        if size < self.segment_bytes:
+            return False
+        self.flush()
+        self.stream.disconnect()
+        path = segment_path(self.segment_paths[0], len(self.segment_paths))
+        self.stream = self._new_stream(path)
+        self.segment_paths.append(path)
+        log.info("recording continues in %s", path)
+        return True
+
+    def recorded_bytes(self) -> int:
+        """Bytes in every segment file so far."""
+        return sum(p.stat().st_size for p in self.segment_paths if p.exists())
 
     # -- timelines
     def _at(self, sim_time_s: float, step: int) -> None:

@@ -29,16 +29,15 @@ from services.common import bus as busmod
 from services.common.messages import SceneState
 from services.common.wire import CameraFrame, EpisodeSummary, PlanMessage, StyleDecision
 from services.viz.recording import (
-    DEFAULT_GRPC_URL, DEFAULT_VIEWER_PORT, Pose2D, Recorder, RecorderError,
+    DEFAULT_GRPC_URL, DEFAULT_SEGMENT_MB, DEFAULT_VIEWER_PORT, Pose2D, Recorder, RecorderError,
 )
 
 log = logging.getLogger(__name__)
 
 #: Main-loop period: how often the queues are drained (wall clock, seconds).
 POLL_S = 0.05
-#: The recording is flushed this often. rerun's batcher otherwise keeps what it has not yet
-#: written in memory for long stretches (RSS grew ~22 MB/min in a 10-minute soak, in step with
-#: the .rrd file); flushing once a second keeps the RSS flat for a small loss of compression.
+#: The recording is flushed (and rolled over to a new segment when the current one is full,
+#: see ``Recorder.maybe_rotate``) this often.
 FLUSH_EVERY_S = 1.0
 
 #: Scene poses kept to place plans (10 Hz scenes: 5 s).
@@ -168,6 +167,7 @@ class VizService:
             self.drain_once()
             if time.monotonic() - last_flush >= FLUSH_EVERY_S:
                 self.recorder.flush(timeout_s=FLUSH_EVERY_S)
+                self.recorder.maybe_rotate()
                 last_flush = time.monotonic()
             self.stop.wait(POLL_S)
         self.drain_once(final=True)  # whatever arrived while stopping
@@ -194,6 +194,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     viewer.add_argument("--spawn", action="store_true",
                         help=f"also start a rerun viewer (port {DEFAULT_VIEWER_PORT}) "
                              "and stream to it")
+    group.add_argument("--segment-mb", type=float, default=DEFAULT_SEGMENT_MB,
+                       help="go on in FILE.1.rrd, FILE.2.rrd, … once a file holds this much "
+                            "(one recording id: `rerun FILE*.rrd` shows one recording; "
+                            "0: a single file; default %(default)s)")
     group.add_argument("--exit-on-episode-end", action="store_true",
                        help="stop after the sim's end-of-episode summary")
     busmod.add_bus_arguments(parser)
@@ -212,6 +216,7 @@ def open_recorder(args: argparse.Namespace) -> Recorder:
         return Recorder.open(
             save_path=save_path, connect_url=args.connect, spawn=args.spawn,
             recording_name=f"comdrive {args.vehicle} {time.strftime('%Y-%m-%d %H:%M:%S')}",
+            segment_mb=args.segment_mb,
         )
     except RecorderError as err:
         raise SystemExit(f"comdrive viz: {err}") from None

@@ -1,0 +1,24 @@
+"""Names of a recording's segment files (no rerun import: the launcher and benches use it).
+
+A long recording is written as ``recording.rrd``, ``recording.1.rrd``, ``recording.2.rrd``, …
+(see ``Recorder.maybe_rotate``); all share one recording id, so ``rerun recording*.rrd`` shows
+one recording.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def segment_path(first: Path, index: int) -> Path:
+    """Segment ``index`` of a recording whose first file is ``first``: ``recording.3.rrd``."""
+    first = Path(first)
+    return first if index == 0 else first.with_name(f"{first.stem}.{index}{first.suffix}")
+
+
+def segment_files(first: Path) -> list[Path]:
+    """Every existing segment of the recording that starts at ``first``, in order."""
+    out: list[Path] = []
+    while segment_path(first, len(out)).exists():
+        out.append(segment_path(first, len(out)))
+    return out
