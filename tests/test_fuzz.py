@@ -742,8 +742,9 @@ def build_plan(rng: random.Random, msg_type: type, n: int, huge_mb: int) -> Plan
         if len(plan.items) % 10 == 0:  # a valid message every 10th, each with its own mark
             mark = MARK + len(plan.marks)
             msg = make(mark)
-            if len(plan.marks) == 3 and msg_type is SceneState:  # one valid and huge
-                msg = msgspec.structs.replace(msg, scenario="x" * (huge_mb * 2**20))
+            if len(plan.marks) == 3 and msg_type is SceneState:  # well-formed but over the size cap
+                plan.add(enc(msgspec.structs.replace(msg, scenario="x" * (huge_mb * 2**20))), tag,
+                         "invalid:oversize")
             plan.marks.append(mark)
             plan.add(enc(msg), tag, "valid")
             continue
@@ -917,7 +918,7 @@ def test_fuzz_bus_every_message_type(pair: tuple[Bus, Bus]) -> None:
         report("drops by kind (all types)", dict(kinds))
         assert total_sent >= 10_000
         assert not hook_errors, hook_errors
-        assert all(k in kinds for k in ("encoding", "type", "version", "malformed", "invalid"))
+        assert all(k in kinds for k in ("encoding", "type", "version", "malformed", "invalid", "oversize"))
     finally:
         threading.excepthook = old_hook
 

@@ -52,7 +52,7 @@ from typing import Any, Generic, TypeVar
 import msgspec
 import zenoh
 
-from services.common import keyexprs
+from services.common import keyexprs, wire
 from services.common.messages import SCHEMA_VERSION
 
 log = logging.getLogger(__name__)
@@ -82,7 +82,7 @@ PARENT_POLL_S = 0.5
 #: valid message (wrong fields/types, NaN, bad shape); ``delete`` a DELETE sample;
 #: ``overflow`` evicted from a full queue before it was read; ``error`` anything else.
 DROP_KINDS: tuple[str, ...] = (
-    "encoding", "type", "version", "malformed", "invalid", "delete", "overflow", "error",
+    "encoding", "type", "version", "oversize", "malformed", "invalid", "delete", "overflow", "error",
 )
 
 _LISTEN_ANY_LOOPBACK = "tcp/127.0.0.1:0"
@@ -156,16 +156,34 @@ def encode(msg: msgspec.Struct) -> tuple[bytes, str]:
     return _ENCODER.encode(msg), encoding_tag(type(msg))
 
 
+#: Largest payload accepted for a message type, checked before decoding (kind "oversize").
+#: Messages carrying a JPEG get the image limit plus room for their other fields; every other
+#: message is small (a dense scene with lane geometry is ~60 kB).
+MAX_PAYLOAD_BYTES = 1024 * 1024
+IMAGE_PAYLOAD_BYTES = wire.MAX_IMAGE_BYTES + 64 * 1024
+
+
+def payload_limit(msg_type: type) -> int:
+    """Bytes a payload of ``msg_type`` may have."""
+    fields = getattr(msg_type, "__struct_fields__", ())
+    return IMAGE_PAYLOAD_BYTES if "jpeg" in fields else MAX_PAYLOAD_BYTES
+
+
 class Codec(Generic[T]):
-    """Checks the encoding tag and decodes + validates payloads of one message type."""
+    """Checks the encoding tag and size, then decodes + validates payloads of one message type."""
 
     def __init__(self, msg_type: type[T]) -> None:
         self.msg_type = msg_type
         self.tag = encoding_tag(msg_type)
+        self.max_bytes = payload_limit(msg_type)
         self._decoder = msgspec.msgpack.Decoder(msg_type)
 
     def decode(self, payload: bytes, encoding: str) -> T:
         """The decoded message, or raise :class:`DecodeFailure` saying why not."""
+        if len(payload) > self.max_bytes:
+            raise DecodeFailure(
+                "oversize", f"{len(payload)} bytes, over the {self.max_bytes} bytes of a "
+                            f"{self.msg_type.__name__}")
         if encoding != self.tag:
             mime, _, schema = encoding.partition(";")
             if mime != MIME or not schema:
