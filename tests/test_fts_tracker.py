@@ -53,3 +53,25 @@ def test_tracker_output_within_action_ranges():
     ctl = track(plan, speed_mps=0.0)
     assert -5.0 <= ctl.accel_mps2 <= 5.0
     assert abs(ctl.steering_rad) <= np.pi / 4 + 1e-9
+
+
+def test_tracker_rate_limits_jerk_but_never_hard_braking():
+    from services.planner.tracker import steering_of_yaw_rate, yaw_rate_of_steering
+
+    t = 0.5 * np.arange(1, 7)
+    accelerate = np.stack([20 * t + 0.5 * 2.0 * t**2, np.zeros(6)], -1)  # +2 m/s²
+    free = track(accelerate, speed_mps=20.0)
+    limited = track(accelerate, speed_mps=20.0, accel_now_mps2=0.0, yaw_rate_now_radps=0.0)
+    assert free.accel_mps2 == pytest.approx(2.0, abs=0.05)
+    assert limited.accel_mps2 == pytest.approx(0.4)  # 4 m/s³ × 0.1 s from the measured 0
+    mild = np.stack([20 * t - 0.5 * 2.0 * t**2, np.zeros(6)], -1)
+    assert track(mild, 20.0, accel_now_mps2=1.0).accel_mps2 == pytest.approx(0.6)
+    hard = np.stack([20 * t - 0.5 * 6.0 * t**2, np.zeros(6)], -1)  # -6 m/s²: safety, not comfort
+    assert track(hard, 20.0, accel_now_mps2=1.0).accel_mps2 == pytest.approx(-6.0, abs=0.1)
+    # steering: the implied yaw rate moves at most 1.8 rad/s² × 0.1 s from the measured one
+    curve = np.stack([20 * t, 3.0 * t**2], -1)
+    wanted = track(curve, 20.0).steering_rad
+    got = track(curve, 20.0, yaw_rate_now_radps=0.0).steering_rad
+    assert yaw_rate_of_steering(wanted, 20.0, 5.0) > 0.18
+    assert yaw_rate_of_steering(got, 20.0, 5.0) == pytest.approx(0.18)
+    assert steering_of_yaw_rate(yaw_rate_of_steering(0.1, 20.0, 5.0), 20.0, 5.0) == pytest.approx(0.1)
