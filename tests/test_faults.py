@@ -25,6 +25,7 @@ from services.common import weights as W
 from services.common.messages import Control, SceneState
 from services.common.wire import EpisodeSummary, PlanMessage, StyleDecision, StyleStatus
 from services.sim.service import FALLBACK_DECEL_MPS2
+from services.bench.soak import children_of
 from tests.test_stack import free_endpoint, spawn, stop
 
 pytestmark = pytest.mark.slow
@@ -74,18 +75,6 @@ def log_tail(path: Path, chars: int = 2000) -> str:
         return path.read_text(errors="replace")[-chars:]
     except OSError:
         return f"<no {path.name}>"
-
-
-def children_of(pid: int) -> list[int]:
-    """Direct children of ``pid`` (from /proc, every thread's list)."""
-    out: list[int] = []
-    try:
-        for tid in os.listdir(f"/proc/{pid}/task"):
-            with open(f"/proc/{pid}/task/{tid}/children") as f:
-                out += [int(x) for x in f.read().split()]
-    except OSError:
-        pass
-    return sorted(set(out))
 
 
 def cmdline(pid: int) -> list[str]:

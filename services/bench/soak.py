@@ -52,7 +52,8 @@ def _free_endpoint() -> str:
 
 
 # ------------------------------------------------------------------------ /proc readers
-def _children(pid: int) -> list[int]:
+def children_of(pid: int) -> list[int]:
+    """Direct children of ``pid`` (from /proc, every thread's list)."""
     out: list[int] = []
     try:
         for tid in os.listdir(f"/proc/{pid}/task"):
@@ -97,7 +98,7 @@ def open_fds(pid: int) -> int | None:
 def sample(launcher_pid: int) -> dict[str, dict[str, int]]:
     """{service: {"pid", "rss_kb", "fds"}} for the launcher ("up") and each service it runs."""
     pids = {"up": launcher_pid}
-    for child in _children(launcher_pid):
+    for child in children_of(launcher_pid):
         name = _service_name(child)
         if name is not None:
             pids[name] = child

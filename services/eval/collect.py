@@ -37,6 +37,8 @@ import numpy as np
 
 from services.common.geometry import world_to_ego, wrap_angle
 from services.common.messages import SceneState
+# History = the expert's futures from these many steps ago (0.5 s and 1.0 s), most recent first.
+from services.planner.diffusion.features import HISTORY_OFFSETS_STEPS  # noqa: F401  (re-exported)
 from services.sim.adapter import ExpertParams, HighwaySim
 from services.sim.scenarios import SCENARIOS, Scenario, get_scenario
 
@@ -46,8 +48,6 @@ SCENARIO_NAMES: tuple[str, ...] = tuple(SCENARIOS)
 SPLITS: dict[str, range] = {"train": range(0, 800), "val": range(800, 900), "test": range(900, 1000)}
 HORIZON = 6
 WAYPOINT_STEPS = 5  # 0.5 s at 10 Hz
-#: History = the expert's futures from this many steps ago (0.5 s and 1.0 s), most recent first.
-HISTORY_OFFSETS_STEPS: tuple[int, ...] = (5, 10)
 N_AGENTS = 12
 AGENT_RADIUS_M = 80.0
 

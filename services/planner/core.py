@@ -45,8 +45,7 @@ class FixedTrajectorySet:
         pass
 
     def propose(self, scene: SceneState, ctx: ScoringContext) -> np.ndarray:
-        width = scene.lanes[scene.ego_lane].width_m if scene.lanes else 4.0
-        return fts.propose(ctx, scene.ego.speed_mps, lane_width_m=width)
+        return fts.propose(ctx, scene.ego.speed_mps, lane_width_m=fts.ego_lane_width(scene))
 
     def observe_selected(self, scene: SceneState, plan: np.ndarray) -> None:
         pass

@@ -13,7 +13,7 @@ Per cycle::
       the scorer takes only then; the selected one becomes history like any other plan.
 
 History is what the data collector feeds in training (the expert's futures from 5 and 10 steps
-back, ``services.eval.collect.HISTORY_OFFSETS_STEPS``), made here from the plans the planning
+back, ``features.HISTORY_OFFSETS_STEPS``), made here from the plans the planning
 cycle reports through :meth:`DiffusionProposer.observe_selected`, each with the ego pose and sim
 time of the cycle that made it (``featurize`` reprojects and time-shifts them).
 
@@ -34,7 +34,7 @@ import torch
 
 from services.common.messages import SceneState
 from services.planner.diffusion.checkpoint import CheckpointError, load_checkpoint
-from services.planner.diffusion.features import HistoryPlan, featurize
+from services.planner.diffusion.features import HISTORY_OFFSETS_STEPS, HistoryPlan, featurize
 from services.planner.diffusion.policy import DiffusionPlanner
 from services.planner import fts
 from services.planner.scorer import ScoringContext
@@ -44,8 +44,6 @@ log = logging.getLogger(__name__)
 #: Where the shipped checkpoint lives; ``COMDRIVE_CHECKPOINT`` overrides it.
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "diffusion" / "weights" / "comdrive-diffusion.pt"
 CHECKPOINT_ENV = "COMDRIVE_CHECKPOINT"
-#: Same offsets as the training data (services.eval.collect.HISTORY_OFFSETS_STEPS), most recent first.
-HISTORY_OFFSETS_STEPS: tuple[int, ...] = (5, 10)
 #: A history slot takes the latest plan made at most this many steps before its offset
 #: (a skipped cycle in real-time mode); the time shift in ``featurize`` corrects the gap.
 HISTORY_TOLERANCE_STEPS = 2
@@ -175,6 +173,6 @@ class DiffusionProposer:
         if not self.safety_candidates:
             return plans
         ctx = ctx if ctx is not None else ScoringContext.from_scene(scene)
-        width = scene.lanes[scene.ego_lane].width_m if scene.lanes else 4.0
-        brakes = fts.propose(ctx, scene.ego.speed_mps, lane_width_m=width, profiles=fts.SAFETY_PROFILES)
+        brakes = fts.propose(ctx, scene.ego.speed_mps, lane_width_m=fts.ego_lane_width(scene),
+                             profiles=fts.SAFETY_PROFILES)
         return np.concatenate([plans, brakes], axis=0)

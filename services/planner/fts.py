@@ -34,6 +34,11 @@ SAFETY_PROFILES: tuple[tuple[str, int, float], ...] = tuple(
 )
 
 
+def ego_lane_width(scene) -> float:
+    """Width of the ego's lane (m); 4 m when the scene carries no lane geometry."""
+    return scene.lanes[scene.ego_lane].width_m if scene.lanes else 4.0
+
+
 def quintic_lateral(
     l0: float, dl0: float, l_target: float, duration_s: float, t: np.ndarray
 ) -> np.ndarray:

@@ -24,6 +24,8 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
+from services.planner.diffusion.features import HISTORY_OFFSETS_STEPS, SIM_STEP_S
+
 
 @dataclasses.dataclass(frozen=True)
 class Augment:
@@ -34,7 +36,8 @@ class Augment:
     history_dropout: float = 0.3  # probability that a slot is dropped
     kinematics_accel_mps2: float = 0.5  # σ of the noise on K's acceleration
     kinematics_yaw_rate_radps: float = 0.02  # σ of the noise on K's yaw rate
-    history_offsets_s: tuple[float, ...] = (0.5, 1.0)  # age of each slot's plan (collect offsets)
+    # age of each slot's plan: the history offsets in seconds (0.5 s, 1.0 s)
+    history_offsets_s: tuple[float, ...] = tuple(k * SIM_STEP_S for k in HISTORY_OFFSETS_STEPS)
     dt_s: float = 0.5
 
     def __post_init__(self) -> None:

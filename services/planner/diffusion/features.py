@@ -52,6 +52,11 @@ LANE_FEATURES = (
     "dist_left_edge_m", "dist_right_edge_m", "lane_width_m", "speed_limit_mps",
 )
 KINEMATICS_FEATURES = ("speed_mps", "accel_mps2", "yaw_rate_radps")
+#: History H = the plans made this many sim steps before now, most recent first; shared by the
+#: data collector (the expert's futures), the proposer (its own plans) and the training-time
+#: corruption (their ages). One sim step is SIM_STEP_S.
+HISTORY_OFFSETS_STEPS: tuple[int, ...] = (5, 10)
+SIM_STEP_S = 0.1
 #: Index of the presence flag in ``agents[..., :]``.
 AGENT_PRESENT = AGENT_FEATURES.index("present")
 
