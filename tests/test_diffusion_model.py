@@ -167,7 +167,7 @@ def test_fast_path_follows_weight_changes():
 
 # ----------------------------------------------------------------------------- conditions
 SWITCHED = {
-    "use_scene": ("agents", "lane", "lane_centerline", "target_point"),
+    "use_scene": ("agents", "lane", "lane_centerline", "target_point", "set_speed"),
     "use_history": ("history", "history_mask"),
     "use_kinematics": ("kinematics",),
 }

@@ -67,8 +67,8 @@ def test_propose_shapes_dtype_and_modes(checkpoint):
     for mode, n in (("ddim", 8), ("truncated", 3)):
         p = DiffusionProposer(checkpoint, n_anchors=n, mode=mode)
         plans = p.propose(scene, None)
-        assert p.fallback_count == 2
-        assert plans.shape == (n + 2, 6, 2) and plans.dtype == np.float64
+        assert p.fallback_count == 3
+        assert plans.shape == (n + 3, 6, 2) and plans.dtype == np.float64
         assert np.all(np.isfinite(plans))
         bare = DiffusionProposer(checkpoint, n_anchors=n, mode=mode, safety_candidates=False)
         assert bare.fallback_count == 0
@@ -80,7 +80,8 @@ def test_fallback_members_brake_along_the_lane(checkpoint):
     scene = demo_scene()
     plans = DiffusionProposer(checkpoint).propose(scene, None)
     v = scene.ego.speed_mps
-    for plan, decel in zip(plans[-2:], (4.0, 7.0)):  # fts.SAFETY_PROFILES
+    assert len(plans) == 8 + 3
+    for plan, decel in zip(plans[-3:], (1.5, 4.0, 7.0), strict=True):  # fts.SAFETY_PROFILES
         steps = np.linalg.norm(np.diff(np.vstack([[0.0, 0.0], plan]), axis=0), axis=1)
         t = 0.5 * np.arange(1, 7)
         v_mid = np.clip(v - decel * (t - 0.25), 0.0, None)  # mean speed over each 0.5 s

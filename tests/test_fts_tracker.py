@@ -68,10 +68,19 @@ def test_tracker_rate_limits_jerk_but_never_hard_braking():
     assert track(mild, 20.0, accel_now_mps2=1.0).accel_mps2 == pytest.approx(0.6)
     hard = np.stack([20 * t - 0.5 * 6.0 * t**2, np.zeros(6)], -1)  # -6 m/s²: safety, not comfort
     assert track(hard, 20.0, accel_now_mps2=1.0).accel_mps2 == pytest.approx(-6.0, abs=0.1)
-    # steering: the implied yaw rate moves at most 1.8 rad/s² × 0.1 s from the measured one
-    curve = np.stack([20 * t, 3.0 * t**2], -1)
-    wanted = track(curve, 20.0).steering_rad
-    got = track(curve, 20.0, yaw_rate_now_radps=0.0).steering_rad
-    assert yaw_rate_of_steering(wanted, 20.0, 5.0) > 0.18
-    assert yaw_rate_of_steering(got, 20.0, 5.0) == pytest.approx(0.18)
+    # steering: the implied yaw rate moves at most min(1.8 rad/s², 5 m/s³ / v) × 0.1 s from the
+    # measured one: 0.18 rad/s at 2.5 m/s, 0.025 rad/s at 20 m/s (lateral jerk v·ψ̈ = 5 m/s³)
+    for v, step in ((2.5, 0.18), (20.0, 0.025)):
+        curve = np.stack([v * t, 0.4 * v * t**2], -1)
+        wanted = track(curve, v).steering_rad
+        got = track(curve, v, yaw_rate_now_radps=0.0).steering_rad
+        assert yaw_rate_of_steering(wanted, v, 5.0) > step
+        assert yaw_rate_of_steering(got, v, 5.0) == pytest.approx(step)
     assert steering_of_yaw_rate(yaw_rate_of_steering(0.1, 20.0, 5.0), 20.0, 5.0) == pytest.approx(0.1)
+
+
+def test_tracker_caps_acceleration_at_the_comfort_bound():
+    t = 0.5 * np.arange(1, 7)
+    surge = np.stack([10 * t + 0.5 * 4.0 * t**2, np.zeros(6)], -1)  # +4 m/s² planned
+    assert track(surge, speed_mps=10.0).accel_mps2 == pytest.approx(2.0)
+    assert track(surge, 10.0, config=TrackerConfig(max_accel_mps2=5.0)).accel_mps2 == pytest.approx(4.0, abs=0.05)

@@ -4,7 +4,8 @@ Rollouts of highway-env's IDM/MOBIL ego over the benchmark scenarios on seeds < 
 per-seed behaviour variation (desired speed, politeness, time gap) so the data is
 multi-modal. Each recorded step k (with a full 3 s future) yields one sample:
 
-* the planner's conditions at k (``featurize``): scene, kinematics, and as history the
+* the planner's conditions at k (``featurize``): scene, kinematics, the expert's set speed
+  (its IDM target speed, ``set_speed``), and as history the
   expert's own earlier futures — the 3 s futures it went on to drive from steps
   k − HISTORY_OFFSETS_STEPS — exactly as the closed-loop planner later feeds its own
   earlier selected plans;
@@ -63,6 +64,11 @@ def expert_params_for(scenario: str, seed: int) -> ExpertParams:
     )
 
 
+def set_speed_of(scene: SceneState, params: ExpertParams) -> float:
+    """The expert's set speed (its IDM target speed; None means the top of the speed band)."""
+    return float(params.target_speed_mps) if params.target_speed_mps else float(scene.speed_max_mps)
+
+
 def _future(poses: np.ndarray, k: int) -> np.ndarray:
     """Expert positions at k+5 … k+30 in the ego frame of k: (6, 2)."""
     idx = k + WAYPOINT_STEPS * np.arange(1, HORIZON + 1)
@@ -107,9 +113,10 @@ def expert_samples(
     from services.planner.diffusion.features import FeatureSpec, HistoryPlan, featurize
 
     spec = FeatureSpec()
+    params = expert_params_for(scenario, seed)
     sim = HighwaySim(
         _scenario_with_duration(scenario, duration_s), seed, expert=True,
-        expert_params=expert_params_for(scenario, seed), render=False,
+        expert_params=params, render=False,
     )
     scenes = [sim.reset()]
     agent_tracks: list[dict[int, tuple[float, float, float]]] = [sim.agent_positions()]
@@ -129,7 +136,7 @@ def expert_samples(
             history.append(
                 HistoryPlan(_future(poses, j), tuple(poses[j]), scenes[j].sim_time_s) if j >= 0 else None
             )
-        features = featurize(scene, history, spec)
+        features = featurize(scene, history, spec, set_speed_mps=set_speed_of(scene, params))
         # the same agent slots as featurize: nearest first within the radius, ties by id
         ego_xy = poses[k, :2]
         pos = np.array([(a.x_m, a.y_m) for a in scene.agents]) if scene.agents else np.zeros((0, 2))

@@ -28,9 +28,11 @@ PROFILES: tuple[tuple[str, int, float], ...] = (
 )
 NAMES: tuple[str, ...] = tuple(p[0] for p in PROFILES)
 #: The braking members, appended to every learned candidate set (DESIGN: keep an emergency-braking
-#: candidate in every set) so that the scorer always has a way out when the model proposes none.
+#: candidate in every set) so that the scorer always has a way out when the model proposes none:
+#: graded, so that the cheapest one that is free is taken (easing off at -1.5 m/s² where that is
+#: enough, rather than a -4 m/s² stop whose jerk breaks the comfort bounds).
 SAFETY_PROFILES: tuple[tuple[str, int, float], ...] = tuple(
-    p for p in PROFILES if p[0] in ("keep_brake", "emergency")
+    p for p in PROFILES if p[0] in ("keep_ease", "keep_brake", "emergency")
 )
 
 
@@ -75,23 +77,25 @@ def propose(
     dt_s: float = DT_S,
     profiles: tuple[tuple[str, int, float], ...] = PROFILES,
 ) -> np.ndarray:
-    """One candidate per profile (default the 8 FTS ones), (len(profiles), HORIZON, 2) ego frame, m."""
+    """One candidate per profile (default the 8 FTS ones), (len(profiles), HORIZON, 2) ego frame, m.
+
+    All profiles at once: one projection of the ego onto the reference, one quintic per distinct
+    lane shift, one Frenet-to-ego conversion (this runs every cycle, also for the fallbacks).
+    """
     t = dt_s * np.arange(1, HORIZON + 1)  # (T,)
-    s0, l0 = geo.project_to_polyline(np.zeros(2), ctx.reference)
+    # the ego (origin) and a point 1 m ahead of it along its heading, projected together: the
+    # lane's direction at the projection gives the relative heading, hence the lateral velocity
+    (s0, _), (l0, l1) = geo.project_to_polyline(np.array([[0.0, 0.0], [1.0, 0.0]]), ctx.reference)
     s0, l0 = float(s0), float(l0)
-    # lateral velocity now: the ego moves along +x of its own frame; the lane's direction
-    # at the projection gives the relative heading
-    s1, l1 = geo.project_to_polyline(np.array([1.0, 0.0]), ctx.reference)
     dl0 = float(l1 - l0) * speed_mps  # (dl per metre of ego travel) × speed
-    out = np.empty((len(profiles), HORIZON, 2))
-    for k, (_, lane_shift, accel) in enumerate(profiles):
-        v_cap = ctx.speed_max_mps if accel > 0 else np.inf
-        v = np.clip(speed_mps + accel * t, 0.0, max(v_cap, speed_mps))
-        # distance = integral of the clipped speed profile (exact for piecewise-linear v)
-        v_all = np.concatenate([[speed_mps], v])
-        ds = 0.5 * (v_all[1:] + v_all[:-1]) * dt_s
-        s = s0 + np.cumsum(ds)
-        l_target = lane_shift * lane_width_m
-        l = quintic_lateral(l0, dl0, l_target, lane_change_s, t)
-        out[k] = frenet_to_ego(ctx.reference, s, l)
-    return out
+    shifts = np.array([p[1] for p in profiles], dtype=float)  # (P,)
+    accel = np.array([p[2] for p in profiles], dtype=float)  # (P,)
+    # speed profiles, clipped at standstill and (accelerating ones) at the top speed; distance =
+    # integral of the clipped speed profile (exact for piecewise-linear v)
+    v_cap = np.where(accel > 0, max(ctx.speed_max_mps, speed_mps), np.inf)
+    v = np.clip(speed_mps + accel[:, None] * t[None, :], 0.0, v_cap[:, None])  # (P, T)
+    v_all = np.concatenate([np.full((len(profiles), 1), speed_mps), v], axis=1)
+    s = s0 + np.cumsum(0.5 * (v_all[:, 1:] + v_all[:, :-1]) * dt_s, axis=1)  # (P, T)
+    unique, which = np.unique(shifts, return_inverse=True)
+    lateral = np.stack([quintic_lateral(l0, dl0, u * lane_width_m, lane_change_s, t) for u in unique])
+    return frenet_to_ego(ctx.reference, s, lateral[which.reshape(-1)])

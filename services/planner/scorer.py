@@ -215,22 +215,32 @@ def c_cent(points: np.ndarray, dt_s: float = DT_S) -> np.ndarray:
     return (a_c**2).sum(-1) / (np.abs(a_c).sum(-1) + EPS) / A_LAT_MAX_MPS2
 
 
+def _ego_poses(points: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Heading (N, T), unit heading vector (N, T, 2) and speed (N, T) of the ego at each waypoint:
+    along the segment that ends there (+x while standing still)."""
+    full = geo.with_origin(points)
+    seg = np.diff(full, axis=-2)  # (N, T, 2)
+    seg_len = np.linalg.norm(seg, axis=-1)
+    heading = np.where(seg_len < 1e-2, 0.0, np.arctan2(seg[..., 1], seg[..., 0]))
+    return heading, np.stack([np.cos(heading), np.sin(heading)], -1), seg_len / dt_s
+
+
+def _boxes(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.ndarray], length_m: float,
+           width_m: float, inflate: bool) -> np.ndarray:
+    heading, unit, speed = poses
+    front = MARGIN_D0_M + MARGIN_TIME_GAP_S * speed if inflate else np.zeros_like(speed)  # (N, T)
+    # shift the centre forward by half the margin so only the front grows
+    center = points + (front / 2)[..., None] * unit
+    width = np.full_like(front, width_m + (2 * MARGIN_LATERAL_M if inflate else 0.0))
+    return geo.box_corners(center, heading, length_m + front, width)
+
+
 def ego_boxes(
     points: np.ndarray, length_m: float, width_m: float, dt_s: float = DT_S, inflate: bool = True
 ) -> np.ndarray:
     """Ego boxes at every waypoint, inflated by the collision margin unless told not: (N, T, 4, 2)."""
-    full = geo.with_origin(points)
-    seg = np.diff(full, axis=-2)  # (N, T, 2)
-    heading = np.arctan2(seg[..., 1], seg[..., 0])
-    still = np.linalg.norm(seg, axis=-1) < 1e-2
-    heading = np.where(still, 0.0, heading)
-    speed = np.linalg.norm(seg, axis=-1) / dt_s
-    front = MARGIN_D0_M + MARGIN_TIME_GAP_S * speed if inflate else np.zeros_like(speed)  # (N, T)
-    length = length_m + front
-    # shift the centre forward by half the margin so only the front grows
-    center = points + (front / 2)[..., None] * np.stack([np.cos(heading), np.sin(heading)], -1)
-    width = np.full_like(length, width_m + (2 * MARGIN_LATERAL_M if inflate else 0.0))
-    return geo.box_corners(center, heading, length, width)
+    points = np.asarray(points, dtype=float)
+    return _boxes(points, _ego_poses(points, dt_s), length_m, width_m, inflate)
 
 
 @dataclasses.dataclass
@@ -278,8 +288,9 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S)
             np.broadcast_to(ctx.agents_length[:, None], agent_heading.shape),
             np.broadcast_to(ctx.agents_width[:, None], agent_heading.shape),
         )[None]  # (1, A, T, 4, 2)
-        inflated = ego_boxes(points, ctx.ego_length_m, ctx.ego_width_m, dt_s)[:, None]  # (N, 1, T, 4, 2)
-        bare = ego_boxes(points, ctx.ego_length_m, ctx.ego_width_m, dt_s, inflate=False)[:, None]
+        poses = _ego_poses(points, dt_s)
+        inflated = _boxes(points, poses, ctx.ego_length_m, ctx.ego_width_m, True)[:, None]  # (N, 1, T, 4, 2)
+        bare = _boxes(points, poses, ctx.ego_length_m, ctx.ego_width_m, False)[:, None]
         hit = geo.boxes_overlap_sparse(inflated, agents)  # (N, A, T)
         # the bare box lies inside the inflated one: test it only where the inflated one hit
         touch = np.zeros_like(hit)

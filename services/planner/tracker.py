@@ -8,11 +8,14 @@ the vehicle centre (wheelbase = vehicle length).
 
 Rate limits (when the caller passes the ego's measured acceleration and yaw rate, as the planning
 cycle does): the command may change the acceleration by at most ``max_jerk_mps3``·dt and the yaw
-rate by at most ``max_yaw_accel_radps2``·dt per control step, inside nuPlan's comfort bounds
-(4.13 m/s³, 1.93 rad/s²). A plan is replanned 10 times a second, and a learned planner's
+rate by at most min(``max_yaw_accel_radps2``, ``max_lat_jerk_mps3`` / v)·dt per control step,
+inside nuPlan's comfort bounds (4.13 m/s³ longitudinal jerk, 1.93 rad/s² yaw acceleration, 8.37 m/s³
+total jerk). The lateral jerk v·ψ̈ is what a yaw-acceleration limit alone misses at highway speed:
+1.8 rad/s² at 20 m/s is 36 m/s³. A plan is replanned 10 times a second, and a learned planner's
 waypoints carry a few centimetres of noise; without the limits that noise becomes a jerk of
 several m/s³ at every step. Braking harder than ``hard_brake_mps2`` is safety, not comfort: the
-acceleration limit does not hold it back.
+acceleration limit does not hold it back. The commanded acceleration is capped at
+``max_accel_mps2`` (nuPlan's bound is 2.40 m/s²).
 """
 
 from __future__ import annotations
@@ -39,6 +42,8 @@ class TrackerConfig:
     control_dt_s: float = 0.1  # one control step (the sim's 10 Hz)
     max_jerk_mps3: float = 4.0
     max_yaw_accel_radps2: float = 1.8
+    max_lat_jerk_mps3: float = 5.0  # lateral jerk ≈ v·(yaw acceleration): the yaw limit tightens with speed
+    max_accel_mps2: float = 2.0  # commanded acceleration cap, inside nuPlan's 2.40 m/s² bound
     hard_brake_mps2: float = -4.0  # a command below this is never rate-limited
 
 
@@ -90,13 +95,13 @@ def track(
         alpha = np.arctan2(point[1], point[0])
         dist = max(float(np.linalg.norm(point)), 1e-3)
         steering = float(np.arctan(2.0 * cfg.wheelbase_m * np.sin(alpha) / dist))
-    accel = float(np.clip(accel, *ACCEL_RANGE_MPS2))
+    accel = float(np.clip(accel, ACCEL_RANGE_MPS2[0], min(ACCEL_RANGE_MPS2[1], cfg.max_accel_mps2)))
     steering = float(np.clip(steering, *STEERING_RANGE_RAD))
     if accel_now_mps2 is not None and accel >= cfg.hard_brake_mps2:
         step_a = cfg.max_jerk_mps3 * cfg.control_dt_s
         accel = float(np.clip(accel, accel_now_mps2 - step_a, accel_now_mps2 + step_a))
     if yaw_rate_now_radps is not None and speed_mps > 0.5:
-        step_w = cfg.max_yaw_accel_radps2 * cfg.control_dt_s
+        step_w = min(cfg.max_yaw_accel_radps2, cfg.max_lat_jerk_mps3 / speed_mps) * cfg.control_dt_s
         wanted = yaw_rate_of_steering(steering, speed_mps, cfg.wheelbase_m)
         limited = float(np.clip(wanted, yaw_rate_now_radps - step_w, yaw_rate_now_radps + step_w))
         if limited != wanted:

@@ -13,6 +13,15 @@ bent by a random constant-acceleration error that grows with the time since the 
 random (mask 0, zeros), which also teaches the no-history mode the first cycles need. K's
 acceleration and yaw rate get Gaussian noise. Speed is left exact: it is measured, not planned.
 
+Recovery (lateral perturbation, as in ChauffeurNet): the expert always drives on the lane centre,
+so a planner that has drifted half a metre off it is out of the data's distribution and keeps
+drifting (in closed loop the candidates ran on towards the road edge until every one of them broke
+the edge margin and a braking fallback was taken, again and again). A share of the samples is
+therefore re-expressed as if the ego stood ``δ`` metres to the side (everything the planner sees
+moves by -δ in its frame: agents, lane centreline, target point, history; the lane's lateral offset
+and edge distances change by δ), and the label bends from the shifted start back onto the expert's
+path over ``recovery_time_s`` (a smooth quintic blend). A shift that would leave the lane is not made.
+
 ``Augment()`` holds the defaults the shipped checkpoint was trained with; ``Augment.off()``
 disables all of it (the original recipe). The recipe is recorded in the checkpoint's metrics.
 """
@@ -24,7 +33,14 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from services.planner.diffusion.features import HISTORY_OFFSETS_STEPS, SIM_STEP_S
+from services.planner.diffusion.features import (
+    AGENT_PRESENT,
+    HISTORY_OFFSETS_STEPS,
+    LANE_FEATURES,
+    SIM_STEP_S,
+)
+
+_LANE = {name: i for i, name in enumerate(LANE_FEATURES)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,6 +52,9 @@ class Augment:
     history_dropout: float = 0.3  # probability that a slot is dropped
     kinematics_accel_mps2: float = 0.5  # σ of the noise on K's acceleration
     kinematics_yaw_rate_radps: float = 0.02  # σ of the noise on K's yaw rate
+    recovery_prob: float = 0.5  # share of the samples shifted sideways (recovery labels)
+    recovery_offset_m: float = 0.5  # σ of the sideways shift δ (clipped at ±2.5 σ)
+    recovery_time_s: float = 3.0  # the label is back on the expert's path after this
     # age of each slot's plan: the history offsets in seconds (0.5 s, 1.0 s)
     history_offsets_s: tuple[float, ...] = tuple(k * SIM_STEP_S for k in HISTORY_OFFSETS_STEPS)
     dt_s: float = 0.5
@@ -46,17 +65,21 @@ class Augment:
             values = value if isinstance(value, tuple) else (value,)
             if any(not isinstance(v, (int, float)) or v < 0 for v in values):
                 raise ValueError(f"augment {f.name} must be >= 0, got {value!r}")
-        if not 0.0 <= self.history_dropout <= 1.0:
-            raise ValueError(f"augment history_dropout must be in [0, 1], got {self.history_dropout}")
+        for name in ("history_dropout", "recovery_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"augment {name} must be in [0, 1], got {getattr(self, name)}")
+        if self.recovery_time_s <= 0:
+            raise ValueError(f"augment recovery_time_s must be > 0, got {self.recovery_time_s}")
 
     @classmethod
     def off(cls) -> Augment:
-        return cls(0.0, 0.0, 0.0, 0.0, 0.0)
+        return cls(0.0, 0.0, 0.0, 0.0, 0.0, recovery_prob=0.0)
 
     @property
     def enabled(self) -> bool:
         return any((self.history_accel_lon_mps2, self.history_accel_lat_mps2, self.history_dropout,
-                    self.kinematics_accel_mps2, self.kinematics_yaw_rate_radps))
+                    self.kinematics_accel_mps2, self.kinematics_yaw_rate_radps,
+                    self.recovery_prob * self.recovery_offset_m))
 
     def to_dict(self) -> dict:
         out = dataclasses.asdict(self)
@@ -90,4 +113,44 @@ def augment_batch(batch: Mapping[str, torch.Tensor], aug: Augment,
     kin[:, 1] += aug.kinematics_accel_mps2 * noise[:, 0]
     kin[:, 2] += aug.kinematics_yaw_rate_radps * noise[:, 1]
     out["kinematics"] = kin
+    if aug.recovery_prob > 0 and aug.recovery_offset_m > 0:
+        out.update(_recovery(out, aug, generator))
+    return out
+
+
+def _recovery(batch: Mapping[str, torch.Tensor], aug: Augment,
+              generator: torch.Generator | None) -> dict[str, torch.Tensor]:
+    """Shift a share of the samples sideways by δ and bend their labels back (module docstring)."""
+    lane = batch["lane"]
+    b = lane.shape[0]
+    delta = (torch.randn(b, generator=generator) * aug.recovery_offset_m).clamp(
+        -2.5 * aug.recovery_offset_m, 2.5 * aug.recovery_offset_m)
+    chosen = torch.rand(b, generator=generator) < aug.recovery_prob
+    has_lane = lane[:, _LANE["has_lane"]] > 0.5
+    half = lane[:, _LANE["lane_width_m"]] / 2
+    stays = (lane[:, _LANE["lateral_offset_m"]] + delta).abs() < half - 0.2  # still in its lane
+    delta = torch.where(chosen & has_lane & stays, delta, torch.zeros_like(delta))  # (B,)
+    d = delta[:, None]
+    out: dict[str, torch.Tensor] = {}
+    lane = lane.clone()
+    lane[:, _LANE["lateral_offset_m"]] += delta
+    lane[:, _LANE["dist_left_edge_m"]] += delta
+    lane[:, _LANE["dist_right_edge_m"]] -= delta
+    out["lane"] = lane
+    agents = batch["agents"].clone()
+    agents[..., 1] -= d * agents[..., AGENT_PRESENT]  # absent rows stay zero
+    out["agents"] = agents
+    for key in ("lane_centerline", "target_point"):
+        x = batch[key].clone()
+        x[..., 1] -= d.view((b,) + (1,) * (x.dim() - 2))
+        out[key] = x
+    hist = batch["history"].clone()
+    hist[..., 1] -= d[:, :, None] * batch["history_mask"][..., None]
+    out["history"] = hist
+    target = batch["target"].clone()
+    horizon = target.shape[1]
+    tau = (aug.dt_s * torch.arange(1, horizon + 1, dtype=target.dtype) / aug.recovery_time_s).clamp(max=1.0)
+    blend = 10 * tau**3 - 15 * tau**4 + 6 * tau**5  # 0 at the start, 1 once back on the path
+    target[..., 1] -= d * blend[None, :]
+    out["target"] = target
     return out

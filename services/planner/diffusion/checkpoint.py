@@ -3,7 +3,7 @@
 File layout (a ``torch.save`` dict, read back with ``torch.load(weights_only=True)``)::
 
     format          "comdrive.diffusion_planner"
-    format_version  1
+    format_version  2   (2: the set_speed condition; a version-1 file must be retrained)
     config          PlannerConfig.to_dict()  (ints, floats, bools, strings, lists)
     model           state dict of the planner without the normaliser (incl. the k-means anchors)
     normalizer      state dict of the Normalizer (target min/max, condition mean/std)
@@ -34,7 +34,7 @@ from services.planner.diffusion.normalizer import Normalizer
 from services.planner.diffusion.policy import DiffusionPlanner
 
 FORMAT = "comdrive.diffusion_planner"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 REQUIRED = ("format", "format_version", "config", "model", "normalizer", "data_hash", "metrics",
             "content_sha256")
 
@@ -155,7 +155,8 @@ def load_checkpoint(path: str | os.PathLike) -> DiffusionPlanner:
         raise CheckpointError(f"{where}: format is {payload['format']!r}, expected {FORMAT!r}")
     if payload["format_version"] != FORMAT_VERSION:
         raise CheckpointError(f"{where}: format_version {payload['format_version']!r} "
-                              f"is not supported (expected {FORMAT_VERSION})")
+                              f"is not supported (expected {FORMAT_VERSION}; retrain it with "
+                              "`comdrive train` on data from this version's `comdrive collect`)")
     try:
         config = PlannerConfig.from_dict(payload["config"])
     except ConfigError as exc:

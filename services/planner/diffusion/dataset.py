@@ -8,6 +8,8 @@ step (x along the ego heading, metres), every time axis is 0.5 s … 3 s::
     lane               float32 (N, 8)
     lane_centerline    float32 (N, 5, 2)
     target_point       float32 (N, 2)
+    set_speed          float32 (N, 1)        the expert's set speed (data format 2; a dataset
+                                             without it comes from an older collector: re-collect)
     kinematics         float32 (N, 3)
     history            float32 (N, 2, 6, 2)
     history_mask       float32 (N, 2)
@@ -68,7 +70,8 @@ def validate_dataset(arrays: dict[str, np.ndarray], spec: FeatureSpec = FeatureS
     """Check keys, shapes, dtypes and finiteness; returns the arrays cast to their dtypes."""
     missing = [k for k in REQUIRED_KEYS if k not in arrays]
     if missing:
-        raise DatasetError(f"{name}: missing key(s) {', '.join(missing)}")
+        hint = " (made by an older `comdrive collect`: collect it again)" if "set_speed" in missing else ""
+        raise DatasetError(f"{name}: missing key(s) {', '.join(missing)}{hint}")
     n = len(arrays["target"])
     if n == 0:
         raise DatasetError(f"{name}: no samples")

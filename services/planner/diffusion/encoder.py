@@ -3,8 +3,8 @@
 * :class:`SceneEncoder` (Θ, our stand-in for SparseDrive's sparse perception): each agent token
   (8 features) through a shared MLP; a query made from the lane/target context attends over the
   tokens plus one learned "nothing there" token (so an empty road is well defined), with absent
-  agents masked out; a masked max-pool is concatenated. Lane context + navigation target go
-  through their own MLP.
+  agents masked out; a masked max-pool is concatenated. Lane context + navigation target + set
+  speed go through their own MLP.
 * :class:`HistoryEncoder` (H): the previous plans (already in the current ego frame, normalised
   like targets, zeroed where absent) flattened with their mask, then an MLP.
 * :class:`KinematicsEncoder` (K): (v, a, yaw rate) MLP.
@@ -29,14 +29,15 @@ def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
 
 
 class SceneEncoder(nn.Module):
-    """Θ: agents (B, N, 9), lane (B, 8), lane_centerline (B, P, 2), target_point (B, 2) -> (B, scene_dim)."""
+    """Θ: agents (B, N, 9), lane (B, 8), lane_centerline (B, P, 2), target_point (B, 2),
+    set_speed (B, 1) -> (B, scene_dim)."""
 
     def __init__(self, config: PlannerConfig):
         super().__init__()
         d = config.agent_embed_dim
         self.heads = config.attn_heads
         self.agent_mlp = mlp(AGENT_PRESENT, d, d)
-        ctx_in = len(LANE_FEATURES) + 2 * len(config.lane_lookahead_m) + 2
+        ctx_in = len(LANE_FEATURES) + 2 * len(config.lane_lookahead_m) + 2 + 1
         self.context_mlp = mlp(ctx_in, d, d)
         self.query = nn.Linear(d, d)
         self.key_value = nn.Linear(d, 2 * d)
@@ -44,11 +45,12 @@ class SceneEncoder(nn.Module):
         self.out = mlp(3 * d, config.scene_dim, config.scene_dim)
 
     def forward(self, agents: torch.Tensor, lane: torch.Tensor, lane_centerline: torch.Tensor,
-                target_point: torch.Tensor) -> torch.Tensor:
+                target_point: torch.Tensor, set_speed: torch.Tensor) -> torch.Tensor:
         b = agents.shape[0]
         present = agents[..., AGENT_PRESENT] > 0.5  # (B, N)
         tokens = self.agent_mlp(agents[..., :AGENT_PRESENT])  # (B, N, d)
-        ctx = self.context_mlp(torch.cat([lane, lane_centerline.flatten(1), target_point], dim=-1))
+        ctx = self.context_mlp(torch.cat([lane, lane_centerline.flatten(1), target_point, set_speed],
+                                             dim=-1))
 
         # attention pooling: one query from the context over [null; agents]
         tok = torch.cat([self.null_token.expand(b, -1, -1), tokens], dim=1)  # (B, 1 + N, d)
@@ -112,7 +114,7 @@ class ConditionEncoder(nn.Module):
         parts = []
         if self.scene is not None:
             parts.append(self.scene(cond["agents"], cond["lane"], cond["lane_centerline"],
-                                    cond["target_point"]))
+                                    cond["target_point"], cond["set_speed"]))
         if self.history is not None:
             parts.append(self.history(cond["history"], cond["history_mask"]))
         if self.kinematics is not None:

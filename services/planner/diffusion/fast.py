@@ -136,6 +136,9 @@ class _Workspace:
         return rows.index_select(0, idx).view(n * l_out, -1)
 
 
+_mish = torch._C._nn.mish  # F.mish without its Python wrapper
+
+
 def _gemm_weight(conv: nn.Conv1d) -> tuple[torch.Tensor, torch.Tensor]:
     """Conv1d weight (O, C, k) -> (k·C, O) for tap-major windows, and its bias."""
     o, c, k = conv.weight.shape
@@ -154,7 +157,8 @@ class _NormMish:
     def __call__(self, h: torch.Tensor, n: int, length: int) -> torch.Tensor:
         # (n, L, 1, C) permuted to (n, C, L, 1) is a channels_last tensor: GroupNorm keeps it so
         h4 = h.view(n, length, 1, self.c).permute(0, 3, 1, 2)
-        h4 = F.mish(F.group_norm(h4, self.groups, self.weight, self.bias, self.eps))
+        # the ATen ops directly: F.group_norm's Python-side checks cost as much as the op itself
+        h4 = _mish(torch.group_norm(h4, self.groups, self.weight, self.bias, self.eps, False))
         return h4.permute(0, 2, 3, 1).view(n, length, self.c)
 
 

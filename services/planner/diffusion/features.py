@@ -18,6 +18,11 @@ Keys (shapes for the default spec; ``N = n_agents = 12``, ``K_h = n_history = 2`
     lane_centerline (5, 2)    ego lane centreline at 5, 15, 30, 50, 80 m of arc length ahead of the
                               ego's projection, ego frame (m); zeros without a lane
     target_point    (2,)      navigation target, ego frame (m)
+    set_speed       (1,)      the set (cruise) speed the planner is asked to hold on a free road (m/s):
+                              in the data the expert's own IDM target speed (it varies per episode, see
+                              ``collect.expert_params_for``), in closed loop the scene's top speed
+                              ``speed_max_mps`` (the evaluation expert's target); without it the model
+                              must guess the driver's intent from a few seconds of motion
     kinematics      (3,)      K = (speed m/s, accel m/s², yaw rate rad/s) of the ego
     history         (2, 6, 2) H: the previous selected plans, most recent first, re-expressed in the
                               current ego frame and (by default) shifted in time so that waypoint k
@@ -79,6 +84,7 @@ class FeatureSpec:
             "lane": (len(LANE_FEATURES),),
             "lane_centerline": (len(self.lane_lookahead_m), 2),
             "target_point": (2,),
+            "set_speed": (1,),
             "kinematics": (len(KINEMATICS_FEATURES),),
             "history": (self.n_history, self.horizon, 2),
             "history_mask": (self.n_history,),
@@ -139,13 +145,14 @@ def reproject_plan(
 
 
 # ----------------------------------------------------------------------------- lanes
-def _point_at(poly: np.ndarray, s_m: float) -> np.ndarray:
-    """Point at arc length ``s_m`` along ``poly`` (M, 2), extrapolated linearly past either end."""
+def _points_at(poly: np.ndarray, s_m: np.ndarray) -> np.ndarray:
+    """Points (K, 2) at arc lengths ``s_m`` (K,) along ``poly`` (M, 2), extrapolated linearly past
+    either end."""
     seg = np.diff(poly, axis=0)
     seg_len = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)
     cum = np.concatenate([[0.0], np.cumsum(seg_len)])
-    i = int(np.clip(np.searchsorted(cum, s_m, side="right") - 1, 0, len(seg_len) - 1))
-    return poly[i] + (s_m - cum[i]) / seg_len[i] * seg[i]
+    i = np.clip(np.searchsorted(cum, s_m, side="right") - 1, 0, len(seg_len) - 1)
+    return poly[i] + ((s_m - cum[i]) / seg_len[i])[:, None] * seg[i]
 
 
 def _lane_features(scene: SceneState, spec: FeatureSpec, ego_xy: np.ndarray, ego_h: float
@@ -171,7 +178,7 @@ def _lane_features(scene: SceneState, spec: FeatureSpec, ego_xy: np.ndarray, ego
         w,
         geom.speed_limit_mps,
     )
-    ahead = np.stack([_point_at(poly, s + d) for d in spec.lane_lookahead_m])
+    ahead = _points_at(poly, s + np.asarray(spec.lane_lookahead_m, dtype=np.float64))
     centre = world_to_ego(ahead, ego_xy, ego_h)
     return lane, centre
 
@@ -212,9 +219,11 @@ def featurize(
     history: Sequence[HistoryPlan | None] = (),
     spec: FeatureSpec = FeatureSpec(),
     time_shift: bool = True,
+    set_speed_mps: float | None = None,
 ) -> dict[str, np.ndarray]:
     """Condition arrays for one scene (shapes: :meth:`FeatureSpec.shapes`; float32; deterministic).
 
+    ``set_speed_mps``: the set speed (default ``scene.speed_max_mps``).
     ``history``: the previous selected plans, most recent first (``None`` for a missing one);
     entries past ``spec.n_history`` are ignored. With ``time_shift`` each plan is shifted by
     ``scene.sim_time_s - plan.sim_time_s`` (when known) before reprojection.
@@ -246,6 +255,7 @@ def featurize(
         "lane": lane,
         "lane_centerline": centre,
         "target_point": world_to_ego(np.array([scene.target_x_m, scene.target_y_m]), ego_xy, ego_h),
+        "set_speed": np.array([scene.speed_max_mps if set_speed_mps is None else set_speed_mps]),
         "kinematics": np.array([ego.speed_mps, ego.accel_mps2, ego.yaw_rate_radps]),
         "history": hist,
         "history_mask": mask,

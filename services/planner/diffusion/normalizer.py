@@ -19,7 +19,7 @@ from torch import nn
 from services.planner.diffusion.features import AGENT_PRESENT, FeatureSpec
 
 #: Condition keys normalised with mean/std (the rest are masks or use the trajectory scaling).
-COND_STAT_KEYS = ("agents", "lane", "lane_centerline", "target_point", "kinematics")
+COND_STAT_KEYS = ("agents", "lane", "lane_centerline", "target_point", "set_speed", "kinematics")
 COND_CLAMP = 5.0
 
 
