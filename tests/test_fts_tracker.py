@@ -79,6 +79,11 @@ def test_tracker_rate_limits_jerk_but_never_hard_braking():
     assert steering_of_yaw_rate(yaw_rate_of_steering(0.1, 20.0, 5.0), 20.0, 5.0) == pytest.approx(0.1)
 
 
+def test_tracker_brakes_for_a_plan_that_points_backwards():
+    back = np.stack([-0.3 * np.arange(1, 7), np.zeros(6)], -1)  # 0.6 m/s backwards
+    assert track(back, speed_mps=0.6).accel_mps2 < -1.0  # stop, do not creep forwards
+
+
 def test_tracker_caps_acceleration_at_the_comfort_bound():
     t = 0.5 * np.arange(1, 7)
     surge = np.stack([10 * t + 0.5 * 4.0 * t**2, np.zeros(6)], -1)  # +4 m/s² planned

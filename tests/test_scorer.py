@@ -133,6 +133,21 @@ def test_outer_road_edge_keeps_a_margin_but_shared_lane_edges_do_not():
     assert np.isinf(check.first_contact_s()[2]) and check.first_contact_s()[3] == DT
 
 
+def test_a_plan_that_reverses_violates_but_standstill_jitter_does_not():
+    rng = np.random.default_rng(0)
+    back = np.stack([np.array([0.4, 0.2, -0.3, -0.9, -1.6, -2.2]), np.zeros(6)], -1)  # creeps, then backs up
+    jitter = rng.uniform(-0.1, 0.1, (6, 2))  # a standing plan's scatter: steps < 0.25 m
+    turn = np.stack([10 * np.sin(T / 3), 10 * (1 - np.cos(T / 3))], -1)  # a 10 m-radius arc, 3.3 m/s
+    rev = S.reversing(np.stack([back, jitter, straight(20.0), turn, straight(0.0)]))
+    assert rev[0].tolist() == [False, False, True, True, True, True]  # from the first backward step
+    assert not rev[1:].any()
+    # behind a stopped car: backing up would keep clear of it and cost less, but it is not chosen
+    ctx = road_ctx(agents=[(7.6, 0.0, 0.0)], target=(-10.0, 0.0))
+    result = S.score(np.stack([back, straight(0.0)]), ctx)
+    assert result.costs["c_coll"].tolist() == [1.0, 0.0]
+    assert result.selected == 1
+
+
 def test_fallback_candidates_win_only_when_every_own_candidate_collides():
     ctx = road_ctx(agents=[(30.0, 0.0, 0.0)])  # a stopped car 30 m ahead in the ego lane
     brake = straight(10.0, accel=-3.3)  # stops within ~15 m

@@ -7,7 +7,7 @@ Per cycle::
     features = featurize(scene, history, checkpoint's FeatureSpec)
     plans    = model.predict(features, n_anchors, mode, generator(seed, scene.seed, scene.step))
              -> (n_anchors, 6, 2) float64, ego frame, metres
-    + the FTS braking members (lane keeping at -4 and -7 m/s², ``fts.SAFETY_PROFILES``) unless
+    + the FTS braking members (lane keeping at -1.5, -4 and -7 m/s², ``fts.SAFETY_PROFILES``) unless
       ``safety_candidates=False``: the scorer always has a way out when every learned candidate
       collides (DESIGN.md, scorer). They are the proposer's ``fallback_count`` last candidates, which
       the scorer takes only then; the selected one becomes history like any other plan.

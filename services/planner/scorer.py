@@ -26,8 +26,8 @@ By the chain rule that expression equals d²l/dt² exactly, which is what we eva
 defined when ṡ → 0, where dl/ds does not).
 
 Collision (C_coll ∈ {0, 1}): oriented-box overlap of the ego at each waypoint with every
-agent predicted at constant velocity, or a waypoint off the drivable road or within
-``EDGE_MARGIN_M`` of its outer edge (the sim counts the ego off-road once its centre leaves every
+agent predicted at constant velocity, a plan that reverses (:func:`reversing`), or a waypoint
+off the drivable road or within ``EDGE_MARGIN_M`` of its outer edge (the sim counts the ego off-road once its centre leaves every
 lane; without the margin, tracking error takes a plan that grazes the edge off). The ego box is
 inflated forward by a speed-dependent margin ``d0 + τ·v`` (a time gap to the vehicle ahead):
 bare overlap inside a 3 s constant-velocity horizon flags a closing leader only when it is
@@ -60,6 +60,8 @@ MARGIN_LATERAL_M = 0.2
 #: the road's OUTER edge violates the margin (C_coll = 1), as the inflated box does for agents. An
 #: edge shared by two lanes is not an outer edge: a point there is within half a width + this of both.
 EDGE_MARGIN_M = 0.3
+#: A plan segment at least this long (0.5 m/s over 0.5 s) that points backwards is a reversal.
+REVERSE_MIN_STEP_M = 0.25
 
 COST_NAMES: tuple[str, ...] = ("c_coll", "c_dis", "c_dev", "c_speed", "c_lat", "c_lon", "c_cent")
 #: Which weight multiplies which cost.
@@ -251,11 +253,12 @@ class CollisionCheck:
     contact: np.ndarray  # (N, T) bare ego box overlaps an agent
     offroad: np.ndarray  # (N, T) waypoint centre off the drivable road
     edge_hit: np.ndarray  # (N, T) waypoint centre within EDGE_MARGIN_M of the outer road edge
+    reverse: np.ndarray  # (N, T) the plan has turned back on itself by this waypoint (see below)
 
     @property
     def violations(self) -> np.ndarray:
-        """(N, T): any margin violation (agents or road edge), contact or off-road waypoint."""
-        return self.margin_hit | self.contact | self.offroad | self.edge_hit
+        """(N, T): any margin violation (agents or road edge), contact, off-road or reversing waypoint."""
+        return self.margin_hit | self.contact | self.offroad | self.edge_hit | self.reverse
 
     @property
     def c_coll(self) -> np.ndarray:
@@ -273,8 +276,29 @@ class CollisionCheck:
         return (~self.violations).sum(axis=1)
 
 
+def reversing(points: np.ndarray, min_step_m: float = REVERSE_MIN_STEP_M) -> np.ndarray:
+    """(N, T): True from the first segment that points backwards, i.e. more than 90° away from the
+    direction of travel so far (the ego's heading, +x, before it has moved ``min_step_m``).
+
+    The car cannot reverse and the tracker would drive such a plan forwards. A learned planner
+    near standstill proposes waypoints that scatter by a few decimetres in every direction; one
+    that steps back clears the forward collision margin of a stopped car ahead and, tracked forwards,
+    creeps into it. Segments shorter than ``min_step_m`` (standing still) never count.
+    """
+    full = geo.with_origin(np.asarray(points, dtype=float))
+    seg = np.diff(full, axis=-2)  # (N, T, 2)
+    length = np.linalg.norm(seg, axis=-1)
+    moving = length >= min_step_m
+    # direction of travel before each segment: the last moving segment, else the heading (+x)
+    heading = np.broadcast_to(np.array([1.0, 0.0]), seg.shape).copy()
+    for k in range(1, seg.shape[1]):
+        heading[:, k] = np.where(moving[:, k - 1, None], seg[:, k - 1], heading[:, k - 1])
+    back = moving & (np.einsum("ntk,ntk->nt", seg, heading) < 0)
+    return np.logical_or.accumulate(back, axis=1)
+
+
 def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S) -> CollisionCheck:
-    """Box overlap (inflated and bare) against constant-velocity agents, and off-road test."""
+    """Box overlap (inflated and bare) against constant-velocity agents, off-road and reversal tests."""
     n, t = points.shape[:2]
     margin_hit = np.zeros((n, t), dtype=bool)
     contact = np.zeros((n, t), dtype=bool)
@@ -305,7 +329,8 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S)
         deep_inside = (dist <= -EDGE_MARGIN_M).any(axis=0)
         near_shared_edge = (dist <= EDGE_MARGIN_M).sum(axis=0) >= 2
         edge_hit = ~offroad & ~deep_inside & ~near_shared_edge
-    return CollisionCheck(margin_hit=margin_hit, contact=contact, offroad=offroad, edge_hit=edge_hit)
+    return CollisionCheck(margin_hit=margin_hit, contact=contact, offroad=offroad, edge_hit=edge_hit,
+                          reverse=reversing(points))
 
 
 # ----------------------------------------------------------------------------- scorer

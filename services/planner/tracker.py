@@ -76,6 +76,9 @@ def track(
     plan = np.asarray(plan, dtype=float)
     full = geo.with_origin(plan[None])[0]  # (T+1, 2)
     v_seg = geo.speeds(full, cfg.dt_s)  # (T,) mid-segment speeds at 0.25 s, 0.75 s, ...
+    # signed along the ego's heading: a segment that points backwards asks for a stop, not for
+    # driving forwards at its length (the car cannot reverse; the scorer flags such plans)
+    v_seg = np.where(np.diff(full[:, 0]) < 0, -v_seg, v_seg)
     a_plan = (v_seg[1] - v_seg[0]) / cfg.dt_s if len(v_seg) > 1 else 0.0
     v_ref_now = v_seg[0] - a_plan * cfg.dt_s / 2  # planned speed at t = 0
     accel = a_plan + cfg.speed_gain_per_s * (v_ref_now - speed_mps)

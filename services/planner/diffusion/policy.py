@@ -99,7 +99,7 @@ class DiffusionPlanner(nn.Module):
         self.ddim_scheduler = DDIMScheduler(**sched, set_alpha_to_one=True, steps_offset=0)
         self.register_buffer("alphas_cumprod", self.noise_scheduler.alphas_cumprod.clone(),
                              persistent=False)
-        self._fast_cache: dict[str, FastSampler] = {}
+        self._fast_cache: dict = {}  # mode -> FastSampler, ("anchors", n) -> noised-anchor terms
         self._fast_key: tuple | None = None
         self._tracked: list[torch.Tensor] | None = None
 
@@ -171,17 +171,25 @@ class DiffusionPlanner(nn.Module):
 
     # ------------------------------------------------------------------ sampling set-up
     def _initial_sample(self, batch: int, n_anchors: int, mode: Mode,
-                        gen: torch.Generator | None) -> torch.Tensor:
+                        gen: torch.Generator | None, cache: dict | None = None) -> torch.Tensor:
         """Normalised start (batch · n_anchors, 6, 2): noise, or noised k-means anchors."""
         noise = torch.randn((batch * n_anchors, self.config.horizon, 2), generator=gen)
         if mode == "ddim":
             return noise
         if not bool(self.anchors_fitted):
             raise RuntimeError("truncated mode needs anchors: call fit_anchors(targets) first")
-        idx = torch.arange(n_anchors) % self.anchors.shape[0]
-        anchors = self.normalizer.normalize_target(self.anchors[idx]).repeat(batch, 1, 1)
-        a = self.alphas_cumprod[self.config.trunc_start_timestep]
-        return a.sqrt() * anchors + (1 - a).sqrt() * noise
+        # the anchors noised to trunc_start_timestep: a·anchor + b·noise; the fast path keeps
+        # a·anchor in its cache (``_cache``: dropped whenever a parameter or buffer changes)
+        key = ("anchors", n_anchors)
+        cached = cache.get(key) if cache is not None else None
+        if cached is None:
+            idx = torch.arange(n_anchors) % self.anchors.shape[0]
+            a = self.alphas_cumprod[self.config.trunc_start_timestep]
+            cached = (a.sqrt() * self.normalizer.normalize_target(self.anchors[idx]), float((1 - a).sqrt()))
+            if cache is not None:
+                cache[key] = cached
+        scaled, b = cached
+        return torch.add(scaled.repeat(batch, 1, 1), noise, alpha=b)
 
     def __getstate__(self):  # deepcopy / pickle: the caches are rebuilt on demand
         state = super().__getstate__().copy()
@@ -201,16 +209,20 @@ class DiffusionPlanner(nn.Module):
             self._tracked = [*self.parameters(), *self.buffers()]
         return tuple(t._version for t in self._tracked)
 
-    def _sampler(self, mode: Mode) -> FastSampler:
+    def _cache(self) -> dict:
+        """The fast path's cache (samplers, noised anchors), emptied when the weights changed."""
         key = self._state_key()
         if key != self._fast_key:
             self._fast_cache.clear()
             self._fast_key = key
-        if mode not in self._fast_cache:
+        return self._fast_cache
+
+    def _sampler(self, mode: Mode, cache: dict | None = None) -> FastSampler:
+        cache = self._cache() if cache is None else cache
+        if mode not in cache:
             steps = ddim_coefficients(self.alphas_cumprod, self.step_pairs(mode))
-            self._fast_cache[mode] = FastSampler(self.unet, steps, self.config.horizon,
-                                                 self.config.clip_sample)
-        return self._fast_cache[mode]
+            cache[mode] = FastSampler(self.unet, steps, self.config.horizon, self.config.clip_sample)
+        return cache[mode]
 
     # ------------------------------------------------------------------ inference
     @torch.inference_mode()
@@ -224,8 +236,9 @@ class DiffusionPlanner(nn.Module):
         n_anchors = self.config.n_anchors if n_anchors is None else n_anchors
         batch = self.as_batch(cond)
         b = batch["agents"].shape[0]
-        sampler = self._sampler(mode)
-        x = self._initial_sample(b, n_anchors, mode, _generator(generator))
+        cache = self._cache()
+        sampler = self._sampler(mode, cache)
+        x = self._initial_sample(b, n_anchors, mode, _generator(generator), cache)
         c = self.encode(batch).repeat_interleave(n_anchors, dim=0)  # (B · N_a, D): once per cycle
         x0 = sampler(c, x)
         return self.normalizer.unnormalize_target(x0).view(b, n_anchors, self.config.horizon, 2)
