@@ -441,7 +441,7 @@ def test_tampered_checkpoint_is_one_line(checkpoint: tuple[Path, dict], tmp_path
             **p, "model": {**p["model"], "extra": torch.zeros(1)}},
         "contains NaN or inf": lambda p: (first_float(p).fill_(math.inf), p)[1],
         "content hash mismatch": lambda p: {**p, "data_hash": "other"},
-        "format_version 2 is not supported": lambda p: {**p, "format_version": 2},
+        "format_version 1 is not supported": lambda p: {**p, "format_version": 1},  # an older file
         "unknown config field": lambda p: {**p, "config": {**p["config"], "shell": "rm -rf /"}},
     }
     for expected, edit in edits.items():
