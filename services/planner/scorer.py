@@ -27,8 +27,9 @@ defined when ṡ → 0, where dl/ds does not).
 
 Collision (C_coll ∈ {0, 1}): oriented-box overlap of the ego at each waypoint with every
 agent predicted at constant velocity, a plan that reverses (:func:`reversing`), or a waypoint
-off the drivable road or within ``EDGE_MARGIN_M`` of its outer edge (the sim counts the ego off-road once its centre leaves every
-lane; without the margin, tracking error takes a plan that grazes the edge off). The ego box is
+off the drivable road or within ``EDGE_MARGIN_M`` of its outer edge (the sim counts the ego
+off-road once its centre leaves every lane; without the margin, tracking error takes a plan that
+grazes the edge off). The ego box is
 inflated forward by a speed-dependent margin ``d0 + τ·v`` (a time gap to the vehicle ahead):
 bare overlap inside a 3 s constant-velocity horizon flags a closing leader only when it is
 already too late to brake comfortably.
