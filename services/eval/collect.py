@@ -38,8 +38,14 @@ import numpy as np
 
 from services.common.geometry import world_to_ego, wrap_angle
 from services.common.messages import SceneState
-# History = the expert's futures from these many steps ago (0.5 s and 1.0 s), most recent first.
-from services.planner.diffusion.features import HISTORY_OFFSETS_STEPS  # noqa: F401  (re-exported)
+# History = the expert's futures from HISTORY_OFFSETS_STEPS steps ago (0.5 s and 1.0 s).
+from services.planner.diffusion.features import (
+    HISTORY_OFFSETS_STEPS,
+    FeatureSpec,
+    HistoryPlan,
+    featurize,
+    stack_features,
+)
 from services.sim.adapter import ExpertParams, HighwaySim
 from services.sim.scenarios import SCENARIOS, Scenario, get_scenario
 
@@ -110,8 +116,6 @@ def expert_samples(
     to get back the scenes the dataset was made from. ``duration_s`` overrides the scenario's
     episode length (short episodes for tests).
     """
-    from services.planner.diffusion.features import FeatureSpec, HistoryPlan, featurize
-
     spec = FeatureSpec()
     params = expert_params_for(scenario, seed)
     sim = HighwaySim(
@@ -166,8 +170,6 @@ def collect_episode(
     scenario: str, seed: int, duration_s: float | None = None
 ) -> dict[str, np.ndarray] | None:
     """One expert episode → stacked samples (or None when it is too short)."""
-    from services.planner.diffusion.features import stack_features
-
     samples = list(expert_samples(scenario, seed, duration_s))
     if not samples:
         return None

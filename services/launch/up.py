@@ -28,10 +28,10 @@ from pathlib import Path
 import numpy as np
 
 from services.common import bus as busmod
-from services.viz.segments import segment_files
 from services.common.messages import SceneState
 from services.common.wire import EpisodeSummary, PlanMessage, StyleDecision, StyleStatus
 from services.launch.stack import Stack, StackError, load
+from services.viz.segments import segment_files
 
 log = logging.getLogger(__name__)
 
@@ -318,7 +318,8 @@ def run(args: argparse.Namespace) -> int:
     summary = aggregate(args.scenario, _planner_name(stack, args), reports, latencies)
     summary["deadline_misses"] = sum(r["deadline_misses"] for r in reports)
     summary["recording"] = str(recording) if recording else None
-    summary["recording_segments"] = [str(p) for p in segment_files(recording)] if recording else []
+    segments = segment_files(recording) if recording else []
+    summary["recording_segments"] = [str(p) for p in segments]
     summary["run_dir"] = str(run_dir)
     summary["bus_messages_dropped"] = dropped
     summary.update(style_summary(decisions))
@@ -334,7 +335,6 @@ def run(args: argparse.Namespace) -> int:
     out.write_text(json.dumps(summary, indent=2, default=_json_default))
     print(f"summary: {out}")
     if recording:
-        segments = segment_files(recording)
         if len(segments) > 1:
             pattern = recording.with_name(f"{recording.stem}*{recording.suffix}")
             print(f"recording: {len(segments)} segments {pattern}  (open with: rerun {' '.join(map(str, segments))})")

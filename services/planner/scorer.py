@@ -218,12 +218,16 @@ def c_cent(points: np.ndarray, dt_s: float = DT_S) -> np.ndarray:
     return (a_c**2).sum(-1) / (np.abs(a_c).sum(-1) + EPS) / A_LAT_MAX_MPS2
 
 
-def _ego_poses(points: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _segments(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The plan's segments from the ego (origin) on, (N, T, 2), and their lengths (N, T)."""
+    seg = np.diff(geo.with_origin(points), axis=-2)
+    return seg, np.linalg.norm(seg, axis=-1)
+
+
+def _ego_poses(seg: np.ndarray, seg_len: np.ndarray, dt_s: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Heading (N, T), unit heading vector (N, T, 2) and speed (N, T) of the ego at each waypoint:
     along the segment that ends there (+x while standing still)."""
-    full = geo.with_origin(points)
-    seg = np.diff(full, axis=-2)  # (N, T, 2)
-    seg_len = np.linalg.norm(seg, axis=-1)
     heading = np.where(seg_len < 1e-2, 0.0, np.arctan2(seg[..., 1], seg[..., 0]))
     return heading, np.stack([np.cos(heading), np.sin(heading)], -1), seg_len / dt_s
 
@@ -243,7 +247,7 @@ def ego_boxes(
 ) -> np.ndarray:
     """Ego boxes at every waypoint, inflated by the collision margin unless told not: (N, T, 4, 2)."""
     points = np.asarray(points, dtype=float)
-    return _boxes(points, _ego_poses(points, dt_s), length_m, width_m, inflate)
+    return _boxes(points, _ego_poses(*_segments(points), dt_s), length_m, width_m, inflate)
 
 
 @dataclasses.dataclass
@@ -286,9 +290,10 @@ def reversing(points: np.ndarray, min_step_m: float = REVERSE_MIN_STEP_M) -> np.
     that steps back clears the forward collision margin of a stopped car ahead and, tracked forwards,
     creeps into it. Segments shorter than ``min_step_m`` (standing still) never count.
     """
-    full = geo.with_origin(np.asarray(points, dtype=float))
-    seg = np.diff(full, axis=-2)  # (N, T, 2)
-    length = np.linalg.norm(seg, axis=-1)
+    return _reversing(*_segments(np.asarray(points, dtype=float)), min_step_m)
+
+
+def _reversing(seg: np.ndarray, length: np.ndarray, min_step_m: float = REVERSE_MIN_STEP_M) -> np.ndarray:
     moving = length >= min_step_m
     # direction of travel before each segment: the last moving segment, else the heading (+x)
     heading = np.broadcast_to(np.array([1.0, 0.0]), seg.shape).copy()
@@ -301,6 +306,7 @@ def reversing(points: np.ndarray, min_step_m: float = REVERSE_MIN_STEP_M) -> np.
 def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S) -> CollisionCheck:
     """Box overlap (inflated and bare) against constant-velocity agents, off-road and reversal tests."""
     n, t = points.shape[:2]
+    segments = _segments(points)  # shared by the ego boxes and the reversal test
     margin_hit = np.zeros((n, t), dtype=bool)
     contact = np.zeros((n, t), dtype=bool)
     offroad = np.zeros((n, t), dtype=bool)
@@ -313,7 +319,7 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S)
             np.broadcast_to(ctx.agents_length[:, None], agent_heading.shape),
             np.broadcast_to(ctx.agents_width[:, None], agent_heading.shape),
         )[None]  # (1, A, T, 4, 2)
-        poses = _ego_poses(points, dt_s)
+        poses = _ego_poses(*segments, dt_s)
         inflated = _boxes(points, poses, ctx.ego_length_m, ctx.ego_width_m, True)[:, None]  # (N, 1, T, 4, 2)
         bare = _boxes(points, poses, ctx.ego_length_m, ctx.ego_width_m, False)[:, None]
         hit = geo.boxes_overlap_sparse(inflated, agents)  # (N, A, T)
@@ -331,7 +337,7 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S)
         near_shared_edge = (dist <= EDGE_MARGIN_M).sum(axis=0) >= 2
         edge_hit = ~offroad & ~deep_inside & ~near_shared_edge
     return CollisionCheck(margin_hit=margin_hit, contact=contact, offroad=offroad, edge_hit=edge_hit,
-                          reverse=reversing(points))
+                          reverse=_reversing(*segments))
 
 
 # ----------------------------------------------------------------------------- scorer
