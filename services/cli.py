@@ -89,14 +89,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def _diffusion_cycle_factory(args: argparse.Namespace):
     """planner name -> PlanningCycle for the diffusion planners (loaded once, reused: the
     runner resets it every episode); a bad checkpoint is one line."""
-    from services.planner.core import PlanningCycle, make_proposer
+    from services.planner.core import PlanningCycle, make_proposer, noise_option
 
     cycles: dict = {}
 
     def factory(planner: str):
         if planner not in cycles:
             try:
-                proposer = make_proposer(planner, checkpoint=args.checkpoint, n_anchors=args.n_anchors, mode=args.sampler)
+                proposer = make_proposer(planner, checkpoint=args.checkpoint, n_anchors=args.n_anchors,
+                                         mode=args.sampler, **noise_option(args))
             except ValueError as exc:  # CheckpointError is a ValueError
                 raise SystemExit(f"comdrive eval: {exc}") from None
             cycles[planner] = PlanningCycle(proposer, average_candidates=planner == "diffusion-avg")
@@ -197,9 +198,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="diffusion checkpoint (default: the shipped one)")
     p.add_argument("--n-anchors", type=int, default=8, help="diffusion candidates per cycle")
     p.add_argument("--sampler", choices=("ddim", "truncated"), default="ddim")
+    p.add_argument("--noise-scale", type=float, default=None,
+                   help="diffusion start-noise standard deviation (default: the proposer's, see the README)")
     p.add_argument("--open-loop", action="store_true", help="open-loop metrics on the test split of --data")
     p.add_argument("--data", default="data/expert", help="dataset directory (open loop)")
     p.add_argument("--stride", type=int, default=5, help="open loop: every K-th step of the test episodes")
+    p.add_argument("--warmup-steps", type=int, default=None,
+                   help="open loop: steps at an episode's start reported apart as cold start "
+                        "(default: the oldest history offset, 10; 0 counts every sample)")
     p.set_defaults(func=cmd_eval)
 
     for name, (module, help_text) in SERVICE_COMMANDS.items():

@@ -198,3 +198,21 @@ def test_bad_options(checkpoint):
         DiffusionProposer(checkpoint, mode="ddpm")
     with pytest.raises(ValueError, match="n_anchors"):
         DiffusionProposer(checkpoint, n_anchors=0)
+    with pytest.raises(ValueError, match="noise scale"):
+        DiffusionProposer(checkpoint, noise_scale=0.0)
+    with pytest.raises(ValueError, match="noise scale"):
+        DiffusionProposer(checkpoint, noise_scale=float("nan"))
+
+
+def test_noise_scale_narrows_the_candidates_and_the_eager_path_agrees(checkpoint):
+    scene = demo_scene()
+    spread = {}
+    for scale in (1.0, 0.3):
+        p = DiffusionProposer(checkpoint, noise_scale=scale, safety_candidates=False)
+        plans = p.propose(scene, None)
+        spread[scale] = float(np.linalg.norm(plans - plans.mean(axis=0), axis=-1).mean())
+        ref = DiffusionProposer(checkpoint, noise_scale=scale, safety_candidates=False, reference=True)
+        np.testing.assert_allclose(ref.propose(scene, None), plans, rtol=1e-4, atol=1e-3)
+    assert 0.0 < spread[0.3] < 0.8 * spread[1.0]
+    # the default is the trained prior's unit noise
+    assert DiffusionProposer(checkpoint).noise_scale == dp.DEFAULT_NOISE_SCALE

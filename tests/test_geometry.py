@@ -71,3 +71,9 @@ def test_distance_to_polylines_matches_one_at_a_time():
     assert many.shape == (3, 7, 3)
     for i, line in enumerate(lines):
         np.testing.assert_allclose(many[i], G.distance_to_polyline(pts, line), atol=1e-9)
+
+
+def test_polyline_tangent_is_the_direction_of_the_segment_holding_each_arc_length():
+    poly = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 5.0]])  # east 10 m, then north 5 m
+    t = G.polyline_tangent(poly, np.array([-3.0, 2.0, 9.9, 10.5, 14.0, 30.0]))
+    np.testing.assert_allclose(t, [[1, 0], [1, 0], [1, 0], [0, 1], [0, 1], [0, 1]])

@@ -14,6 +14,7 @@ from services.eval.open_loop import (
     format_report,
     l2_at_horizons,
     plan_comfort_metric,
+    WARMUP_STEPS,
     run_open_loop,
 )
 
@@ -73,17 +74,23 @@ def test_runner_on_a_short_regenerated_episode(tmp_path):
     np.savez(tmp_path / "test.npz", **arrays)
     calls = []
     report = run_open_loop("fts", data, stride=4, progress=lambda *a: calls.append(a), duration_s=5.0)
-    n = len(range(0, len(arrays["target"]), 4))
-    assert report["samples"] == n and report["planner"] == "fts"
-    assert calls == [(0, 1, 0), (1, 1, n)]
+    steps = range(0, len(arrays["target"]), 4)
+    n, n_cold = len(steps), sum(1 for k in steps if k < WARMUP_STEPS)  # steps 0, 4, 8: no history yet
+    assert n_cold == 3 and WARMUP_STEPS == 10
+    assert report["samples"] == n - n_cold and report["planner"] == "fts"
+    assert report["cold_start"]["samples"] == n_cold and report["variant"]["warmup_steps"] == WARMUP_STEPS
+    assert calls == [(0, 1, 0), (1, 1, n - n_cold)]
     for key in ("l2_m", "collision_rate_pct"):
         assert set(report[key]) == {"1s", "2s", "3s", "avg"}
         assert report[key]["avg"] == pytest.approx(np.mean([report[key][h] for h in ("1s", "2s", "3s")]))
     assert report["l2_m"]["1s"] <= report["l2_m"]["3s"]
     assert report["regenerated_check"] == {"checked": n, "mismatched": 0}
     assert report["variant"]["stride"] == 4 and np.isfinite(report["comfort_metric"])
-    assert "merge" in format_report(report)
+    assert "merge" in format_report(report) and "cold (<10)" in format_report(report)
     json.dumps(report)  # plain JSON
+    every = run_open_loop("fts", data, stride=4, duration_s=5.0, warmup_steps=0)
+    assert every["samples"] == n and every["cold_start"]["samples"] == 0
+    assert "cold" not in format_report(every)
 
     arrays["target"] = arrays["target"] + 1.0  # a stored split that does not match the re-run
     np.savez(tmp_path / "test.npz", **arrays)
@@ -102,6 +109,8 @@ def test_bad_inputs_are_one_line_errors(tmp_path):
         run_open_loop("expert", tmp_path)
     with pytest.raises(OpenLoopError, match="stride"):
         run_open_loop("fts", tmp_path, stride=0)
+    with pytest.raises(OpenLoopError, match="warmup-steps"):
+        run_open_loop("fts", tmp_path, warmup_steps=-1)
 
 
 def test_runner_with_the_diffusion_planner(tmp_path):

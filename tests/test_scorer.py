@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
 from services.common.weights import BASE_WEIGHTS
 from services.planner import scorer as S
 
@@ -170,6 +171,94 @@ def test_speed_dependent_margin_flags_closing_leader_before_contact():
     check = S.collision_check(straight(25.0)[None], ctx)
     assert check.margin_hit[0, 0]
     assert S.collision_check(straight(12.0)[None], ctx).c_coll[0] == 0.0
+
+
+def _lane_change(speed: float = 15.0, lateral_m: float = -4.0) -> np.ndarray:
+    """Into the next lane (y = lateral_m) within the first second, then straight on."""
+    x = speed * T
+    y = lateral_m * np.clip(T / 1.0, 0.0, 1.0)
+    return np.stack([x, y], axis=-1)
+
+
+def test_margin_gap_runs_along_the_lane_during_a_lane_change():
+    # a car two lanes to the left, 12 m ahead, as fast as the ego: the lane change to the first
+    # left lane never comes near it. Along the plan's heading (-0.26 rad at the first waypoint)
+    # the 17 m gap would reach y = -6.2 and flag it; along the lane it does not.
+    ctx = road_ctx(agents=[(12.0, -8.0, 15.0)], lanes=(-8.0, -4.0, 0.0))
+    plan = _lane_change()[None]
+    assert not S.collision_check(plan, ctx).margin_hit.any()
+    poses = S._ego_poses(*S._segments(plan), DT)
+    along_plan = S._boxes(plan, poses, 5.0, 2.0, True)[:, None]
+    agents = S.geo.box_corners(ctx.agents_future, np.zeros((1, 6)), np.full((1, 6), 5.0), np.full((1, 6), 2.0))[None]
+    assert S.geo.boxes_overlap_sparse(along_plan, agents).any()  # the old box did flag it
+    # a slower car in the target lane ahead is still inside the gap
+    ctx = road_ctx(agents=[(20.0, -4.0, 10.0)], lanes=(-8.0, -4.0, 0.0))
+    assert S.collision_check(plan, ctx).margin_hit[0, 1:].any()
+
+
+def test_margin_box_contains_the_bare_box_at_any_heading():
+    rng = np.random.default_rng(0)
+    points = rng.normal(0.0, 10.0, (50, 6, 2)) + np.array([30.0, 0.0])
+    poses = S._ego_poses(*S._segments(points), DT)
+    lane_heading = rng.uniform(-1.0, 1.0, (50, 6))
+    margin = S._margin_boxes(points, poses, 5.0, 2.0, lane_heading)  # (50, 6, 4, 2)
+    bare = S._boxes(points, poses, 5.0, 2.0, False)
+    # every bare corner lies inside its margin box (half-plane test against the box's edges)
+    for n in range(50):
+        for t in range(6):
+            box = margin[n, t]
+            for corner in bare[n, t]:
+                edges = np.roll(box, -1, axis=0) - box
+                rel = corner - box
+                cross = edges[:, 0] * rel[:, 1] - edges[:, 1] * rel[:, 0]
+                assert (cross >= -1e-6).all() or (cross <= 1e-6).all()
+
+
+def test_agent_prediction_ends_a_lane_change_in_the_next_lane():
+    lanes = [np.stack([np.linspace(-50, 200, 60), np.full(60, y)], -1) for y in (-4.0, 0.0, 4.0)]
+    times = T
+    # changing from y = 4 towards the ego lane at 3 m/s sideways: stops at y = 0, not at y = -14
+    fut = S.predict_agents(np.array([[20.0, 3.5]]), np.array([[15.0, -3.0]]), lanes, times)
+    assert fut[0, -1] == pytest.approx([20.0 + 15.0 * 3.0, 0.0])
+    assert fut[0, 0, 1] == pytest.approx(2.0)  # sideways at its measured speed until then
+    # leaving its lane (just started at y = 0.3, moving +): ends at the next centreline, y = 4
+    fut = S.predict_agents(np.array([[0.0, 0.3]]), np.array([[20.0, 2.0]]), lanes, times)
+    assert fut[0, -1, 1] == pytest.approx(4.0)
+    # towards the road edge, with no lane beyond: keeps its lateral place
+    fut = S.predict_agents(np.array([[0.0, 4.5]]), np.array([[20.0, 2.0]]), lanes, times)
+    assert fut[0, :, 1] == pytest.approx(np.full(6, 4.5))
+    # lane keeping with a small sideways drift: constant velocity, as measured
+    fut = S.predict_agents(np.array([[0.0, 0.0]]), np.array([[20.0, 0.1]]), lanes, times)
+    assert fut[0, -1] == pytest.approx([60.0, 0.3])
+    # no lanes: plain constant velocity
+    fut = S.predict_agents(np.array([[0.0, 0.0]]), np.array([[20.0, -3.0]]), [], times)
+    assert fut[0, -1] == pytest.approx([60.0, -9.0])
+
+
+def test_context_from_a_scene_predicts_agents_in_the_ego_frame_with_lanes():
+    # ego heading 0.3 rad on a road that runs the same way; a car one lane to the ego's left
+    # (+90° side) cuts in at 4 m/s sideways: predicted to stop on the ego's lane centre
+    h = 0.3
+    c, s_ = np.cos(h), np.sin(h)
+
+    def world(x, y):  # ego-frame point -> world (ego at (100, 50))
+        return 100.0 + c * x - s_ * y, 50.0 + s_ * x + c * y
+
+    lanes = [LaneGeometry(id=f"a>b#{i}", centerline=[world(-50.0, y), world(200.0, y)], width_m=4.0,
+                          speed_limit_mps=30.0) for i, y in enumerate((4.0, 0.0, -4.0))]
+    ax, ay = world(20.0, 3.0)
+    vx, vy = 20.0 * c - (-4.0) * s_, 20.0 * s_ + (-4.0) * c  # (20, -4) in the ego frame
+    agent = AgentState(id=1, x_m=ax, y_m=ay, heading_rad=h - 0.2, speed_mps=float(np.hypot(vx, vy)),
+                       vx_mps=vx, vy_mps=vy)
+    scene = SceneState(
+        scenario="highway-v0", seed=1, step=10, sim_time_s=1.0, dt_s=0.1,
+        ego=EgoState(x_m=100.0, y_m=50.0, heading_rad=h, speed_mps=20.0, accel_mps2=0.0, yaw_rate_radps=0.0),
+        agents=[agent], lanes=lanes, ego_lane=1, target_x_m=world(300.0, 0.0)[0],
+        target_y_m=world(300.0, 0.0)[1], speed_min_mps=20.0, speed_max_mps=30.0, lane_index=1, lane_count=3)
+    ctx = S.ScoringContext.from_scene(scene)
+    np.testing.assert_allclose(ctx.agents_future[0, 0], [30.0, 1.0], atol=1e-9)  # 0.5 s: 2 m sideways
+    np.testing.assert_allclose(ctx.agents_future[0, -1], [80.0, 0.0], atol=1e-9)  # on the ego lane
+    assert ctx.agents_heading[0] == pytest.approx(-0.2)
 
 
 def test_colliding_candidate_never_beats_collision_free_one():

@@ -154,6 +154,17 @@ def point_along_polyline(polyline: np.ndarray, s_m: float) -> np.ndarray:
     return np.array([np.interp(s, cum, poly[:, 0]), np.interp(s, cum, poly[:, 1])])
 
 
+def polyline_tangent(polyline: np.ndarray, s_m: np.ndarray) -> np.ndarray:
+    """Unit direction (..., 2) of ``polyline`` (M, 2) at arc lengths ``s_m`` (...): that of the
+    segment holding each one (the first / last segment beyond the ends)."""
+    poly = np.asarray(polyline, dtype=float)
+    seg = np.diff(poly, axis=0)
+    seg_len = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)
+    cum = np.cumsum(seg_len)
+    idx = np.clip(np.searchsorted(cum, np.asarray(s_m, dtype=float)), 0, len(seg) - 1)
+    return (seg / seg_len[:, None])[idx]
+
+
 # ----------------------------------------------------------------------------- boxes
 def box_corners(
     center: np.ndarray, heading_rad: np.ndarray, length_m: np.ndarray, width_m: np.ndarray

@@ -1,11 +1,12 @@
 """`comdrive ablate`: the paper's ablation tables in our simulator, in one run.
 
-Open loop: the test samples are regenerated once (as in ``open_loop``) and every variant is
+Open loop: the test samples are regenerated once (as in ``open_loop``, with its warm-up: the
+first ``WARMUP_STEPS`` of an episode are reported apart as ``cold_start``) and every variant is
 scored on exactly the same samples. Closed loop (optional, ``--closed-loop-seeds N``): each
 variant drives the same evaluation seeds of one scenario. Variants are given as
-``NAME=PLANNER[:CHECKPOINT][@ANCHORS][+truncated]``, e.g. ``full=diffusion``,
+``NAME=PLANNER[:CHECKPOINT][@ANCHORS][~NOISE_SCALE][+truncated]``, e.g. ``full=diffusion``,
 ``no-history=diffusion:ckpt/nohist.pt``, ``fts=fts``, ``avg=diffusion-avg``,
-``anchors-4=diffusion@4``, ``trunc-2=diffusion+truncated``. A PNG plots L2 and comfort per
+``anchors-4=diffusion@4``, ``noise-1=diffusion~1.0``, ``trunc-2=diffusion+truncated``. A PNG plots L2 and comfort per
 variant.
 """
 
@@ -21,7 +22,7 @@ from pathlib import Path
 
 
 from services.eval.collect import expert_samples
-from services.eval.open_loop import _Totals, read_test_split, sample_metrics
+from services.eval.open_loop import WARMUP_STEPS, _Totals, read_test_split, sample_metrics
 from services.planner.scorer import ScoringContext, score
 
 log = logging.getLogger(__name__)
@@ -34,15 +35,26 @@ class Variant:
     checkpoint: str | None = None
     n_anchors: int = 8
     mode: str = "ddim"
+    noise_scale: float | None = None  # None: the proposer's default
 
     @classmethod
     def parse(cls, text: str) -> Variant:
         if "=" not in text:
-            raise ValueError(f"variant {text!r} must look like NAME=PLANNER[:CHECKPOINT][@ANCHORS][+truncated]")
+            raise ValueError(f"variant {text!r} must look like NAME=PLANNER[:CHECKPOINT][@ANCHORS][~NOISE][+truncated]")
         name, spec = text.split("=", 1)
         mode = "ddim"
         if spec.endswith("+truncated"):
             spec, mode = spec[: -len("+truncated")], "truncated"
+        noise = None
+        head, _, tail = spec.rpartition("~")
+        if head and "/" not in tail:  # a '~' inside a checkpoint path is left alone
+            try:
+                noise = float(tail)
+            except ValueError:
+                raise ValueError(f"variant {name!r}: noise scale {tail!r} is not a number") from None
+            if not 0.0 < noise <= 2.0:
+                raise ValueError(f"variant {name!r}: noise scale must be in (0, 2], got {noise}")
+            spec = head
         anchors = 8
         if "@" in spec:
             spec, a = spec.rsplit("@", 1)
@@ -52,21 +64,25 @@ class Variant:
             spec, checkpoint = spec.split(":", 1)
         if spec not in ("fts", "diffusion", "diffusion-avg"):
             raise ValueError(f"variant {name!r}: unknown planner {spec!r} (fts, diffusion, diffusion-avg)")
-        return cls(name, spec, checkpoint, anchors, mode)
+        return cls(name, spec, checkpoint, anchors, mode, noise)
 
     def proposer(self):
         from services.planner.core import make_proposer
 
         if self.planner == "fts":
             return make_proposer("fts")
-        return make_proposer(self.planner, checkpoint=self.checkpoint, n_anchors=self.n_anchors, mode=self.mode)
+        extra = {} if self.noise_scale is None else {"noise_scale": self.noise_scale}
+        return make_proposer(self.planner, checkpoint=self.checkpoint, n_anchors=self.n_anchors, mode=self.mode,
+                             **extra)
 
 
-def open_loop(variants: list[Variant], data_dir: str, stride: int, progress=None) -> list[dict]:
+def open_loop(variants: list[Variant], data_dir: str, stride: int, progress=None,
+              warmup_steps: int = WARMUP_STEPS) -> list[dict]:
     scenarios, seeds = read_test_split(data_dir)
     jobs = [(sc, seed) for seed in seeds for sc in scenarios]
     proposers = {v.name: v.proposer() for v in variants}
     totals = {v.name: _Totals() for v in variants}
+    cold = {v.name: _Totals() for v in variants}
     for done, (scenario, seed) in enumerate(jobs, start=1):
         for p in proposers.values():
             p.reset()
@@ -83,10 +99,11 @@ def open_loop(variants: list[Variant], data_dir: str, stride: int, progress=None
                     candidates = p.propose_from_features(sample.features, sample.scene, ctx)
                 result = score(candidates, ctx, fallback_count=p.fallback_count)
                 plan = candidates.mean(axis=0) if v.planner == "diffusion-avg" else candidates[result.selected]
-                totals[v.name].add(sample_metrics(plan, sample), expert)
+                (cold if sample.step < warmup_steps else totals)[v.name].add(sample_metrics(plan, sample), expert)
         if progress:
             progress(done, len(jobs))
-    return [{"variant": v.name, **dataclasses.asdict(v), **totals[v.name].report()} for v in variants]
+    return [{"variant": v.name, **dataclasses.asdict(v), **totals[v.name].report(), "warmup_steps": warmup_steps,
+             "cold_start": cold[v.name].report()} for v in variants]
 
 
 def closed_loop(variants: list[Variant], scenario: str, seeds: list[int], progress=None) -> list[dict]:
@@ -129,7 +146,7 @@ def plot(rows: list[dict], path: Path) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("variants", nargs="+", help="NAME=PLANNER[:CHECKPOINT][@ANCHORS][+truncated]")
+    parser.add_argument("variants", nargs="+", help="NAME=PLANNER[:CHECKPOINT][@ANCHORS][~NOISE_SCALE][+truncated]")
     parser.add_argument("--data", default="data/expert")
     parser.add_argument("--stride", type=int, default=10, help="every K-th test step")
     parser.add_argument("--closed-loop-seeds", type=int, default=0)

@@ -19,7 +19,15 @@ The dataset holds the planner's conditions and the labels but not the scorer's c
 agents' velocities, target), so the test samples are regenerated: the expert episodes of the
 test seeds in ``DIR/meta.json`` are re-run (``collect.expert_samples``: deterministic per seed),
 which gives back each step's SceneState next to its features and labels; ``stride`` keeps every
-K-th step. Where ``DIR/test.npz`` exists, the regenerated targets are checked against it and the
+K-th step.
+
+Warm-up: a sample from the first ``warmup_steps`` steps of an episode (default: the oldest history
+offset, 1 s) has no history of plans yet, and in highway-env those are the spawn transient, where
+every vehicle starts at an arbitrary speed and the expert brakes hard for its gap (the 75 step-0
+samples of the test split averaged 4.5 m of L2, ten times the rest). As in the usual
+open-loop protocol (nuScenes samples come with their past), they are left out of the headline
+figures and reported on their own as ``cold_start``; ``warmup_steps=0`` counts every sample.
+Where ``DIR/test.npz`` exists, the regenerated targets are checked against it and the
 count of mismatches is reported. The diffusion planner is conditioned on the dataset's features
 as they are (history = the expert's earlier futures), the usual open-loop protocol.
 """
@@ -40,6 +48,7 @@ import numpy as np
 from services.common import geometry as geo
 from services.eval import metrics as M
 from services.eval.collect import SCENARIO_NAMES, ExpertSample, expert_samples
+from services.planner.diffusion.features import HISTORY_OFFSETS_STEPS
 from services.planner.scorer import ScoringContext, ego_boxes, score
 
 log = logging.getLogger(__name__)
@@ -49,6 +58,8 @@ PLANNERS = ("fts", "diffusion", "diffusion-avg")
 HORIZONS: dict[str, int] = {"1s": 1, "2s": 3, "3s": 5}
 #: A regenerated target further than this from the stored one counts as a mismatch.
 REGEN_TOLERANCE_M = 1e-3
+#: Samples from the first this many steps of an episode have no history yet (module docstring).
+WARMUP_STEPS = max(HISTORY_OFFSETS_STEPS)
 
 
 class OpenLoopError(ValueError):
@@ -183,15 +194,16 @@ def _stored_targets(data: Path) -> dict[tuple[int, int, int], np.ndarray] | None
 
 
 # ----------------------------------------------------------------------------- runner
-def _make_proposer(planner: str, checkpoint, n_anchors: int, mode: str):
+def _make_proposer(planner: str, checkpoint, n_anchors: int, mode: str, noise_scale: float | None = None):
     if planner == "fts":
         from services.planner.core import FixedTrajectorySet
 
         return FixedTrajectorySet()
     from services.planner.diffusion_proposer import DiffusionProposer
 
+    extra = {} if noise_scale is None else {"noise_scale": noise_scale}
     return DiffusionProposer(checkpoint, n_anchors=n_anchors, mode=mode,
-                             safety_candidates=planner != "diffusion-avg")
+                             safety_candidates=planner != "diffusion-avg", **extra)
 
 
 def run_open_loop(
@@ -203,29 +215,36 @@ def run_open_loop(
     stride: int = 5,
     progress: Callable[[int, int, int], None] | None = None,
     duration_s: float | None = None,
+    warmup_steps: int = WARMUP_STEPS,
+    noise_scale: float | None = None,
 ) -> dict:
     """Open-loop figures of ``planner`` on the test split of ``data_dir`` (see the module doc).
 
     ``progress(episodes_done, episodes_total, samples_so_far)`` is called before the first
     episode and after every one.
     ``duration_s`` shortens the re-run episodes (for tests: the episode length only truncates,
-    so the samples are the first ones of the full episodes). Returns the report dict (``l2_m``, ``collision_rate_pct``, ``comfort_metric``,
+    so the samples are the first ones of the full episodes). Samples before ``warmup_steps`` go
+    to ``cold_start`` only (module docstring). Returns the report dict (``l2_m``, ``collision_rate_pct``, ``comfort_metric``,
     ``samples``, ``planner``, ``variant``, ``per_scenario``, ...).
     """
     if planner not in PLANNERS:
         raise OpenLoopError(f"open loop: unknown planner {planner!r}; valid: {', '.join(PLANNERS)}")
     if stride < 1:
         raise OpenLoopError(f"--stride must be >= 1, got {stride}")
+    if warmup_steps < 0:
+        raise OpenLoopError(f"--warmup-steps must be >= 0, got {warmup_steps}")
     if planner != "fts" and (mode not in ("ddim", "truncated") or n_anchors < 1):
         raise OpenLoopError(f"--sampler must be ddim or truncated and --n-anchors >= 1, "
                             f"got {mode!r}, {n_anchors}")
     data = Path(data_dir)
     scenarios, seeds = read_test_split(data)
-    proposer = _make_proposer(planner, checkpoint, n_anchors, mode)
+    if noise_scale is not None and not 0.0 < noise_scale <= 2.0:
+        raise OpenLoopError(f"--noise-scale must be in (0, 2], got {noise_scale}")
+    proposer = _make_proposer(planner, checkpoint, n_anchors, mode, noise_scale)
     stored = _stored_targets(data)
     average = planner == "diffusion-avg"
 
-    totals, per_scenario = _Totals(), {s: _Totals() for s in scenarios}
+    totals, cold, per_scenario = _Totals(), _Totals(), {s: _Totals() for s in scenarios}
     checked = mismatched = 0
     jobs = [(sc, seed) for seed in seeds for sc in scenarios]  # the collector's order
     t0 = time.perf_counter()
@@ -250,6 +269,9 @@ def run_open_loop(
             plan = candidates.mean(axis=0) if average else candidates[result.selected]
             m = sample_metrics(plan, sample)
             expert = sample_metrics(sample.target, sample)["collision"]
+            if sample.step < warmup_steps:
+                cold.add(m, expert)
+                continue
             totals.add(m, expert)
             per_scenario[scenario].add(m, expert)
         if progress is not None:
@@ -258,11 +280,12 @@ def run_open_loop(
         log.warning("%d of %d regenerated test samples differ from %s (different simulator "
                     "version?)", mismatched, checked, data / "test.npz")
 
-    variant: dict = {"stride": stride, "data_dir": str(data), "scenarios": scenarios,
+    variant: dict = {"stride": stride, "warmup_steps": warmup_steps, "data_dir": str(data), "scenarios": scenarios,
                      "test_seeds": [seeds[0], seeds[-1]], "episodes": len(jobs)}
     if planner != "fts":
         info = getattr(proposer.model, "checkpoint_info", {})
         variant.update(checkpoint=str(proposer.checkpoint_path), n_anchors=n_anchors, sampler=mode,
+                       noise_scale=proposer.noise_scale,
                        checkpoint_data_hash=info.get("data_hash", ""),
                        config={k: v for k, v in proposer.model.config.to_dict().items()
                                if k.startswith("use_")})
@@ -272,6 +295,7 @@ def run_open_loop(
         "variant": variant,
         **totals.report(),
         "per_scenario": {s: t.report() for s, t in per_scenario.items()},
+        "cold_start": cold.report(),
         "regenerated_check": {"checked": checked, "mismatched": mismatched},
         "seconds": time.perf_counter() - t0,
     }
@@ -299,7 +323,7 @@ def _describe(report: dict) -> str:
     v = report["variant"]
     text = report["planner"]
     if "sampler" in v:
-        text += f": {v['sampler']}, {v['n_anchors']} anchors, {v['checkpoint']}"
+        text += f": {v['sampler']}, {v['n_anchors']} anchors, noise {v.get('noise_scale', 1.0):g}, {v['checkpoint']}"
     return text
 
 
@@ -309,13 +333,16 @@ def format_report(reports: dict | list[dict]) -> str:
 
     reports = [reports] if isinstance(reports, dict) else list(reports)
     v = reports[0]["variant"]
+    warmup = v.get("warmup_steps", 0)
     lines = [f"open loop on test seeds {v['test_seeds'][0]}-{v['test_seeds'][1]} of {v['data_dir']}, "
-             f"every {v['stride']}th step"]
+             f"every {v['stride']}th step" + (f" from step {warmup} on" if warmup else "")]
     lines += [f"  {_describe(r)}" for r in reports]
     rows = []
     for r in reports:
         rows += [{"planner": r["planner"], "scenario": s, **sub} for s, sub in r["per_scenario"].items()]
         rows.append({**r, "scenario": "all"})
+        if r.get("cold_start", {}).get("samples"):
+            rows.append({**r["cold_start"], "planner": r["planner"], "scenario": f"cold (<{warmup})"})
     return "\n".join(lines) + "\n" + table(rows, COLUMNS)
 
 
@@ -335,6 +362,7 @@ def run_from_args(args: argparse.Namespace) -> int:
 
     if not getattr(args, "data", None):
         raise SystemExit("comdrive eval --open-loop: --data DIR is required (a `comdrive collect` output)")
+    warmup = WARMUP_STEPS if getattr(args, "warmup_steps", None) is None else args.warmup_steps
     reports = []
     for planner in args.planner.split(","):
         bars: list[tqdm] = []  # made on the first episode: an early error prints no empty bar
@@ -348,7 +376,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         try:
             reports.append(run_open_loop(planner, args.data, checkpoint=args.checkpoint,
                                          n_anchors=args.n_anchors, mode=args.sampler,
-                                         stride=args.stride, progress=progress))
+                                         stride=args.stride, progress=progress, warmup_steps=warmup,
+                                         noise_scale=getattr(args, "noise_scale", None)))
         except (OpenLoopError, CheckpointError) as exc:
             raise SystemExit(f"comdrive eval: {exc}") from None
         finally:

@@ -100,6 +100,12 @@ class PlanningCycle:
                            fallback=bool(fallback and not self.average_candidates))
 
 
+def noise_option(args) -> dict:
+    """``{"noise_scale": S}`` when a command line set ``--noise-scale``, else nothing (the default)."""
+    scale = getattr(args, "noise_scale", None)
+    return {} if scale is None else {"noise_scale": scale}
+
+
 def make_proposer(name: str, **options) -> Proposer:
     """Proposer by planner name; unknown names fail with the valid choices."""
     if name == "fts":

@@ -48,6 +48,8 @@ CHECKPOINT_ENV = "COMDRIVE_CHECKPOINT"
 #: (a skipped cycle in real-time mode); the time shift in ``featurize`` corrects the gap.
 HISTORY_TOLERANCE_STEPS = 2
 MODES = ("ddim", "truncated")
+#: Standard deviation of the start noise (``DiffusionPlanner.predict``'s ``noise_scale``).
+DEFAULT_NOISE_SCALE = 1.0
 TRAIN_HINT = "train one with `comdrive train --data DIR --out FILE.pt` (data from `comdrive collect`)"
 
 
@@ -85,7 +87,8 @@ class DiffusionProposer:
     from noised k-means anchors). ``threads``: torch intra-op threads, set once here (None: leave
     torch's setting alone). ``reference``: run the eager reference path instead of the fast one
     (same candidates, slower; for benchmarks). ``safety_candidates``: append the FTS braking
-    members to the model's candidates (see the module docstring).
+    members to the model's candidates (see the module docstring). ``noise_scale``: the start
+    noise's standard deviation (a sampling temperature: below 1 the candidates spread less).
     """
 
     name = "diffusion"
@@ -99,11 +102,14 @@ class DiffusionProposer:
         threads: int | None = 1,
         reference: bool = False,
         safety_candidates: bool = True,
+        noise_scale: float = DEFAULT_NOISE_SCALE,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"diffusion sampler must be one of {', '.join(MODES)}, got {mode!r}")
         if not isinstance(n_anchors, int) or n_anchors < 1:
             raise ValueError(f"n_anchors must be a positive integer, got {n_anchors!r}")
+        if not isinstance(noise_scale, (int, float)) or not 0.0 < noise_scale <= 2.0:
+            raise ValueError(f"noise scale must be in (0, 2], got {noise_scale!r}")
         if threads is not None:
             torch.set_num_threads(max(int(threads), 1))
         if isinstance(checkpoint, DiffusionPlanner):
@@ -118,6 +124,7 @@ class DiffusionProposer:
         self.spec = self.model.config.feature_spec()
         self.n_anchors = n_anchors
         self.mode = mode
+        self.noise_scale = float(noise_scale)
         self.seed = int(seed)
         self.reference = reference
         self.safety_candidates = safety_candidates
@@ -168,7 +175,8 @@ class DiffusionProposer:
         """Candidates for precomputed ``featurize`` output (the open-loop eval feeds the expert's
         history this way); the noise is still this cycle's (``scene.seed``, ``scene.step``)."""
         predict = self.model.predict_eager_reference if self.reference else self.model.predict
-        plans = predict(features, n_anchors=self.n_anchors, mode=self.mode, generator=self.generator(scene))
+        plans = predict(features, n_anchors=self.n_anchors, mode=self.mode, generator=self.generator(scene),
+                        noise_scale=self.noise_scale)
         plans = plans[0].numpy().astype(np.float64)  # (n_anchors, 6, 2)
         if not self.safety_candidates:
             return plans

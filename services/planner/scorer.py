@@ -26,13 +26,17 @@ By the chain rule that expression equals d²l/dt² exactly, which is what we eva
 defined when ṡ → 0, where dl/ds does not).
 
 Collision (C_coll ∈ {0, 1}): oriented-box overlap of the ego at each waypoint with every
-agent predicted at constant velocity, a plan that reverses (:func:`reversing`), or a waypoint
+agent predicted at constant velocity in its lane (:func:`predict_agents`: a lane change ends in the
+next lane), a plan that reverses (:func:`reversing`), or a waypoint
 off the drivable road or within ``EDGE_MARGIN_M`` of its outer edge (the sim counts the ego
 off-road once its centre leaves every lane; without the margin, tracking error takes a plan that
 grazes the edge off). The ego box is
 inflated forward by a speed-dependent margin ``d0 + τ·v`` (a time gap to the vehicle ahead):
 bare overlap inside a 3 s constant-velocity horizon flags a closing leader only when it is
-already too late to brake comfortably.
+already too late to brake comfortably. The gap is kept along the lane, not along the plan: the
+inflated box is the bare box's bounding box in the direction of the ego's lane at the waypoint,
+extended forward in that direction (:func:`_margin_boxes`). Along the plan's heading, the 17 m
+gap of a lane change at 15 m/s pointed diagonally across the next lane into the one beyond.
 """
 
 from __future__ import annotations
@@ -61,6 +65,9 @@ MARGIN_LATERAL_M = 0.2
 #: the road's OUTER edge violates the margin (C_coll = 1), as the inflated box does for agents. An
 #: edge shared by two lanes is not an outer edge: a point there is within half a width + this of both.
 EDGE_MARGIN_M = 0.3
+#: The margin box follows the lane's direction unless the plan turns further from it than this
+#: (then the plan's own heading, as at a junction).
+MARGIN_ALIGN_MAX_RAD = np.pi / 4
 #: A plan segment at least this long (0.5 m/s over 0.5 s) that points backwards is a reversal.
 REVERSE_MIN_STEP_M = 0.25
 
@@ -75,6 +82,53 @@ WEIGHT_OF: dict[str, str] = {
     "c_lon": "w_lon",
     "c_cent": "w_cent",
 }
+
+
+#: Lanes whose direction differs from an agent's own lane by more than this (cos) are not
+#: where its lane change can end.
+PARALLEL_LANE_COS = 0.9
+#: Below this lateral speed (m/s) an agent is keeping its lane.
+LANE_KEEP_LAT_MPS = 0.3
+
+
+def predict_agents(pos: np.ndarray, vel: np.ndarray, lanes: list[np.ndarray], times: np.ndarray
+                   ) -> np.ndarray:
+    """Agent centres (A, T, 2) at ``times`` (T,): constant velocity, with a lane change ending
+    in the next lane (ego frame throughout; ``pos``, ``vel`` (A, 2); ``lanes`` centrelines).
+
+    Plain constant velocity carries a lane changer's lateral speed on for the whole 3 s, across
+    two or three lanes (highway-env's vehicles change lanes at up to 0.5 rad, 4 m/s sideways);
+    the scorer then sees it in lanes it never reaches, and on the held-out expert data it
+    flagged the expert's own (collision-free) future as a bare contact in 5 % of the samples.
+    Here each agent moves along the direction of its nearest lane at its speed along it, and
+    sideways at its lateral speed only until it reaches the centreline of the next parallel lane
+    in that direction (its own, if it is heading back to it); with no such lane it keeps its
+    lateral place. Without lanes it is plain constant velocity.
+    """
+    pos = np.asarray(pos, dtype=float)
+    vel = np.asarray(vel, dtype=float)
+    straight = pos[:, None, :] + vel[:, None, :] * times[None, :, None]
+    if not lanes or not len(pos):
+        return straight
+    frenet = [geo.project_to_polyline(pos, lane) for lane in lanes]  # per lane: s (A,), l (A,)
+    lateral = np.stack([l for _, l in frenet])  # (L, A): offset from each centreline (+90° side)
+    own = np.argmin(np.abs(lateral), axis=0)  # (A,) nearest lane
+    tangents = np.stack([geo.polyline_tangent(lane, s) for lane, (s, _) in zip(lanes, frenet)])  # (L, A, 2)
+    cols = np.arange(len(pos))
+    u = tangents[own, cols]  # (A, 2) own lane's direction at the agent
+    n = np.stack([-u[:, 1], u[:, 0]], axis=1)  # its +90° side
+    v_lon = np.einsum("ak,ak->a", vel, u)
+    v_lat = np.einsum("ak,ak->a", vel, n)
+    # where each parallel lane's centreline lies, sideways from the agent (along n)
+    parallel = np.einsum("lak,ak->la", tangents, u) > PARALLEL_LANE_COS
+    offsets = np.where(parallel, -lateral, np.nan)  # (L, A)
+    ahead = offsets * np.sign(v_lat)[None, :]  # > 0: in the direction it is moving
+    reach = np.where(ahead > 0.1, ahead, np.inf).min(axis=0)  # (A,)
+    reach = np.where(np.isfinite(reach), reach, 0.0)
+    reach = np.where(np.abs(v_lat) < LANE_KEEP_LAT_MPS, np.inf, reach)  # lane keeping: as measured
+    side = np.sign(v_lat)[:, None] * np.minimum(np.abs(v_lat)[:, None] * times[None, :], reach[:, None])
+    return pos[:, None, :] + (v_lon[:, None, None] * times[None, :, None]) * u[:, None, :] \
+        + side[..., None] * n[:, None, :]
 
 
 @dataclasses.dataclass
@@ -109,13 +163,14 @@ class ScoringContext:
         else:
             reference = np.array([[0.0, 0.0], [max(float(np.linalg.norm(target)), 1.0), 0.0]])
         times = dt_s * np.arange(1, horizon + 1)  # (T,)
+        half_widths = np.array([lane.width_m / 2 for lane in scene.lanes])
         if scene.agents:
-            pos = np.array([[a.x_m, a.y_m] for a in scene.agents])  # (A, 2) world
+            pos = geo.world_to_ego(np.array([[a.x_m, a.y_m] for a in scene.agents]), origin, heading)
             # a vehicle reported with negative speed (highway-env's crashed cars settle that
             # way) is predicted standing still, not driving backwards into the ego
             vel = np.array([[a.vx_mps, a.vy_mps] if a.speed_mps >= 0 else [0.0, 0.0] for a in scene.agents])
-            future_world = pos[:, None, :] + vel[:, None, :] * times[None, :, None]
-            agents_future = geo.world_to_ego(future_world, origin, heading)
+            vel = vel @ geo.rotation(heading)  # world -> ego frame (row vectors)
+            agents_future = predict_agents(pos, vel, lanes, times)
             agents_heading = np.array([a.heading_rad for a in scene.agents]) - heading
             agents_length = np.array([a.length_m for a in scene.agents])
             agents_width = np.array([a.width_m for a in scene.agents])
@@ -126,7 +181,7 @@ class ScoringContext:
             target=target,
             reference=reference,
             lanes=lanes,
-            lane_half_widths=np.array([lane.width_m / 2 for lane in scene.lanes]),
+            lane_half_widths=half_widths,
             agents_future=agents_future,
             agents_heading=agents_heading,
             agents_length=agents_length,
@@ -242,6 +297,34 @@ def _boxes(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.ndarray],
     return geo.box_corners(center, heading, length_m + front, width)
 
 
+def _margin_boxes(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.ndarray], length_m: float,
+                  width_m: float, lane_heading: np.ndarray | None) -> np.ndarray:
+    """The inflated ego boxes (N, T, 4, 2): the bare box's bounding box in the lane's direction at
+    each waypoint (``lane_heading`` (N, T); None: the plan's own heading), grown by the lateral
+    margin each side and by the gap ``d0 + τ·v`` ahead along that direction. It contains the bare box."""
+    if lane_heading is None:
+        return _boxes(points, poses, length_m, width_m, True)
+    heading, _, speed = poses
+    turn = np.abs(geo.wrap_angle(heading - lane_heading))
+    aligned = turn < MARGIN_ALIGN_MAX_RAD
+    box_heading = np.where(aligned, lane_heading, heading)
+    turn = np.where(aligned, turn, 0.0)
+    c, s = np.cos(turn), np.sin(turn)
+    half_length = 0.5 * (length_m * c + width_m * s)
+    half_width = 0.5 * (length_m * s + width_m * c) + MARGIN_LATERAL_M
+    front = MARGIN_D0_M + MARGIN_TIME_GAP_S * speed
+    unit = np.stack([np.cos(box_heading), np.sin(box_heading)], -1)
+    center = points + (front / 2)[..., None] * unit
+    return geo.box_corners(center, box_heading, 2 * half_length + front, 2 * half_width)
+
+
+def lane_headings(points: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Direction (rad, ego frame) of the ``reference`` lane where each waypoint projects onto it."""
+    s, _ = geo.project_to_polyline(points, reference)
+    tangent = geo.polyline_tangent(reference, s)
+    return np.arctan2(tangent[..., 1], tangent[..., 0])
+
+
 def ego_boxes(
     points: np.ndarray, length_m: float, width_m: float, dt_s: float = DT_S, inflate: bool = True
 ) -> np.ndarray:
@@ -320,7 +403,9 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S)
             np.broadcast_to(ctx.agents_width[:, None], agent_heading.shape),
         )[None]  # (1, A, T, 4, 2)
         poses = _ego_poses(*segments, dt_s)
-        inflated = _boxes(points, poses, ctx.ego_length_m, ctx.ego_width_m, True)[:, None]  # (N, 1, T, 4, 2)
+        lane_heading = lane_headings(points, ctx.reference) if ctx.lanes else None
+        inflated = _margin_boxes(points, poses, ctx.ego_length_m, ctx.ego_width_m,
+                                 lane_heading)[:, None]  # (N, 1, T, 4, 2)
         bare = _boxes(points, poses, ctx.ego_length_m, ctx.ego_width_m, False)[:, None]
         hit = geo.boxes_overlap_sparse(inflated, agents)  # (N, A, T)
         # the bare box lies inside the inflated one: test it only where the inflated one hit

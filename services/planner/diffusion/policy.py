@@ -171,9 +171,13 @@ class DiffusionPlanner(nn.Module):
 
     # ------------------------------------------------------------------ sampling set-up
     def _initial_sample(self, batch: int, n_anchors: int, mode: Mode,
-                        gen: torch.Generator | None, cache: dict | None = None) -> torch.Tensor:
-        """Normalised start (batch · n_anchors, 6, 2): noise, or noised k-means anchors."""
+                        gen: torch.Generator | None, cache: dict | None = None,
+                        noise_scale: float = 1.0) -> torch.Tensor:
+        """Normalised start (batch · n_anchors, 6, 2): noise, or noised k-means anchors; the
+        noise is scaled by ``noise_scale`` (the sampling temperature, see :meth:`predict`)."""
         noise = torch.randn((batch * n_anchors, self.config.horizon, 2), generator=gen)
+        if noise_scale != 1.0:
+            noise = noise.mul_(noise_scale)
         if mode == "ddim":
             return noise
         if not bool(self.anchors_fitted):
@@ -227,18 +231,22 @@ class DiffusionPlanner(nn.Module):
     # ------------------------------------------------------------------ inference
     @torch.inference_mode()
     def predict(self, cond: Mapping[str, np.ndarray | torch.Tensor], n_anchors: int | None = None,
-                mode: Mode = "ddim", generator: GeneratorLike = None) -> torch.Tensor:
+                mode: Mode = "ddim", generator: GeneratorLike = None,
+                noise_scale: float = 1.0) -> torch.Tensor:
         """Candidate plans (B, n_anchors, 6, 2), ego frame metres (fast path).
 
         ``cond``: features of one scene (``featurize`` output) or a batch of them.
         ``generator``: a ``torch.Generator`` or an int seed for the start noise (None: global RNG).
+        ``noise_scale``: the start noise's standard deviation (1: the trained prior). Below 1 the
+        deterministic DDIM sampler lands nearer the condition's main mode: the candidates spread
+        less (a sampling temperature; the candidates stay distinct).
         """
         n_anchors = self.config.n_anchors if n_anchors is None else n_anchors
         batch = self.as_batch(cond)
         b = batch["agents"].shape[0]
         cache = self._cache()
         sampler = self._sampler(mode, cache)
-        x = self._initial_sample(b, n_anchors, mode, _generator(generator), cache)
+        x = self._initial_sample(b, n_anchors, mode, _generator(generator), cache, noise_scale)
         c = self.encode(batch).repeat_interleave(n_anchors, dim=0)  # (B · N_a, D): once per cycle
         x0 = sampler(c, x)
         return self.normalizer.unnormalize_target(x0).view(b, n_anchors, self.config.horizon, 2)
@@ -246,7 +254,7 @@ class DiffusionPlanner(nn.Module):
     @torch.inference_mode()
     def predict_eager_reference(self, cond: Mapping[str, np.ndarray | torch.Tensor],
                                 n_anchors: int | None = None, mode: Mode = "ddim",
-                                generator: GeneratorLike = None) -> torch.Tensor:
+                                generator: GeneratorLike = None, noise_scale: float = 1.0) -> torch.Tensor:
         """Same result as :meth:`predict`, computed the naive way (for tests and benchmarks).
 
         Every step re-normalises and re-encodes the condition, runs the full U-Net forward (FiLM
@@ -255,7 +263,7 @@ class DiffusionPlanner(nn.Module):
         n_anchors = self.config.n_anchors if n_anchors is None else n_anchors
         batch = self.as_batch(cond)
         b = batch["agents"].shape[0]
-        x = self._initial_sample(b, n_anchors, mode, _generator(generator))
+        x = self._initial_sample(b, n_anchors, mode, _generator(generator), noise_scale=noise_scale)
         sched = self.ddim_scheduler
         for t, t_prev in self.step_pairs(mode):
             c = self.encode(batch).repeat_interleave(n_anchors, dim=0)
