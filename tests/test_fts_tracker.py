@@ -89,3 +89,19 @@ def test_tracker_caps_acceleration_at_the_comfort_bound():
     surge = np.stack([10 * t + 0.5 * 4.0 * t**2, np.zeros(6)], -1)  # +4 m/s² planned
     assert track(surge, speed_mps=10.0).accel_mps2 == pytest.approx(2.0)
     assert track(surge, 10.0, config=TrackerConfig(max_accel_mps2=5.0)).accel_mps2 == pytest.approx(4.0, abs=0.05)
+
+
+def test_tracker_never_brakes_the_car_into_reverse():
+    stand = np.zeros((6, 2))  # a standstill plan (a braking fallback at v = 0)
+    # braking at -4 m/s² a moment ago: the jerk limit alone would hold about -3.6 and roll it back
+    assert track(stand, speed_mps=0.0, accel_now_mps2=-4.0).accel_mps2 == 0.0
+    # nearly stopped: at most the braking that stops it within the 0.1 s control step
+    assert track(stand, speed_mps=0.2, accel_now_mps2=-4.0).accel_mps2 == pytest.approx(-2.0)
+    back = np.stack([-0.3 * np.arange(1, 7), np.zeros(6)], -1)
+    assert track(back, speed_mps=0.0).accel_mps2 == 0.0
+    # already rolling backwards: pulled back up towards standstill, within the acceleration cap
+    assert track(stand, speed_mps=-1.0, accel_now_mps2=-2.0).accel_mps2 == pytest.approx(2.0)
+    # at speed, braking is untouched
+    t = 0.5 * np.arange(1, 7)
+    hard = np.stack([20 * t - 0.5 * 6.0 * t**2, np.zeros(6)], -1)
+    assert track(hard, 20.0).accel_mps2 == pytest.approx(-6.0, abs=0.1)

@@ -68,6 +68,18 @@ def test_ablation_switches_and_subset(data_dir, tmp_path, capsys):
     assert model.checkpoint_info["metrics"]["train_samples"] == 16
 
 
+def test_history_noise_scales_the_recorded_recipe(data_dir, tmp_path):
+    out = tmp_path / "hn.pt"
+    assert _run(["--data", str(data_dir), "--out", str(out), "--tiny", "--no-progress", "--epochs", "1",
+                 "--max-samples", "16", "--history-noise", "0.5"]) == 0
+    metrics = load_checkpoint(out).checkpoint_info["metrics"]
+    assert metrics["augment_history_accel_lon_mps2"] == pytest.approx(0.4)
+    assert metrics["augment_history_accel_lat_mps2"] == pytest.approx(0.125)
+    assert metrics["augment_history_dropout"] == pytest.approx(0.3)  # the rest of the recipe as it was
+    with pytest.raises(SystemExit, match="history-noise"):
+        _run(["--data", str(data_dir), "--out", str(out), "--tiny", "--history-noise", "-1"])
+
+
 @pytest.mark.parametrize("problem", ["no_dir", "no_val", "corrupt", "no_condition", "bad_epochs"])
 def test_bad_input_is_one_line(data_dir, tmp_path, problem):
     data, extra = tmp_path / "d", []

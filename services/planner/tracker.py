@@ -15,7 +15,8 @@ total jerk). The lateral jerk v·ψ̈ is what a yaw-acceleration limit alone mis
 waypoints carry a few centimetres of noise; without the limits that noise becomes a jerk of
 several m/s³ at every step. Braking harder than ``hard_brake_mps2`` is safety, not comfort: the
 acceleration limit does not hold it back. The commanded acceleration is capped at
-``max_accel_mps2`` (nuPlan's bound is 2.40 m/s²).
+``max_accel_mps2`` (nuPlan's bound is 2.40 m/s²). At standstill the command never brakes: the
+sim would roll the car backwards.
 """
 
 from __future__ import annotations
@@ -110,4 +111,10 @@ def track(
         if limited != wanted:
             steering = float(np.clip(steering_of_yaw_rate(limited, speed_mps, cfg.wheelbase_m),
                                      *STEERING_RANGE_RAD))
+    # the car cannot reverse: never brake harder than stops it within this control step, and
+    # pull a speed below zero back up (highway-env integrates v += a·dt without a floor; the jerk
+    # limit kept braking on at standstill and the ego rolled backwards at up to 5 m/s)
+    floor = -speed_mps / cfg.control_dt_s
+    if accel < floor:
+        accel = float(min(floor, ACCEL_RANGE_MPS2[1], cfg.max_accel_mps2))
     return Control(step=step, accel_mps2=accel, steering_rad=steering)

@@ -86,6 +86,15 @@ class Augment:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
 
 
+def history_scaled(scale: float) -> Augment:
+    """The default recipe with the history slots' acceleration errors multiplied by ``scale``."""
+    if not isinstance(scale, (int, float)) or not 0.0 <= scale <= 10.0:
+        raise ValueError(f"history noise scale must be in [0, 10], got {scale!r}")
+    base = Augment()
+    return dataclasses.replace(base, history_accel_lon_mps2=base.history_accel_lon_mps2 * scale,
+                               history_accel_lat_mps2=base.history_accel_lat_mps2 * scale)
+
+
 def _ages(offsets_s: Sequence[float], n_slots: int, horizon: int, dt_s: float) -> torch.Tensor:
     """(K_h, T): time since slot i's plan was made, at each of its (time-shifted) waypoints."""
     offsets = list(offsets_s)[:n_slots]

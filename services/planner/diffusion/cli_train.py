@@ -48,6 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-augment", action="store_true",
                         help="train on the raw history and kinematics (no corruption; the model "
                              "then copies H and oscillates in closed loop, see augment.py)")
+    parser.add_argument("--history-noise", type=float, default=1.0,
+                        help="scale of the history corruption (the acceleration errors bending each "
+                             "history slot; 1: the default recipe, 0: exact history, still dropped at random)")
     parser.add_argument("--channels", default=None,
                         help="U-Net channels per level, e.g. 48,96 (default: the config's 64,128)")
     parser.add_argument("--tiny", action="store_true",
@@ -97,10 +100,12 @@ def run(args: argparse.Namespace) -> int:
         if not (data / f"{split}.npz").is_file():
             raise _fail(f"--data {data}: no {split}.npz (make the splits with `comdrive collect --out {data}`)")
     out = Path(args.out)
+    if not 0.0 <= args.history_noise <= 10.0:
+        raise _fail(f"--history-noise must be in [0, 10], got {args.history_noise}")
 
     import torch
 
-    from services.planner.diffusion.augment import Augment
+    from services.planner.diffusion.augment import Augment, history_scaled
     from services.planner.diffusion.checkpoint import save_checkpoint
     from services.planner.diffusion.config import ConfigError, PlannerConfig
     from services.planner.diffusion.dataset import DatasetError, dataset_hash, load_npz_dataset
@@ -140,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
              {k: v for k, v in dataclasses.asdict(config).items() if k in overrides})
     model, metrics = train(train_arrays, config, epochs=epochs, batch_size=args.batch_size,
                            val_arrays=val_arrays, progress=not args.no_progress, seed=args.seed, lr=args.lr,
-                           augment=Augment.off() if args.no_augment else Augment())
+                           augment=Augment.off() if args.no_augment else history_scaled(args.history_noise))
     meta = _meta(data)
     params = sum(p.numel() for p in model.parameters())
     metrics.update(
