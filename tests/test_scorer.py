@@ -196,6 +196,15 @@ def test_margin_gap_runs_along_the_lane_during_a_lane_change():
     assert S.collision_check(plan, ctx).margin_hit[0, 1:].any()
 
 
+def test_shared_frenet_projection_gives_the_same_check():
+    ctx = road_ctx(agents=[(20.0, -4.0, 10.0), (30.0, 0.0, 12.0)], lanes=(-8.0, -4.0, 0.0))
+    plans = np.stack([_lane_change(), straight(15.0), straight(20.0, -2.0)])
+    a = S.collision_check(plans, ctx)
+    b = S.collision_check(plans, ctx, frenet_sl=S.frenet(plans, ctx.reference))
+    assert all(np.array_equal(getattr(a, k), getattr(b, k)) for k in ("margin_hit", "contact", "edge_hit"))
+    assert S.c_lat(plans, ctx.reference) == pytest.approx(S.c_lat(plans, ctx.reference, frenet_sl=S.frenet(plans, ctx.reference)))
+
+
 def test_margin_box_contains_the_bare_box_at_any_heading():
     rng = np.random.default_rng(0)
     points = rng.normal(0.0, 10.0, (50, 6, 2)) + np.array([30.0, 0.0])

@@ -48,8 +48,11 @@ CHECKPOINT_ENV = "COMDRIVE_CHECKPOINT"
 #: (a skipped cycle in real-time mode); the time shift in ``featurize`` corrects the gap.
 HISTORY_TOLERANCE_STEPS = 2
 MODES = ("ddim", "truncated")
-#: Standard deviation of the start noise (``DiffusionPlanner.predict``'s ``noise_scale``).
-DEFAULT_NOISE_SCALE = 1.0
+#: Standard deviation of the start noise (``DiffusionPlanner.predict``'s ``noise_scale``). Half the
+#: trained prior's: on the dense highways (10 seeds each) it gave success 0.9 / 0.9 instead of
+#: 0.8 / 0.8, plans half as far apart from cycle to cycle, and a selected plan 0.09 m nearer the
+#: expert's in open loop (README, "Diffusion planner").
+DEFAULT_NOISE_SCALE = 0.5
 TRAIN_HINT = "train one with `comdrive train --data DIR --out FILE.pt` (data from `comdrive collect`)"
 
 

@@ -252,10 +252,16 @@ def c_speed(
     raise ValueError(f"unknown style {style!r} (valid: aggressive, conservative, None)")
 
 
-def c_lat(points: np.ndarray, reference: np.ndarray, dt_s: float = DT_S) -> np.ndarray:
-    """max |l''ṡ² + l'·s̈| = max |d²l/dt²| in the reference lane's Frenet frame, / 4.89. (N,)"""
-    full = geo.with_origin(points)
-    _, lateral = geo.project_to_polyline(full, reference)  # (N, T+1)
+def frenet(points: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(s, l) of the plan with the ego's position prepended, (N, T+1) each, on ``reference``."""
+    return geo.project_to_polyline(geo.with_origin(points), reference)
+
+
+def c_lat(points: np.ndarray, reference: np.ndarray, dt_s: float = DT_S,
+          frenet_sl: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """max |l''ṡ² + l'·s̈| = max |d²l/dt²| in the reference lane's Frenet frame, / 4.89. (N,)
+    ``frenet_sl``: :func:`frenet` of the points, when the caller has it already."""
+    _, lateral = frenet_sl if frenet_sl is not None else frenet(points, reference)  # (N, T+1)
     l_dd = geo.finite_diff(lateral[..., None], dt_s, order=2)[..., 0]  # (N, T-1)
     return np.abs(l_dd).max(axis=-1) / A_LAT_MAX_MPS2
 
@@ -318,9 +324,10 @@ def _margin_boxes(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.nd
     return geo.box_corners(center, box_heading, 2 * half_length + front, 2 * half_width)
 
 
-def lane_headings(points: np.ndarray, reference: np.ndarray) -> np.ndarray:
-    """Direction (rad, ego frame) of the ``reference`` lane where each waypoint projects onto it."""
-    s, _ = geo.project_to_polyline(points, reference)
+def lane_headings(points: np.ndarray, reference: np.ndarray, s_m: np.ndarray | None = None) -> np.ndarray:
+    """Direction (rad, ego frame) of the ``reference`` lane where each waypoint projects onto it
+    (``s_m``: the waypoints' arc lengths on it, when the caller has them)."""
+    s = geo.project_to_polyline(points, reference)[0] if s_m is None else s_m
     tangent = geo.polyline_tangent(reference, s)
     return np.arctan2(tangent[..., 1], tangent[..., 0])
 
@@ -386,8 +393,10 @@ def _reversing(seg: np.ndarray, length: np.ndarray, min_step_m: float = REVERSE_
     return np.logical_or.accumulate(back, axis=1)
 
 
-def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S) -> CollisionCheck:
-    """Box overlap (inflated and bare) against constant-velocity agents, off-road and reversal tests."""
+def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S,
+                    frenet_sl: tuple[np.ndarray, np.ndarray] | None = None) -> CollisionCheck:
+    """Box overlap (inflated and bare) against the predicted agents, off-road and reversal tests.
+    ``frenet_sl``: :func:`frenet` of the points on ``ctx.reference``, when the caller has it."""
     n, t = points.shape[:2]
     segments = _segments(points)  # shared by the ego boxes and the reversal test
     margin_hit = np.zeros((n, t), dtype=bool)
@@ -403,7 +412,10 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S)
             np.broadcast_to(ctx.agents_width[:, None], agent_heading.shape),
         )[None]  # (1, A, T, 4, 2)
         poses = _ego_poses(*segments, dt_s)
-        lane_heading = lane_headings(points, ctx.reference) if ctx.lanes else None
+        lane_heading = None
+        if ctx.lanes:
+            lane_heading = lane_headings(points, ctx.reference,
+                                         None if frenet_sl is None else frenet_sl[0][:, 1:])
         inflated = _margin_boxes(points, poses, ctx.ego_length_m, ctx.ego_width_m,
                                  lane_heading)[:, None]  # (N, 1, T, 4, 2)
         bare = _boxes(points, poses, ctx.ego_length_m, ctx.ego_width_m, False)[:, None]
@@ -448,7 +460,8 @@ def score(
     missing = set(WEIGHT_NAMES) - set(w)
     if missing:
         raise ValueError(f"weights missing {sorted(missing)}")
-    check = collision_check(points, ctx, dt_s)
+    sl = frenet(points, ctx.reference)  # shared by the margin boxes and C_lat
+    check = collision_check(points, ctx, dt_s, sl)
     coll = check.c_coll
     first = check.first_contact_s(dt_s)
     costs = {
@@ -456,7 +469,7 @@ def score(
         "c_dis": c_dis(points, ctx.target, ctx.speed_max_mps),
         "c_dev": c_dev(points, ctx.target),
         "c_speed": c_speed(points, style, ctx.speed_min_mps, ctx.speed_max_mps, dt_s),
-        "c_lat": c_lat(points, ctx.reference, dt_s),
+        "c_lat": c_lat(points, ctx.reference, dt_s, sl),
         "c_lon": c_lon(points, dt_s),
         "c_cent": c_cent(points, dt_s),
     }
