@@ -49,8 +49,8 @@ CHECKPOINT_ENV = "COMDRIVE_CHECKPOINT"
 HISTORY_TOLERANCE_STEPS = 2
 MODES = ("ddim", "truncated")
 #: Standard deviation of the start noise (``DiffusionPlanner.predict``'s ``noise_scale``). Half the
-#: trained prior's: on the dense highways (10 seeds each) it gave success 0.9 / 0.9 instead of
-#: 0.8 / 0.8, plans half as far apart from cycle to cycle, and a selected plan 0.09 m nearer the
+#: trained prior's: on the dense highways (10 seeds each) it gave success 0.9 / 0.8 instead of
+#: 0.8 / 0.8, plans half as far apart from cycle to cycle, and a selected plan 0.08 m nearer the
 #: expert's in open loop (README, "Diffusion planner").
 DEFAULT_NOISE_SCALE = 0.5
 TRAIN_HINT = "train one with `comdrive train --data DIR --out FILE.pt` (data from `comdrive collect`)"
