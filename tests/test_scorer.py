@@ -149,6 +149,27 @@ def test_a_plan_that_reverses_violates_but_standstill_jitter_does_not():
     assert result.selected == 1
 
 
+def test_a_sideways_step_at_standstill_is_out_of_reach_but_a_lane_change_at_speed_is_not():
+    from services.planner import fts
+
+    # FTS's lane change keeps its 4 s lateral profile at any speed: at 0.1 m/s it slides sideways
+    ctx = road_ctx()
+    slow_change, fast_change = (fts.propose(ctx, v, profiles=(("right", 1, 0.0),))[0] for v in (0.1, 15.0))
+    arc = np.stack([5.2 * np.sin(T / 2), 5.2 * (1 - np.cos(T / 2))], -1)  # just wider than the circle
+    tight = np.stack([4.0 * np.sin(T / 2), 4.0 * (1 - np.cos(T / 2))], -1)  # a 4 m radius, 2 m/s
+    scatter = np.random.default_rng(1).uniform(-0.15, 0.15, (6, 2))  # standing plan's jitter
+    inside = S.inside_turning_circle(np.stack([slow_change, fast_change, arc, tight, scatter, straight(0.0)]))
+    assert inside[0].any() and not inside[0][0]  # from the waypoint that leaves the circle's reach
+    assert inside[0].tolist() == np.logical_or.accumulate(inside[0]).tolist()
+    assert inside[3].any()
+    assert not inside[[1, 2, 4, 5]].any()
+    # stopped 5.2 m behind a stopped car: the slide is a violation, standing still is not
+    ctx = road_ctx(agents=[(5.2, 0.0, 0.0)])
+    result = S.score(np.stack([slow_change, straight(0.0)]), ctx)
+    assert result.selected == 1
+    assert bool(S.collision_check(slow_change[None], road_ctx()).violations.any())
+
+
 def test_fallback_candidates_win_only_when_every_own_candidate_collides():
     ctx = road_ctx(agents=[(30.0, 0.0, 0.0)])  # a stopped car 30 m ahead in the ego lane
     brake = straight(10.0, accel=-3.3)  # stops within ~15 m

@@ -27,7 +27,8 @@ defined when ṡ → 0, where dl/ds does not).
 
 Collision (C_coll ∈ {0, 1}): oriented-box overlap of the ego at each waypoint with every
 agent predicted at constant velocity in its lane (:func:`predict_agents`: a lane change ends in the
-next lane), a plan that reverses (:func:`reversing`), or a waypoint
+next lane), a plan that reverses (:func:`reversing`) or leaves the car's reach (inside its turning
+circle, :func:`inside_turning_circle`; counted like a contact when every candidate collides), or a waypoint
 off the drivable road or within ``EDGE_MARGIN_M`` of its outer edge (the sim counts the ego
 off-road once its centre leaves every lane; without the margin, tracking error takes a plan that
 grazes the edge off). The ego box is
@@ -70,6 +71,12 @@ EDGE_MARGIN_M = 0.3
 MARGIN_ALIGN_MAX_RAD = np.pi / 4
 #: A plan segment at least this long (0.5 m/s over 0.5 s) that points backwards is a reversal.
 REVERSE_MIN_STEP_M = 0.25
+#: Turning circle: a car starting from the ego pose (no reversing) cannot reach a point inside
+#: either circle of this radius tangent to its heading (a mid-size car turns on ~5 m).
+MIN_TURN_RADIUS_M = 5.0
+#: Points within this of the reachable set count as reachable (a learned plan's scatter at
+#: standstill, which the tracker absorbs).
+TURN_TOLERANCE_M = 0.25
 
 COST_NAMES: tuple[str, ...] = ("c_coll", "c_dis", "c_dev", "c_speed", "c_lat", "c_lon", "c_cent")
 #: Which weight multiplies which cost.
@@ -199,7 +206,7 @@ class ScoreResult:
 
     costs: dict[str, np.ndarray]
     total: np.ndarray  # C_total (N,)
-    first_contact_s: np.ndarray  # (N,) time of first bare contact/off-road, inf if none
+    first_contact_s: np.ndarray  # (N,) time of first bare contact/off-road/unreachable waypoint, inf if none
     selected: int
     weights: dict[str, float]
 
@@ -349,20 +356,23 @@ class CollisionCheck:
     offroad: np.ndarray  # (N, T) waypoint centre off the drivable road
     edge_hit: np.ndarray  # (N, T) waypoint centre within EDGE_MARGIN_M of the outer road edge
     reverse: np.ndarray  # (N, T) the plan has turned back on itself by this waypoint (see below)
+    tight_turn: np.ndarray  # (N, T) a waypoint inside the turning circle has been reached (see below)
 
     @property
     def violations(self) -> np.ndarray:
-        """(N, T): any margin violation (agents or road edge), contact, off-road or reversing waypoint."""
-        return self.margin_hit | self.contact | self.offroad | self.edge_hit | self.reverse
+        """(N, T): any margin violation (agents or road edge), contact, off-road, reversing or
+        unreachable waypoint."""
+        return self.margin_hit | self.contact | self.offroad | self.edge_hit | self.reverse | self.tight_turn
 
     @property
     def c_coll(self) -> np.ndarray:
-        """C_coll (N,) ∈ {0, 1}: any margin violation, contact or off-road waypoint."""
+        """C_coll (N,) ∈ {0, 1}: any waypoint in :attr:`violations`."""
         return self.violations.any(axis=1).astype(float)
 
     def first_contact_s(self, dt_s: float = DT_S) -> np.ndarray:
-        """Time of the first bare contact or off-road waypoint (N,), inf when none."""
-        hard = self.contact | self.offroad
+        """Time of the first bare contact, off-road or unreachable waypoint (N,), inf when none
+        (a plan the car cannot follow is as bad as a contact: it ends wherever the tracker goes)."""
+        hard = self.contact | self.offroad | self.tight_turn
         times = dt_s * np.arange(1, hard.shape[1] + 1)
         return np.where(hard.any(axis=1), times[np.argmax(hard, axis=1)], np.inf)
 
@@ -391,6 +401,21 @@ def _reversing(seg: np.ndarray, length: np.ndarray, min_step_m: float = REVERSE_
         heading[:, k] = np.where(moving[:, k - 1, None], seg[:, k - 1], heading[:, k - 1])
     back = moving & (np.einsum("ntk,ntk->nt", seg, heading) < 0)
     return np.logical_or.accumulate(back, axis=1)
+
+
+def inside_turning_circle(points: np.ndarray, radius_m: float = MIN_TURN_RADIUS_M,
+                          tolerance_m: float = TURN_TOLERANCE_M) -> np.ndarray:
+    """(N, T): True from the first waypoint the car cannot reach without reversing, i.e. one more
+    than ``tolerance_m`` inside either circle of ``radius_m`` tangent to the ego's heading at the
+    origin (centres (0, ±radius_m), ego frame).
+
+    Near standstill a lane change that keeps its lateral profile (FTS's 4 s quintic, a learned
+    plan's sideways step) asks the car to slide sideways; the tracker steers hard instead and the
+    ego creeps forwards into a stopped car half a metre ahead (highway-5-3.0 seed 1005, FTS).
+    """
+    p = np.asarray(points, dtype=float)
+    gap = np.hypot(p[..., 0], np.abs(p[..., 1]) - radius_m)  # distance to the nearer circle's centre
+    return np.logical_or.accumulate(gap < radius_m - tolerance_m, axis=-1)
 
 
 def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S,
@@ -434,7 +459,7 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S,
         near_shared_edge = (dist <= EDGE_MARGIN_M).sum(axis=0) >= 2
         edge_hit = ~offroad & ~deep_inside & ~near_shared_edge
     return CollisionCheck(margin_hit=margin_hit, contact=contact, offroad=offroad, edge_hit=edge_hit,
-                          reverse=_reversing(*segments))
+                          reverse=_reversing(*segments), tight_turn=inside_turning_circle(points))
 
 
 # ----------------------------------------------------------------------------- scorer
