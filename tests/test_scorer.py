@@ -163,7 +163,8 @@ def test_a_sideways_step_at_standstill_is_out_of_reach_but_a_lane_change_at_spee
     assert inside[0].tolist() == np.logical_or.accumulate(inside[0]).tolist()
     assert inside[3].any()
     assert not inside[[1, 2, 4, 5]].any()
-    # stopped 5.2 m behind a stopped car: the slide is a violation, standing still is not
+    # stopped 5.2 m behind a stopped car both violate the margin; the slide counts like a contact,
+    # so standing still is chosen
     ctx = road_ctx(agents=[(5.2, 0.0, 0.0)])
     result = S.score(np.stack([slow_change, straight(0.0)]), ctx)
     assert result.selected == 1

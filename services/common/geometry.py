@@ -102,6 +102,15 @@ def project_to_polyline(
     linearly before the first and after the last segment) and the signed lateral offset
     (positive on the +90° side of the polyline's direction).
     """
+    s, lateral, _ = project_to_polyline_with_tangent(points, polyline)
+    return s, lateral
+
+
+def project_to_polyline_with_tangent(
+    points: np.ndarray, polyline: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`project_to_polyline` plus the unit direction (..., 2) of the nearest segment (the
+    polyline's direction at the projection), which the projection finds anyway."""
     poly = np.asarray(polyline, dtype=float)
     if poly.ndim != 2 or poly.shape[0] < 2:
         raise ValueError("polyline must have shape (M >= 2, 2)")
@@ -131,7 +140,7 @@ def project_to_polyline(
     lateral = u[:, 0] * rel_best[:, 1] - u[:, 1] * rel_best[:, 0]
     s = cum[best] + t_best
     shape = pts.shape[:-1]
-    return s.reshape(shape), lateral.reshape(shape)
+    return s.reshape(shape), lateral.reshape(shape), u.reshape(shape + (2,))
 
 
 def resample_polyline(polyline: np.ndarray, step_m: float) -> np.ndarray:

@@ -117,10 +117,10 @@ def predict_agents(pos: np.ndarray, vel: np.ndarray, lanes: list[np.ndarray], ti
     straight = pos[:, None, :] + vel[:, None, :] * times[None, :, None]
     if not lanes or not len(pos):
         return straight
-    frenet = [geo.project_to_polyline(pos, lane) for lane in lanes]  # per lane: s (A,), l (A,)
-    lateral = np.stack([l for _, l in frenet])  # (L, A): offset from each centreline (+90° side)
+    frenet = [geo.project_to_polyline_with_tangent(pos, lane) for lane in lanes]  # per lane: s, l, unit
+    lateral = np.stack([l for _, l, _ in frenet])  # (L, A): offset from each centreline (+90° side)
     own = np.argmin(np.abs(lateral), axis=0)  # (A,) nearest lane
-    tangents = np.stack([geo.polyline_tangent(lane, s) for lane, (s, _) in zip(lanes, frenet)])  # (L, A, 2)
+    tangents = np.stack([u for _, _, u in frenet])  # (L, A, 2) each lane's direction at the agent
     cols = np.arange(len(pos))
     u = tangents[own, cols]  # (A, 2) own lane's direction at the agent
     n = np.stack([-u[:, 1], u[:, 0]], axis=1)  # its +90° side
