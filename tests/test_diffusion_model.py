@@ -11,7 +11,7 @@ from diffusers import DDIMScheduler
 
 from services.planner.diffusion.config import ConfigError, PlannerConfig
 from services.planner.diffusion.encoder import ConditionEncoder
-from services.planner.diffusion.fast import GemmUnet, ddim_coefficients, ddim_update
+from services.planner.diffusion.fast import FastEncoder, GemmUnet, ddim_coefficients, ddim_update
 from services.planner.diffusion.features import FEATURE_KEYS, FeatureSpec
 from services.planner.diffusion.policy import DiffusionPlanner, kmeans
 from services.planner.diffusion.unet import ConditionalResidualBlock1D, ConditionalUnet1D
@@ -115,6 +115,25 @@ def test_gemm_trunk_equals_unet():
             ref = unet.forward_film(x, films)
             cl = [tuple(z.transpose(1, 2) for z in f.unsqueeze(-1).chunk(2, 1)) for f in films]
             torch.testing.assert_close(trunk(x, cl), ref, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("switch", [None, "use_scene", "use_history", "use_kinematics"])
+def test_fast_encoder_equals_encode(switch):
+    cfg = PlannerConfig(**TINY) if switch is None else dataclasses.replace(PlannerConfig(**TINY), **{switch: False})
+    model = fitted_planner(cfg)
+    randomize(model.encoder, seed=4)
+    arrays = random_arrays(5, seed=2)
+    arrays["agents"][3, :, 8] = 0.0  # a scene with no agent at all
+    arrays["history"] = arrays["target"][:, None].repeat(2, axis=1) * 1.5  # some beyond the clamp
+    batch = model.as_batch({k: arrays[k] for k in FEATURE_KEYS})
+    fast = FastEncoder(model.encoder, model.normalizer)
+    before = {k: v.clone() for k, v in batch.items()}
+    with torch.inference_mode():
+        ref = model.encode(batch)
+        out = fast(batch)
+    assert out.shape == ref.shape == (5, model.encoder.cond_dim)
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+    assert all(torch.equal(batch[k], before[k]) for k in batch)  # the inputs are left untouched
 
 
 # ----------------------------------------------------------------------------- DDIM maths

@@ -14,6 +14,9 @@ what this module does instead:
   ConvTranspose upsampler is one ``addmm`` on width-3 windows whose weights are read off the
   layer's dense operator; GroupNorm and Mish run on channels-last views; ops write into
   per-batch-size scratch buffers (``out=``) instead of allocating;
+* the condition encoders (:class:`FastEncoder`): a dozen ``nn.Module`` calls, the normaliser's
+  dict rebuild and the "nothing there" token's key/value projection every cycle -> the same maths
+  as direct ATen calls on weight copies, the null token's key/value precomputed;
 * the scheduler: diffusers' ``DDIMScheduler.step`` (Python, tensor indexing) -> a fused update
   with the step's four coefficients precomputed from the same ``alphas_cumprod``
   (:func:`ddim_coefficients`, :func:`ddim_update`; a test checks it against diffusers to 1e-5).
@@ -24,12 +27,16 @@ or buffer changed (it keys its cache on the tensors' version counters).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from services.planner.diffusion.encoder import ConditionEncoder
+from services.planner.diffusion.features import AGENT_PRESENT
+from services.planner.diffusion.normalizer import COND_CLAMP, COND_STAT_KEYS, Normalizer
 from services.planner.diffusion.unet import ConditionalResidualBlock1D, ConditionalUnet1D
 
 
@@ -255,6 +262,96 @@ class GemmUnet:
         x = torch.addmm(self.final_b, ws.im2col(x, n, t, self.final_k), self.final_w)
         x = self.final_norm(x, n, t)
         return torch.addmm(self.out_b, x.view(n * t, -1), self.out_w).view(n, t, -1)
+
+
+# ----------------------------------------------------------------------------- encoder
+_linear = torch._C._nn.linear  # F.linear without its Python wrapper
+
+
+def _copy(t: torch.Tensor) -> torch.Tensor:
+    return t.detach().clone()
+
+
+def _mlp_weights(seq: nn.Sequential) -> tuple[torch.Tensor, ...]:
+    """``encoder.mlp`` (Linear, Mish, Linear) -> its four tensors."""
+    first, last = seq[0], seq[2]
+    return _copy(first.weight), _copy(first.bias), _copy(last.weight), _copy(last.bias)
+
+
+def _mlp(x: torch.Tensor, w: tuple[torch.Tensor, ...]) -> torch.Tensor:
+    return _linear(_mish(_linear(x, w[0], w[1])), w[2], w[3])
+
+
+class FastEncoder:
+    """Inference-only export of ``Normalizer.normalize_conditions`` + :class:`ConditionEncoder`.
+
+    Call with the batched raw feature tensors (``DiffusionPlanner.as_batch``); returns C (B, D),
+    equal to ``DiffusionPlanner.encode`` (a test checks it). The normalisation and every layer are
+    the same operations in the same order; the "nothing there" token's key/value projection, a
+    constant, is computed once here.
+    """
+
+    def __init__(self, encoder: ConditionEncoder, normalizer: Normalizer):
+        self.stats = {key: (_copy(getattr(normalizer, f"{key}_mean")), _copy(getattr(normalizer, f"{key}_std")))
+                      for key in COND_STAT_KEYS}
+        self.target_min = _copy(normalizer.target_min)
+        self.target_span = _copy(normalizer.target_max - normalizer.target_min)
+        scene = encoder.scene
+        self.use_scene = scene is not None
+        if scene is not None:
+            self.heads = scene.heads
+            self.agent = _mlp_weights(scene.agent_mlp)
+            self.context = _mlp_weights(scene.context_mlp)
+            self.out = _mlp_weights(scene.out)
+            self.query = (_copy(scene.query.weight), _copy(scene.query.bias))
+            self.key_value = (_copy(scene.key_value.weight), _copy(scene.key_value.bias))
+            self.null_kv = _linear(_copy(scene.null_token), *self.key_value)  # (1, 1, 2d)
+        self.history = None if encoder.history is None else _mlp_weights(encoder.history.net)
+        self.kinematics = None if encoder.kinematics is None else _mlp_weights(encoder.kinematics.net)
+
+    def _normalized(self, cond: Mapping[str, torch.Tensor], key: str) -> torch.Tensor:
+        mean, std = self.stats[key]
+        return ((cond[key] - mean) / std).clamp_(-COND_CLAMP, COND_CLAMP)
+
+    def _scene(self, cond: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        agents = cond["agents"]
+        b = agents.shape[0]
+        present_f = agents[..., AGENT_PRESENT:AGENT_PRESENT + 1]
+        present = present_f[..., 0] > 0.5  # (B, N)
+        mean, std = self.stats["agents"]
+        feats = ((agents[..., :AGENT_PRESENT] - mean) / std).clamp_(-COND_CLAMP, COND_CLAMP).mul_(present_f)
+        tokens = _mlp(feats, self.agent)  # (B, N, d)
+        ctx = _mlp(torch.cat([self._normalized(cond, "lane"), self._normalized(cond, "lane_centerline").flatten(1),
+                              self._normalized(cond, "target_point"), self._normalized(cond, "set_speed")],
+                             dim=-1), self.context)
+        kv = torch.cat([self.null_kv.expand(b, -1, -1), _linear(tokens, *self.key_value)], dim=1)
+        k, v = kv.chunk(2, dim=-1)
+        q = _linear(ctx, *self.query)[:, None]
+        valid = torch.cat([present.new_ones(b, 1), present], dim=1)
+        h = self.heads
+        pooled = F.scaled_dot_product_attention(
+            q.unflatten(-1, (h, -1)).transpose(1, 2), k.unflatten(-1, (h, -1)).transpose(1, 2),
+            v.unflatten(-1, (h, -1)).transpose(1, 2), attn_mask=valid[:, None, None, :])
+        pooled = pooled.transpose(1, 2).flatten(2)[:, 0]
+        maxed = tokens.masked_fill(~present[..., None], torch.finfo(tokens.dtype).min).amax(dim=1)
+        maxed = torch.where(present.any(dim=1, keepdim=True), maxed, torch.zeros_like(maxed))
+        return _mlp(torch.cat([pooled, maxed, ctx], dim=-1), self.out)
+
+    def __call__(self, cond: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        parts = []
+        if self.use_scene:
+            parts.append(self._scene(cond))
+        if self.history is not None:
+            mask = cond["history_mask"]
+            hist = ((cond["history"] - self.target_min) / self.target_span * 2 - 1).clamp_(
+                -COND_CLAMP, COND_CLAMP).mul_(mask[..., None, None])
+            x = torch.cat([hist.flatten(2), mask[..., None]], dim=-1)
+            parts.append(_mlp(x.flatten(1), self.history))
+        if self.kinematics is not None:
+            parts.append(_mlp(self._normalized(cond, "kinematics"), self.kinematics))
+        if not parts:
+            return torch.zeros(cond["agents"].shape[0], 0)
+        return torch.cat(parts, dim=-1) if len(parts) > 1 else parts[0]
 
 
 # ----------------------------------------------------------------------------- sampler

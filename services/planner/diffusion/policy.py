@@ -28,7 +28,7 @@ from torch import nn
 
 from services.planner.diffusion.config import PlannerConfig
 from services.planner.diffusion.encoder import ConditionEncoder
-from services.planner.diffusion.fast import FastSampler, ddim_coefficients
+from services.planner.diffusion.fast import FastEncoder, FastSampler, ddim_coefficients
 from services.planner.diffusion.features import FEATURE_KEYS
 from services.planner.diffusion.normalizer import Normalizer
 from services.planner.diffusion.unet import ConditionalUnet1D
@@ -228,6 +228,11 @@ class DiffusionPlanner(nn.Module):
             cache[mode] = FastSampler(self.unet, steps, self.config.horizon, self.config.clip_sample)
         return cache[mode]
 
+    def _fast_encoder(self, cache: dict) -> FastEncoder:
+        if "encoder" not in cache:
+            cache["encoder"] = FastEncoder(self.encoder, self.normalizer)
+        return cache["encoder"]
+
     # ------------------------------------------------------------------ inference
     @torch.inference_mode()
     def predict(self, cond: Mapping[str, np.ndarray | torch.Tensor], n_anchors: int | None = None,
@@ -247,7 +252,7 @@ class DiffusionPlanner(nn.Module):
         cache = self._cache()
         sampler = self._sampler(mode, cache)
         x = self._initial_sample(b, n_anchors, mode, _generator(generator), cache, noise_scale)
-        c = self.encode(batch).repeat_interleave(n_anchors, dim=0)  # (B · N_a, D): once per cycle
+        c = self._fast_encoder(cache)(batch).repeat_interleave(n_anchors, dim=0)  # (B · N_a, D): once per cycle
         x0 = sampler(c, x)
         return self.normalizer.unnormalize_target(x0).view(b, n_anchors, self.config.horizon, 2)
 
