@@ -27,6 +27,52 @@ def test_project_to_polyline_signed_offset_and_extrapolation():
     np.testing.assert_allclose(l, [1.0, -1.0, -1.0])
 
 
+def test_batched_projection_equals_one_polyline_at_a_time():
+    rng = np.random.default_rng(0)
+    arc = np.stack([30 * np.sin(np.linspace(0, 2, 25)), 30 * (1 - np.cos(np.linspace(0, 2, 25)))], -1)
+    polylines = [
+        np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]]),
+        np.array([[-50.0, 4.0], [200.0, 4.0]]),  # one segment: extrapolates at both ends
+        arc,  # longest: the others are padded
+        np.array([[0.0, -4.0], [5.0, -4.0], [5.0, -4.0], [40.0, -3.0]]),  # a repeated point
+    ]
+    points = rng.uniform(-60, 60, size=(7, 3, 2))
+    s, l, u = G.project_to_polylines_with_tangent(points, polylines)
+    assert s.shape == l.shape == (4, 7, 3) and u.shape == (4, 7, 3, 2)
+    for i, poly in enumerate(polylines):
+        s1, l1, u1 = G.project_to_polyline_with_tangent(points, poly)
+        np.testing.assert_allclose(s[i], s1, atol=1e-9)
+        np.testing.assert_allclose(l[i], l1, atol=1e-9)
+        np.testing.assert_allclose(u[i], u1, atol=1e-12)
+    with pytest.raises(ValueError, match="at least one"):
+        G.project_to_polylines_with_tangent(points, [])
+    with pytest.raises(ValueError, match="M >= 2"):
+        G.project_to_polylines_with_tangent(points, [np.zeros((1, 2))])
+
+
+def test_drop_straight_points_keeps_the_line():
+    straight = np.stack([np.linspace(-100.0, 100.0, 41), np.linspace(3.0, 13.0, 41)], -1)
+    ang = np.linspace(0, 1.5, 16)
+    curve = np.stack([20 * np.sin(ang), 20 * (1 - np.cos(ang))], -1)
+    bend = np.array([[0.0, 0.0], [5.0, 0.0], [5.0, 0.0], [10.0, 0.0], [10.0, 5.0], [10.0, 10.0]])
+    same = [(2.0, 2.0), (2.0, 2.0)]  # degenerate: left as it was
+    out = G.drop_straight_points([straight, curve, bend, same])
+    np.testing.assert_array_equal(out[0], straight[[0, -1]])
+    np.testing.assert_array_equal(out[1], curve)  # it turns at every point
+    np.testing.assert_array_equal(out[2], [[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+    np.testing.assert_array_equal(out[3], same)
+    back = np.array([[0.0, 0.0], [5.0, 0.0], [1.0, 0.0]])  # a U-turn is not straight on
+    np.testing.assert_array_equal(G.drop_straight_points([back])[0], back)
+    assert G.drop_straight_points([]) == []
+    points = np.random.default_rng(1).uniform(-120, 120, size=(50, 2))
+    for before, after in zip([straight, curve, bend], out):
+        for a, b in zip(G.project_to_polyline_with_tangent(points, before),
+                        G.project_to_polyline_with_tangent(points, after)):
+            np.testing.assert_allclose(a, b, atol=1e-9)
+        np.testing.assert_allclose(G.distance_to_polyline(points, before), G.distance_to_polyline(points, after),
+                                   atol=1e-9)
+
+
 def test_heading_and_curvature_of_a_circle():
     r = 20.0
     ang = np.linspace(0, 1.0, 11)

@@ -143,6 +143,89 @@ def project_to_polyline_with_tangent(
     return s.reshape(shape), lateral.reshape(shape), u.reshape(shape + (2,))
 
 
+def project_to_polylines_with_tangent(
+    points: np.ndarray, polylines: list[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`project_to_polyline_with_tangent` against several polylines in one vectorised pass:
+    s and l (L, ...), unit direction (L, ..., 2), one row per polyline.
+
+    Shorter polylines are padded by repeating their last point; the padding's zero-length
+    segments are never the nearest, and each polyline extrapolates past its own last real
+    segment, so every row equals the single-polyline projection.
+    """
+    if not polylines:
+        raise ValueError("need at least one polyline")
+    polys = [np.asarray(q, dtype=float) for q in polylines]
+    if any(q.ndim != 2 or q.shape[0] < 2 or q.shape[1] != 2 for q in polys):
+        raise ValueError("each polyline must have shape (M >= 2, 2)")
+    pts = np.asarray(points, dtype=float)
+    flat = pts.reshape(-1, 2)  # (P, 2)
+    n_seg = np.array([len(q) - 1 for q in polys])  # (L,)
+    m = int(n_seg.max()) + 1
+    poly = np.stack([np.concatenate([q, np.repeat(q[-1:], m - len(q), axis=0)]) for q in polys])  # (L, M, 2)
+    a = poly[:, :-1]  # (L, S, 2)
+    seg = poly[:, 1:] - a
+    seg_len = np.maximum(np.linalg.norm(seg, axis=-1), 1e-9)  # (L, S)
+    unit = seg / seg_len[..., None]
+    cum = np.concatenate([np.zeros((len(polys), 1)), np.cumsum(seg_len, axis=1)], axis=1)  # (L, S + 1)
+    rows = np.arange(len(polys))
+    lo = np.zeros_like(seg_len)
+    hi = seg_len.copy()
+    lo[:, 0] = -np.inf  # extrapolate before the start
+    hi[rows, n_seg - 1] = np.inf  # and after each polyline's own end
+    rel = flat[None, :, None, :] - a[:, None, :, :]  # (L, P, S, 2)
+    t = np.clip(np.einsum("lpsk,lsk->lps", rel, unit), lo[:, None, :], hi[:, None, :])
+    diff = rel - t[..., None] * unit[:, None, :, :]
+    dist = np.einsum("lpsk,lpsk->lps", diff, diff)  # squared: the same nearest segment
+    padding = np.arange(m - 1)[None, :] >= n_seg[:, None]  # (L, S)
+    best = np.where(padding[:, None, :], np.inf, dist).argmin(axis=-1)  # (L, P)
+    t_best = np.take_along_axis(t, best[..., None], axis=-1)[..., 0]
+    rel_best = np.take_along_axis(rel, best[..., None, None], axis=2)[:, :, 0]  # (L, P, 2)
+    u = unit[rows[:, None], best]  # (L, P, 2)
+    lateral = u[..., 0] * rel_best[..., 1] - u[..., 1] * rel_best[..., 0]
+    s = cum[rows[:, None], best] + t_best
+    shape = (len(polys),) + pts.shape[:-1]
+    return s.reshape(shape), lateral.reshape(shape), u.reshape(shape + (2,))
+
+
+#: :func:`drop_straight_points`: an interior point is dropped when the polyline turns there by less
+#: than this (rad). Straight lanes come sampled every few metres; dropping their interior points
+#: leaves the same line (every projection, distance and tangent equal to rounding) and divides
+#: the cost of the scorer's lane geometry, which scales with the segment count, by ~20.
+STRAIGHT_TURN_RAD = 1e-9
+
+
+def drop_straight_points(polylines: list, max_turn_rad: float = STRAIGHT_TURN_RAD) -> list[np.ndarray]:
+    """The polylines (each (M, 2), arrays or point lists) as arrays without their repeated points
+    and without the interior points where they turn by less than ``max_turn_rad``.
+
+    Ends are kept; a polyline left with fewer than two points comes back as it was. All
+    polylines in one vectorised pass (this runs every planning cycle).
+    """
+    if not len(polylines):
+        return []
+    counts = np.array([len(q) for q in polylines])
+    pts = np.array([xy for q in polylines for xy in q], dtype=float).reshape(-1, 2)
+    lane = np.repeat(np.arange(len(counts)), counts)
+    first = np.ones(len(pts), dtype=bool)
+    first[1:] = lane[1:] != lane[:-1]
+    moved = np.ones(len(pts), dtype=bool)
+    moved[1:] = np.abs(np.diff(pts, axis=0)).max(axis=1) > 1e-9
+    keep = first | moved  # a point equal to its predecessor adds nothing
+    pts, lane, first = pts[keep], lane[keep], first[keep]
+    last = np.ones(len(pts), dtype=bool)
+    last[:-1] = lane[1:] != lane[:-1]
+    seg = np.diff(pts, axis=0)
+    unit = seg / np.maximum(np.linalg.norm(seg, axis=1), 1e-12)[:, None]
+    u_in, u_out = unit[:-1], unit[1:]  # around points 1 .. n-2
+    straight = np.zeros(len(pts), dtype=bool)
+    straight[1:-1] = (np.abs(u_in[:, 0] * u_out[:, 1] - u_in[:, 1] * u_out[:, 0]) <= max_turn_rad) \
+        & (np.einsum("ik,ik->i", u_in, u_out) > 0)
+    keep = first | last | ~straight
+    out = np.split(pts[keep], np.cumsum(np.bincount(lane[keep], minlength=len(counts)))[:-1])
+    return [o if len(o) >= 2 else np.asarray(q, dtype=float) for o, q in zip(out, polylines)]
+
+
 def resample_polyline(polyline: np.ndarray, step_m: float) -> np.ndarray:
     """Points every ``step_m`` along a polyline (keeps both ends)."""
     poly = np.asarray(polyline, dtype=float)

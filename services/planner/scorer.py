@@ -117,10 +117,9 @@ def predict_agents(pos: np.ndarray, vel: np.ndarray, lanes: list[np.ndarray], ti
     straight = pos[:, None, :] + vel[:, None, :] * times[None, :, None]
     if not lanes or not len(pos):
         return straight
-    frenet = [geo.project_to_polyline_with_tangent(pos, lane) for lane in lanes]  # per lane: s, l, unit
-    lateral = np.stack([l for _, l, _ in frenet])  # (L, A): offset from each centreline (+90° side)
+    # offset from each centreline (+90° side) (L, A) and each lane's direction at the agent (L, A, 2)
+    _, lateral, tangents = geo.project_to_polylines_with_tangent(pos, lanes)
     own = np.argmin(np.abs(lateral), axis=0)  # (A,) nearest lane
-    tangents = np.stack([u for _, _, u in frenet])  # (L, A, 2) each lane's direction at the agent
     cols = np.arange(len(pos))
     u = tangents[own, cols]  # (A, 2) own lane's direction at the agent
     n = np.stack([-u[:, 1], u[:, 0]], axis=1)  # its +90° side
@@ -161,10 +160,12 @@ class ScoringContext:
         origin = np.array([ego.x_m, ego.y_m])
         heading = ego.heading_rad
         target = geo.world_to_ego(np.array([scene.target_x_m, scene.target_y_m]), origin, heading)
-        lanes = [
-            geo.world_to_ego(np.asarray(lane.centerline, dtype=float), origin, heading)
-            for lane in scene.lanes
-        ]
+        # the lanes without the interior points of their straight stretches (the same lines; the
+        # lane geometry below costs in proportion to the segments), all moved to the ego frame at once
+        lanes = geo.drop_straight_points([lane.centerline for lane in scene.lanes])
+        if lanes:
+            moved = geo.world_to_ego(np.concatenate(lanes), origin, heading)
+            lanes = np.split(moved, np.cumsum([len(lane) for lane in lanes])[:-1])
         if lanes:
             reference = lanes[scene.ego_lane]
         else:
