@@ -109,6 +109,24 @@ def test_sparse_box_overlap_equals_the_dense_test():
     np.testing.assert_array_equal(G.boxes_overlap_sparse(a, b), dense)
 
 
+def test_closed_form_box_overlap_equals_the_corner_test():
+    rng = np.random.default_rng(1)
+    n = 4000
+    a = (rng.uniform(-10, 10, size=(n, 2)), rng.uniform(-4, 4, n), rng.uniform(1, 30, n), rng.uniform(1, 3, n))
+    b = (rng.uniform(-10, 10, size=(n, 2)), rng.uniform(-4, 4, n), rng.uniform(1, 8, n), rng.uniform(1, 3, n))
+    expected = G.boxes_overlap(G.box_corners(*a), G.box_corners(*b))
+    assert 0.1 * n < expected.sum() < 0.9 * n
+    np.testing.assert_array_equal(G.oriented_boxes_overlap(*a, *b), expected)
+    # broadcast: 5 boxes against 7, and boxes that touch along an edge overlap
+    grid = G.oriented_boxes_overlap(a[0][:5, None], a[1][:5, None], a[2][:5, None], a[3][:5, None],
+                                    b[0][None, :7], b[1][None, :7], b[2][None, :7], b[3][None, :7])
+    assert grid.shape == (5, 7)
+    np.testing.assert_array_equal(grid, G.boxes_overlap(G.box_corners(*(x[:5] for x in a))[:, None],
+                                                        G.box_corners(*(x[:7] for x in b))[None]))
+    assert G.oriented_boxes_overlap(np.zeros(2), 0.0, 4.0, 2.0, np.array([4.0, 0.0]), 0.0, 4.0, 2.0)
+    assert not G.oriented_boxes_overlap(np.zeros(2), 0.0, 4.0, 2.0, np.array([4.01, 0.0]), 0.0, 4.0, 2.0)
+
+
 def test_distance_to_polylines_matches_one_at_a_time():
     rng = np.random.default_rng(1)
     lines = [np.cumsum(rng.normal(size=(n, 2)) * 5, axis=0) for n in (5, 12, 2)]

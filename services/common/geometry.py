@@ -294,6 +294,33 @@ def boxes_overlap(corners_a: np.ndarray, corners_b: np.ndarray) -> np.ndarray:
     return overlap
 
 
+def oriented_boxes_overlap(center_a: np.ndarray, heading_a: np.ndarray, length_a: np.ndarray,
+                           width_a: np.ndarray, center_b: np.ndarray, heading_b: np.ndarray,
+                           length_b: np.ndarray, width_b: np.ndarray) -> np.ndarray:
+    """:func:`boxes_overlap` of the boxes :func:`box_corners` would build, straight from centre
+    (..., 2), heading and size (...), all broadcast together -> bool (...).
+
+    The separating-axis test on the four box axes in closed form: along axis ``u`` the boxes are
+    apart when |(c_b − c_a)·u| exceeds the sum of their half-extents projected on ``u``, and a
+    rectangle's projection on the other's axes needs only |cos| and |sin| of the heading
+    difference. A dozen element-wise operations, no corners and no gathering (the scorer tests
+    every candidate waypoint against every agent each cycle). Touching counts as overlap.
+    """
+    ca, cb = np.asarray(center_a, dtype=float), np.asarray(center_b, dtype=float)
+    dx, dy = cb[..., 0] - ca[..., 0], cb[..., 1] - ca[..., 1]
+    cos_a, sin_a = np.cos(heading_a), np.sin(heading_a)
+    cos_b, sin_b = np.cos(heading_b), np.sin(heading_b)
+    c = np.abs(cos_a * cos_b + sin_a * sin_b)  # |cos(heading_b − heading_a)|
+    s = np.abs(cos_a * sin_b - sin_a * cos_b)  # |sin(…)|
+    la, wa = np.asarray(length_a, dtype=float) / 2, np.asarray(width_a, dtype=float) / 2
+    lb, wb = np.asarray(length_b, dtype=float) / 2, np.asarray(width_b, dtype=float) / 2
+    apart = np.abs(dx * cos_a + dy * sin_a) > la + lb * c + wb * s  # along a's length
+    apart |= np.abs(dy * cos_a - dx * sin_a) > wa + lb * s + wb * c  # along a's width
+    apart |= np.abs(dx * cos_b + dy * sin_b) > lb + la * c + wa * s  # along b's length
+    apart |= np.abs(dy * cos_b - dx * sin_b) > wb + la * s + wa * c  # along b's width
+    return ~apart
+
+
 def distance_to_polyline(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
     """Euclidean distance from ``points`` (..., 2) to the polyline (M, 2), NOT extrapolated."""
     poly = np.asarray(polyline, dtype=float)

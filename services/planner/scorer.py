@@ -301,23 +301,27 @@ def _ego_poses(seg: np.ndarray, seg_len: np.ndarray, dt_s: float
     return heading, np.stack([np.cos(heading), np.sin(heading)], -1), seg_len / dt_s
 
 
-def _boxes(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.ndarray], length_m: float,
-           width_m: float, inflate: bool) -> np.ndarray:
+#: An oriented box: centre (..., 2), heading, length and width (...), as ``geo.box_corners`` takes them.
+Box = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def _box_params(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.ndarray], length_m: float,
+                width_m: float, inflate: bool) -> Box:
     heading, unit, speed = poses
     front = MARGIN_D0_M + MARGIN_TIME_GAP_S * speed if inflate else np.zeros_like(speed)  # (N, T)
     # shift the centre forward by half the margin so only the front grows
     center = points + (front / 2)[..., None] * unit
     width = np.full_like(front, width_m + (2 * MARGIN_LATERAL_M if inflate else 0.0))
-    return geo.box_corners(center, heading, length_m + front, width)
+    return center, heading, length_m + front, width
 
 
-def _margin_boxes(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.ndarray], length_m: float,
-                  width_m: float, lane_heading: np.ndarray | None) -> np.ndarray:
-    """The inflated ego boxes (N, T, 4, 2): the bare box's bounding box in the lane's direction at
+def _margin_box_params(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.ndarray],
+                       length_m: float, width_m: float, lane_heading: np.ndarray | None) -> Box:
+    """The inflated ego boxes (each part (N, T)): the bare box's bounding box in the lane's direction at
     each waypoint (``lane_heading`` (N, T); None: the plan's own heading), grown by the lateral
     margin each side and by the gap ``d0 + τ·v`` ahead along that direction. It contains the bare box."""
     if lane_heading is None:
-        return _boxes(points, poses, length_m, width_m, True)
+        return _box_params(points, poses, length_m, width_m, True)
     heading, _, speed = poses
     turn = np.abs(geo.wrap_angle(heading - lane_heading))
     aligned = turn < MARGIN_ALIGN_MAX_RAD
@@ -329,7 +333,19 @@ def _margin_boxes(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.nd
     front = MARGIN_D0_M + MARGIN_TIME_GAP_S * speed
     unit = np.stack([np.cos(box_heading), np.sin(box_heading)], -1)
     center = points + (front / 2)[..., None] * unit
-    return geo.box_corners(center, box_heading, 2 * half_length + front, 2 * half_width)
+    return center, box_heading, 2 * half_length + front, 2 * half_width
+
+
+def _boxes(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.ndarray], length_m: float,
+           width_m: float, inflate: bool) -> np.ndarray:
+    """Corners (N, T, 4, 2) of :func:`_box_params`."""
+    return geo.box_corners(*_box_params(points, poses, length_m, width_m, inflate))
+
+
+def _margin_boxes(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.ndarray], length_m: float,
+                  width_m: float, lane_heading: np.ndarray | None) -> np.ndarray:
+    """Corners (N, T, 4, 2) of :func:`_margin_box_params`."""
+    return geo.box_corners(*_margin_box_params(points, poses, length_m, width_m, lane_heading))
 
 
 def lane_headings(points: np.ndarray, reference: np.ndarray, s_m: np.ndarray | None = None) -> np.ndarray:
@@ -430,27 +446,20 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S,
     offroad = np.zeros((n, t), dtype=bool)
     edge_hit = np.zeros((n, t), dtype=bool)
     if ctx.agents_future.shape[0]:
-        agent_heading = np.broadcast_to(ctx.agents_heading[:, None], ctx.agents_future.shape[:2])
-        agents = geo.box_corners(
-            ctx.agents_future,
-            agent_heading,
-            np.broadcast_to(ctx.agents_length[:, None], agent_heading.shape),
-            np.broadcast_to(ctx.agents_width[:, None], agent_heading.shape),
-        )[None]  # (1, A, T, 4, 2)
+        # agents (1, A, T) against the ego at each candidate's waypoints (N, 1, T)
+        agents = (ctx.agents_future[None], ctx.agents_heading[None, :, None],
+                  ctx.agents_length[None, :, None], ctx.agents_width[None, :, None])
         poses = _ego_poses(*segments, dt_s)
         lane_heading = None
         if ctx.lanes:
             lane_heading = lane_headings(points, ctx.reference,
                                          None if frenet_sl is None else frenet_sl[0][:, 1:])
-        inflated = _margin_boxes(points, poses, ctx.ego_length_m, ctx.ego_width_m,
-                                 lane_heading)[:, None]  # (N, 1, T, 4, 2)
-        bare = _boxes(points, poses, ctx.ego_length_m, ctx.ego_width_m, False)[:, None]
-        hit = geo.boxes_overlap_sparse(inflated, agents)  # (N, A, T)
-        # the bare box lies inside the inflated one: test it only where the inflated one hit
+        inflated = _margin_box_params(points, poses, ctx.ego_length_m, ctx.ego_width_m, lane_heading)
+        hit = geo.oriented_boxes_overlap(*(p[:, None] for p in inflated), *agents)  # (N, A, T)
         touch = np.zeros_like(hit)
-        if hit.any():
-            bare_b, agents_b = np.broadcast_arrays(bare, agents)
-            touch[hit] = geo.boxes_overlap(bare_b[hit], agents_b[hit])
+        if hit.any():  # the bare box lies inside the inflated one: it counts only where that hit
+            bare = _box_params(points, poses, ctx.ego_length_m, ctx.ego_width_m, False)
+            touch = hit & geo.oriented_boxes_overlap(*(p[:, None] for p in bare), *agents)
         margin_hit = hit.any(axis=1)  # (N, T)
         contact = touch.any(axis=1)
     if ctx.lanes:

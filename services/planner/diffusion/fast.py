@@ -376,11 +376,15 @@ class FastSampler:
         self.split_sizes = [c for b in blocks for c in (b.out_channels, b.out_channels)]
 
     def __call__(self, cond: torch.Tensor, sample: torch.Tensor) -> torch.Tensor:
-        """cond (B, D) global condition per row, sample (B, T, 2) normalised noisy start -> x0 (B, T, 2)."""
+        """cond (B, D) global condition per scene, sample (B·N, T, 2) normalised noisy starts, N
+        per scene (consecutive rows) -> x0 (B·N, T, 2)."""
         n = sample.shape[0]
+        if n % max(cond.shape[0], 1):
+            raise ValueError(f"{n} samples do not split evenly over {cond.shape[0]} conditions")
         if cond.shape[-1]:
-            film = torch.mm(F.mish(cond), self.cond_weight)  # (B, Σ 2C)
-            film = film.unsqueeze(0) + self.time_film.unsqueeze(1)  # (K, B, Σ 2C)
+            film = torch.mm(F.mish(cond), self.cond_weight)  # (B, Σ 2C): once per scene, not per sample
+            film = film.repeat_interleave(n // cond.shape[0], dim=0)  # (B·N, Σ 2C)
+            film = film.unsqueeze(0) + self.time_film.unsqueeze(1)  # (K, B·N, Σ 2C)
         else:
             film = self.time_film.unsqueeze(1).expand(-1, n, -1)
         parts = [p.unsqueeze(-2).unbind(0) for p in film.split(self.split_sizes, dim=-1)]  # (B, 1, C)

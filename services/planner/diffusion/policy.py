@@ -252,8 +252,7 @@ class DiffusionPlanner(nn.Module):
         cache = self._cache()
         sampler = self._sampler(mode, cache)
         x = self._initial_sample(b, n_anchors, mode, _generator(generator), cache, noise_scale)
-        c = self._fast_encoder(cache)(batch).repeat_interleave(n_anchors, dim=0)  # (B · N_a, D): once per cycle
-        x0 = sampler(c, x)
+        x0 = sampler(self._fast_encoder(cache)(batch), x)  # the condition is encoded once per cycle
         return self.normalizer.unnormalize_target(x0).view(b, n_anchors, self.config.horizon, 2)
 
     @torch.inference_mode()
