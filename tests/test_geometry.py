@@ -98,17 +98,6 @@ def test_distance_to_polyline_is_clamped():
     np.testing.assert_allclose(G.distance_to_polyline(np.array([[15.0, 0.0], [5.0, -3.0]]), poly), [5.0, 3.0])
 
 
-def test_sparse_box_overlap_equals_the_dense_test():
-    rng = np.random.default_rng(0)
-    centers = rng.uniform(-10, 10, size=(400, 2))
-    a = G.box_corners(centers, rng.uniform(-3, 3, 400), rng.uniform(1, 8, 400), rng.uniform(1, 3, 400))
-    b = G.box_corners(rng.uniform(-10, 10, size=(400, 2)), rng.uniform(-3, 3, 400),
-                      rng.uniform(1, 8, 400), rng.uniform(1, 3, 400))
-    dense = G.boxes_overlap(a, b)
-    assert 0 < dense.sum() < 400
-    np.testing.assert_array_equal(G.boxes_overlap_sparse(a, b), dense)
-
-
 def test_closed_form_box_overlap_equals_the_corner_test():
     rng = np.random.default_rng(1)
     n = 4000

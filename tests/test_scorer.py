@@ -212,7 +212,7 @@ def test_margin_gap_runs_along_the_lane_during_a_lane_change():
     poses = S._ego_poses(*S._segments(plan), DT)
     along_plan = S._boxes(plan, poses, 5.0, 2.0, True)[:, None]
     agents = S.geo.box_corners(ctx.agents_future, np.zeros((1, 6)), np.full((1, 6), 5.0), np.full((1, 6), 2.0))[None]
-    assert S.geo.boxes_overlap_sparse(along_plan, agents).any()  # the old box did flag it
+    assert S.geo.boxes_overlap(along_plan, agents).any()  # the old box did flag it
     # a slower car in the target lane ahead is still inside the gap
     ctx = road_ctx(agents=[(20.0, -4.0, 10.0)], lanes=(-8.0, -4.0, 0.0))
     assert S.collision_check(plan, ctx).margin_hit[0, 1:].any()

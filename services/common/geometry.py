@@ -335,23 +335,6 @@ def distance_to_polyline(points: np.ndarray, polyline: np.ndarray) -> np.ndarray
     return np.linalg.norm(flat[:, None, :] - nearest, axis=-1).min(axis=1).reshape(pts.shape[:-1])
 
 
-def boxes_overlap_sparse(corners_a: np.ndarray, corners_b: np.ndarray) -> np.ndarray:
-    """:func:`boxes_overlap` with a bounding-circle pre-filter: the separating-axis test runs
-    only on pairs whose circumscribed circles intersect (same result, far fewer pairs).
-    Only the centres and radii are broadcast; the corners of the near pairs are gathered."""
-    a = np.asarray(corners_a, dtype=float)
-    b = np.asarray(corners_b, dtype=float)
-    ca, cb = a.mean(axis=-2), b.mean(axis=-2)  # (..., 2)
-    ra = np.linalg.norm(a - ca[..., None, :], axis=-1).max(axis=-1)
-    rb = np.linalg.norm(b - cb[..., None, :], axis=-1).max(axis=-1)
-    near = np.linalg.norm(ca - cb, axis=-1) <= ra + rb  # broadcast shape
-    out = np.zeros(near.shape, dtype=bool)
-    if near.any():
-        shape = near.shape + (4, 2)
-        out[near] = boxes_overlap(np.broadcast_to(a, shape)[near], np.broadcast_to(b, shape)[near])
-    return out
-
-
 def distance_to_polylines(points: np.ndarray, polylines: list[np.ndarray]) -> np.ndarray:
     """:func:`distance_to_polyline` for several polylines at once: (L, ...) distances.
 
