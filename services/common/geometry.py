@@ -143,15 +143,24 @@ def project_to_polyline_with_tangent(
     return s.reshape(shape), lateral.reshape(shape), u.reshape(shape + (2,))
 
 
+def _stack_polylines(polylines: list) -> np.ndarray:
+    """Polylines (each (M_i, 2)) as one (L, max M_i, 2) array, the shorter ones padded by repeating
+    their last point (zero-length segments: they add no nearer point)."""
+    polys = [np.asarray(q, dtype=float) for q in polylines]
+    m = max(len(q) for q in polys)
+    return np.stack([np.concatenate([q, np.repeat(q[-1:], m - len(q), axis=0)]) for q in polys])
+
+
 def project_to_polylines_with_tangent(
     points: np.ndarray, polylines: list[np.ndarray]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`project_to_polyline_with_tangent` against several polylines in one vectorised pass:
     s and l (L, ...), unit direction (L, ..., 2), one row per polyline.
 
-    Shorter polylines are padded by repeating their last point; the padding's zero-length
-    segments are never the nearest, and each polyline extrapolates past its own last real
-    segment, so every row equals the single-polyline projection.
+    Shorter polylines are padded (:func:`_stack_polylines`); the padding's segments are never the
+    nearest, and each polyline extrapolates past its own last real segment, so every row equals
+    the single-polyline projection, except where two segments are equally near (the nearest point
+    is a vertex): s is the same, l and the direction may come from the other segment.
     """
     if not polylines:
         raise ValueError("need at least one polyline")
@@ -162,7 +171,7 @@ def project_to_polylines_with_tangent(
     flat = pts.reshape(-1, 2)  # (P, 2)
     n_seg = np.array([len(q) - 1 for q in polys])  # (L,)
     m = int(n_seg.max()) + 1
-    poly = np.stack([np.concatenate([q, np.repeat(q[-1:], m - len(q), axis=0)]) for q in polys])  # (L, M, 2)
+    poly = _stack_polylines(polys)  # (L, M, 2)
     a = poly[:, :-1]  # (L, S, 2)
     seg = poly[:, 1:] - a
     seg_len = np.maximum(np.linalg.norm(seg, axis=-1), 1e-9)  # (L, S)
@@ -338,16 +347,14 @@ def distance_to_polyline(points: np.ndarray, polyline: np.ndarray) -> np.ndarray
 def distance_to_polylines(points: np.ndarray, polylines: list[np.ndarray]) -> np.ndarray:
     """:func:`distance_to_polyline` for several polylines at once: (L, ...) distances.
 
-    Shorter polylines are padded by repeating their last point (a zero-length segment adds
-    no closer point), so all are evaluated in one vectorised pass.
+    Shorter polylines are padded (:func:`_stack_polylines`), so all are evaluated in one
+    vectorised pass.
     """
     if not polylines:
         raise ValueError("need at least one polyline")
     pts = np.asarray(points, dtype=float)
     flat = pts.reshape(-1, 2)  # (P, 2)
-    m = max(len(p) for p in polylines)
-    poly = np.stack([np.concatenate([p, np.repeat(p[-1:], m - len(p), axis=0)]) for p in
-                     (np.asarray(q, dtype=float) for q in polylines)])  # (L, M, 2)
+    poly = _stack_polylines(polylines)  # (L, M, 2)
     a = poly[:, :-1]  # (L, S, 2)
     seg = poly[:, 1:] - a
     seg_len2 = np.maximum(np.einsum("lsk,lsk->ls", seg, seg), 1e-12)
