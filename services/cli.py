@@ -89,7 +89,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def _diffusion_cycle_factory(args: argparse.Namespace):
     """planner name -> PlanningCycle for the diffusion planners (loaded once, reused: the
     runner resets it every episode); a bad checkpoint is one line."""
-    from services.planner.core import PlanningCycle, make_proposer, noise_option
+    from services.planner.core import PlanningCycle, diffusion_options, make_proposer
 
     cycles: dict = {}
 
@@ -97,7 +97,7 @@ def _diffusion_cycle_factory(args: argparse.Namespace):
         if planner not in cycles:
             try:
                 proposer = make_proposer(planner, checkpoint=args.checkpoint, n_anchors=args.n_anchors,
-                                         mode=args.sampler, **noise_option(args))
+                                         mode=args.sampler, **diffusion_options(args))
             except ValueError as exc:  # CheckpointError is a ValueError
                 raise SystemExit(f"comdrive eval: {exc}") from None
             cycles[planner] = PlanningCycle(proposer, average_candidates=planner == "diffusion-avg")
@@ -183,6 +183,8 @@ def _add_group(sub, name: str, help_text: str, commands: dict[str, tuple[str, st
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from services.planner.core import add_diffusion_arguments
+
     parser = argparse.ArgumentParser(prog="comdrive", description=__doc__)
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -198,8 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="diffusion checkpoint (default: the shipped one)")
     p.add_argument("--n-anchors", type=int, default=8, help="diffusion candidates per cycle")
     p.add_argument("--sampler", choices=("ddim", "truncated"), default="ddim")
-    p.add_argument("--noise-scale", type=float, default=None,
-                   help="diffusion start-noise standard deviation (default: the proposer's, see the README)")
+    add_diffusion_arguments(p)
     p.add_argument("--open-loop", action="store_true", help="open-loop metrics on the test split of --data")
     p.add_argument("--data", default="data/expert", help="dataset directory (open loop)")
     p.add_argument("--stride", type=int, default=5, help="open loop: every K-th step of the test episodes")

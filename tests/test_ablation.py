@@ -16,6 +16,11 @@ def test_variant_specs_parse_and_bad_ones_are_refused():
     assert Variant.parse("fts=fts") == Variant("fts", "fts")
     assert Variant.parse("cool=diffusion@6~0.5").noise_scale == 0.5
     assert Variant.parse("x=diffusion").noise_scale is None
+    assert Variant.parse("x=diffusion").noise_per is None  # the proposer's default (per episode)
+    fresh = Variant.parse("x=diffusion:a.pt@4+fresh-noise+truncated")
+    assert (fresh.noise_per, fresh.mode, fresh.checkpoint, fresh.n_anchors) == ("cycle", "truncated", "a.pt", 4)
+    assert Variant.parse("x=diffusion+truncated+fresh-noise") == Variant("x", "diffusion", mode="truncated",
+                                                                         noise_per="cycle")
     with pytest.raises(ValueError, match="noise scale"):
         Variant.parse("x=diffusion~0")
     with pytest.raises(ValueError, match="NAME=PLANNER"):

@@ -106,7 +106,7 @@ def test_same_seed_same_candidates_different_seed_differs(checkpoint):
 
 
 def test_history_is_own_plans_from_5_and_10_steps_back(checkpoint, monkeypatch):
-    p = DiffusionProposer(checkpoint)
+    p = DiffusionProposer(checkpoint, history_hold_steps=1)  # refreshed every cycle
     seq = scenes(13)
     seen: list[list] = []
     real = dp.featurize
@@ -137,6 +137,27 @@ def test_history_is_own_plans_from_5_and_10_steps_back(checkpoint, monkeypatch):
     # a new episode (steps go back) forgets the history without being told
     p.propose(seq[0], None)
     assert p.history_for(seq[10]) == [None, None]
+
+
+def test_history_slots_are_held_for_five_cycles(checkpoint):
+    p = DiffusionProposer(checkpoint)
+    assert p.history_hold_steps == dp.HISTORY_HOLD_STEPS == 5
+    seq = scenes(22)
+    held = {}
+    for s in seq:
+        held[s.step] = [None if h is None else float(h.points[0, 0]) for h in p.history_for(s)]
+        p.observe_selected(s, np.full((6, 2), float(s.step)))  # plan k is all k
+    # slot 1 holds the plan of the latest multiple of 5 at least 5 steps back, slot 2 of 10 back
+    assert [held[k] for k in (4, 5, 9, 10, 14, 15, 19, 21)] == [
+        [None, None], [0.0, None], [0.0, None], [5.0, 0.0], [5.0, 0.0], [10.0, 5.0], [10.0, 5.0], [15.0, 10.0]]
+    # the held plan is the one made then, with that cycle's pose and time (featurize shifts it)
+    slot = p.history_for(seq[21])[0]
+    assert slot.pose == (seq[15].ego.x_m, seq[15].ego.y_m, seq[15].ego.heading_rad)
+    assert slot.sim_time_s == pytest.approx(seq[15].sim_time_s)
+    # nothing the slots can still need was pruned, nothing older kept
+    assert min(p._plans) == 21 - 10 - 4 - dp.HISTORY_TOLERANCE_STEPS
+    with pytest.raises(ValueError, match="history hold"):
+        DiffusionProposer(checkpoint, history_hold_steps=0)
 
 
 def test_reset_clears_history_and_replays_identically(checkpoint):
@@ -202,6 +223,22 @@ def test_bad_options(checkpoint):
         DiffusionProposer(checkpoint, noise_scale=0.0)
     with pytest.raises(ValueError, match="noise scale"):
         DiffusionProposer(checkpoint, noise_scale=float("nan"))
+    with pytest.raises(ValueError, match="per episode or per cycle"):
+        DiffusionProposer(checkpoint, noise_per="step")
+
+
+def test_start_noise_is_drawn_once_per_episode_unless_per_cycle(checkpoint):
+    scene = demo_scene()
+    later = msgspec.structs.replace(scene, step=scene.step + 7)  # the same scene 0.7 s later
+    other_episode = msgspec.structs.replace(scene, seed=scene.seed + 1)
+    episode = DiffusionProposer(checkpoint, safety_candidates=False)
+    assert episode.noise_per == dp.DEFAULT_NOISE_PER == "episode"
+    first = episode.propose(scene, None)
+    np.testing.assert_array_equal(episode.propose(later, None), first)  # no history yet: same input
+    assert not np.allclose(episode.propose(other_episode, None), first)
+    cycle = DiffusionProposer(checkpoint, safety_candidates=False, noise_per="cycle")
+    np.testing.assert_array_equal(cycle.propose(scene, None), first)  # step 0: the same draw
+    assert not np.allclose(cycle.propose(later, None), first)
 
 
 def test_noise_scale_narrows_the_candidates_and_the_eager_path_agrees(checkpoint):

@@ -4,10 +4,11 @@ Open loop: the test samples are regenerated once (as in ``open_loop``, with its 
 first ``WARMUP_STEPS`` of an episode are reported apart as ``cold_start``) and every variant is
 scored on exactly the same samples. Closed loop (optional, ``--closed-loop-seeds N``): each
 variant drives the same evaluation seeds of one scenario. Variants are given as
-``NAME=PLANNER[:CHECKPOINT][@ANCHORS][~NOISE_SCALE][+truncated]``, e.g. ``full=diffusion``,
+``NAME=PLANNER[:CHECKPOINT][@ANCHORS][~NOISE_SCALE][+truncated][+fresh-noise]``, e.g. ``full=diffusion``,
 ``no-history=diffusion:ckpt/nohist.pt``, ``fts=fts``, ``avg=diffusion-avg``,
-``anchors-4=diffusion@4``, ``noise-1=diffusion~1.0``, ``trunc-2=diffusion+truncated``. A PNG plots L2 and comfort per
-variant.
+``anchors-4=diffusion@4``, ``noise-1=diffusion~1.0``, ``trunc-2=diffusion+truncated``,
+``fresh=diffusion+fresh-noise`` (start noise drawn every cycle instead of once per episode). A PNG
+plots L2 and comfort per variant.
 """
 
 from __future__ import annotations
@@ -36,15 +37,20 @@ class Variant:
     n_anchors: int = 8
     mode: str = "ddim"
     noise_scale: float | None = None  # None: the proposer's default
+    noise_per: str | None = None  # "cycle" with +fresh-noise; None: the proposer's default
 
     @classmethod
     def parse(cls, text: str) -> Variant:
         if "=" not in text:
-            raise ValueError(f"variant {text!r} must look like NAME=PLANNER[:CHECKPOINT][@ANCHORS][~NOISE][+truncated]")
+            raise ValueError(f"variant {text!r} must look like "
+                             "NAME=PLANNER[:CHECKPOINT][@ANCHORS][~NOISE][+truncated][+fresh-noise]")
         name, spec = text.split("=", 1)
-        mode = "ddim"
-        if spec.endswith("+truncated"):
-            spec, mode = spec[: -len("+truncated")], "truncated"
+        mode, noise_per = "ddim", None
+        for _ in range(2):  # the two flags, in either order
+            if spec.endswith("+truncated"):
+                spec, mode = spec[: -len("+truncated")], "truncated"
+            if spec.endswith("+fresh-noise"):
+                spec, noise_per = spec[: -len("+fresh-noise")], "cycle"
         noise = None
         head, _, tail = spec.rpartition("~")
         if head and "/" not in tail:  # a '~' inside a checkpoint path is left alone
@@ -64,14 +70,15 @@ class Variant:
             spec, checkpoint = spec.split(":", 1)
         if spec not in ("fts", "diffusion", "diffusion-avg"):
             raise ValueError(f"variant {name!r}: unknown planner {spec!r} (fts, diffusion, diffusion-avg)")
-        return cls(name, spec, checkpoint, anchors, mode, noise)
+        return cls(name, spec, checkpoint, anchors, mode, noise, noise_per)
 
     def proposer(self):
         from services.planner.core import make_proposer
 
         if self.planner == "fts":
             return make_proposer("fts")
-        extra = {} if self.noise_scale is None else {"noise_scale": self.noise_scale}
+        extra = {k: v for k, v in (("noise_scale", self.noise_scale), ("noise_per", self.noise_per))
+                 if v is not None}
         return make_proposer(self.planner, checkpoint=self.checkpoint, n_anchors=self.n_anchors, mode=self.mode,
                              **extra)
 

@@ -194,14 +194,15 @@ def _stored_targets(data: Path) -> dict[tuple[int, int, int], np.ndarray] | None
 
 
 # ----------------------------------------------------------------------------- runner
-def _make_proposer(planner: str, checkpoint, n_anchors: int, mode: str, noise_scale: float | None = None):
+def _make_proposer(planner: str, checkpoint, n_anchors: int, mode: str, noise_scale: float | None = None,
+                   noise_per: str | None = None):
     if planner == "fts":
         from services.planner.core import FixedTrajectorySet
 
         return FixedTrajectorySet()
     from services.planner.diffusion_proposer import DiffusionProposer
 
-    extra = {} if noise_scale is None else {"noise_scale": noise_scale}
+    extra = {k: v for k, v in (("noise_scale", noise_scale), ("noise_per", noise_per)) if v is not None}
     return DiffusionProposer(checkpoint, n_anchors=n_anchors, mode=mode,
                              safety_candidates=planner != "diffusion-avg", **extra)
 
@@ -217,6 +218,7 @@ def run_open_loop(
     duration_s: float | None = None,
     warmup_steps: int = WARMUP_STEPS,
     noise_scale: float | None = None,
+    noise_per: str | None = None,
 ) -> dict:
     """Open-loop figures of ``planner`` on the test split of ``data_dir`` (see the module doc).
 
@@ -240,7 +242,9 @@ def run_open_loop(
     scenarios, seeds = read_test_split(data)
     if noise_scale is not None and not 0.0 < noise_scale <= 2.0:
         raise OpenLoopError(f"--noise-scale must be in (0, 2], got {noise_scale}")
-    proposer = _make_proposer(planner, checkpoint, n_anchors, mode, noise_scale)
+    if noise_per not in (None, "episode", "cycle"):
+        raise OpenLoopError(f"--noise-per must be episode or cycle, got {noise_per!r}")
+    proposer = _make_proposer(planner, checkpoint, n_anchors, mode, noise_scale, noise_per)
     stored = _stored_targets(data)
     average = planner == "diffusion-avg"
 
@@ -285,7 +289,7 @@ def run_open_loop(
     if planner != "fts":
         info = getattr(proposer.model, "checkpoint_info", {})
         variant.update(checkpoint=str(proposer.checkpoint_path), n_anchors=n_anchors, sampler=mode,
-                       noise_scale=proposer.noise_scale,
+                       noise_scale=proposer.noise_scale, noise_per=proposer.noise_per,
                        checkpoint_data_hash=info.get("data_hash", ""),
                        config={k: v for k, v in proposer.model.config.to_dict().items()
                                if k.startswith("use_")})
@@ -323,7 +327,8 @@ def _describe(report: dict) -> str:
     v = report["variant"]
     text = report["planner"]
     if "sampler" in v:
-        text += f": {v['sampler']}, {v['n_anchors']} anchors, noise {v.get('noise_scale', 1.0):g}, {v['checkpoint']}"
+        text += (f": {v['sampler']}, {v['n_anchors']} anchors, noise {v.get('noise_scale', 1.0):g} per "
+                 f"{v.get('noise_per', 'cycle')}, {v['checkpoint']}")
     return text
 
 
@@ -377,7 +382,8 @@ def run_from_args(args: argparse.Namespace) -> int:
             reports.append(run_open_loop(planner, args.data, checkpoint=args.checkpoint,
                                          n_anchors=args.n_anchors, mode=args.sampler,
                                          stride=args.stride, progress=progress, warmup_steps=warmup,
-                                         noise_scale=getattr(args, "noise_scale", None)))
+                                         noise_scale=getattr(args, "noise_scale", None),
+                                         noise_per=getattr(args, "noise_per", None)))
         except (OpenLoopError, CheckpointError) as exc:
             raise SystemExit(f"comdrive eval: {exc}") from None
         finally:

@@ -100,10 +100,22 @@ class PlanningCycle:
                            fallback=bool(fallback and not self.average_candidates))
 
 
-def noise_option(args) -> dict:
-    """``{"noise_scale": S}`` when a command line set ``--noise-scale``, else nothing (the default)."""
-    scale = getattr(args, "noise_scale", None)
-    return {} if scale is None else {"noise_scale": scale}
+def diffusion_options(args) -> dict:
+    """The diffusion proposer options a command line set (``--noise-scale``, ``--noise-per``,
+    ``--history-hold``) as proposer keywords; nothing for the ones left at their default."""
+    options = {"noise_scale": getattr(args, "noise_scale", None), "noise_per": getattr(args, "noise_per", None),
+               "history_hold_steps": getattr(args, "history_hold", None)}
+    return {k: v for k, v in options.items() if v is not None}
+
+
+def add_diffusion_arguments(parser) -> None:
+    """The diffusion proposer's sampling and history options (``comdrive eval``, ``comdrive planner``)."""
+    parser.add_argument("--noise-scale", type=float, default=None,
+                        help="diffusion start-noise standard deviation (default: the proposer's, 0.5)")
+    parser.add_argument("--noise-per", choices=("episode", "cycle"), default=None,
+                        help="draw the diffusion start noise once per episode (default) or every cycle")
+    parser.add_argument("--history-hold", type=int, default=None, metavar="STEPS",
+                        help="refresh the diffusion history slots every STEPS cycles (default 5; 1: every cycle)")
 
 
 def make_proposer(name: str, **options) -> Proposer:

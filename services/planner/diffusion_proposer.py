@@ -17,8 +17,23 @@ back, ``features.HISTORY_OFFSETS_STEPS``), made here from the plans the planning
 cycle reports through :meth:`DiffusionProposer.observe_selected`, each with the ego pose and sim
 time of the cycle that made it (``featurize`` reprojects and time-shifts them).
 
-Determinism: the start noise comes from a generator seeded by (proposer seed, episode seed,
-step) only, so the planner service in a lockstep stack and the in-process evaluation produce
+The history slots are refreshed every ``HISTORY_HOLD_STEPS`` (5) cycles, not every cycle (sample and
+hold): slot i holds the plan of the latest step at most ``offset_i`` steps back that is a multiple
+of 5, so it is 5 to 9 (10 to 14) steps old. Refreshed every cycle, the slot fed the plan selected
+exactly 5 cycles earlier into this cycle's condition: a delayed feedback loop that made the plans
+chatter with a 5-cycle period (a braking fallback, 5 cycles later a braking-like learned plan,
+then a faster one ...), so the full model planned less consistently than its no-history twin
+(README, "History and consistency"). ``history_hold_steps=1`` is the per-cycle refresh.
+
+Start noise, drawn once per episode (``noise_per="episode"``, the default): every cycle of an
+episode starts its 8 DDIM runs from the same 8 noise samples (common random numbers). DDIM is
+deterministic given its start, so candidate k then moves with the condition (scene, history,
+kinematics) alone instead of jumping to a fresh draw every 0.1 s, and the plan DATS takes changes
+less from cycle to cycle (README, "History and consistency"). ``noise_per="cycle"`` draws fresh
+noise every cycle (the previous behaviour, ``--noise-per cycle``).
+
+Determinism: the start noise comes from a generator seeded by (proposer seed, episode seed[,
+step]) only, so the planner service in a lockstep stack and the in-process evaluation produce
 the same candidates for the same scenes (same torch thread count assumed).
 """
 
@@ -47,7 +62,12 @@ CHECKPOINT_ENV = "COMDRIVE_CHECKPOINT"
 #: A history slot takes the latest plan made at most this many steps before its offset
 #: (a skipped cycle in real-time mode); the time shift in ``featurize`` corrects the gap.
 HISTORY_TOLERANCE_STEPS = 2
+#: The history slots change every this many cycles (module docstring); 1: every cycle.
+HISTORY_HOLD_STEPS = 5
 MODES = ("ddim", "truncated")
+#: When the start noise is drawn: once per episode (common random numbers) or every cycle.
+NOISE_PER = ("episode", "cycle")
+DEFAULT_NOISE_PER = "episode"
 #: Standard deviation of the start noise (``DiffusionPlanner.predict``'s ``noise_scale``). Half the
 #: trained prior's: on the dense highways (10 seeds each) it gave success 0.9 / 0.8 instead of
 #: 0.8 / 0.8, plans half as far apart from cycle to cycle, and a selected plan 0.08 m nearer the
@@ -76,7 +96,8 @@ def load_planner(checkpoint: str | os.PathLike | None = None) -> DiffusionPlanne
 
 
 def cycle_seed(seed: int, episode_seed: int, step: int) -> int:
-    """Seed of one cycle's start noise: a function of (proposer seed, episode seed, step) only."""
+    """Seed of one cycle's start noise: a function of (proposer seed, episode seed, step) only
+    (step 0 for every cycle when the noise is drawn once per episode)."""
     mask = (1 << 63) - 1
     entropy = [seed & mask, episode_seed & mask, step & mask]
     return int(np.random.SeedSequence(entropy).generate_state(1, dtype=np.uint64)[0])
@@ -92,6 +113,9 @@ class DiffusionProposer:
     (same candidates, slower; for benchmarks). ``safety_candidates``: append the FTS braking
     members to the model's candidates (see the module docstring). ``noise_scale``: the start
     noise's standard deviation (a sampling temperature: below 1 the candidates spread less).
+    ``noise_per``: "episode" (one start noise for the whole episode) or "cycle" (fresh every
+    cycle). ``history_hold_steps``: refresh the history slots every this many cycles (1: every
+    cycle). See the module docstring for both.
     """
 
     name = "diffusion"
@@ -106,6 +130,8 @@ class DiffusionProposer:
         reference: bool = False,
         safety_candidates: bool = True,
         noise_scale: float = DEFAULT_NOISE_SCALE,
+        noise_per: str = DEFAULT_NOISE_PER,
+        history_hold_steps: int = HISTORY_HOLD_STEPS,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"diffusion sampler must be one of {', '.join(MODES)}, got {mode!r}")
@@ -113,6 +139,11 @@ class DiffusionProposer:
             raise ValueError(f"n_anchors must be a positive integer, got {n_anchors!r}")
         if not isinstance(noise_scale, (int, float)) or not 0.0 < noise_scale <= 2.0:
             raise ValueError(f"noise scale must be in (0, 2], got {noise_scale!r}")
+        if noise_per not in NOISE_PER:
+            raise ValueError(f"noise must be drawn per {' or per '.join(NOISE_PER)}, got {noise_per!r}")
+        if isinstance(history_hold_steps, bool) or not isinstance(history_hold_steps, int) \
+                or not 1 <= history_hold_steps <= 50:
+            raise ValueError(f"history hold must be a whole number of cycles in [1, 50], got {history_hold_steps!r}")
         if threads is not None:
             torch.set_num_threads(max(int(threads), 1))
         if isinstance(checkpoint, DiffusionPlanner):
@@ -128,6 +159,8 @@ class DiffusionProposer:
         self.n_anchors = n_anchors
         self.mode = mode
         self.noise_scale = float(noise_scale)
+        self.noise_per = noise_per
+        self.history_hold_steps = history_hold_steps
         self.seed = int(seed)
         self.reference = reference
         self.safety_candidates = safety_candidates
@@ -140,7 +173,7 @@ class DiffusionProposer:
         self._plans.clear()
 
     def propose(self, scene: SceneState, ctx: ScoringContext | None = None) -> np.ndarray:
-        """Candidates (n_anchors [+ 2 safety], 6, 2) float64, ego frame of ``scene``, metres."""
+        """Candidates (n_anchors [+ the fallbacks], 6, 2) float64, ego frame of ``scene``, metres."""
         if self._plans and max(self._plans) > scene.step:
             self.reset()  # plans from later steps: a new episode nobody told us about
         return self.propose_from_features(featurize(scene, self.history_for(scene), self.spec), scene, ctx)
@@ -151,16 +184,18 @@ class DiffusionProposer:
         self._plans[scene.step] = HistoryPlan(
             np.array(plan, dtype=np.float64), (ego.x_m, ego.y_m, ego.heading_rad), scene.sim_time_s
         )
-        oldest = scene.step - max(HISTORY_OFFSETS_STEPS) - HISTORY_TOLERANCE_STEPS
+        oldest = scene.step - max(HISTORY_OFFSETS_STEPS) - (self.history_hold_steps - 1) - HISTORY_TOLERANCE_STEPS
         for step in [s for s in self._plans if s < oldest]:
             del self._plans[step]
 
     # ------------------------------------------------------------------ pieces
     def history_for(self, scene: SceneState) -> list[HistoryPlan | None]:
-        """H for this cycle: the plans selected HISTORY_OFFSETS_STEPS steps ago, most recent first."""
+        """H for this cycle, most recent first: per offset, the plan selected at the latest step at
+        most that many steps ago that is a multiple of the hold (module docstring)."""
         out: list[HistoryPlan | None] = []
         for off in HISTORY_OFFSETS_STEPS[: self.spec.n_history]:
             want = scene.step - off
+            want -= want % self.history_hold_steps
             found = None
             for step in range(want, want - HISTORY_TOLERANCE_STEPS - 1, -1):
                 if step in self._plans:
@@ -170,8 +205,10 @@ class DiffusionProposer:
         return out
 
     def generator(self, scene: SceneState) -> torch.Generator:
-        """The start-noise generator of this cycle (depends on seed, scene.seed, scene.step only)."""
-        return torch.Generator().manual_seed(cycle_seed(self.seed, scene.seed, scene.step))
+        """The start-noise generator of this cycle: depends on seed and scene.seed only (noise per
+        episode), or on scene.step too (noise per cycle)."""
+        step = scene.step if self.noise_per == "cycle" else 0
+        return torch.Generator().manual_seed(cycle_seed(self.seed, scene.seed, step))
 
     def propose_from_features(self, features: Mapping[str, np.ndarray], scene: SceneState,
                               ctx: ScoringContext | None = None) -> np.ndarray:

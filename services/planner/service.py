@@ -17,7 +17,7 @@ import time
 from services.common import bus as busmod
 from services.common.messages import Control, SceneState
 from services.common.wire import PlanMessage, WeightsInForce, WeightUpdate
-from services.planner.core import PlanningCycle, make_proposer, noise_option
+from services.planner.core import PlanningCycle, add_diffusion_arguments, diffusion_options, make_proposer
 from services.planner.style_gate import DEFAULT_TTL_S, StyleGate
 
 log = logging.getLogger(__name__)
@@ -106,8 +106,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=None, help="diffusion checkpoint (default: shipped)")
     parser.add_argument("--n-anchors", type=int, default=8, help="diffusion candidates")
     parser.add_argument("--sampler", choices=("ddim", "truncated"), default="ddim")
-    parser.add_argument("--noise-scale", type=float, default=None,
-                        help="diffusion start-noise standard deviation (default: the proposer's)")
+    add_diffusion_arguments(parser)
     parser.add_argument("--weights-ttl-s", type=float, default=DEFAULT_TTL_S,
                         help="back to base weights after this long without an update (sim s)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the sim shares the CPU)")
@@ -121,7 +120,7 @@ def build_cycle(args: argparse.Namespace) -> PlanningCycle:
 
         torch.set_num_threads(max(args.threads, 1))
         options = {"checkpoint": args.checkpoint, "n_anchors": args.n_anchors, "mode": args.sampler,
-                   "threads": args.threads, **noise_option(args)}
+                   "threads": args.threads, **diffusion_options(args)}
     proposer = make_proposer(args.planner, **options)
     return PlanningCycle(proposer, average_candidates=args.planner == "diffusion-avg")
 
