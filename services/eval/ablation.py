@@ -153,7 +153,8 @@ def plot(rows: list[dict], path: Path) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("variants", nargs="+", help="NAME=PLANNER[:CHECKPOINT][@ANCHORS][~NOISE_SCALE][+truncated]")
+    parser.add_argument("variants", nargs="+",
+                        help="NAME=PLANNER[:CHECKPOINT][@ANCHORS][~NOISE_SCALE][+truncated][+fresh-noise]")
     parser.add_argument("--data", default="data/expert")
     parser.add_argument("--stride", type=int, default=10, help="every K-th test step")
     parser.add_argument("--closed-loop-seeds", type=int, default=0)
