@@ -127,3 +127,10 @@ def test_runner_with_the_diffusion_planner(tmp_path):
     assert v["checkpoint"] == str(ckpt) and v["n_anchors"] == 4 and v["sampler"] == "truncated"
     assert v["checkpoint_data_hash"] == "synthetic"
     assert report["regenerated_check"] == {"checked": 0, "mismatched": 0}  # no test.npz here
+    # one start-noise draw per sample unless told otherwise (the closed-loop default is per episode)
+    assert v["noise_per"] == "cycle"
+    shared = run_open_loop("diffusion-avg", data, checkpoint=ckpt, n_anchors=4, stride=10, duration_s=5.0,
+                           noise_per="episode")
+    fresh = run_open_loop("diffusion-avg", data, checkpoint=ckpt, n_anchors=4, stride=10, duration_s=5.0)
+    assert shared["variant"]["noise_per"] == "episode" and fresh["variant"]["noise_per"] == "cycle"
+    assert shared["l2_m"]["avg"] != fresh["l2_m"]["avg"]

@@ -7,8 +7,9 @@ variant drives the same evaluation seeds of one scenario. Variants are given as
 ``NAME=PLANNER[:CHECKPOINT][@ANCHORS][~NOISE_SCALE][+truncated][+fresh-noise]``, e.g. ``full=diffusion``,
 ``no-history=diffusion:ckpt/nohist.pt``, ``fts=fts``, ``avg=diffusion-avg``,
 ``anchors-4=diffusion@4``, ``noise-1=diffusion~1.0``, ``trunc-2=diffusion+truncated``,
-``fresh=diffusion+fresh-noise`` (start noise drawn every cycle instead of once per episode). A PNG
-plots L2 and comfort per variant.
+``fresh=diffusion+fresh-noise`` (start noise drawn every cycle instead of once per episode; the
+open-loop pass draws one per sample for every variant, as ``open_loop`` does). A PNG plots L2 and
+comfort per variant.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from pathlib import Path
 
 
 from services.eval.collect import expert_samples
-from services.eval.open_loop import WARMUP_STEPS, _Totals, read_test_split, sample_metrics
+from services.eval.open_loop import OPEN_LOOP_NOISE_PER, WARMUP_STEPS, _Totals, read_test_split, sample_metrics
 from services.planner.scorer import ScoringContext, score
 
 log = logging.getLogger(__name__)
@@ -72,12 +73,14 @@ class Variant:
             raise ValueError(f"variant {name!r}: unknown planner {spec!r} (fts, diffusion, diffusion-avg)")
         return cls(name, spec, checkpoint, anchors, mode, noise, noise_per)
 
-    def proposer(self):
+    def proposer(self, noise_per: str | None = None):
+        """The variant's proposer; ``noise_per``: the start-noise draw when the variant sets none
+        (None: the proposer's default)."""
         from services.planner.core import make_proposer
 
         if self.planner == "fts":
             return make_proposer("fts")
-        extra = {k: v for k, v in (("noise_scale", self.noise_scale), ("noise_per", self.noise_per))
+        extra = {k: v for k, v in (("noise_scale", self.noise_scale), ("noise_per", self.noise_per or noise_per))
                  if v is not None}
         return make_proposer(self.planner, checkpoint=self.checkpoint, n_anchors=self.n_anchors, mode=self.mode,
                              **extra)
@@ -87,7 +90,7 @@ def open_loop(variants: list[Variant], data_dir: str, stride: int, progress=None
               warmup_steps: int = WARMUP_STEPS) -> list[dict]:
     scenarios, seeds = read_test_split(data_dir)
     jobs = [(sc, seed) for seed in seeds for sc in scenarios]
-    proposers = {v.name: v.proposer() for v in variants}
+    proposers = {v.name: v.proposer(OPEN_LOOP_NOISE_PER) for v in variants}  # one draw per sample
     totals = {v.name: _Totals() for v in variants}
     cold = {v.name: _Totals() for v in variants}
     for done, (scenario, seed) in enumerate(jobs, start=1):
@@ -109,8 +112,9 @@ def open_loop(variants: list[Variant], data_dir: str, stride: int, progress=None
                 (cold if sample.step < warmup_steps else totals)[v.name].add(sample_metrics(plan, sample), expert)
         if progress:
             progress(done, len(jobs))
-    return [{"variant": v.name, **dataclasses.asdict(v), **totals[v.name].report(), "warmup_steps": warmup_steps,
-             "cold_start": cold[v.name].report()} for v in variants]
+    return [{"variant": v.name, **dataclasses.asdict(v), "noise_per": getattr(proposers[v.name], "noise_per", None),
+             **totals[v.name].report(), "warmup_steps": warmup_steps, "cold_start": cold[v.name].report()}
+            for v in variants]
 
 
 def closed_loop(variants: list[Variant], scenario: str, seeds: list[int], progress=None) -> list[dict]:

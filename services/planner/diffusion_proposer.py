@@ -19,11 +19,12 @@ time of the cycle that made it (``featurize`` reprojects and time-shifts them).
 
 The history slots are refreshed every ``HISTORY_HOLD_STEPS`` (5) cycles, not every cycle (sample and
 hold): slot i holds the plan of the latest step at most ``offset_i`` steps back that is a multiple
-of 5, so it is 5 to 9 (10 to 14) steps old. Refreshed every cycle, the slot fed the plan selected
-exactly 5 cycles earlier into this cycle's condition: a delayed feedback loop that made the plans
-chatter with a 5-cycle period (a braking fallback, 5 cycles later a braking-like learned plan,
-then a faster one ...), so the full model planned less consistently than its no-history twin
-(README, "History and consistency"). ``history_hold_steps=1`` is the per-cycle refresh.
+of 5, so it is 5 to 9 (10 to 14) steps old. Refreshed every cycle, the slot fed a different plan
+into every cycle's condition (the one selected exactly 5 cycles earlier), so each cycle-to-cycle
+change of the selected plan came back 5 cycles later as a change of the condition, and the model's
+candidates moved more from one cycle to the next than those of its no-history twin (0.17 vs 0.14 m
+per candidate on highway-5-2.5; held: 0.12 m). ``featurize`` still shifts a held plan by its true
+age. README, "History and consistency"; ``history_hold_steps=1`` is the per-cycle refresh.
 
 Start noise, drawn once per episode (``noise_per="episode"``, the default): every cycle of an
 episode starts its 8 DDIM runs from the same 8 noise samples (common random numbers). DDIM is
