@@ -156,6 +156,9 @@ def test_history_slots_are_held_for_five_cycles(checkpoint):
     assert slot.sim_time_s == pytest.approx(seq[15].sim_time_s)
     # nothing the slots can still need was pruned, nothing older kept
     assert min(p._plans) == 21 - 10 - 4 - dp.HISTORY_TOLERANCE_STEPS
+    # a skipped cycle at the refresh step (real time): the latest plan up to 2 steps older holds instead
+    del p._plans[15]
+    assert float(p.history_for(seq[21])[0].points[0, 0]) == 14.0
     with pytest.raises(ValueError, match="history hold"):
         DiffusionProposer(checkpoint, history_hold_steps=0)
 
