@@ -80,10 +80,8 @@ class Variant:
 
         if self.planner == "fts":
             return make_proposer("fts")
-        extra = {k: v for k, v in (("noise_scale", self.noise_scale), ("noise_per", self.noise_per or noise_per))
-                 if v is not None}
         return make_proposer(self.planner, checkpoint=self.checkpoint, n_anchors=self.n_anchors, mode=self.mode,
-                             **extra)
+                             noise_scale=self.noise_scale, noise_per=self.noise_per or noise_per)
 
 
 def open_loop(variants: list[Variant], data_dir: str, stride: int, progress=None,

@@ -57,6 +57,7 @@ from services.common import geometry as geo
 from services.eval import metrics as M
 from services.eval.collect import SCENARIO_NAMES, ExpertSample, expert_samples
 from services.planner.diffusion.features import HISTORY_OFFSETS_STEPS
+from services.planner.core import make_proposer
 from services.planner.scorer import ScoringContext, ego_boxes, score
 
 log = logging.getLogger(__name__)
@@ -204,19 +205,6 @@ def _stored_targets(data: Path) -> dict[tuple[int, int, int], np.ndarray] | None
 
 
 # ----------------------------------------------------------------------------- runner
-def _make_proposer(planner: str, checkpoint, n_anchors: int, mode: str, noise_scale: float | None = None,
-                   noise_per: str | None = None):
-    if planner == "fts":
-        from services.planner.core import FixedTrajectorySet
-
-        return FixedTrajectorySet()
-    from services.planner.diffusion_proposer import DiffusionProposer
-
-    extra = {k: v for k, v in (("noise_scale", noise_scale), ("noise_per", noise_per)) if v is not None}
-    return DiffusionProposer(checkpoint, n_anchors=n_anchors, mode=mode,
-                             safety_candidates=planner != "diffusion-avg", **extra)
-
-
 def run_open_loop(
     planner: str,
     data_dir: str | Path,
@@ -252,9 +240,8 @@ def run_open_loop(
     scenarios, seeds = read_test_split(data)
     if noise_scale is not None and not 0.0 < noise_scale <= 2.0:
         raise OpenLoopError(f"--noise-scale must be in (0, 2], got {noise_scale}")
-    if noise_per not in (None, "episode", "cycle"):
-        raise OpenLoopError(f"--noise-per must be episode or cycle, got {noise_per!r}")
-    proposer = _make_proposer(planner, checkpoint, n_anchors, mode, noise_scale, noise_per or OPEN_LOOP_NOISE_PER)
+    proposer = make_proposer(planner, checkpoint=checkpoint, n_anchors=n_anchors, mode=mode,
+                             noise_scale=noise_scale, noise_per=noise_per or OPEN_LOOP_NOISE_PER)
     stored = _stored_targets(data)
     average = planner == "diffusion-avg"
 

@@ -101,11 +101,11 @@ class PlanningCycle:
 
 
 def diffusion_options(args) -> dict:
-    """The diffusion proposer options a command line set (``--noise-scale``, ``--noise-per``,
-    ``--history-hold``) as proposer keywords; nothing for the ones left at their default."""
-    options = {"noise_scale": getattr(args, "noise_scale", None), "noise_per": getattr(args, "noise_per", None),
-               "history_hold_steps": getattr(args, "history_hold", None)}
-    return {k: v for k, v in options.items() if v is not None}
+    """The diffusion proposer's sampling and history options from a command line
+    (``--noise-scale``, ``--noise-per``, ``--history-hold``) as proposer keywords; None where one
+    was not given, which the proposer reads as its default."""
+    return {"noise_scale": getattr(args, "noise_scale", None), "noise_per": getattr(args, "noise_per", None),
+            "history_hold_steps": getattr(args, "history_hold", None)}
 
 
 def add_diffusion_arguments(parser) -> None:

@@ -116,7 +116,7 @@ class DiffusionProposer:
     noise's standard deviation (a sampling temperature: below 1 the candidates spread less).
     ``noise_per``: "episode" (one start noise for the whole episode) or "cycle" (fresh every
     cycle). ``history_hold_steps``: refresh the history slots every this many cycles (1: every
-    cycle). See the module docstring for both.
+    cycle). See the module docstring for both. None for any of the three: its default.
     """
 
     name = "diffusion"
@@ -130,10 +130,14 @@ class DiffusionProposer:
         threads: int | None = 1,
         reference: bool = False,
         safety_candidates: bool = True,
-        noise_scale: float = DEFAULT_NOISE_SCALE,
-        noise_per: str = DEFAULT_NOISE_PER,
-        history_hold_steps: int = HISTORY_HOLD_STEPS,
+        noise_scale: float | None = DEFAULT_NOISE_SCALE,
+        noise_per: str | None = DEFAULT_NOISE_PER,
+        history_hold_steps: int | None = HISTORY_HOLD_STEPS,
     ) -> None:
+        # None: the default (what a command line passes for an option it was not given)
+        noise_scale = DEFAULT_NOISE_SCALE if noise_scale is None else noise_scale
+        noise_per = DEFAULT_NOISE_PER if noise_per is None else noise_per
+        history_hold_steps = HISTORY_HOLD_STEPS if history_hold_steps is None else history_hold_steps
         if mode not in MODES:
             raise ValueError(f"diffusion sampler must be one of {', '.join(MODES)}, got {mode!r}")
         if not isinstance(n_anchors, int) or n_anchors < 1:
