@@ -21,6 +21,12 @@ def test_variant_specs_parse_and_bad_ones_are_refused():
     assert (fresh.noise_per, fresh.mode, fresh.checkpoint, fresh.n_anchors) == ("cycle", "truncated", "a.pt", 4)
     assert Variant.parse("x=diffusion+truncated+fresh-noise") == Variant("x", "diffusion", mode="truncated",
                                                                          noise_per="cycle")
+    assert Variant.parse("x=diffusion").escapes
+    plain = Variant.parse("x=diffusion:a.pt+no-escapes+truncated")
+    assert (plain.escapes, plain.mode, plain.checkpoint) == (False, "truncated", "a.pt")
+    assert Variant.parse("x=diffusion+truncated+no-escapes+fresh-noise") == Variant(
+        "x", "diffusion", mode="truncated", noise_per="cycle", escapes=False)
+    assert Variant.parse("x=diffusion+no-escapes").proposer().escape_count == 0
     with pytest.raises(ValueError, match="noise scale"):
         Variant.parse("x=diffusion~0")
     with pytest.raises(ValueError, match="NAME=PLANNER"):

@@ -150,6 +150,13 @@ def test_wire_validation() -> None:
         msgspec.structs.replace(good, costs={"C_total": [1.0]})
     with pytest.raises(ValueError, match="out of range"):
         msgspec.structs.replace(good, selected=2)
+    with pytest.raises(ValueError, match="escape_count 1 out of range"):  # no room beside the fallback
+        msgspec.structs.replace(good, fallback_count=1, escape_count=1)
+    three = msgspec.structs.replace(good, candidates=good.candidates * 2, selected=2, fallback_count=1,
+                                    escape_count=2, costs={k: v * 2 for k, v in good.costs.items()})
+    assert (three.escape, three.fallback) == (True, False)  # [own, escape, escape, fallback]
+    assert msgspec.structs.replace(three, selected=3).fallback
+    assert not msgspec.structs.replace(three, selected=0).escape
     with pytest.raises(ValueError, match="JPEG"):
         CameraFrame(step=0, sim_time_s=0.0, jpeg=b"PNG", width=1, height=1)
     with pytest.raises(ValueError, match="style"):

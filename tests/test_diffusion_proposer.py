@@ -8,7 +8,10 @@ import pytest
 import torch
 
 from services.planner import diffusion_proposer as dp
+from services.planner import fts
+from services.planner import scorer as S
 from services.planner.core import PlanningCycle, make_proposer
+from services.common.messages import AgentState
 from services.planner.diffusion.bench import demo_scene
 from services.planner.diffusion.checkpoint import CheckpointError, save_checkpoint
 from services.planner.diffusion.config import PlannerConfig
@@ -67,12 +70,15 @@ def test_propose_shapes_dtype_and_modes(checkpoint):
     for mode, n in (("ddim", 8), ("truncated", 3)):
         p = DiffusionProposer(checkpoint, n_anchors=n, mode=mode)
         plans = p.propose(scene, None)
-        assert p.fallback_count == 3
-        assert plans.shape == (n + 3, 6, 2) and plans.dtype == np.float64
+        assert (p.escape_count, p.fallback_count) == (2, 3)
+        assert plans.shape == (n + 5, 6, 2) and plans.dtype == np.float64
         assert np.all(np.isfinite(plans))
         bare = DiffusionProposer(checkpoint, n_anchors=n, mode=mode, safety_candidates=False)
-        assert bare.fallback_count == 0
+        assert (bare.escape_count, bare.fallback_count) == (0, 0)
         assert np.array_equal(bare.propose(scene, None), plans[:n])  # same model candidates
+        no_escapes = DiffusionProposer(checkpoint, n_anchors=n, mode=mode, escape_candidates=False)
+        assert (no_escapes.escape_count, no_escapes.fallback_count) == (0, 3)
+        assert np.array_equal(no_escapes.propose(scene, None), np.concatenate([plans[:n], plans[-3:]]))
     assert DiffusionProposer.name == "diffusion"
 
 
@@ -80,12 +86,61 @@ def test_fallback_members_brake_along_the_lane(checkpoint):
     scene = demo_scene()
     plans = DiffusionProposer(checkpoint).propose(scene, None)
     v = scene.ego.speed_mps
-    assert len(plans) == 8 + 3
+    assert len(plans) == 8 + 2 + 3
     for plan, decel in zip(plans[-3:], (1.5, 4.0, 7.0), strict=True):  # fts.SAFETY_PROFILES
         steps = np.linalg.norm(np.diff(np.vstack([[0.0, 0.0], plan]), axis=0), axis=1)
         t = 0.5 * np.arange(1, 7)
         v_mid = np.clip(v - decel * (t - 0.25), 0.0, None)  # mean speed over each 0.5 s
         assert steps == pytest.approx(v_mid * 0.5, abs=0.6)
+
+
+@pytest.mark.parametrize("speed", [0.0, 4.0, 15.0])
+def test_escape_members_change_lane_to_either_side_within_the_cars_reach(checkpoint, speed):
+    scene = demo_scene()
+    scene = msgspec.structs.replace(scene, ego=msgspec.structs.replace(scene.ego, speed_mps=speed))
+    plans = DiffusionProposer(checkpoint).propose(scene, None)
+    left, right = plans[8], plans[9]  # fts.ESCAPE_PROFILES, before the braking members
+    assert left[-1, 1] < -0.5 and right[-1, 1] > 0.5  # moving towards the lane on each side
+    assert np.all(np.diff(left[:, 0]) > 0) and np.all(np.diff(right[:, 0]) > 0)  # and forwards
+    assert not S.inside_turning_circle(plans[8:10]).any()  # no sideways slide at low speed
+    assert [fts.escape_change_distance_m(v) for v in (0.0, 5.0, 20.0)] == [15.0, 15.0, 60.0]
+
+
+def test_cycle_takes_an_escape_around_a_stopped_car_and_reports_it(checkpoint):
+    """A car stands 55 m ahead in the ego's lane, the lanes beside it are free: whatever the
+    (tiny) model proposes, the MOBIL-gated lane change is taken and reported as an escape."""
+    scene = demo_scene(n_agents=0)
+    ego = msgspec.structs.replace(scene.ego, speed_mps=15.0, y_m=4.0, heading_rad=0.0)
+    stopped = AgentState(id=1, x_m=ego.x_m + 55.0, y_m=4.0, heading_rad=0.0, speed_mps=0.0, vx_mps=0.0, vy_mps=0.0)
+    scene = msgspec.structs.replace(scene, ego=ego, agents=[stopped])
+    result = PlanningCycle(DiffusionProposer(checkpoint)).run(scene)
+    assert result.escape and not result.fallback and result.result.selected in (8, 9)
+    plain = PlanningCycle(DiffusionProposer(checkpoint, escape_candidates=False)).run(scene)
+    assert not plain.escape and len(plain.candidates) == 8 + 3
+
+
+def test_an_escape_under_way_is_remembered_until_the_lane_changes(checkpoint):
+    scene = demo_scene(n_agents=0)
+    ego = msgspec.structs.replace(scene.ego, speed_mps=15.0, y_m=4.0, heading_rad=0.0)
+    stopped = AgentState(id=1, x_m=ego.x_m + 55.0, y_m=4.0, heading_rad=0.0, speed_mps=0.0, vx_mps=0.0, vy_mps=0.0)
+    scene = msgspec.structs.replace(scene, ego=ego, agents=[stopped])
+    p = DiffusionProposer(checkpoint)
+    cycle = PlanningCycle(p)
+    result = cycle.run(scene)
+    side = fts.ESCAPE_PROFILES[result.result.selected - 8][1]
+    assert result.escape and p.escape_side == side
+    later = msgspec.structs.replace(scene, step=1, sim_time_s=0.1)
+    p.propose(later, None)
+    assert p.escape_side == side  # still in its lane: under way
+    p.observe_selected(later, np.zeros((6, 2)))  # something else was selected: ended
+    assert p.escape_side == 0
+    cycle.run(scene)
+    arrived = msgspec.structs.replace(scene, step=2, sim_time_s=0.2, ego_lane=scene.ego_lane + side)
+    p.propose(arrived, None)
+    assert p.escape_side == 0
+    cycle.run(scene)
+    p.reset()
+    assert p.escape_side == 0
 
 
 def test_same_seed_same_candidates_different_seed_differs(checkpoint):

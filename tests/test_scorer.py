@@ -16,8 +16,9 @@ def straight(speed: float, accel: float = 0.0, y: float = 0.0) -> np.ndarray:
     return np.stack([x, np.full_like(x, y)], axis=-1)
 
 
-def road_ctx(agents=(), lanes=(-4.0, 0.0, 4.0), target=(90.0, 0.0)) -> S.ScoringContext:
-    """Straight road of lanes centred at the given y, ego at the origin heading +x."""
+def road_ctx(agents=(), lanes=(-4.0, 0.0, 4.0), target=(90.0, 0.0), ego_speed=0.0) -> S.ScoringContext:
+    """Straight road of lanes centred at the given y, ego at the origin heading +x; agents
+    (x, y, vx) keep their lanes at constant speed."""
     xs = np.linspace(-50, 200, 60)
     lane_lines = [np.stack([xs, np.full_like(xs, y)], -1) for y in lanes]
     fut, head, length, width = [], [], [], []
@@ -37,6 +38,9 @@ def road_ctx(agents=(), lanes=(-4.0, 0.0, 4.0), target=(90.0, 0.0)) -> S.Scoring
         agents_width=np.array(width),
         speed_min_mps=20.0,
         speed_max_mps=30.0,
+        agents_pos=np.array([(x, y) for x, y, _ in agents], dtype=float).reshape(-1, 2),
+        agents_vel=np.array([(vx, 0.0) for _, _, vx in agents], dtype=float).reshape(-1, 2),
+        ego_speed_mps=ego_speed,
     )
 
 
@@ -184,6 +188,51 @@ def test_fallback_candidates_win_only_when_every_own_candidate_collides():
     assert S.score(np.stack([straight(20.0), straight(22.0), brake]), ctx, fallback_count=1).selected == 2
     with pytest.raises(ValueError, match="fallback_count"):
         S.score(pts, ctx, fallback_count=3)
+
+
+def lane_change(speed: float, y_end: float, duration: float = 3.0) -> np.ndarray:
+    """Straight at ``speed`` with a quintic lateral move to ``y_end`` over ``duration`` s."""
+    tau = np.minimum(T / duration, 1.0)
+    return np.stack([speed * T, y_end * (10 * tau**3 - 15 * tau**4 + 6 * tau**5)], axis=-1)
+
+
+def test_escape_replaces_the_choice_only_where_mobil_wants_its_lane_change():
+    # a stopped car 60 m ahead in the ego lane; the ego at 15 m/s; the lane at y = -4 is free
+    blocked = [(60.0, 0.0, 0.0)]
+    ease = straight(15.0, accel=-1.5)  # own: easing off, collision-free
+    left, right = lane_change(15.0, -4.0), lane_change(15.0, 4.0)
+    pts = np.stack([ease, left, right])
+    ctx = road_ctx(agents=blocked, ego_speed=15.0)
+    assert S.score(pts, ctx).costs["c_coll"].tolist() == [0.0, 0.0, 0.0]
+    assert S.score(pts[:1], ctx).selected == 0
+    assert S.escapes_wanted(pts[1:], ctx).tolist() == [True, True]
+    assert S.score(pts, ctx, escape_count=2).selected in (1, 2)
+    # a car 8 m behind in the right lane at 20 m/s would have to brake hard: left only
+    ctx = road_ctx(agents=blocked + [(-8.0, 4.0, 20.0)], ego_speed=15.0)
+    assert S.escapes_wanted(pts[1:], ctx).tolist() == [True, False]
+    # the own lane's leader far ahead at the ego's speed: no gain worth a lane change
+    ctx = road_ctx(agents=[(80.0, 0.0, 15.0)], ego_speed=15.0)
+    assert S.escapes_wanted(pts[1:], ctx).tolist() == [False, False]
+    assert S.score(pts, ctx, escape_count=2).selected == 0
+    # wanted but colliding (a car beside the ego in the left lane): not taken
+    ctx = road_ctx(agents=blocked + [(20.0, -4.0, 15.0)], ego_speed=15.0)
+    result = S.score(pts[:2], ctx, escape_count=1)
+    assert result.costs["c_coll"][1] == 1.0 and result.selected == 0
+
+
+def test_escapes_sit_between_own_candidates_and_fallbacks():
+    ctx = road_ctx(agents=[(60.0, 0.0, 0.0)], ego_speed=15.0)
+    brake = straight(15.0, accel=-4.0)
+    into_car = straight(15.0)  # every own candidate collides
+    pts = np.stack([into_car, lane_change(15.0, -4.0), brake])
+    # the escape is free and wanted: it wins over the braking fallback
+    assert S.score(pts, ctx, fallback_count=1, escape_count=1).selected == 1
+    # not wanted (a fast car close behind in that lane): the fallback, although the escape is free
+    ctx = road_ctx(agents=[(60.0, 0.0, 0.0), (-30.0, -4.0, 20.0)], ego_speed=15.0)
+    result = S.score(pts, ctx, fallback_count=1, escape_count=1)
+    assert result.costs["c_coll"][1] == 0.0 and result.selected == 2
+    with pytest.raises(ValueError, match="escape_count"):
+        S.score(pts, ctx, fallback_count=1, escape_count=2)
 
 
 def test_speed_dependent_margin_flags_closing_leader_before_contact():

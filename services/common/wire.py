@@ -148,7 +148,8 @@ class PlanMessage(msgspec.Struct, frozen=True):
     ``costs``: per cost term (``c_coll``, ``c_lat``, …, and ``C_total``) one value per
     candidate. ``weights``: the scorer weights used. ``cycle_latency_ms``: scene received →
     control published, wall clock. ``fallback_count``: the last that many candidates are the
-    proposer's fallbacks (braking members appended to a learned set; 0 for FTS).
+    proposer's fallbacks (braking members appended to a learned set; 0 for FTS). ``escape_count``:
+    the that many candidates before the fallbacks are its escapes (MOBIL-gated lane changes).
     """
 
     step: int
@@ -162,11 +163,18 @@ class PlanMessage(msgspec.Struct, frozen=True):
     planner: str
     dt_s: float = 0.5
     fallback_count: int = 0
+    escape_count: int = 0
 
     @property
     def fallback(self) -> bool:
         """The selected candidate is a fallback."""
         return self.fallback_count > 0 and self.selected >= len(self.candidates) - self.fallback_count
+
+    @property
+    def escape(self) -> bool:
+        """The selected candidate is an escape."""
+        end = len(self.candidates) - self.fallback_count
+        return end - self.escape_count <= self.selected < end
 
     def __post_init__(self) -> None:
         _check_finite("PlanMessage", self.sim_time_s, self.cycle_latency_ms, self.dt_s)
@@ -181,6 +189,9 @@ class PlanMessage(msgspec.Struct, frozen=True):
             raise ValueError(f"PlanMessage.selected {self.selected} out of range 0..{n - 1}")
         if not 0 <= self.fallback_count < n:
             raise ValueError(f"PlanMessage.fallback_count {self.fallback_count} out of range 0..{n - 1}")
+        if not 0 <= self.escape_count < n - self.fallback_count:
+            raise ValueError(f"PlanMessage.escape_count {self.escape_count} out of range "
+                             f"0..{n - self.fallback_count - 1}")
         if "C_total" not in self.costs:
             raise ValueError("PlanMessage.costs must include C_total")
         for term, values in self.costs.items():

@@ -39,19 +39,23 @@ class Variant:
     mode: str = "ddim"
     noise_scale: float | None = None  # None: the proposer's default
     noise_per: str | None = None  # "cycle" with +fresh-noise; None: the proposer's default
+    escapes: bool = True  # False with +no-escapes: no MOBIL-gated lane changes beside the candidates
+
+    #: The flags a variant may end with, in any order, and the field each one sets.
+    FLAGS = {"+truncated": ("mode", "truncated"), "+fresh-noise": ("noise_per", "cycle"),
+             "+no-escapes": ("escapes", False)}
 
     @classmethod
     def parse(cls, text: str) -> Variant:
         if "=" not in text:
             raise ValueError(f"variant {text!r} must look like "
-                             "NAME=PLANNER[:CHECKPOINT][@ANCHORS][~NOISE][+truncated][+fresh-noise]")
+                             "NAME=PLANNER[:CHECKPOINT][@ANCHORS][~NOISE][+truncated][+fresh-noise][+no-escapes]")
         name, spec = text.split("=", 1)
-        mode, noise_per = "ddim", None
-        for _ in range(2):  # the two flags, in either order
-            if spec.endswith("+truncated"):
-                spec, mode = spec[: -len("+truncated")], "truncated"
-            if spec.endswith("+fresh-noise"):
-                spec, noise_per = spec[: -len("+fresh-noise")], "cycle"
+        flags = {"mode": "ddim", "noise_per": None, "escapes": True}
+        while (flag := next((f for f in cls.FLAGS if spec.endswith(f)), None)) is not None:
+            spec = spec[: -len(flag)]
+            field, value = cls.FLAGS[flag]
+            flags[field] = value
         noise = None
         head, _, tail = spec.rpartition("~")
         if head and "/" not in tail:  # a '~' inside a checkpoint path is left alone
@@ -71,7 +75,7 @@ class Variant:
             spec, checkpoint = spec.split(":", 1)
         if spec not in ("fts", "diffusion", "diffusion-avg"):
             raise ValueError(f"variant {name!r}: unknown planner {spec!r} (fts, diffusion, diffusion-avg)")
-        return cls(name, spec, checkpoint, anchors, mode, noise, noise_per)
+        return cls(name, spec, checkpoint, anchors, flags["mode"], noise, flags["noise_per"], flags["escapes"])
 
     def proposer(self, noise_per: str | None = None):
         """The variant's proposer; ``noise_per``: the start-noise draw when the variant sets none
@@ -81,7 +85,8 @@ class Variant:
         if self.planner == "fts":
             return make_proposer("fts")
         return make_proposer(self.planner, checkpoint=self.checkpoint, n_anchors=self.n_anchors, mode=self.mode,
-                             noise_scale=self.noise_scale, noise_per=self.noise_per or noise_per)
+                             noise_scale=self.noise_scale, noise_per=self.noise_per or noise_per,
+                             escape_candidates=self.escapes)
 
 
 def open_loop(variants: list[Variant], data_dir: str, stride: int, progress=None,
@@ -105,7 +110,7 @@ def open_loop(variants: list[Variant], data_dir: str, stride: int, progress=None
                     candidates = p.propose(sample.scene, ctx)
                 else:
                     candidates = p.propose_from_features(sample.features, sample.scene, ctx)
-                result = score(candidates, ctx, fallback_count=p.fallback_count)
+                result = score(candidates, ctx, fallback_count=p.fallback_count, escape_count=p.escape_count)
                 plan = candidates.mean(axis=0) if v.planner == "diffusion-avg" else candidates[result.selected]
                 (cold if sample.step < warmup_steps else totals)[v.name].add(sample_metrics(plan, sample), expert)
         if progress:

@@ -42,6 +42,7 @@ class EpisodeRecord:
     plans: list[np.ndarray] = dataclasses.field(default_factory=list)  # (6, 2) ego frame
     latencies_ms: list[float] = dataclasses.field(default_factory=list)
     fallbacks: int = 0  # cycles whose selected plan was a fallback (braking member)
+    escapes: int = 0  # cycles whose selected plan was an escape (MOBIL-gated lane change)
     crashed: bool = False
     offroad: bool = False
     steps: int = 0
@@ -105,6 +106,7 @@ def run_episode(
                 record.plans.append(result.plan)
                 record.latencies_ms.append(result.latency_ms)
                 record.fallbacks += result.fallback
+                record.escapes += result.escape
                 scene = sim.step(result.control)
             record.steps += 1
     finally:
@@ -144,6 +146,7 @@ def summarise_episode(record: EpisodeRecord, reference: EpisodeRecord | None) ->
         "comfort_metric": comfort,
         "temporal_consistency_m": tc,
         "fallback_rate": record.fallbacks / len(record.plans) if record.plans else float("nan"),
+        "escape_rate": record.escapes / len(record.plans) if record.plans else float("nan"),
         "planner_latency_ms": lat,
     }
 
@@ -170,6 +173,7 @@ def aggregate(scenario: str, planner: str, episodes: list[dict], latencies: list
         "comfort_metric": _nanmean([e["comfort_metric"] for e in episodes]),
         "temporal_consistency_m": _nanmean([e["temporal_consistency_m"] for e in episodes]),
         "fallback_rate": _nanmean([e.get("fallback_rate", float("nan")) for e in episodes]),
+        "escape_rate": _nanmean([e.get("escape_rate", float("nan")) for e in episodes]),
         "planner_latency_ms": M.percentiles(latencies),
         "per_episode": episodes,
     }

@@ -217,6 +217,7 @@ def run_open_loop(
     warmup_steps: int = WARMUP_STEPS,
     noise_scale: float | None = None,
     noise_per: str | None = None,
+    escapes: bool = True,
 ) -> dict:
     """Open-loop figures of ``planner`` on the test split of ``data_dir`` (see the module doc).
 
@@ -241,7 +242,8 @@ def run_open_loop(
     if noise_scale is not None and not 0.0 < noise_scale <= 2.0:
         raise OpenLoopError(f"--noise-scale must be in (0, 2], got {noise_scale}")
     proposer = make_proposer(planner, checkpoint=checkpoint, n_anchors=n_anchors, mode=mode,
-                             noise_scale=noise_scale, noise_per=noise_per or OPEN_LOOP_NOISE_PER)
+                             noise_scale=noise_scale, noise_per=noise_per or OPEN_LOOP_NOISE_PER,
+                             escape_candidates=escapes)
     stored = _stored_targets(data)
     average = planner == "diffusion-avg"
 
@@ -266,7 +268,7 @@ def run_open_loop(
                 candidates = proposer.propose(sample.scene, ctx)
             else:
                 candidates = proposer.propose_from_features(sample.features, sample.scene, ctx)
-            result = score(candidates, ctx, fallback_count=proposer.fallback_count)
+            result = score(candidates, ctx, fallback_count=proposer.fallback_count, escape_count=proposer.escape_count)
             plan = candidates.mean(axis=0) if average else candidates[result.selected]
             m = sample_metrics(plan, sample)
             expert = sample_metrics(sample.target, sample)["collision"]
@@ -287,7 +289,7 @@ def run_open_loop(
         info = getattr(proposer.model, "checkpoint_info", {})
         variant.update(checkpoint=str(proposer.checkpoint_path), n_anchors=n_anchors, sampler=mode,
                        noise_scale=proposer.noise_scale, noise_per=proposer.noise_per,
-                       checkpoint_data_hash=info.get("data_hash", ""),
+                       escapes=proposer.escape_count > 0, checkpoint_data_hash=info.get("data_hash", ""),
                        config={k: v for k, v in proposer.model.config.to_dict().items()
                                if k.startswith("use_")})
     return {
@@ -380,7 +382,8 @@ def run_from_args(args: argparse.Namespace) -> int:
                                          n_anchors=args.n_anchors, mode=args.sampler,
                                          stride=args.stride, progress=progress, warmup_steps=warmup,
                                          noise_scale=getattr(args, "noise_scale", None),
-                                         noise_per=getattr(args, "noise_per", None)))
+                                         noise_per=getattr(args, "noise_per", None),
+                                         escapes=not getattr(args, "no_escapes", False)))
         except (OpenLoopError, CheckpointError) as exc:
             raise SystemExit(f"comdrive eval: {exc}") from None
         finally:

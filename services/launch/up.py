@@ -195,6 +195,7 @@ def episode_report(
     record.plans = [np.asarray(p.candidates[p.selected], dtype=float) for p in plans]
     record.latencies_ms = [p.cycle_latency_ms for p in plans]
     record.fallbacks = sum(p.fallback for p in plans)
+    record.escapes = sum(p.escape for p in plans)
     ref = None
     if reference:  # the expert on the same seed, for as long as this episode ran
         from services.sim.scenarios import get_scenario

@@ -26,6 +26,11 @@ class Proposer(Protocol):
     #: The last ``fallback_count`` candidates are fallbacks (braking members): the scorer takes
     #: one only when every other candidate collides.
     fallback_count: int
+    #: The ``escape_count`` candidates before the fallbacks are escapes (lane changes): the scorer
+    #: takes one only where MOBIL wants its lane change (``scorer.escapes_wanted``).
+    escape_count: int
+    #: The side (-1 / +1) of an escape lane change under way, 0 if none: MOBIL lets it finish.
+    escape_side: int
 
     def reset(self) -> None: ...
 
@@ -40,6 +45,8 @@ class FixedTrajectorySet:
 
     name = "fts"
     fallback_count = 0
+    escape_count = 0
+    escape_side = 0
 
     def reset(self) -> None:
         pass
@@ -59,6 +66,7 @@ class CycleResult:
     control: Control
     latency_ms: float
     fallback: bool = False  # the selected candidate is one of the proposer's fallbacks
+    escape: bool = False  # the selected candidate is one of the proposer's escapes
 
 
 class PlanningCycle:
@@ -86,7 +94,8 @@ class PlanningCycle:
         start = time.perf_counter()
         ctx = ScoringContext.from_scene(scene)
         candidates = self.proposer.propose(scene, ctx)
-        result = score(candidates, ctx, weights, style, fallback_count=self.proposer.fallback_count)
+        result = score(candidates, ctx, weights, style, fallback_count=self.proposer.fallback_count,
+                       escape_count=self.proposer.escape_count, escape_side=self.proposer.escape_side)
         if self.average_candidates:
             plan = candidates.mean(axis=0)
         else:
@@ -95,17 +104,21 @@ class PlanningCycle:
                         accel_now_mps2=scene.ego.accel_mps2, yaw_rate_now_radps=scene.ego.yaw_rate_radps)
         self.proposer.observe_selected(scene, plan)
         latency_ms = (time.perf_counter() - start) * 1000.0
+        n_own = len(candidates) - self.proposer.fallback_count - self.proposer.escape_count
         fallback = result.selected >= len(candidates) - self.proposer.fallback_count
+        escape = n_own <= result.selected < len(candidates) - self.proposer.fallback_count
         return CycleResult(candidates, result, plan, control, latency_ms,
-                           fallback=bool(fallback and not self.average_candidates))
+                           fallback=bool(fallback and not self.average_candidates),
+                           escape=bool(escape and not self.average_candidates))
 
 
 def diffusion_options(args) -> dict:
-    """The diffusion proposer's sampling and history options from a command line
-    (``--noise-scale``, ``--noise-per``, ``--history-hold``) as proposer keywords; None where one
-    was not given, which the proposer reads as its default."""
+    """The diffusion proposer's sampling, history and escape options from a command line
+    (``--noise-scale``, ``--noise-per``, ``--history-hold``, ``--no-escapes``) as proposer keywords;
+    None where one was not given, which the proposer reads as its default."""
     return {"noise_scale": getattr(args, "noise_scale", None), "noise_per": getattr(args, "noise_per", None),
-            "history_hold_steps": getattr(args, "history_hold", None)}
+            "history_hold_steps": getattr(args, "history_hold", None),
+            "escape_candidates": not getattr(args, "no_escapes", False)}
 
 
 def add_diffusion_arguments(parser) -> None:
@@ -116,6 +129,8 @@ def add_diffusion_arguments(parser) -> None:
                         help="draw the diffusion start noise once per episode (default) or every cycle")
     parser.add_argument("--history-hold", type=int, default=None, metavar="STEPS",
                         help="refresh the diffusion history slots every STEPS cycles (default 5; 1: every cycle)")
+    parser.add_argument("--no-escapes", action="store_true",
+                        help="no MOBIL-gated lane-change escapes beside the diffusion candidates")
 
 
 def make_proposer(name: str, **options) -> Proposer:

@@ -65,6 +65,8 @@ CHECKPOINT_ENV = "COMDRIVE_CHECKPOINT"
 HISTORY_TOLERANCE_STEPS = 2
 #: The history slots change every this many cycles (module docstring); 1: every cycle.
 HISTORY_HOLD_STEPS = 5
+#: An escape lane change under way is let finish (``escape_side``) for at most this many cycles.
+ESCAPE_MAX_STEPS = 60
 MODES = ("ddim", "truncated")
 #: When the start noise is drawn: once per episode (common random numbers) or every cycle.
 NOISE_PER = ("episode", "cycle")
@@ -130,6 +132,7 @@ class DiffusionProposer:
         threads: int | None = 1,
         reference: bool = False,
         safety_candidates: bool = True,
+        escape_candidates: bool = True,
         noise_scale: float | None = DEFAULT_NOISE_SCALE,
         noise_per: str | None = DEFAULT_NOISE_PER,
         history_hold_steps: int | None = HISTORY_HOLD_STEPS,
@@ -170,17 +173,32 @@ class DiffusionProposer:
         self.reference = reference
         self.safety_candidates = safety_candidates
         self.fallback_count = len(fts.SAFETY_PROFILES) if safety_candidates else 0
+        self.escape_count = len(fts.ESCAPE_PROFILES) if safety_candidates and escape_candidates else 0
         self._plans: dict[int, HistoryPlan] = {}  # step -> the plan selected at that step
+        self._escapes: np.ndarray | None = None  # this cycle's escape candidates (E, 6, 2)
+        self._escape: tuple[int, int, int] | None = None  # lane change under way: (side, from lane, step)
 
     # ------------------------------------------------------------------ Proposer protocol
     def reset(self) -> None:
-        """Forget the history (a new episode)."""
+        """Forget the history and any lane change under way (a new episode)."""
         self._plans.clear()
+        self._escapes = None
+        self._escape = None
+
+    @property
+    def escape_side(self) -> int:
+        """Side (-1 / +1, ``fts.ESCAPE_PROFILES``) of the escape lane change under way, 0 if none."""
+        return self._escape[0] if self._escape is not None else 0
 
     def propose(self, scene: SceneState, ctx: ScoringContext | None = None) -> np.ndarray:
-        """Candidates (n_anchors [+ the fallbacks], 6, 2) float64, ego frame of ``scene``, metres."""
+        """Candidates (n_anchors [+ the escapes + the fallbacks], 6, 2) float64, ego frame of
+        ``scene``, metres."""
         if self._plans and max(self._plans) > scene.step:
             self.reset()  # plans from later steps: a new episode nobody told us about
+        if self._escape is not None:
+            _, lane, since = self._escape
+            if scene.ego_lane != lane or scene.step - since > ESCAPE_MAX_STEPS:
+                self._escape = None  # arrived in the next lane (or given up on)
         return self.propose_from_features(featurize(scene, self.history_for(scene), self.spec), scene, ctx)
 
     def observe_selected(self, scene: SceneState, plan: np.ndarray) -> None:
@@ -189,11 +207,25 @@ class DiffusionProposer:
         self._plans[scene.step] = HistoryPlan(
             np.array(plan, dtype=np.float64), (ego.x_m, ego.y_m, ego.heading_rad), scene.sim_time_s
         )
+        self._track_escape(scene, plan)
         oldest = scene.step - max(HISTORY_OFFSETS_STEPS) - (self.history_hold_steps - 1) - HISTORY_TOLERANCE_STEPS
         for step in [s for s in self._plans if s < oldest]:
             del self._plans[step]
 
     # ------------------------------------------------------------------ pieces
+    def _track_escape(self, scene: SceneState, plan: np.ndarray) -> None:
+        """An escape selected begins (or continues) a lane change to its side; anything else
+        selected ends one (the scorer found the escape unsafe, or MOBIL no longer wanted it)."""
+        taken = [k for k, e in enumerate(self._escapes if self._escapes is not None else [])
+                 if np.array_equal(e, plan)]
+        self._escapes = None
+        if not taken:
+            self._escape = None
+            return
+        side = fts.ESCAPE_PROFILES[taken[0]][1]
+        if self._escape is None or self._escape[0] != side:
+            self._escape = (side, scene.ego_lane, scene.step)
+
     def history_for(self, scene: SceneState) -> list[HistoryPlan | None]:
         """H for this cycle, most recent first: per offset, the plan selected at the latest step at
         most that many steps ago that is a multiple of the hold (module docstring)."""
@@ -226,6 +258,9 @@ class DiffusionProposer:
         if not self.safety_candidates:
             return plans
         ctx = ctx if ctx is not None else ScoringContext.from_scene(scene)
-        brakes = fts.propose(ctx, scene.ego.speed_mps, lane_width_m=fts.ego_lane_width(scene),
-                             profiles=fts.SAFETY_PROFILES)
-        return np.concatenate([plans, brakes], axis=0)
+        speed, width = scene.ego.speed_mps, fts.ego_lane_width(scene)
+        added = [fts.propose(ctx, speed, lane_width_m=width, profiles=fts.SAFETY_PROFILES)]
+        if self.escape_count:
+            self._escapes = fts.propose_escapes(ctx, speed, lane_width_m=width)
+            added.insert(0, self._escapes)
+        return np.concatenate([plans, *added], axis=0)

@@ -35,6 +35,29 @@ SAFETY_PROFILES: tuple[tuple[str, int, float], ...] = tuple(
     p for p in PROFILES if p[0] in ("keep_ease", "keep_brake", "emergency")
 )
 
+#: The escape members, appended to a learned set before the braking ones: a change to either
+#: neighbouring lane while speeding up. The scorer takes one only when it is collision-free and
+#: MOBIL wants that lane change (``scorer.escapes_wanted``, ``mobil``): the learned planner,
+#: imitating an expert that changes lanes early, otherwise brakes to a stop behind a blocked lane
+#: and stays there with a free lane beside it (README, "Escapes").
+ESCAPE_PROFILES: tuple[tuple[str, int, float], ...] = (("escape_left", -1, 1.0), ("escape_right", 1, 1.0))
+#: An escape's lateral move is laid out over road distance, not time: over
+#: ``ESCAPE_CHANGE_DISTANCE_M`` or ``ESCAPE_CHANGE_S`` of travel at the current speed, whichever is
+#: longer. A 4 m shift over 15 m of road bends the path no tighter than a 10 m radius (the car
+#: turns on 5 m), so from standstill it is a creep forwards and sideways, not a slide, and at
+#: 6 m/s it still leaves a blocked lane before reaching a stopped car 17 m ahead. A time profile
+#: (FTS's) does most of its sideways move in the first metres when starting slowly, inside the
+#: turning circle. At speed the change takes 3 s, quicker than FTS's 4 s: it leaves a blocked lane
+#: before the collision margin reaches the car ahead in it.
+ESCAPE_CHANGE_S = 3.0
+ESCAPE_CHANGE_DISTANCE_M = 15.0
+LANE_CHANGE_S = 4.0
+
+
+def escape_change_distance_m(speed_mps: float) -> float:
+    """Road distance of an escape's lane change at ``speed_mps`` (see ``ESCAPE_CHANGE_DISTANCE_M``)."""
+    return max(ESCAPE_CHANGE_DISTANCE_M, max(speed_mps, 0.0) * ESCAPE_CHANGE_S)
+
 
 def ego_lane_width(scene) -> float:
     """Width of the ego's lane (m); 4 m when the scene carries no lane geometry."""
@@ -44,7 +67,8 @@ def ego_lane_width(scene) -> float:
 def quintic_lateral(
     l0: float, dl0: float, l_target: float, duration_s: float, t: np.ndarray
 ) -> np.ndarray:
-    """l(t) from (l0, l̇0, l̈=0) to (l_target, 0, 0) at ``duration_s``; constant after."""
+    """l(t) from (l0, l̇0, l̈=0) to (l_target, 0, 0) at ``duration_s``; constant after. (Any
+    parameter will do for t: the escapes pass road distance, with dl0 per metre.)"""
     T = duration_s
     # l(t) = l0 + dl0 t + c3 t³ + c4 t⁴ + c5 t⁵ with the end conditions above
     A = np.array([[T**3, T**4, T**5], [3 * T**2, 4 * T**3, 5 * T**4], [6 * T, 12 * T**2, 20 * T**3]])
@@ -69,11 +93,31 @@ def frenet_to_ego(reference: np.ndarray, s: np.ndarray, l: np.ndarray) -> np.nda
     return base + normal * l[..., None]
 
 
+def _frenet_start(ctx: ScoringContext) -> tuple[float, float, float]:
+    """The ego's arc length and offset on the reference, and its offset's change per metre of
+    travel (from its heading relative to the lane)."""
+    # the ego (origin) and a point 1 m ahead of it along its heading, projected together: the
+    # lane's direction at the projection gives the relative heading
+    (s0, _), (l0, l1) = geo.project_to_polyline(np.array([[0.0, 0.0], [1.0, 0.0]]), ctx.reference)
+    return float(s0), float(l0), float(l1 - l0)
+
+
+def _arc_lengths(ctx: ScoringContext, s0: float, speed_mps: float, accel: np.ndarray, t: np.ndarray,
+                 dt_s: float) -> np.ndarray:
+    """Arc lengths (P, T) at ``t`` of speed profiles at constant ``accel`` (P,), clipped at
+    standstill and (accelerating ones) at the top speed: the integral of the clipped profile
+    (exact for piecewise-linear v)."""
+    v_cap = np.where(accel > 0, max(ctx.speed_max_mps, speed_mps), np.inf)
+    v = np.clip(speed_mps + accel[:, None] * t[None, :], 0.0, v_cap[:, None])  # (P, T)
+    v_all = np.concatenate([np.full((len(accel), 1), speed_mps), v], axis=1)
+    return s0 + np.cumsum(0.5 * (v_all[:, 1:] + v_all[:, :-1]) * dt_s, axis=1)
+
+
 def propose(
     ctx: ScoringContext,
     speed_mps: float,
     lane_width_m: float = 4.0,
-    lane_change_s: float = 4.0,
+    lane_change_s: float = LANE_CHANGE_S,
     dt_s: float = DT_S,
     profiles: tuple[tuple[str, int, float], ...] = PROFILES,
 ) -> np.ndarray:
@@ -83,19 +127,28 @@ def propose(
     lane shift, one Frenet-to-ego conversion (this runs every cycle, also for the fallbacks).
     """
     t = dt_s * np.arange(1, HORIZON + 1)  # (T,)
-    # the ego (origin) and a point 1 m ahead of it along its heading, projected together: the
-    # lane's direction at the projection gives the relative heading, hence the lateral velocity
-    (s0, _), (l0, l1) = geo.project_to_polyline(np.array([[0.0, 0.0], [1.0, 0.0]]), ctx.reference)
-    s0, l0 = float(s0), float(l0)
-    dl0 = float(l1 - l0) * speed_mps  # (dl per metre of ego travel) × speed
+    s0, l0, dl_ds = _frenet_start(ctx)
     shifts = np.array([p[1] for p in profiles], dtype=float)  # (P,)
-    accel = np.array([p[2] for p in profiles], dtype=float)  # (P,)
-    # speed profiles, clipped at standstill and (accelerating ones) at the top speed; distance =
-    # integral of the clipped speed profile (exact for piecewise-linear v)
-    v_cap = np.where(accel > 0, max(ctx.speed_max_mps, speed_mps), np.inf)
-    v = np.clip(speed_mps + accel[:, None] * t[None, :], 0.0, v_cap[:, None])  # (P, T)
-    v_all = np.concatenate([np.full((len(profiles), 1), speed_mps), v], axis=1)
-    s = s0 + np.cumsum(0.5 * (v_all[:, 1:] + v_all[:, :-1]) * dt_s, axis=1)  # (P, T)
+    s = _arc_lengths(ctx, s0, speed_mps, np.array([p[2] for p in profiles], dtype=float), t, dt_s)
     unique, which = np.unique(shifts, return_inverse=True)
+    dl0 = dl_ds * speed_mps  # lateral velocity
     lateral = np.stack([quintic_lateral(l0, dl0, u * lane_width_m, lane_change_s, t) for u in unique])
     return frenet_to_ego(ctx.reference, s, lateral[which.reshape(-1)])
+
+
+def propose_escapes(
+    ctx: ScoringContext,
+    speed_mps: float,
+    lane_width_m: float = 4.0,
+    dt_s: float = DT_S,
+    profiles: tuple[tuple[str, int, float], ...] = ESCAPE_PROFILES,
+) -> np.ndarray:
+    """The escape members (len(profiles), HORIZON, 2), ego frame, m: each profile's speed profile,
+    and a quintic lateral move to its lane laid out over :func:`escape_change_distance_m` of road."""
+    t = dt_s * np.arange(1, HORIZON + 1)
+    s0, l0, dl_ds = _frenet_start(ctx)
+    s = _arc_lengths(ctx, s0, speed_mps, np.array([p[2] for p in profiles], dtype=float), t, dt_s)
+    distance = escape_change_distance_m(speed_mps)
+    lateral = np.stack([quintic_lateral(l0, dl_ds, p[1] * lane_width_m, distance, s[k] - s0)
+                        for k, p in enumerate(profiles)])
+    return frenet_to_ego(ctx.reference, s, lateral)

@@ -50,6 +50,7 @@ import numpy as np
 from services.common import geometry as geo
 from services.common.messages import SceneState
 from services.common.weights import BASE_WEIGHTS, WEIGHT_NAMES
+from services.planner import mobil
 
 DT_S = 0.5  # waypoint spacing: the real one (a public re-implementation used 0.1 s: a bug)
 J_MAX_MPS3 = 5.0
@@ -153,6 +154,12 @@ class ScoringContext:
     ego_width_m: float = 2.0
     speed_min_mps: float = 20.0
     speed_max_mps: float = 30.0
+    #: The agents now (A, 2) and their velocities (A, 2), the ego's speed and its lane's width: what
+    #: the MOBIL gate of the escape candidates reads (``mobil``). None: no agents.
+    agents_pos: np.ndarray | None = None
+    agents_vel: np.ndarray | None = None
+    ego_speed_mps: float = 0.0
+    lane_width_m: float = 4.0
 
     @classmethod
     def from_scene(cls, scene: SceneState, horizon: int = 6, dt_s: float = DT_S) -> ScoringContext:
@@ -185,6 +192,7 @@ class ScoringContext:
         else:
             agents_future = np.zeros((0, horizon, 2))
             agents_heading = agents_length = agents_width = np.zeros(0)
+            pos = vel = np.zeros((0, 2))
         return cls(
             target=target,
             reference=reference,
@@ -198,6 +206,10 @@ class ScoringContext:
             ego_width_m=ego.width_m,
             speed_min_mps=scene.speed_min_mps,
             speed_max_mps=scene.speed_max_mps,
+            agents_pos=pos,
+            agents_vel=vel,
+            ego_speed_mps=ego.speed_mps,
+            lane_width_m=scene.lanes[scene.ego_lane].width_m if scene.lanes else 4.0,
         )
 
 
@@ -473,6 +485,36 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S,
 
 
 # ----------------------------------------------------------------------------- scorer
+def escapes_wanted(points: np.ndarray, ctx: ScoringContext, lateral: np.ndarray | None = None,
+                   escape_side: int = 0) -> np.ndarray:
+    """(E,) whether MOBIL wants the lane change of each escape candidate ``points`` (E, T, 2):
+    the lane on the side it moves to (``lateral``: its Frenet offsets with the origin first).
+    ``escape_side``: the side of a lane change under way (0: none), which needs MOBIL's safety
+    criterion only."""
+    lateral = frenet(points, ctx.reference)[1] if lateral is None else lateral
+    sides = np.sign(lateral[:, -1] - lateral[:, 0]).astype(int)
+    if ctx.agents_pos is None:
+        pos = vel = np.zeros((0, 2))
+    else:
+        pos, vel = ctx.agents_pos, ctx.agents_vel
+    wanted = mobil.lane_changes_wanted(pos, vel, ctx.reference, ctx.lane_width_m, ctx.ego_speed_mps,
+                                       ctx.speed_max_mps, sides, committed_side=escape_side)
+    return wanted & (sides != 0)
+
+
+def _select(free: np.ndarray, total: np.ndarray, first: np.ndarray, clear: np.ndarray,
+            own: np.ndarray, allowed: np.ndarray) -> int:
+    """Lexicographic choice among ``allowed``: the cheapest free ``own`` one, else the cheapest free
+    one, else the latest bare contact, then the most violation-free waypoints, then the cheapest."""
+    if (free & own & allowed).any():
+        return int(np.argmin(np.where(free & own & allowed, total, np.inf)))
+    if (free & allowed).any():
+        return int(np.argmin(np.where(free & allowed, total, np.inf)))
+    latest = allowed & (first == first[allowed].max())
+    most_clear = latest & (clear == clear[latest].max())
+    return int(np.argmin(np.where(most_clear, total, np.inf)))
+
+
 def score(
     points: np.ndarray,
     ctx: ScoringContext,
@@ -480,13 +522,18 @@ def score(
     style: str | None = None,
     dt_s: float = DT_S,
     fallback_count: int = 0,
+    escape_count: int = 0,
+    escape_side: int = 0,
 ) -> ScoreResult:
     """Score candidates ``points`` (N, T, 2) (ego frame, metres, ``dt_s`` apart).
 
-    Selection is lexicographic: the cheapest collision-free candidate among the first
-    N - ``fallback_count`` (the proposer's own), else the cheapest collision-free fallback (the
-    last ``fallback_count``: braking members appended to a learned set), else the tie-break over
-    all of them (latest bare contact, then most violation-free waypoints, then the cheapest).
+    The candidates are the proposer's own, then ``escape_count`` escapes, then ``fallback_count``
+    fallbacks (braking members appended to a learned set). Selection is lexicographic over the own
+    and fallback candidates: the cheapest collision-free own one, else the cheapest collision-free
+    fallback, else the tie-break over all of them (latest bare contact, then most violation-free
+    waypoints, then the cheapest). A collision-free escape whose lane change MOBIL wants
+    (:func:`escapes_wanted`; ``escape_side``: the side of one under way) then replaces that choice
+    (the cheapest such escape).
     """
     points = np.asarray(points, dtype=float)
     if points.ndim != 3 or points.shape[-1] != 2 or points.shape[0] == 0:
@@ -495,6 +542,11 @@ def score(
     missing = set(WEIGHT_NAMES) - set(w)
     if missing:
         raise ValueError(f"weights missing {sorted(missing)}")
+    n = len(points)
+    if not 0 <= fallback_count < n:
+        raise ValueError(f"fallback_count must be in [0, {n}), got {fallback_count}")
+    if not 0 <= escape_count < n - fallback_count:
+        raise ValueError(f"escape_count must be in [0, {n - fallback_count}), got {escape_count}")
     sl = frenet(points, ctx.reference)  # shared by the margin boxes and C_lat
     check = collision_check(points, ctx, dt_s, sl)
     coll = check.c_coll
@@ -509,19 +561,14 @@ def score(
         "c_cent": c_cent(points, dt_s),
     }
     total = sum(w[WEIGHT_OF[name]] * value for name, value in costs.items())
-    if not 0 <= fallback_count < len(points):
-        raise ValueError(f"fallback_count must be in [0, {len(points)}), got {fallback_count}")
     free = coll == 0
-    own = np.arange(len(points)) < len(points) - fallback_count
-    if (free & own).any():
-        selected = int(np.argmin(np.where(free & own, total, np.inf)))
-    elif free.any():
-        selected = int(np.argmin(np.where(free, total, np.inf)))
-    else:
-        # every candidate collides: the latest bare contact (inf when only the margin is
-        # violated), then the most violation-free waypoints, then the cheapest
-        clear = check.clear_waypoints()
-        latest = first == first.max()
-        most_clear = latest & (clear == clear[latest].max())
-        selected = int(np.argmin(np.where(most_clear, total, np.inf)))
+    index = np.arange(n)
+    own = index < n - fallback_count - escape_count
+    escape = ~own & (index < n - fallback_count)
+    selected = _select(free, total, first, check.clear_waypoints(), own, ~escape)
+    if escape_count and (escape & free).any():
+        wanted = escape & free
+        wanted[escape] &= escapes_wanted(points[escape], ctx, sl[1][escape], escape_side)
+        if wanted.any():
+            selected = int(np.argmin(np.where(wanted, total, np.inf)))
     return ScoreResult(costs=costs, total=total, first_contact_s=first, selected=selected, weights=w)

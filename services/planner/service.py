@@ -87,6 +87,7 @@ class PlannerService:
                 cycle_latency_ms=latency_ms,
                 planner=self.planner_name,
                 fallback_count=int(self.cycle.proposer.fallback_count),
+                escape_count=int(self.cycle.proposer.escape_count),
             )
         )
 

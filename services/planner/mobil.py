@@ -1,0 +1,97 @@
+"""MOBIL lane-change gate for the escape candidates (DATS, ``scorer.score``).
+
+The diffusion planner imitates an expert (highway-env's IDM/MOBIL) that changes lanes early,
+before a slow or stopped car ahead forces it to brake. The learned candidates seldom leave the
+lane; behind a blocked lane they brake to a stop and stay there with a free lane beside the ego
+(README, "Escapes"). The proposer therefore appends one lane change to each side
+(``fts.ESCAPE_PROFILES``), and the scorer takes one only where this gate says the lane is worth
+it and the candidate is collision-free.
+
+The gate is MOBIL (Kesting, Treiber & Helbing, 2007) with politeness 0, on the intelligent
+driver model (IDM), both as highway-env's own vehicles use them:
+
+* incentive: the ego's IDM acceleration behind the target lane's leader exceeds the one behind
+  its own leader by more than ``MIN_GAIN_MPS2``;
+* safety: neither the ego behind its new leader nor the new follower behind the ego has to
+  brake harder than ``MAX_BRAKING_IMPOSED_MPS2``;
+* hysteresis: a lane change under way (the proposer's ``escape_side``) needs the safety
+  criterion only, so that it is finished once begun instead of abandoned half-way when the
+  incentive dips below the threshold.
+
+Everything is measured in the ego lane's Frenet frame of the scoring context: an agent belongs
+to the lane whose centre its lateral offset is nearest, and gaps are centre-to-centre distances
+along the lane (IDM's jam distance ``S0_M`` includes a car length, as in highway-env).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.common import geometry as geo
+
+#: IDM parameters (highway-env's ``IDMVehicle`` defaults).
+A_MAX_MPS2 = 3.0  # comfortable acceleration
+B_COMFORT_MPS2 = 5.0  # comfortable deceleration
+S0_M = 10.0  # jam distance between centres (5 m gap + a 5 m car)
+TIME_GAP_S = 1.5
+DELTA = 4.0
+#: MOBIL: the ego's acceleration gain a lane change must bring. highway-env's vehicles use
+#: 0.2 m/s²; a learned plan in charge is worth more than a marginal gain, so a whole 1 m/s².
+MIN_GAIN_MPS2 = 1.0
+#: MOBIL safety criterion: the braking a lane change may impose on the ego or its new follower.
+MAX_BRAKING_IMPOSED_MPS2 = 2.0
+
+
+def idm_accel(speed: np.ndarray | float, desired_speed: float, gap_m: np.ndarray | float,
+              lead_speed: np.ndarray | float) -> np.ndarray:
+    """IDM acceleration (m/s²) at ``speed`` behind a leader ``gap_m`` ahead (centre to centre)
+    driving at ``lead_speed``; ``gap_m = inf`` for a free road."""
+    v = np.asarray(speed, dtype=float)
+    free = A_MAX_MPS2 * (1.0 - (np.maximum(v, 0.0) / max(desired_speed, 1e-3)) ** DELTA)
+    dv = v - np.asarray(lead_speed, dtype=float)
+    wanted = S0_M + np.maximum(0.0, v * TIME_GAP_S + v * dv / (2.0 * np.sqrt(A_MAX_MPS2 * B_COMFORT_MPS2)))
+    gap = np.maximum(np.asarray(gap_m, dtype=float), 0.1)
+    return free - A_MAX_MPS2 * (wanted / gap) ** 2
+
+
+def lane_changes_wanted(agents_pos: np.ndarray, agents_vel: np.ndarray, reference: np.ndarray,
+                        lane_width_m: float, ego_speed_mps: float, desired_speed_mps: float,
+                        sides: np.ndarray, committed_side: int = 0) -> np.ndarray:
+    """For each side in ``sides`` (-1: the lane at −1 lane widths, +1: at +1), whether MOBIL
+    wants the ego (at the origin, heading +x, ``ego_speed_mps``) to change into it. Agents
+    ``agents_pos``, ``agents_vel`` (A, 2) ego frame; ``reference`` the ego lane's centreline.
+    ``committed_side``: a lane change under way to that side needs the safety criterion only
+    (hysteresis: it is finished once begun, unless it became unsafe)."""
+    sides = np.asarray(sides, dtype=int)
+    if not len(agents_pos):
+        s = lateral = speed = np.zeros(0)
+    else:
+        s, lateral, tangent = geo.project_to_polyline_with_tangent(np.asarray(agents_pos, float), reference)
+        speed = np.einsum("ak,ak->a", np.asarray(agents_vel, float), tangent)
+    (s_ego,), _ = geo.project_to_polyline(np.zeros((1, 2)), reference)
+    s = s - s_ego
+    lane = np.rint(lateral / lane_width_m).astype(int) if len(lateral) else np.zeros(0, int)
+
+    def leader(in_lane: np.ndarray) -> tuple[float, float]:
+        ahead = in_lane & (s > 0.0)
+        if not ahead.any():
+            return np.inf, 0.0
+        i = int(np.argmin(np.where(ahead, s, np.inf)))
+        return float(s[i]), float(speed[i])
+
+    gap, lead_v = leader(lane == 0)
+    a_now = idm_accel(ego_speed_mps, desired_speed_mps, gap, lead_v)
+    out = np.zeros(len(sides), dtype=bool)
+    for k, side in enumerate(sides):
+        in_lane = lane == side
+        gap, lead_v = leader(in_lane)
+        a_new = idm_accel(ego_speed_mps, desired_speed_mps, gap, lead_v)
+        behind = in_lane & (s <= 0.0)
+        a_follower = np.inf
+        if behind.any():
+            j = int(np.argmax(np.where(behind, s, -np.inf)))
+            a_follower = idm_accel(speed[j], desired_speed_mps, -s[j], ego_speed_mps)
+        safe = min(a_new, a_follower) >= -MAX_BRAKING_IMPOSED_MPS2
+        incentive = a_new - a_now > MIN_GAIN_MPS2 or (side != 0 and side == committed_side)
+        out[k] = bool(safe and incentive)
+    return out
