@@ -132,8 +132,14 @@ def test_an_escape_under_way_is_remembered_until_the_lane_changes(checkpoint):
     later = msgspec.structs.replace(scene, step=1, sim_time_s=0.1)
     p.propose(later, None)
     assert p.escape_side == side  # still in its lane: under way
-    p.observe_selected(later, np.zeros((6, 2)))  # something else was selected: ended
-    assert p.escape_side == 0
+    p.observe_selected(later, np.zeros((6, 2)))  # something else was selected for a moment
+    grace = msgspec.structs.replace(scene, step=dp.ESCAPE_GRACE_STEPS, sim_time_s=1.0)
+    p.propose(grace, None)
+    assert p.escape_side == side  # not taken for a few cycles: still under way
+    p.observe_selected(grace, np.zeros((6, 2)))
+    p.propose(msgspec.structs.replace(scene, step=dp.ESCAPE_GRACE_STEPS + 1, sim_time_s=1.1), None)
+    assert p.escape_side == 0  # not taken for longer: given up
+    p.reset()
     cycle.run(scene)
     arrived = msgspec.structs.replace(scene, step=2, sim_time_s=0.2, ego_lane=scene.ego_lane + side)
     p.propose(arrived, None)

@@ -65,8 +65,10 @@ CHECKPOINT_ENV = "COMDRIVE_CHECKPOINT"
 HISTORY_TOLERANCE_STEPS = 2
 #: The history slots change every this many cycles (module docstring); 1: every cycle.
 HISTORY_HOLD_STEPS = 5
-#: An escape lane change under way is let finish (``escape_side``) for at most this many cycles.
+#: An escape lane change under way is let finish (``escape_side``) for at most this many cycles,
+#: and as long as an escape was taken within the last ``ESCAPE_GRACE_STEPS`` cycles.
 ESCAPE_MAX_STEPS = 60
+ESCAPE_GRACE_STEPS = 10
 MODES = ("ddim", "truncated")
 #: When the start noise is drawn: once per episode (common random numbers) or every cycle.
 NOISE_PER = ("episode", "cycle")
@@ -176,7 +178,8 @@ class DiffusionProposer:
         self.escape_count = len(fts.ESCAPE_PROFILES) if safety_candidates and escape_candidates else 0
         self._plans: dict[int, HistoryPlan] = {}  # step -> the plan selected at that step
         self._escapes: np.ndarray | None = None  # this cycle's escape candidates (E, 6, 2)
-        self._escape: tuple[int, int, int] | None = None  # lane change under way: (side, from lane, step)
+        # lane change under way: (side, from lane, step begun, step last taken)
+        self._escape: tuple[int, int, int, int] | None = None
 
     # ------------------------------------------------------------------ Proposer protocol
     def reset(self) -> None:
@@ -196,9 +199,10 @@ class DiffusionProposer:
         if self._plans and max(self._plans) > scene.step:
             self.reset()  # plans from later steps: a new episode nobody told us about
         if self._escape is not None:
-            _, lane, since = self._escape
-            if scene.ego_lane != lane or scene.step - since > ESCAPE_MAX_STEPS:
-                self._escape = None  # arrived in the next lane (or given up on)
+            _, lane, begun, taken = self._escape
+            if scene.ego_lane != lane or scene.step - begun > ESCAPE_MAX_STEPS \
+                    or scene.step - taken > ESCAPE_GRACE_STEPS:
+                self._escape = None  # arrived in the next lane, or given up on
         return self.propose_from_features(featurize(scene, self.history_for(scene), self.spec), scene, ctx)
 
     def observe_selected(self, scene: SceneState, plan: np.ndarray) -> None:
@@ -214,17 +218,20 @@ class DiffusionProposer:
 
     # ------------------------------------------------------------------ pieces
     def _track_escape(self, scene: SceneState, plan: np.ndarray) -> None:
-        """An escape selected begins (or continues) a lane change to its side; anything else
-        selected ends one (the scorer found the escape unsafe, or MOBIL no longer wanted it)."""
+        """An escape selected begins (or continues) a lane change to its side. One not selected
+        for a cycle or two (its margin touched a car for a moment) is still under way: it ends
+        after ``ESCAPE_GRACE_STEPS`` cycles without it, on arrival or after ``ESCAPE_MAX_STEPS``
+        (:meth:`propose`)."""
         taken = [k for k, e in enumerate(self._escapes if self._escapes is not None else [])
                  if np.array_equal(e, plan)]
         self._escapes = None
         if not taken:
-            self._escape = None
             return
         side = fts.ESCAPE_PROFILES[taken[0]][1]
         if self._escape is None or self._escape[0] != side:
-            self._escape = (side, scene.ego_lane, scene.step)
+            self._escape = (side, scene.ego_lane, scene.step, scene.step)
+        else:
+            self._escape = (*self._escape[:3], scene.step)
 
     def history_for(self, scene: SceneState) -> list[HistoryPlan | None]:
         """H for this cycle, most recent first: per offset, the plan selected at the latest step at
