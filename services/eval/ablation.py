@@ -4,11 +4,12 @@ Open loop: the test samples are regenerated once (as in ``open_loop``, with its 
 first ``WARMUP_STEPS`` of an episode are reported apart as ``cold_start``) and every variant is
 scored on exactly the same samples. Closed loop (optional, ``--closed-loop-seeds N``): each
 variant drives the same evaluation seeds of one scenario. Variants are given as
-``NAME=PLANNER[:CHECKPOINT][@ANCHORS][~NOISE_SCALE][+truncated][+fresh-noise]``, e.g. ``full=diffusion``,
+``NAME=PLANNER[:CHECKPOINT][@ANCHORS][~NOISE_SCALE][+truncated][+fresh-noise][+no-escapes]``, e.g. ``full=diffusion``,
 ``no-history=diffusion:ckpt/nohist.pt``, ``fts=fts``, ``avg=diffusion-avg``,
 ``anchors-4=diffusion@4``, ``noise-1=diffusion~1.0``, ``trunc-2=diffusion+truncated``,
 ``fresh=diffusion+fresh-noise`` (start noise drawn every cycle instead of once per episode; the
-open-loop pass draws one per sample for every variant, as ``open_loop`` does). A PNG plots L2 and
+open-loop pass draws one per sample for every variant, as ``open_loop`` does), ``plain=diffusion+no-escapes``
+(no MOBIL-gated lane changes beside the candidates). A PNG plots L2 and
 comfort per variant.
 """
 
@@ -161,7 +162,7 @@ def plot(rows: list[dict], path: Path) -> None:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("variants", nargs="+",
-                        help="NAME=PLANNER[:CHECKPOINT][@ANCHORS][~NOISE_SCALE][+truncated][+fresh-noise]")
+                        help="NAME=PLANNER[:CHECKPOINT][@ANCHORS][~NOISE_SCALE][+truncated][+fresh-noise][+no-escapes]")
     parser.add_argument("--data", default="data/expert")
     parser.add_argument("--stride", type=int, default=10, help="every K-th test step")
     parser.add_argument("--closed-loop-seeds", type=int, default=0)

@@ -7,10 +7,16 @@ Per cycle::
     features = featurize(scene, history, checkpoint's FeatureSpec)
     plans    = model.predict(features, n_anchors, mode, generator(seed, scene.seed, scene.step))
              -> (n_anchors, 6, 2) float64, ego frame, metres
+    + the escapes: a lane change to each side (``fts.ESCAPE_PROFILES``, ``fts.propose_escapes``)
+      unless ``escape_candidates=False``, the ``escape_count`` candidates after the model's; the
+      scorer takes one only where MOBIL wants that lane change (``scorer.escapes_wanted``,
+      ``mobil``). A lane change begun this way is under way (``escape_side``) until the ego is
+      in the next lane, while an escape was taken within ``ESCAPE_GRACE_STEPS`` cycles;
     + the FTS braking members (lane keeping at -1.5, -4 and -7 m/s², ``fts.SAFETY_PROFILES``) unless
       ``safety_candidates=False``: the scorer always has a way out when every learned candidate
       collides (DESIGN.md, scorer). They are the proposer's ``fallback_count`` last candidates, which
-      the scorer takes only then; the selected one becomes history like any other plan.
+      the scorer takes only then; the selected one becomes history like any other plan (so does
+      an escape).
 
 History is what the data collector feeds in training (the expert's futures from 5 and 10 steps
 back, ``features.HISTORY_OFFSETS_STEPS``), made here from the plans the planning
@@ -116,7 +122,8 @@ class DiffusionProposer:
     from noised k-means anchors). ``threads``: torch intra-op threads, set once here (None: leave
     torch's setting alone). ``reference``: run the eager reference path instead of the fast one
     (same candidates, slower; for benchmarks). ``safety_candidates``: append the FTS braking
-    members to the model's candidates (see the module docstring). ``noise_scale``: the start
+    members to the model's candidates (see the module docstring); ``escape_candidates``: the
+    escapes too (they need ``safety_candidates``). ``noise_scale``: the start
     noise's standard deviation (a sampling temperature: below 1 the candidates spread less).
     ``noise_per``: "episode" (one start noise for the whole episode) or "cycle" (fresh every
     cycle). ``history_hold_steps``: refresh the history slots every this many cycles (1: every
