@@ -130,3 +130,11 @@ def test_polyline_tangent_is_the_direction_of_the_segment_holding_each_arc_lengt
     poly = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 5.0]])  # east 10 m, then north 5 m
     t = G.polyline_tangent(poly, np.array([-3.0, 2.0, 9.9, 10.5, 14.0, 30.0]))
     np.testing.assert_allclose(t, [[1, 0], [1, 0], [1, 0], [0, 1], [0, 1], [0, 1]])
+
+
+def test_frenet_to_xy_follows_the_polyline_and_extends_its_ends_straight():
+    poly = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])  # east, then north
+    pts = G.frenet_to_xy(poly, np.array([5.0, 15.0, 25.0, -2.0]), np.array([1.0, 1.0, 0.0, 0.0]))
+    assert pts == pytest.approx(np.array([[5.0, 1.0], [9.0, 5.0], [10.0, 15.0], [-2.0, 0.0]]))
+    s, l = G.project_to_polyline(pts[:2], poly)
+    assert s == pytest.approx([5.0, 15.0]) and l == pytest.approx([1.0, 1.0])

@@ -220,6 +220,25 @@ def test_escape_replaces_the_choice_only_where_mobil_wants_its_lane_change():
     assert result.costs["c_coll"][1] == 1.0 and result.selected == 0
 
 
+def test_no_escape_into_a_lane_that_ends_or_is_not_there():
+    ctx = road_ctx(agents=[(60.0, 0.0, 0.0)], ego_speed=15.0)
+    pts = np.stack([lane_change(15.0, -4.0), lane_change(15.0, 4.0)])
+    assert S.escapes_wanted(pts, ctx).tolist() == [True, True]
+    assert S.lane_goes_on(ctx, -1) and S.lane_goes_on(ctx, 1)
+    # the lane at +4 m ends 35 m ahead (a merge ramp): 4 s at 15 m/s is 60 m
+    ramp = np.stack([np.linspace(-50.0, 35.0, 20), np.full(20, 4.0)], -1)
+    ctx.lanes = [ctx.lanes[0], ctx.lanes[1], ramp]
+    assert S.escapes_wanted(pts, ctx).tolist() == [True, False]
+    # the ego's own lane ends 35 m ahead: leaving it needs no gain (a leader at its speed), only safety
+    ctx = road_ctx(agents=[(80.0, 0.0, 15.0)], ego_speed=15.0)
+    assert S.escapes_wanted(pts, ctx).tolist() == [False, False]
+    ctx.lanes = [ctx.lanes[0], np.stack([np.linspace(-50.0, 35.0, 20), np.zeros(20)], -1), ctx.lanes[2]]
+    assert not S.lane_goes_on(ctx, 0) and S.escapes_wanted(pts, ctx).tolist() == [True, True]
+    # no lane at -4 m at all
+    ctx = road_ctx(agents=[(60.0, 0.0, 0.0)], lanes=(0.0, 4.0), ego_speed=15.0)
+    assert S.escapes_wanted(pts, ctx).tolist() == [False, True]
+
+
 def test_escapes_sit_between_own_candidates_and_fallbacks():
     ctx = road_ctx(agents=[(60.0, 0.0, 0.0)], ego_speed=15.0)
     brake = straight(15.0, accel=-4.0)

@@ -255,6 +255,19 @@ def point_along_polyline(polyline: np.ndarray, s_m: float) -> np.ndarray:
     return np.array([np.interp(s, cum, poly[:, 0]), np.interp(s, cum, poly[:, 1])])
 
 
+def frenet_to_xy(polyline: np.ndarray, s: np.ndarray, l: np.ndarray) -> np.ndarray:
+    """Points at arc length ``s`` and offset ``l`` (+90° side) from ``polyline`` (M, 2); any
+    shape → (..., 2). Beyond the polyline's ends the first / last segment is extended straight."""
+    seg = np.diff(polyline, axis=0)
+    seg_len = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    idx = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg_len) - 1)
+    unit = seg[idx] / seg_len[idx][..., None]
+    base = polyline[idx] + unit * (s - cum[idx])[..., None]
+    normal = np.stack([-unit[..., 1], unit[..., 0]], axis=-1)
+    return base + normal * l[..., None]
+
+
 def polyline_tangent(polyline: np.ndarray, s_m: np.ndarray) -> np.ndarray:
     """Unit direction (..., 2) of ``polyline`` (M, 2) at arc lengths ``s_m`` (...): that of the
     segment holding each one (the first / last segment beyond the ends)."""

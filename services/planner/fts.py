@@ -78,21 +78,6 @@ def quintic_lateral(
     return l0 + dl0 * tc + c3 * tc**3 + c4 * tc**4 + c5 * tc**5
 
 
-def frenet_to_ego(reference: np.ndarray, s: np.ndarray, l: np.ndarray) -> np.ndarray:
-    """Points at arc length ``s`` and offset ``l`` from ``reference`` (M, 2); any shape → (..., 2).
-
-    Beyond the reference's ends the last segment is extended straight.
-    """
-    seg = np.diff(reference, axis=0)
-    seg_len = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)
-    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
-    idx = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg_len) - 1)
-    unit = seg[idx] / seg_len[idx][..., None]
-    base = reference[idx] + unit * (s - cum[idx])[..., None]
-    normal = np.stack([-unit[..., 1], unit[..., 0]], axis=-1)
-    return base + normal * l[..., None]
-
-
 def _frenet_start(ctx: ScoringContext) -> tuple[float, float, float]:
     """The ego's arc length and offset on the reference, and its offset's change per metre of
     travel (from its heading relative to the lane)."""
@@ -133,7 +118,7 @@ def propose(
     unique, which = np.unique(shifts, return_inverse=True)
     dl0 = dl_ds * speed_mps  # lateral velocity
     lateral = np.stack([quintic_lateral(l0, dl0, u * lane_width_m, lane_change_s, t) for u in unique])
-    return frenet_to_ego(ctx.reference, s, lateral[which.reshape(-1)])
+    return geo.frenet_to_xy(ctx.reference, s, lateral[which.reshape(-1)])
 
 
 def propose_escapes(
@@ -151,4 +136,4 @@ def propose_escapes(
     distance = escape_change_distance_m(speed_mps)
     lateral = np.stack([quintic_lateral(l0, dl_ds, p[1] * lane_width_m, distance, s[k] - s0)
                         for k, p in enumerate(profiles)])
-    return frenet_to_ego(ctx.reference, s, lateral)
+    return geo.frenet_to_xy(ctx.reference, s, lateral)

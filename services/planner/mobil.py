@@ -16,7 +16,8 @@ driver model (IDM), both as highway-env's own vehicles use them:
   brake harder than ``MAX_BRAKING_IMPOSED_MPS2``;
 * hysteresis: a lane change under way (the proposer's ``escape_side``) needs the safety
   criterion only, so that it is finished once begun instead of abandoned half-way when the
-  incentive dips below the threshold.
+  incentive dips below the threshold; so does any lane change out of a lane that ends
+  (``mandatory``, decided by the scorer from the lane geometry).
 
 Everything is measured in the ego lane's Frenet frame of the scoring context: an agent belongs
 to the lane whose centre its lateral offset is nearest, and gaps are centre-to-centre distances
@@ -56,12 +57,13 @@ def idm_accel(speed: np.ndarray | float, desired_speed: float, gap_m: np.ndarray
 
 def lane_changes_wanted(agents_pos: np.ndarray, agents_vel: np.ndarray, reference: np.ndarray,
                         lane_width_m: float, ego_speed_mps: float, desired_speed_mps: float,
-                        sides: np.ndarray, committed_side: int = 0) -> np.ndarray:
+                        sides: np.ndarray, committed_side: int = 0, mandatory: bool = False) -> np.ndarray:
     """For each side in ``sides`` (-1: the lane at −1 lane widths, +1: at +1), whether MOBIL
     wants the ego (at the origin, heading +x, ``ego_speed_mps``) to change into it. Agents
     ``agents_pos``, ``agents_vel`` (A, 2) ego frame; ``reference`` the ego lane's centreline.
     ``committed_side``: a lane change under way to that side needs the safety criterion only
-    (hysteresis: it is finished once begun, unless it became unsafe)."""
+    (hysteresis: it is finished once begun, unless it became unsafe); ``mandatory``: so does
+    every lane change (the ego's lane ends)."""
     sides = np.asarray(sides, dtype=int)
     if not len(agents_pos):
         s = lateral = speed = np.zeros(0)
@@ -92,6 +94,6 @@ def lane_changes_wanted(agents_pos: np.ndarray, agents_vel: np.ndarray, referenc
             j = int(np.argmax(np.where(behind, s, -np.inf)))
             a_follower = idm_accel(speed[j], desired_speed_mps, -s[j], ego_speed_mps)
         safe = min(a_new, a_follower) >= -MAX_BRAKING_IMPOSED_MPS2
-        incentive = a_new - a_now > MIN_GAIN_MPS2 or (side != 0 and side == committed_side)
+        incentive = a_new - a_now > MIN_GAIN_MPS2 or (side != 0 and (mandatory or side == committed_side))
         out[k] = bool(safe and incentive)
     return out

@@ -485,21 +485,48 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S,
 
 
 # ----------------------------------------------------------------------------- scorer
+#: An escape's lane must go on beside the ego's for 8 s of travel, within [40, 120] m (the sim
+#: reports lanes 130 m ahead): a lane that ends sooner (a merge's acceleration lane, 80 m) is no
+#: way out, and on a curved road (a roundabout) the ego lane's straight continuation leaves the
+#: road, so there are no escapes there. The ego's own lane ending that soon is a reason to leave it.
+ESCAPE_LANE_AHEAD_S = 8.0
+ESCAPE_LANE_AHEAD_M = (40.0, 120.0)
+
+
+def lane_goes_on(ctx: ScoringContext, side: int) -> bool:
+    """Whether the lane ``side`` lane widths from the ego's (0: its own) lies on the road all along
+    the next 8 s of travel (40–120 m), checked every 10 m at its centre."""
+    if not ctx.lanes:
+        return False
+    ahead = float(np.clip(ESCAPE_LANE_AHEAD_S * ctx.ego_speed_mps, *ESCAPE_LANE_AHEAD_M))
+    (s0,), _ = geo.project_to_polyline(np.zeros((1, 2)), ctx.reference)
+    s = s0 + np.arange(10.0, ahead + 1e-6, 10.0)
+    centres = geo.frenet_to_xy(ctx.reference, s, np.full_like(s, side * ctx.lane_width_m))
+    dist = geo.distance_to_polylines(centres, ctx.lanes) - ctx.lane_half_widths[:, None]  # (L, P)
+    return bool((dist.min(axis=0) <= 0.0).all())
+
+
 def escapes_wanted(points: np.ndarray, ctx: ScoringContext, lateral: np.ndarray | None = None,
                    escape_side: int = 0) -> np.ndarray:
     """(E,) whether MOBIL wants the lane change of each escape candidate ``points`` (E, T, 2):
-    the lane on the side it moves to (``lateral``: its Frenet offsets with the origin first).
-    ``escape_side``: the side of a lane change under way (0: none), which needs MOBIL's safety
-    criterion only."""
+    the lane on the side it moves to (``lateral``: its Frenet offsets with the origin first),
+    which must go on ahead (:func:`lane_goes_on`). ``escape_side``: the side of a lane change
+    under way (0: none), which needs MOBIL's safety criterion only; so does every lane change
+    when the ego's own lane ends ahead."""
     lateral = frenet(points, ctx.reference)[1] if lateral is None else lateral
     sides = np.sign(lateral[:, -1] - lateral[:, 0]).astype(int)
-    if ctx.agents_pos is None:
-        pos = vel = np.zeros((0, 2))
-    else:
-        pos, vel = ctx.agents_pos, ctx.agents_vel
-    wanted = mobil.lane_changes_wanted(pos, vel, ctx.reference, ctx.lane_width_m, ctx.ego_speed_mps,
-                                       ctx.speed_max_mps, sides, committed_side=escape_side)
+    sides = np.array([side if side and lane_goes_on(ctx, side) else 0 for side in sides], dtype=int)
+    ends = bool(sides.any()) and not lane_goes_on(ctx, 0)  # the ego's lane ends: leave it where safe
+    wanted = mobil.lane_changes_wanted(*_agents_now(ctx), ctx.reference, ctx.lane_width_m, ctx.ego_speed_mps,
+                                       ctx.speed_max_mps, sides, committed_side=escape_side, mandatory=ends)
     return wanted & (sides != 0)
+
+
+def _agents_now(ctx: ScoringContext) -> tuple[np.ndarray, np.ndarray]:
+    """The agents' positions and velocities now (A, 2) each; empty without agents."""
+    if ctx.agents_pos is None:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    return ctx.agents_pos, ctx.agents_vel
 
 
 def _select(free: np.ndarray, total: np.ndarray, first: np.ndarray, clear: np.ndarray,
