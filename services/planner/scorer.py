@@ -10,7 +10,9 @@ current position (the ego-frame origin) prepended as the t = 0 sample.
 Scale (DESIGN.md): with raw units a colliding candidate could win on distance alone, so
 (1) the non-binary terms are normalised to be O(1), each by the normaliser named below, and
 (2) selection is lexicographic like PDM-Closed: collision-free candidates first; only when
-every candidate collides does the latest first contact win (ties by C_total).
+every candidate collides does the latest first contact win (ties by C_total). A learned set's
+escapes (lane changes, ``fts.ESCAPE_PROFILES``) are outside that choice: a collision-free one
+replaces it where MOBIL wants its lane change and the lane goes on (:func:`escapes_wanted`).
 
 Normalisers:
 * C_dis  — metres / (v_max · 1 s): 1.0 means the plan ends one second of travel short of
