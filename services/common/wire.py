@@ -141,6 +141,14 @@ class EpisodeSummary(msgspec.Struct, frozen=True):
             raise ValueError("EpisodeSummary counts must be non-negative")
 
 
+def candidate_kind(index: int, n: int, escape_count: int, fallback_count: int) -> str:
+    """Which part of a candidate set of ``n`` candidate ``index`` is: "own" (the proposer's),
+    "escape" (the ``escape_count`` after them) or "fallback" (the last ``fallback_count``)."""
+    if index >= n - fallback_count:
+        return "fallback"
+    return "escape" if index >= n - fallback_count - escape_count else "own"
+
+
 class PlanMessage(msgspec.Struct, frozen=True):
     """One planner cycle (10 Hz): every candidate, its cost breakdown and the choice.
 
@@ -168,13 +176,15 @@ class PlanMessage(msgspec.Struct, frozen=True):
     @property
     def fallback(self) -> bool:
         """The selected candidate is a fallback."""
-        return self.fallback_count > 0 and self.selected >= len(self.candidates) - self.fallback_count
+        return self._selected_kind() == "fallback"
 
     @property
     def escape(self) -> bool:
         """The selected candidate is an escape."""
-        end = len(self.candidates) - self.fallback_count
-        return end - self.escape_count <= self.selected < end
+        return self._selected_kind() == "escape"
+
+    def _selected_kind(self) -> str:
+        return candidate_kind(self.selected, len(self.candidates), self.escape_count, self.fallback_count)
 
     def __post_init__(self) -> None:
         _check_finite("PlanMessage", self.sim_time_s, self.cycle_latency_ms, self.dt_s)

@@ -14,6 +14,7 @@ from typing import Protocol
 import numpy as np
 
 from services.common.messages import Control, SceneState
+from services.common.wire import candidate_kind
 from services.planner import fts
 from services.planner.scorer import ScoreResult, ScoringContext, score
 from services.planner.tracker import TrackerConfig, track
@@ -36,8 +37,9 @@ class Proposer(Protocol):
 
     def propose(self, scene: SceneState, ctx: ScoringContext) -> np.ndarray: ...
 
-    def observe_selected(self, scene: SceneState, plan: np.ndarray) -> None:
-        """Told which plan was executed (history for temporally consistent planners)."""
+    def observe_selected(self, scene: SceneState, plan: np.ndarray, index: int | None = None) -> None:
+        """Told which plan was executed (history for temporally consistent planners): candidate
+        ``index`` of this cycle's set, or None for a plan that is none of them (their mean)."""
 
 
 class FixedTrajectorySet:
@@ -54,7 +56,7 @@ class FixedTrajectorySet:
     def propose(self, scene: SceneState, ctx: ScoringContext) -> np.ndarray:
         return fts.propose(ctx, scene.ego.speed_mps, lane_width_m=fts.ego_lane_width(scene))
 
-    def observe_selected(self, scene: SceneState, plan: np.ndarray) -> None:
+    def observe_selected(self, scene: SceneState, plan: np.ndarray, index: int | None = None) -> None:
         pass
 
 
@@ -102,14 +104,12 @@ class PlanningCycle:
             plan = candidates[result.selected]
         control = track(plan, scene.ego.speed_mps, step=scene.step, config=self.tracker,
                         accel_now_mps2=scene.ego.accel_mps2, yaw_rate_now_radps=scene.ego.yaw_rate_radps)
-        self.proposer.observe_selected(scene, plan)
+        self.proposer.observe_selected(scene, plan, None if self.average_candidates else result.selected)
         latency_ms = (time.perf_counter() - start) * 1000.0
-        n_own = len(candidates) - self.proposer.fallback_count - self.proposer.escape_count
-        fallback = result.selected >= len(candidates) - self.proposer.fallback_count
-        escape = n_own <= result.selected < len(candidates) - self.proposer.fallback_count
+        kind = None if self.average_candidates else candidate_kind(
+            result.selected, len(candidates), self.proposer.escape_count, self.proposer.fallback_count)
         return CycleResult(candidates, result, plan, control, latency_ms,
-                           fallback=bool(fallback and not self.average_candidates),
-                           escape=bool(escape and not self.average_candidates))
+                           fallback=kind == "fallback", escape=kind == "escape")
 
 
 def diffusion_options(args) -> dict:

@@ -184,7 +184,6 @@ class DiffusionProposer:
         self.fallback_count = len(fts.SAFETY_PROFILES) if safety_candidates else 0
         self.escape_count = len(fts.ESCAPE_PROFILES) if safety_candidates and escape_candidates else 0
         self._plans: dict[int, HistoryPlan] = {}  # step -> the plan selected at that step
-        self._escapes: np.ndarray | None = None  # this cycle's escape candidates (E, 6, 2)
         # lane change under way: (side, from lane, step begun, step last taken)
         self._escape: tuple[int, int, int, int] | None = None
 
@@ -192,7 +191,6 @@ class DiffusionProposer:
     def reset(self) -> None:
         """Forget the history and any lane change under way (a new episode)."""
         self._plans.clear()
-        self._escapes = None
         self._escape = None
 
     @property
@@ -212,29 +210,28 @@ class DiffusionProposer:
                 self._escape = None  # arrived in the next lane, or given up on
         return self.propose_from_features(featurize(scene, self.history_for(scene), self.spec), scene, ctx)
 
-    def observe_selected(self, scene: SceneState, plan: np.ndarray) -> None:
-        """Remember the executed plan (6, 2), ego frame of ``scene``, with that cycle's pose and time."""
+    def observe_selected(self, scene: SceneState, plan: np.ndarray, index: int | None = None) -> None:
+        """Remember the executed plan (6, 2), ego frame of ``scene``, with that cycle's pose and time;
+        ``index``: which of this cycle's candidates it is (None: none of them)."""
         ego = scene.ego
         self._plans[scene.step] = HistoryPlan(
             np.array(plan, dtype=np.float64), (ego.x_m, ego.y_m, ego.heading_rad), scene.sim_time_s
         )
-        self._track_escape(scene, plan)
+        self._track_escape(scene, index)
         oldest = scene.step - max(HISTORY_OFFSETS_STEPS) - (self.history_hold_steps - 1) - HISTORY_TOLERANCE_STEPS
         for step in [s for s in self._plans if s < oldest]:
             del self._plans[step]
 
     # ------------------------------------------------------------------ pieces
-    def _track_escape(self, scene: SceneState, plan: np.ndarray) -> None:
-        """An escape selected begins (or continues) a lane change to its side. One not selected
-        for a cycle or two (its margin touched a car for a moment) is still under way: it ends
-        after ``ESCAPE_GRACE_STEPS`` cycles without it, on arrival or after ``ESCAPE_MAX_STEPS``
-        (:meth:`propose`)."""
-        taken = [k for k, e in enumerate(self._escapes if self._escapes is not None else [])
-                 if np.array_equal(e, plan)]
-        self._escapes = None
-        if not taken:
+    def _track_escape(self, scene: SceneState, index: int | None) -> None:
+        """An escape selected (candidate ``index``) begins or continues a lane change to its side.
+        One not selected for a cycle or two (its margin touched a car for a moment) is still under
+        way: it ends after ``ESCAPE_GRACE_STEPS`` cycles without it, on arrival or after
+        ``ESCAPE_MAX_STEPS`` (:meth:`propose`)."""
+        k = -1 if index is None else index - self.n_anchors  # escape k follows the model's candidates
+        if not 0 <= k < self.escape_count:
             return
-        side = fts.ESCAPE_PROFILES[taken[0]][1]
+        side = fts.ESCAPE_PROFILES[k][1]
         if self._escape is None or self._escape[0] != side:
             self._escape = (side, scene.ego_lane, scene.step, scene.step)
         else:
@@ -275,6 +272,5 @@ class DiffusionProposer:
         speed, width = scene.ego.speed_mps, fts.ego_lane_width(scene)
         added = [fts.propose(ctx, speed, lane_width_m=width, profiles=fts.SAFETY_PROFILES)]
         if self.escape_count:
-            self._escapes = fts.propose_escapes(ctx, speed, lane_width_m=width)
-            added.insert(0, self._escapes)
+            added.insert(0, fts.propose_escapes(ctx, speed, lane_width_m=width))
         return np.concatenate([plans, *added], axis=0)

@@ -57,20 +57,23 @@ def idm_accel(speed: np.ndarray | float, desired_speed: float, gap_m: np.ndarray
 
 def lane_changes_wanted(agents_pos: np.ndarray, agents_vel: np.ndarray, reference: np.ndarray,
                         lane_width_m: float, ego_speed_mps: float, desired_speed_mps: float,
-                        sides: np.ndarray, committed_side: int = 0, mandatory: bool = False) -> np.ndarray:
+                        sides: np.ndarray, committed_side: int = 0, mandatory: bool = False,
+                        s_ego: float | None = None) -> np.ndarray:
     """For each side in ``sides`` (-1: the lane at −1 lane widths, +1: at +1), whether MOBIL
     wants the ego (at the origin, heading +x, ``ego_speed_mps``) to change into it. Agents
     ``agents_pos``, ``agents_vel`` (A, 2) ego frame; ``reference`` the ego lane's centreline.
     ``committed_side``: a lane change under way to that side needs the safety criterion only
     (hysteresis: it is finished once begun, unless it became unsafe); ``mandatory``: so does
-    every lane change (the ego's lane ends)."""
+    every lane change (the ego's lane ends). ``s_ego``: the ego's arc length on ``reference``,
+    when the caller has it."""
     sides = np.asarray(sides, dtype=int)
     if not len(agents_pos):
         s = lateral = speed = np.zeros(0)
     else:
         s, lateral, tangent = geo.project_to_polyline_with_tangent(np.asarray(agents_pos, float), reference)
         speed = np.einsum("ak,ak->a", np.asarray(agents_vel, float), tangent)
-    (s_ego,), _ = geo.project_to_polyline(np.zeros((1, 2)), reference)
+    if s_ego is None:
+        (s_ego,), _ = geo.project_to_polyline(np.zeros((1, 2)), reference)
     s = s - s_ego
     lane = np.rint(lateral / lane_width_m).astype(int) if len(lateral) else np.zeros(0, int)
 

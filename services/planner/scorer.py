@@ -157,9 +157,9 @@ class ScoringContext:
     speed_min_mps: float = 20.0
     speed_max_mps: float = 30.0
     #: The agents now (A, 2) and their velocities (A, 2), the ego's speed and its lane's width: what
-    #: the MOBIL gate of the escape candidates reads (``mobil``). None: no agents.
-    agents_pos: np.ndarray | None = None
-    agents_vel: np.ndarray | None = None
+    #: the MOBIL gate of the escape candidates reads (``mobil``).
+    agents_pos: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2)))
+    agents_vel: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2)))
     ego_speed_mps: float = 0.0
     lane_width_m: float = 4.0
 
@@ -498,37 +498,42 @@ ESCAPE_LANE_AHEAD_M = (40.0, 120.0)
 def lane_goes_on(ctx: ScoringContext, side: int) -> bool:
     """Whether the lane ``side`` lane widths from the ego's (0: its own) lies on the road all along
     the next 8 s of travel (40–120 m), checked every 10 m at its centre."""
+    return bool(_lanes_go_on(ctx, np.array([side]))[0])
+
+
+def _lanes_go_on(ctx: ScoringContext, sides: np.ndarray, s0: float | None = None) -> np.ndarray:
+    """:func:`lane_goes_on` for every side in ``sides`` at once (``s0``: the ego's arc length on
+    the reference, when the caller has it)."""
     if not ctx.lanes:
-        return False
+        return np.zeros(len(sides), dtype=bool)
+    if s0 is None:
+        (s0,), _ = geo.project_to_polyline(np.zeros((1, 2)), ctx.reference)
     ahead = float(np.clip(ESCAPE_LANE_AHEAD_S * ctx.ego_speed_mps, *ESCAPE_LANE_AHEAD_M))
-    (s0,), _ = geo.project_to_polyline(np.zeros((1, 2)), ctx.reference)
-    s = s0 + np.arange(10.0, ahead + 1e-6, 10.0)
-    centres = geo.frenet_to_xy(ctx.reference, s, np.full_like(s, side * ctx.lane_width_m))
-    dist = geo.distance_to_polylines(centres, ctx.lanes) - ctx.lane_half_widths[:, None]  # (L, P)
-    return bool((dist.min(axis=0) <= 0.0).all())
+    checks = s0 + np.arange(10.0, ahead + 1e-6, 10.0)  # (P,) every 10 m
+    s = np.broadcast_to(checks, (len(sides), len(checks)))
+    offsets = np.broadcast_to(np.asarray(sides, float)[:, None] * ctx.lane_width_m, s.shape)
+    centres = geo.frenet_to_xy(ctx.reference, s, offsets)  # (S, P, 2)
+    dist = geo.distance_to_polylines(centres, ctx.lanes) - ctx.lane_half_widths[:, None, None]  # (L, S, P)
+    return (dist.min(axis=0) <= 0.0).all(axis=1)
 
 
-def escapes_wanted(points: np.ndarray, ctx: ScoringContext, lateral: np.ndarray | None = None,
-                   escape_side: int = 0) -> np.ndarray:
+def escapes_wanted(points: np.ndarray, ctx: ScoringContext,
+                   frenet_sl: tuple[np.ndarray, np.ndarray] | None = None, escape_side: int = 0) -> np.ndarray:
     """(E,) whether MOBIL wants the lane change of each escape candidate ``points`` (E, T, 2):
-    the lane on the side it moves to (``lateral``: its Frenet offsets with the origin first),
-    which must go on ahead (:func:`lane_goes_on`). ``escape_side``: the side of a lane change
-    under way (0: none), which needs MOBIL's safety criterion only; so does every lane change
-    when the ego's own lane ends ahead."""
-    lateral = frenet(points, ctx.reference)[1] if lateral is None else lateral
+    the lane on the side it moves to (``frenet_sl``: :func:`frenet` of the points, when the caller
+    has it), which must go on ahead (:func:`lane_goes_on`). ``escape_side``: the side of a lane
+    change under way (0: none), which needs MOBIL's safety criterion only; so does every lane
+    change when the ego's own lane ends ahead."""
+    s, lateral = frenet(points, ctx.reference) if frenet_sl is None else frenet_sl
+    s_ego = float(s[0, 0])  # the origin comes first
     sides = np.sign(lateral[:, -1] - lateral[:, 0]).astype(int)
-    sides = np.array([side if side and lane_goes_on(ctx, side) else 0 for side in sides], dtype=int)
-    ends = bool(sides.any()) and not lane_goes_on(ctx, 0)  # the ego's lane ends: leave it where safe
-    wanted = mobil.lane_changes_wanted(*_agents_now(ctx), ctx.reference, ctx.lane_width_m, ctx.ego_speed_mps,
-                                       ctx.speed_max_mps, sides, committed_side=escape_side, mandatory=ends)
+    goes_on = _lanes_go_on(ctx, np.append(sides, 0), s_ego)  # the escapes' lanes, then the ego's own
+    sides = np.where(goes_on[:-1], sides, 0)
+    ends = bool(sides.any()) and not goes_on[-1]  # the ego's lane ends: leave it where safe
+    wanted = mobil.lane_changes_wanted(ctx.agents_pos, ctx.agents_vel, ctx.reference, ctx.lane_width_m,
+                                       ctx.ego_speed_mps, ctx.speed_max_mps, sides, committed_side=escape_side,
+                                       mandatory=ends, s_ego=s_ego)
     return wanted & (sides != 0)
-
-
-def _agents_now(ctx: ScoringContext) -> tuple[np.ndarray, np.ndarray]:
-    """The agents' positions and velocities now (A, 2) each; empty without agents."""
-    if ctx.agents_pos is None:
-        return np.zeros((0, 2)), np.zeros((0, 2))
-    return ctx.agents_pos, ctx.agents_vel
 
 
 def _select(free: np.ndarray, total: np.ndarray, first: np.ndarray, clear: np.ndarray,
@@ -597,7 +602,7 @@ def score(
     selected = _select(free, total, first, check.clear_waypoints(), own, ~escape)
     if escape_count and (escape & free).any():
         wanted = escape & free
-        wanted[escape] &= escapes_wanted(points[escape], ctx, sl[1][escape], escape_side)
+        wanted[escape] &= escapes_wanted(points[escape], ctx, (sl[0][escape], sl[1][escape]), escape_side)
         if wanted.any():
             selected = int(np.argmin(np.where(wanted, total, np.inf)))
     return ScoreResult(costs=costs, total=total, first_contact_s=first, selected=selected, weights=w)
