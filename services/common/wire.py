@@ -158,6 +158,8 @@ class PlanMessage(msgspec.Struct, frozen=True):
     control published, wall clock. ``fallback_count``: the last that many candidates are the
     proposer's fallbacks (braking members appended to a learned set; 0 for FTS). ``escape_count``:
     the that many candidates before the fallbacks are its escapes (MOBIL-gated lane changes).
+    ``back_off``: the ego executed a back-off this cycle (``planner.backoff``: straight backwards,
+    away from a car reversing into it), not candidate ``selected``.
     """
 
     step: int
@@ -172,6 +174,7 @@ class PlanMessage(msgspec.Struct, frozen=True):
     dt_s: float = 0.5
     fallback_count: int = 0
     escape_count: int = 0
+    back_off: bool = False
 
     @property
     def fallback(self) -> bool:

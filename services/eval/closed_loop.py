@@ -43,6 +43,7 @@ class EpisodeRecord:
     latencies_ms: list[float] = dataclasses.field(default_factory=list)
     fallbacks: int = 0  # cycles whose selected plan was a fallback (braking member)
     escapes: int = 0  # cycles whose selected plan was an escape (MOBIL-gated lane change)
+    back_offs: int = 0  # cycles that backed off from a car reversing into the ego (``planner.backoff``)
     crashed: bool = False
     offroad: bool = False
     steps: int = 0
@@ -107,6 +108,7 @@ def run_episode(
                 record.latencies_ms.append(result.latency_ms)
                 record.fallbacks += result.fallback
                 record.escapes += result.escape
+                record.back_offs += result.back_off
                 scene = sim.step(result.control)
             record.steps += 1
     finally:
@@ -147,6 +149,7 @@ def summarise_episode(record: EpisodeRecord, reference: EpisodeRecord | None) ->
         "temporal_consistency_m": tc,
         "fallback_rate": record.fallbacks / len(record.plans) if record.plans else float("nan"),
         "escape_rate": record.escapes / len(record.plans) if record.plans else float("nan"),
+        "back_off_rate": record.back_offs / len(record.plans) if record.plans else float("nan"),
         "planner_latency_ms": lat,
     }
 
@@ -174,6 +177,7 @@ def aggregate(scenario: str, planner: str, episodes: list[dict], latencies: list
         "temporal_consistency_m": _nanmean([e["temporal_consistency_m"] for e in episodes]),
         "fallback_rate": _nanmean([e.get("fallback_rate", float("nan")) for e in episodes]),
         "escape_rate": _nanmean([e.get("escape_rate", float("nan")) for e in episodes]),
+        "back_off_rate": _nanmean([e.get("back_off_rate", float("nan")) for e in episodes]),
         "planner_latency_ms": M.percentiles(latencies),
         "per_episode": episodes,
     }

@@ -3,8 +3,8 @@
     comdrive eval --open-loop --planner diffusion --data data/expert --out results/ol.json
 
 For every sampled step of the TEST split the planner proposes candidates, DATS picks one
-(the candidates' mean for ``diffusion-avg``), and the selected plan is compared with what really
-happened:
+(the candidates' mean for ``diffusion-avg``; the back-off where the planning cycle would back
+off, ``planner.backoff``), and the selected plan is compared with what really happened:
 
 * L2 at 1 s / 2 s / 3 s: distance (m) between the selected plan and the expert's future at
   waypoints 2, 4, 6 (0.5 s apart), and the average of the three;
@@ -57,7 +57,7 @@ from services.common import geometry as geo
 from services.eval import metrics as M
 from services.eval.collect import SCENARIO_NAMES, ExpertSample, expert_samples
 from services.planner.diffusion.features import HISTORY_OFFSETS_STEPS
-from services.planner.core import make_proposer
+from services.planner.core import executed_plan, make_proposer
 from services.planner.scorer import ScoringContext, ego_boxes, score
 
 log = logging.getLogger(__name__)
@@ -269,7 +269,7 @@ def run_open_loop(
             else:
                 candidates = proposer.propose_from_features(sample.features, sample.scene, ctx)
             result = score(candidates, ctx, fallback_count=proposer.fallback_count, escape_count=proposer.escape_count)
-            plan = candidates.mean(axis=0) if average else candidates[result.selected]
+            plan = executed_plan(sample.scene, candidates, result.selected, average)[0]
             m = sample_metrics(plan, sample)
             expert = sample_metrics(sample.target, sample)["collision"]
             if sample.step < warmup_steps:

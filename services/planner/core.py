@@ -16,6 +16,7 @@ import numpy as np
 from services.common.messages import Control, SceneState
 from services.common.wire import candidate_kind
 from services.planner import fts
+from services.planner.backoff import back_off_plan
 from services.planner.scorer import ScoreResult, ScoringContext, score
 from services.planner.tracker import TrackerConfig, track
 
@@ -69,6 +70,7 @@ class CycleResult:
     latency_ms: float
     fallback: bool = False  # the selected candidate is one of the proposer's fallbacks
     escape: bool = False  # the selected candidate is one of the proposer's escapes
+    back_off: bool = False  # the plan is a back-off (``backoff.back_off_plan``), not the selected candidate
 
 
 class PlanningCycle:
@@ -98,18 +100,29 @@ class PlanningCycle:
         candidates = self.proposer.propose(scene, ctx)
         result = score(candidates, ctx, weights, style, fallback_count=self.proposer.fallback_count,
                        escape_count=self.proposer.escape_count, escape_side=self.proposer.escape_side)
-        if self.average_candidates:
-            plan = candidates.mean(axis=0)
-        else:
-            plan = candidates[result.selected]
+        plan, index, backwards = executed_plan(scene, candidates, result.selected, self.average_candidates)
         control = track(plan, scene.ego.speed_mps, step=scene.step, config=self.tracker,
-                        accel_now_mps2=scene.ego.accel_mps2, yaw_rate_now_radps=scene.ego.yaw_rate_radps)
-        self.proposer.observe_selected(scene, plan, None if self.average_candidates else result.selected)
+                        accel_now_mps2=scene.ego.accel_mps2, yaw_rate_now_radps=scene.ego.yaw_rate_radps,
+                        reverse=backwards)
+        self.proposer.observe_selected(scene, plan, index)
         latency_ms = (time.perf_counter() - start) * 1000.0
-        kind = None if self.average_candidates else candidate_kind(
-            result.selected, len(candidates), self.proposer.escape_count, self.proposer.fallback_count)
-        return CycleResult(candidates, result, plan, control, latency_ms,
-                           fallback=kind == "fallback", escape=kind == "escape")
+        kind = None if index is None else candidate_kind(
+            index, len(candidates), self.proposer.escape_count, self.proposer.fallback_count)
+        return CycleResult(candidates, result, plan, control, latency_ms, fallback=kind == "fallback",
+                           escape=kind == "escape", back_off=backwards)
+
+
+def executed_plan(scene: SceneState, candidates: np.ndarray, selected: int,
+                  average: bool = False) -> tuple[np.ndarray, int | None, bool]:
+    """(plan, candidate index or None, backing off) of what a planning cycle executes: the
+    back-off where a car ahead reverses into the stopped ego (``backoff.back_off_plan``), else the
+    candidates' mean (``average``, the "DDIM Avg." ablation), else candidate ``selected``."""
+    backwards = back_off_plan(scene)
+    if backwards is not None:
+        return backwards, None, True
+    if average:
+        return candidates.mean(axis=0), None, False
+    return candidates[selected], selected, False
 
 
 def diffusion_options(args) -> dict:

@@ -88,6 +88,7 @@ class PlannerService:
                 planner=self.planner_name,
                 fallback_count=int(self.cycle.proposer.fallback_count),
                 escape_count=int(self.cycle.proposer.escape_count),
+                back_off=result.back_off,
             )
         )
 

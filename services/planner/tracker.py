@@ -16,7 +16,7 @@ waypoints carry a few centimetres of noise; without the limits that noise become
 several m/s³ at every step. Braking harder than ``hard_brake_mps2`` is safety, not comfort: the
 acceleration limit does not hold it back. The commanded acceleration is capped at
 ``max_accel_mps2`` (nuPlan's bound is 2.40 m/s²). At standstill the command never brakes: the
-sim would roll the car backwards.
+sim would roll the car backwards; only a back-off plan (``reverse``) rolls it back on purpose.
 """
 
 from __future__ import annotations
@@ -67,11 +67,14 @@ def track(
     config: TrackerConfig | None = None,
     accel_now_mps2: float | None = None,
     yaw_rate_now_radps: float | None = None,
+    reverse: bool = False,
 ) -> Control:
     """Control for ``plan`` (T, 2) ego frame, metres, waypoints ``config.dt_s`` apart.
 
     ``accel_now_mps2`` / ``yaw_rate_now_radps``: the ego's measured acceleration and yaw rate;
-    each one given switches on its rate limit (see the module docstring).
+    each one given switches on its rate limit (see the module docstring). ``reverse``: the plan is
+    a back-off (``backoff.back_off_plan``, straight backwards): the car may roll back at the plan's
+    speed, with the wheels straight.
     """
     cfg = config or TrackerConfig()
     plan = np.asarray(plan, dtype=float)
@@ -88,7 +91,7 @@ def track(
     seg_len = np.linalg.norm(np.diff(full, axis=0), axis=1)
     cum = np.concatenate([[0.0], np.cumsum(seg_len)])
     lookahead = max(cfg.lookahead_min_m, speed_mps * cfg.lookahead_time_s)
-    if cum[-1] < cfg.min_path_m:
+    if cum[-1] < cfg.min_path_m or reverse:
         steering = 0.0  # (nearly) standing still: a plan this short has no usable direction
     else:
         if lookahead > cum[-1]:  # extend the last segment
@@ -115,6 +118,6 @@ def track(
     # pull a speed below zero back up (highway-env integrates v += a·dt without a floor; the jerk
     # limit kept braking on at standstill and the ego rolled backwards at up to 5 m/s)
     floor = -speed_mps / cfg.control_dt_s
-    if accel < floor:
+    if accel < floor and not reverse:
         accel = float(min(floor, ACCEL_RANGE_MPS2[1], cfg.max_accel_mps2))
     return Control(step=step, accel_mps2=accel, steering_rad=steering)
