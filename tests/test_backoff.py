@@ -80,3 +80,16 @@ def test_planning_cycle_executes_the_back_off_and_reports_it():
     assert out.result.selected < len(out.candidates)  # the scorer's own choice is still reported
     calm = cycle.run(scene([agent(1, 7.0, 0.0)]))
     assert not calm.back_off and calm.plan[-1, 0] >= 0.0
+
+
+def test_plan_message_carries_the_back_off_over_the_wire():
+    from services.common.bus import decode, encode
+    from services.common.weights import base_weights
+    from services.common.wire import PlanMessage
+
+    out = PlanningCycle(FixedTrajectorySet()).run(scene([agent(1, 7.0, -1.0)]))
+    msg = PlanMessage(step=100, sim_time_s=10.0, candidates=[[tuple(p) for p in c] for c in out.candidates.tolist()],
+                      costs=out.result.as_lists(), selected=out.result.selected, weights=base_weights(),
+                      style="", cycle_latency_ms=out.latency_ms, planner="fts", back_off=out.back_off)
+    back = decode(PlanMessage, *encode(msg))
+    assert back.back_off and not back.fallback

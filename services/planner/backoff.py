@@ -10,10 +10,11 @@ brakes the car below standstill), so the ego stood still and was hit
 :func:`back_off_plan` is a reflex next to the scorer's choice (``PlanningCycle``). The ego must be
 (nearly) stopped and the car ahead in its lane must come backwards, closer than
 ``TRIGGER_GAP_M`` bumper to bumper. The ego then backs straight off at that car's speed (faster
-when the gap is already short), up to ``MAX_SPEED_MPS``, or slower (``SPEED_SHARES``), as long as the road behind stays free
-over the next ``REAR_CHECK_S``: every agent behind in the ego's path, predicted to follow the ego
-by IDM as highway-env's vehicles do (but never to roll back further than it already does), stays
-``REAR_GAP_M`` behind the ego's rear bumper. Otherwise it stands still as before.
+when the gap is already short), up to ``MAX_SPEED_MPS``, or at a share of it (``SPEED_SHARES``):
+the fastest at which every agent behind in the ego's path, predicted to follow the ego by IDM as
+highway-env's vehicles do (but never to roll back faster than it already does), stays
+``REAR_GAP_M`` behind the ego's rear bumper over the next ``REAR_CHECK_S``. Where none is, it
+stands still as before.
 """
 
 from __future__ import annotations
@@ -35,8 +36,8 @@ CLOSE_GAP_M = 2.5
 CLOSE_GAIN_PER_S = 0.5
 MAX_SPEED_MPS = 2.0
 #: Every agent behind must stay this far from the ego's rear bumper (m) over the next
-#: ``REAR_CHECK_S``: the reflex is decided again every cycle, and stopping from the back-off
-#: speed takes well under that.
+#: ``REAR_CHECK_S`` (the reflex is decided again every 0.1 s cycle; the gap is the room left to
+#: stop in: from 2 m/s the tracker stops the car within 1.1 s and 1.0 m).
 REAR_GAP_M = 2.0
 REAR_CHECK_S = 1.0
 #: Where the road behind does not allow the wanted back-off speed, these shares of it are tried in
