@@ -405,3 +405,28 @@ def test_waypoint_spacing_is_half_a_second():
 def test_bad_candidate_shape_is_rejected():
     with pytest.raises(ValueError, match="shape"):
         S.score(np.zeros((6, 2)), road_ctx())
+
+
+def test_opening_gap_tier_follows_a_faster_car_closely_instead_of_braking_hard():
+    # highway-env's spawn: a car 15 m ahead (centre to centre) at 20 m/s, the ego at 14 m/s; holding
+    # 14 m/s keeps 5+ m bumper to bumper but not the full 2 m + 1 s·v margin
+    hold, brake = straight(14.0), straight(14.0, accel=-7.0)
+    pts = np.stack([hold, brake])
+    ctx = road_ctx(agents=[(15.0, 0.0, 20.0)], ego_speed=14.0)
+    assert S.collision_check(hold[None], ctx).c_coll[0] == 1.0  # the full margin is violated
+    result = S.score(pts, ctx, fallback_count=1)
+    assert result.selected == 0 and result.margin_tier == 1
+    # a car as fast as the ego, or slower, keeps the full margin: the fallback brakes
+    for vx in (14.0, 10.0):
+        result = S.score(pts, road_ctx(agents=[(15.0, 0.0, vx)], ego_speed=14.0), fallback_count=1)
+        assert result.selected == 1 and result.margin_tier == 0
+    # bare contact with the faster car is still a collision at every tier
+    into = straight(25.0)
+    result = S.score(np.stack([into, brake]), road_ctx(agents=[(8.0, 0.0, 20.0)], ego_speed=14.0), fallback_count=1)
+    assert result.selected == 1
+
+
+def test_a_free_own_candidate_needs_no_narrower_margin():
+    ctx = road_ctx(agents=[(80.0, 0.0, 20.0)], ego_speed=14.0)
+    result = S.score(np.stack([straight(14.0), straight(14.0, accel=-7.0)]), ctx, fallback_count=1)
+    assert result.selected == 0 and result.margin_tier == 0

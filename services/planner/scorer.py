@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
+from typing import NamedTuple
 
 import numpy as np
 
@@ -64,6 +65,26 @@ DIS_NORMALISER_S = 1.0
 MARGIN_D0_M = 2.0
 MARGIN_TIME_GAP_S = 1.0
 MARGIN_LATERAL_M = 0.2
+
+
+class Margin(NamedTuple):
+    """The collision margin ahead of the ego box: ``d0_m + time_gap_s · v`` (v: the ego's speed at
+    the waypoint). ``opening``: without the time gap towards an agent pulling away, i.e. faster
+    along the ego's heading than the ego by more than ``OPENING_MPS``."""
+
+    d0_m: float
+    time_gap_s: float
+    opening: bool = False
+
+
+OPENING_MPS = 0.5
+#: Margin tiers, widest first. When no own candidate keeps the full margin, the cheapest own one
+#: that keeps the next one is taken before any braking fallback (``score``). The time gap is there
+#: to leave room to brake; towards a car pulling away from the ego it is not needed, and
+#: highway-env spawns cars 10 to 15 m apart with the one ahead often faster: there no learned
+#: candidate kept the full margin, and the ego took the hardest braking member where the expert
+#: eases off (README, "Margin tiers").
+MARGIN_TIERS: tuple[Margin, ...] = (Margin(MARGIN_D0_M, MARGIN_TIME_GAP_S), Margin(MARGIN_D0_M, MARGIN_TIME_GAP_S, opening=True))
 #: Off-road, as the sim counts it: the ego centre further than half a lane width from every lane
 #: centreline (highway-env's ``on_road``). Edge margin: a waypoint whose centre lies within this of
 #: the road's OUTER edge violates the margin (C_coll = 1), as the inflated box does for agents. An
@@ -224,6 +245,9 @@ class ScoreResult:
     first_contact_s: np.ndarray  # (N,) time of first bare contact/off-road/unreachable waypoint, inf if none
     selected: int
     weights: dict[str, float]
+    #: Index in ``MARGIN_TIERS`` of the margin the selected candidate keeps where it is an own
+    #: candidate taken at a narrower margin than the full one; 0 otherwise.
+    margin_tier: int = 0
 
     def as_lists(self) -> dict[str, list[float]]:
         out = {name: [float(v) for v in values] for name, values in self.costs.items()}
@@ -320,9 +344,10 @@ Box = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 def _box_params(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.ndarray], length_m: float,
-                width_m: float, inflate: bool) -> Box:
+                width_m: float, inflate: bool, margin: Margin | None = None) -> Box:
     heading, unit, speed = poses
-    front = MARGIN_D0_M + MARGIN_TIME_GAP_S * speed if inflate else np.zeros_like(speed)  # (N, T)
+    m = margin or MARGIN_TIERS[0]
+    front = m.d0_m + m.time_gap_s * speed if inflate else np.zeros_like(speed)  # (N, T)
     # shift the centre forward by half the margin so only the front grows
     center = points + (front / 2)[..., None] * unit
     width = np.full_like(front, width_m + (2 * MARGIN_LATERAL_M if inflate else 0.0))
@@ -330,12 +355,14 @@ def _box_params(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.ndar
 
 
 def _margin_box_params(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.ndarray],
-                       length_m: float, width_m: float, lane_heading: np.ndarray | None) -> Box:
+                       length_m: float, width_m: float, lane_heading: np.ndarray | None,
+                       margin: Margin | None = None) -> Box:
     """The inflated ego boxes (each part (N, T)): the bare box's bounding box in the lane's direction at
     each waypoint (``lane_heading`` (N, T); None: the plan's own heading), grown by the lateral
     margin each side and by the gap ``d0 + τ·v`` ahead along that direction. It contains the bare box."""
+    m = margin or MARGIN_TIERS[0]
     if lane_heading is None:
-        return _box_params(points, poses, length_m, width_m, True)
+        return _box_params(points, poses, length_m, width_m, True, m)
     heading, _, speed = poses
     turn = np.abs(geo.wrap_angle(heading - lane_heading))
     aligned = turn < MARGIN_ALIGN_MAX_RAD
@@ -344,7 +371,7 @@ def _margin_box_params(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, 
     c, s = np.cos(turn), np.sin(turn)
     half_length = 0.5 * (length_m * c + width_m * s)
     half_width = 0.5 * (length_m * s + width_m * c) + MARGIN_LATERAL_M
-    front = MARGIN_D0_M + MARGIN_TIME_GAP_S * speed
+    front = m.d0_m + m.time_gap_s * speed
     unit = np.stack([np.cos(box_heading), np.sin(box_heading)], -1)
     center = points + (front / 2)[..., None] * unit
     return center, box_heading, 2 * half_length + front, 2 * half_width
@@ -450,9 +477,12 @@ def inside_turning_circle(points: np.ndarray, radius_m: float = MIN_TURN_RADIUS_
 
 
 def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S,
-                    frenet_sl: tuple[np.ndarray, np.ndarray] | None = None) -> CollisionCheck:
-    """Box overlap (inflated and bare) against the predicted agents, off-road and reversal tests.
-    ``frenet_sl``: :func:`frenet` of the points on ``ctx.reference``, when the caller has it."""
+                    frenet_sl: tuple[np.ndarray, np.ndarray] | None = None,
+                    margin: Margin | None = None) -> CollisionCheck:
+    """Box overlap (inflated by ``margin``, default the full one, and bare) against the predicted
+    agents, off-road and reversal tests. ``frenet_sl``: :func:`frenet` of the points on
+    ``ctx.reference``, when the caller has it."""
+    margin = margin or MARGIN_TIERS[0]
     n, t = points.shape[:2]
     segments = _segments(points)  # shared by the ego boxes and the reversal test
     margin_hit = np.zeros((n, t), dtype=bool)
@@ -468,8 +498,13 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S,
         if ctx.lanes:
             lane_heading = lane_headings(points, ctx.reference,
                                          None if frenet_sl is None else frenet_sl[0][:, 1:])
-        inflated = _margin_box_params(points, poses, ctx.ego_length_m, ctx.ego_width_m, lane_heading)
-        hit = geo.oriented_boxes_overlap(*(p[:, None] for p in inflated), *agents)  # (N, A, T)
+        heading, unit, speed = (p[:, None] for p in poses)  # (N, 1, T[, 2])
+        if margin.opening:  # no time gap to an agent faster along the ego's heading than the ego
+            along = np.einsum("nitk,atk->nat", unit, np.gradient(ctx.agents_future, dt_s, axis=1))
+            speed = np.where(along > speed + OPENING_MPS, 0.0, speed)  # (N, A, T)
+        inflated = _margin_box_params(points[:, None], (heading, unit, speed), ctx.ego_length_m, ctx.ego_width_m,
+                                      None if lane_heading is None else lane_heading[:, None], margin)
+        hit = geo.oriented_boxes_overlap(*inflated, *agents)  # (N, A, T)
         touch = np.zeros_like(hit)
         if hit.any():  # the bare box lies inside the inflated one: it counts only where that hit
             bare = _box_params(points, poses, ctx.ego_length_m, ctx.ego_width_m, False)
@@ -599,10 +634,26 @@ def score(
     index = np.arange(n)
     own = index < n - fallback_count - escape_count
     escape = ~own & (index < n - fallback_count)
-    selected = _select(free, total, first, check.clear_waypoints(), own, ~escape)
+    selected, tier = _select(free, total, first, check.clear_waypoints(), own, ~escape), 0
+    if not (free & own).any():
+        selected, tier = _narrower_margin(points, ctx, dt_s, sl, own, total, selected)
     if escape_count and (escape & free).any():
         wanted = escape & free
         wanted[escape] &= escapes_wanted(points[escape], ctx, (sl[0][escape], sl[1][escape]), escape_side)
         if wanted.any():
-            selected = int(np.argmin(np.where(wanted, total, np.inf)))
-    return ScoreResult(costs=costs, total=total, first_contact_s=first, selected=selected, weights=w)
+            selected, tier = int(np.argmin(np.where(wanted, total, np.inf))), 0
+    return ScoreResult(costs=costs, total=total, first_contact_s=first, selected=selected, weights=w,
+                       margin_tier=tier)
+
+
+def _narrower_margin(points: np.ndarray, ctx: ScoringContext, dt_s: float,
+                     sl: tuple[np.ndarray, np.ndarray], own: np.ndarray, total: np.ndarray,
+                     selected: int) -> tuple[int, int]:
+    """(candidate, tier): the cheapest ``own`` candidate free at the widest of the narrower
+    ``MARGIN_TIERS``, else (``selected``, 0)."""
+    index = np.flatnonzero(own)
+    for tier, margin in enumerate(MARGIN_TIERS[1:], start=1):
+        free = collision_check(points[own], ctx, dt_s, (sl[0][own], sl[1][own]), margin).c_coll == 0
+        if free.any():
+            return int(index[np.argmin(np.where(free, total[own], np.inf))]), tier
+    return selected, 0
