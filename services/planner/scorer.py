@@ -84,7 +84,8 @@ OPENING_MPS = 0.5
 #: highway-env spawns cars 10 to 15 m apart with the one ahead often faster: there no learned
 #: candidate kept the full margin, and the ego took the hardest braking member where the expert
 #: eases off (README, "Margin tiers").
-MARGIN_TIERS: tuple[Margin, ...] = (Margin(MARGIN_D0_M, MARGIN_TIME_GAP_S), Margin(MARGIN_D0_M, MARGIN_TIME_GAP_S, opening=True))
+MARGIN_TIERS: tuple[Margin, ...] = (Margin(MARGIN_D0_M, MARGIN_TIME_GAP_S),
+                                    Margin(MARGIN_D0_M, MARGIN_TIME_GAP_S, opening=True))
 #: Off-road, as the sim counts it: the ego centre further than half a lane width from every lane
 #: centreline (highway-env's ``on_road``). Edge margin: a waypoint whose centre lies within this of
 #: the road's OUTER edge violates the margin (C_coll = 1), as the inflated box does for agents. An
@@ -598,9 +599,10 @@ def score(
 
     The candidates are the proposer's own, then ``escape_count`` escapes, then ``fallback_count``
     fallbacks (braking members appended to a learned set). Selection is lexicographic over the own
-    and fallback candidates: the cheapest collision-free own one, else the cheapest collision-free
-    fallback, else the tie-break over all of them (latest bare contact, then most violation-free
-    waypoints, then the cheapest). A collision-free escape whose lane change MOBIL wants
+    and fallback candidates: the cheapest collision-free own one, else the cheapest own one free at
+    the widest narrower margin (``MARGIN_TIERS``; the result's ``margin_tier``), else the cheapest
+    collision-free fallback, else the tie-break over all of them (latest bare contact, then most
+    violation-free waypoints, then the cheapest). A collision-free escape whose lane change MOBIL wants
     (:func:`escapes_wanted`; ``escape_side``: the side of one under way) then replaces that choice
     (the cheapest such escape).
     """
