@@ -345,10 +345,9 @@ Box = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 def _box_params(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.ndarray], length_m: float,
-                width_m: float, inflate: bool, margin: Margin | None = None) -> Box:
+                width_m: float, inflate: bool, margin: Margin = MARGIN_TIERS[0]) -> Box:
     heading, unit, speed = poses
-    m = margin or MARGIN_TIERS[0]
-    front = m.d0_m + m.time_gap_s * speed if inflate else np.zeros_like(speed)  # (N, T)
+    front = margin.d0_m + margin.time_gap_s * speed if inflate else np.zeros_like(speed)  # (N, T)
     # shift the centre forward by half the margin so only the front grows
     center = points + (front / 2)[..., None] * unit
     width = np.full_like(front, width_m + (2 * MARGIN_LATERAL_M if inflate else 0.0))
@@ -357,13 +356,12 @@ def _box_params(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.ndar
 
 def _margin_box_params(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, np.ndarray],
                        length_m: float, width_m: float, lane_heading: np.ndarray | None,
-                       margin: Margin | None = None) -> Box:
+                       margin: Margin = MARGIN_TIERS[0]) -> Box:
     """The inflated ego boxes (each part (N, T)): the bare box's bounding box in the lane's direction at
     each waypoint (``lane_heading`` (N, T); None: the plan's own heading), grown by the lateral
     margin each side and by the gap ``d0 + τ·v`` ahead along that direction. It contains the bare box."""
-    m = margin or MARGIN_TIERS[0]
     if lane_heading is None:
-        return _box_params(points, poses, length_m, width_m, True, m)
+        return _box_params(points, poses, length_m, width_m, True, margin)
     heading, _, speed = poses
     turn = np.abs(geo.wrap_angle(heading - lane_heading))
     aligned = turn < MARGIN_ALIGN_MAX_RAD
@@ -372,7 +370,7 @@ def _margin_box_params(points: np.ndarray, poses: tuple[np.ndarray, np.ndarray, 
     c, s = np.cos(turn), np.sin(turn)
     half_length = 0.5 * (length_m * c + width_m * s)
     half_width = 0.5 * (length_m * s + width_m * c) + MARGIN_LATERAL_M
-    front = m.d0_m + m.time_gap_s * speed
+    front = margin.d0_m + margin.time_gap_s * speed
     unit = np.stack([np.cos(box_heading), np.sin(box_heading)], -1)
     center = points + (front / 2)[..., None] * unit
     return center, box_heading, 2 * half_length + front, 2 * half_width
@@ -477,13 +475,27 @@ def inside_turning_circle(points: np.ndarray, radius_m: float = MIN_TURN_RADIUS_
     return np.logical_or.accumulate(gap < radius_m - tolerance_m, axis=-1)
 
 
+def _margin_hits(points: np.ndarray, ctx: ScoringContext, poses: tuple[np.ndarray, np.ndarray, np.ndarray],
+                 lane_heading: np.ndarray | None, margin: Margin, dt_s: float) -> np.ndarray:
+    """(N, A, T): the ego box inflated by ``margin`` at each waypoint of ``points`` (N, T, 2) overlaps
+    agent a's predicted box (``poses``: :func:`_ego_poses`; ``lane_heading``: :func:`lane_headings`
+    or None)."""
+    agents = (ctx.agents_future[None], ctx.agents_heading[None, :, None],
+              ctx.agents_length[None, :, None], ctx.agents_width[None, :, None])  # (1, A, T)
+    heading, unit, speed = (p[:, None] for p in poses)  # (N, 1, T[, 2])
+    if margin.opening:  # no time gap to an agent faster along the ego's heading than the ego
+        along = np.einsum("nitk,atk->nat", unit, np.gradient(ctx.agents_future, dt_s, axis=1))
+        speed = np.where(along > speed + OPENING_MPS, 0.0, speed)  # (N, A, T)
+    inflated = _margin_box_params(points[:, None], (heading, unit, speed), ctx.ego_length_m, ctx.ego_width_m,
+                                  None if lane_heading is None else lane_heading[:, None], margin)
+    return geo.oriented_boxes_overlap(*inflated, *agents)
+
+
 def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S,
-                    frenet_sl: tuple[np.ndarray, np.ndarray] | None = None,
-                    margin: Margin | None = None) -> CollisionCheck:
-    """Box overlap (inflated by ``margin``, default the full one, and bare) against the predicted
-    agents, off-road and reversal tests. ``frenet_sl``: :func:`frenet` of the points on
-    ``ctx.reference``, when the caller has it."""
-    margin = margin or MARGIN_TIERS[0]
+                    frenet_sl: tuple[np.ndarray, np.ndarray] | None = None) -> CollisionCheck:
+    """Box overlap (inflated by the full margin, and bare) against the predicted agents, off-road
+    and reversal tests. ``frenet_sl``: :func:`frenet` of the points on ``ctx.reference``, when the
+    caller has it."""
     n, t = points.shape[:2]
     segments = _segments(points)  # shared by the ego boxes and the reversal test
     margin_hit = np.zeros((n, t), dtype=bool)
@@ -491,24 +503,17 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S,
     offroad = np.zeros((n, t), dtype=bool)
     edge_hit = np.zeros((n, t), dtype=bool)
     if ctx.agents_future.shape[0]:
-        # agents (1, A, T) against the ego at each candidate's waypoints (N, 1, T)
-        agents = (ctx.agents_future[None], ctx.agents_heading[None, :, None],
-                  ctx.agents_length[None, :, None], ctx.agents_width[None, :, None])
         poses = _ego_poses(*segments, dt_s)
         lane_heading = None
         if ctx.lanes:
             lane_heading = lane_headings(points, ctx.reference,
                                          None if frenet_sl is None else frenet_sl[0][:, 1:])
-        heading, unit, speed = (p[:, None] for p in poses)  # (N, 1, T[, 2])
-        if margin.opening:  # no time gap to an agent faster along the ego's heading than the ego
-            along = np.einsum("nitk,atk->nat", unit, np.gradient(ctx.agents_future, dt_s, axis=1))
-            speed = np.where(along > speed + OPENING_MPS, 0.0, speed)  # (N, A, T)
-        inflated = _margin_box_params(points[:, None], (heading, unit, speed), ctx.ego_length_m, ctx.ego_width_m,
-                                      None if lane_heading is None else lane_heading[:, None], margin)
-        hit = geo.oriented_boxes_overlap(*inflated, *agents)  # (N, A, T)
+        hit = _margin_hits(points, ctx, poses, lane_heading, MARGIN_TIERS[0], dt_s)  # (N, A, T)
         touch = np.zeros_like(hit)
         if hit.any():  # the bare box lies inside the inflated one: it counts only where that hit
             bare = _box_params(points, poses, ctx.ego_length_m, ctx.ego_width_m, False)
+            agents = (ctx.agents_future[None], ctx.agents_heading[None, :, None],
+                      ctx.agents_length[None, :, None], ctx.agents_width[None, :, None])
             touch = hit & geo.oriented_boxes_overlap(*(p[:, None] for p in bare), *agents)
         margin_hit = hit.any(axis=1)  # (N, T)
         contact = touch.any(axis=1)
@@ -638,7 +643,7 @@ def score(
     escape = ~own & (index < n - fallback_count)
     selected, tier = _select(free, total, first, check.clear_waypoints(), own, ~escape), 0
     if not (free & own).any():
-        selected, tier = _narrower_margin(points, ctx, dt_s, sl, own, total, selected)
+        selected, tier = _narrower_margin(points, ctx, dt_s, sl, check, own, total, selected)
     if escape_count and (escape & free).any():
         wanted = escape & free
         wanted[escape] &= escapes_wanted(points[escape], ctx, (sl[0][escape], sl[1][escape]), escape_side)
@@ -648,14 +653,20 @@ def score(
                        margin_tier=tier)
 
 
-def _narrower_margin(points: np.ndarray, ctx: ScoringContext, dt_s: float,
-                     sl: tuple[np.ndarray, np.ndarray], own: np.ndarray, total: np.ndarray,
-                     selected: int) -> tuple[int, int]:
+def _narrower_margin(points: np.ndarray, ctx: ScoringContext, dt_s: float, sl: tuple[np.ndarray, np.ndarray],
+                     check: CollisionCheck, own: np.ndarray, total: np.ndarray, selected: int) -> tuple[int, int]:
     """(candidate, tier): the cheapest ``own`` candidate free at the widest of the narrower
-    ``MARGIN_TIERS``, else (``selected``, 0)."""
+    ``MARGIN_TIERS``, else (``selected``, 0). Only the agent margin is checked again: every other
+    violation in ``check`` (bare contact, off-road, edge, reversing, turning circle) stands."""
+    if not ctx.agents_future.shape[0]:
+        return selected, 0  # no agents: every margin gives the same verdict
     index = np.flatnonzero(own)
+    pts = points[own]
+    poses = _ego_poses(*_segments(pts), dt_s)
+    lane_heading = lane_headings(pts, ctx.reference, sl[0][own][:, 1:]) if ctx.lanes else None
+    other = (check.contact | check.offroad | check.edge_hit | check.reverse | check.tight_turn)[own]  # (O, T)
     for tier, margin in enumerate(MARGIN_TIERS[1:], start=1):
-        free = collision_check(points[own], ctx, dt_s, (sl[0][own], sl[1][own]), margin).c_coll == 0
+        free = ~(_margin_hits(pts, ctx, poses, lane_heading, margin, dt_s).any(axis=1) | other).any(axis=1)
         if free.any():
             return int(index[np.argmin(np.where(free, total[own], np.inf))]), tier
     return selected, 0
