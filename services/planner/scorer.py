@@ -480,15 +480,19 @@ def _margin_hits(points: np.ndarray, ctx: ScoringContext, poses: tuple[np.ndarra
     """(N, A, T): the ego box inflated by ``margin`` at each waypoint of ``points`` (N, T, 2) overlaps
     agent a's predicted box (``poses``: :func:`_ego_poses`; ``lane_heading``: :func:`lane_headings`
     or None)."""
-    agents = (ctx.agents_future[None], ctx.agents_heading[None, :, None],
-              ctx.agents_length[None, :, None], ctx.agents_width[None, :, None])  # (1, A, T)
     heading, unit, speed = (p[:, None] for p in poses)  # (N, 1, T[, 2])
     if margin.opening:  # no time gap to an agent faster along the ego's heading than the ego
         along = np.einsum("nitk,atk->nat", unit, np.gradient(ctx.agents_future, dt_s, axis=1))
         speed = np.where(along > speed + OPENING_MPS, 0.0, speed)  # (N, A, T)
     inflated = _margin_box_params(points[:, None], (heading, unit, speed), ctx.ego_length_m, ctx.ego_width_m,
                                   None if lane_heading is None else lane_heading[:, None], margin)
-    return geo.oriented_boxes_overlap(*inflated, *agents)
+    return geo.oriented_boxes_overlap(*inflated, *_agent_boxes(ctx))
+
+
+def _agent_boxes(ctx: ScoringContext) -> Box:
+    """The agents' predicted boxes, shaped (1, A, T) to broadcast against the ego's (N, 1, T)."""
+    return (ctx.agents_future[None], ctx.agents_heading[None, :, None],
+            ctx.agents_length[None, :, None], ctx.agents_width[None, :, None])
 
 
 def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S,
@@ -512,9 +516,7 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S,
         touch = np.zeros_like(hit)
         if hit.any():  # the bare box lies inside the inflated one: it counts only where that hit
             bare = _box_params(points, poses, ctx.ego_length_m, ctx.ego_width_m, False)
-            agents = (ctx.agents_future[None], ctx.agents_heading[None, :, None],
-                      ctx.agents_length[None, :, None], ctx.agents_width[None, :, None])
-            touch = hit & geo.oriented_boxes_overlap(*(p[:, None] for p in bare), *agents)
+            touch = hit & geo.oriented_boxes_overlap(*(p[:, None] for p in bare), *_agent_boxes(ctx))
         margin_hit = hit.any(axis=1)  # (N, T)
         contact = touch.any(axis=1)
     if ctx.lanes:
