@@ -124,6 +124,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
         if split not in bars:
             bars[split] = tqdm(total=total, desc=f"collect {split}", unit="ep", file=sys.stderr)
         bars[split].update(1)
+        if bars[split].n >= total:
+            bars[split].close()  # its elapsed time is this split's, not the whole run's
 
     try:
         meta = collect(
@@ -230,9 +232,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("collect", help="expert rollouts → diffusion-planner dataset (seeds < 1000)")
     p.add_argument("--out", default="data/expert", help="output directory")
     p.add_argument("--scenarios", help="comma-separated (default: all five)")
-    p.add_argument("--train", type=int, default=80, help="train episodes per scenario (seeds 0-799)")
-    p.add_argument("--val", type=int, default=10, help="val episodes per scenario (seeds 800-899)")
-    p.add_argument("--test", type=int, default=10, help="test episodes per scenario (seeds 900-999)")
+    p.add_argument("--train", type=int, default=80, help="train episodes per scenario (seeds 0-799; 0 skips the split)")
+    p.add_argument("--val", type=int, default=10, help="val episodes per scenario (seeds 800-899; 0 skips)")
+    p.add_argument("--test", type=int, default=10, help="test episodes per scenario (seeds 900-999; 0 skips)")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     p.set_defaults(func=cmd_collect)
     return parser

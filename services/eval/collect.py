@@ -21,6 +21,7 @@ evaluation needs for the scorer's context); :func:`collect_episode` stacks them.
 On disk: ``DIR/{train,val,test}.npz`` (one dict of arrays per split) and ``DIR/meta.json``
 (scenarios, seed ranges, sample counts, the arrays' sha256). Splits are by seed: train
 0–799, val 800–899, test 900–999; evaluation uses seeds ≥ 1000. Deterministic per seed.
+A split asked with 0 episodes is not collected; its earlier file and meta entry stay.
 """
 
 from __future__ import annotations
@@ -201,6 +202,25 @@ def array_hash(arrays: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
+def _kept_splits(out_dir: Path, meta: dict, skipped: set[str]) -> dict:
+    """The entries of ``out_dir/meta.json`` for splits not collected now (asked with 0 episodes)
+    whose file is still there, when that meta has the same scenarios and history offsets; an
+    entry from another recipe is dropped (its split would not match the new ones)."""
+    path = out_dir / "meta.json"
+    if not skipped or not path.is_file():
+        return {}
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(old, dict) or not isinstance(old.get("splits"), dict):
+        return {}
+    if old.get("scenarios") != meta["scenarios"] or old.get("history_offsets_steps") != meta["history_offsets_steps"]:
+        log.warning("%s is from another recipe: its other splits are no longer listed", path)
+        return {}
+    return {s: e for s, e in old["splits"].items() if s in skipped and (out_dir / f"{s}.npz").is_file()}
+
+
 def collect(
     out_dir: Path,
     scenarios: Iterable[str],
@@ -213,9 +233,19 @@ def collect(
     for name in scenarios:
         if name not in SCENARIOS:
             raise ValueError(f"unknown scenario {name!r}; valid: {', '.join(SCENARIO_NAMES)}")
+    for split, n_eps in episodes_per_split.items():
+        if split not in SPLITS:
+            raise ValueError(f"unknown split {split!r}; valid: {', '.join(SPLITS)}")
+        if n_eps < 0:
+            raise ValueError(f"{split}: episodes must be >= 0, got {n_eps}")
+    if not any(episodes_per_split.values()):
+        raise ValueError("nothing to collect: every split has 0 episodes")
     out_dir.mkdir(parents=True, exist_ok=True)
     meta: dict = {"scenarios": scenarios, "history_offsets_steps": list(HISTORY_OFFSETS_STEPS), "splits": {}}
+    meta["splits"] = _kept_splits(out_dir, meta, {s for s, n in episodes_per_split.items() if n == 0})
     for split, n_eps in episodes_per_split.items():
+        if n_eps == 0:
+            continue  # not asked for: an earlier collection of it (same recipe) stays listed
         seeds = list(SPLITS[split])[:n_eps]
         jobs = [(sc, seed) for seed in seeds for sc in scenarios]
         chunks: list[dict[str, np.ndarray]] = []
