@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from services.common import geometry as geo
 from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
 from services.common.weights import BASE_WEIGHTS
 from services.planner import scorer as S
@@ -220,6 +221,23 @@ def test_escape_replaces_the_choice_only_where_mobil_wants_its_lane_change():
     assert result.costs["c_coll"][1] == 1.0 and result.selected == 0
 
 
+def test_an_own_lane_change_is_kept_over_the_escapes():
+    # the same blocked lane; the learned set already holds a free change into the left lane, a
+    # little slower than the escape profile (the escape would be cheaper): it stays chosen
+    blocked = [(60.0, 0.0, 0.0)]
+    ctx = road_ctx(agents=blocked, ego_speed=15.0)
+    own_left = lane_change(14.0, -4.0, duration=2.0)
+    escapes = np.stack([lane_change(15.0, -4.0), lane_change(15.0, 4.0)])
+    pts = np.concatenate([own_left[None], escapes])
+    result = S.score(pts, ctx, escape_count=2)
+    assert result.costs["c_coll"].tolist() == [0.0, 0.0, 0.0] and result.total[0] > result.total[1:].min()
+    assert S.escapes_wanted(escapes, ctx).tolist() == [True, True]
+    assert result.selected == 0
+    # a learned plan that only edges towards the line (1.5 m of a 4 m lane) still counts as staying
+    edging = lane_change(15.0, -1.5)
+    assert S.score(np.concatenate([edging[None], escapes]), ctx, escape_count=2).selected in (1, 2)
+
+
 def test_no_escape_into_a_lane_that_ends_or_is_not_there():
     ctx = road_ctx(agents=[(60.0, 0.0, 0.0)], ego_speed=15.0)
     pts = np.stack([lane_change(15.0, -4.0), lane_change(15.0, 4.0)])
@@ -332,6 +350,29 @@ def test_agent_prediction_ends_a_lane_change_in_the_next_lane():
     # no lanes: plain constant velocity
     fut = S.predict_agents(np.array([[0.0, 0.0]]), np.array([[20.0, -3.0]]), [], times)
     assert fut[0, -1] == pytest.approx([60.0, -9.0])
+
+
+def test_an_agent_at_a_junction_keeps_the_lane_it_drives_along():
+    # a road along +x and a lane crossing it at x = 20 along -y (a roundabout's entry, say);
+    # a car at 15 m/s along +x right where the two meet is nearer the crossing lane's centreline
+    road = np.stack([np.linspace(-50.0, 100.0, 30), np.zeros(30)], -1)
+    crossing = np.stack([np.full(20, 20.0), np.linspace(40.0, -40.0, 20)], -1)
+    fut = S.predict_agents(np.array([[20.0, 1.0]]), np.array([[15.0, 0.0]]), [road, crossing], T)
+    assert fut[0, -1] == pytest.approx([20.0 + 15.0 * 3.0, 1.0])  # on along the road, not standing
+    # one on the crossing lane, driving along it, is predicted along it
+    fut = S.predict_agents(np.array([[20.5, 5.0]]), np.array([[0.0, -10.0]]), [road, crossing], T)
+    assert fut[0, -1] == pytest.approx([20.5, -25.0])
+    # a car standing there has no direction: its nearest lane (the crossing one)
+    still = S._own_lanes(*geo.project_to_polylines_with_tangent(np.array([[20.0, 1.0]]), [road, crossing]),
+                         np.zeros((1, 2)), [road, crossing])
+    assert still.tolist() == [1]
+    # the crossing lane's straight extension past its end does not count as the lane: a car 10 m
+    # past the end of a short crossing lane, on it extended, belongs to the road beside it
+    stub = np.stack([np.full(5, 40.0), np.linspace(20.0, 10.0, 5)], -1)  # ends at y = 10
+    fut = S.predict_agents(np.array([[40.0, 0.5]]), np.array([[0.0, 0.0]]), [road, stub], T)
+    owners = S._own_lanes(*geo.project_to_polylines_with_tangent(np.array([[40.0, 0.5]]), [road, stub]),
+                          np.zeros((1, 2)), [road, stub])
+    assert owners.tolist() == [0] and fut[0, -1] == pytest.approx([40.0, 0.5])
 
 
 def test_context_from_a_scene_predicts_agents_in_the_ego_frame_with_lanes():
