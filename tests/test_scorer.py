@@ -233,6 +233,8 @@ def test_an_own_lane_change_is_kept_over_the_escapes():
     assert result.costs["c_coll"].tolist() == [0.0, 0.0, 0.0] and result.total[0] > result.total[1:].min()
     assert S.escapes_wanted(escapes, ctx).tolist() == [True, True]
     assert result.selected == 0
+    # an escape under way to that side (the proposer's escape_side) is finished as an escape
+    assert S.score(pts, ctx, escape_count=2, escape_side=-1).selected in (1, 2)
     # a learned plan that only edges towards the line (1.5 m of a 4 m lane) still counts as staying
     edging = lane_change(15.0, -1.5)
     assert S.score(np.concatenate([edging[None], escapes]), ctx, escape_count=2).selected in (1, 2)

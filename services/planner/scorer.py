@@ -13,7 +13,7 @@ Scale (DESIGN.md): with raw units a colliding candidate could win on distance al
 every candidate collides does the latest first contact win (ties by C_total). A learned set's
 escapes (lane changes, ``fts.ESCAPE_PROFILES``) are outside that choice: a collision-free one
 replaces it where MOBIL wants its lane change and the lane goes on (:func:`escapes_wanted`), and
-the choice itself stays in the ego's lane.
+the choice itself stays in the ego's lane (or an escape is under way).
 
 Normalisers:
 * C_dis  — metres / (v_max · 1 s): 1.0 means the plan ends one second of travel short of
@@ -647,11 +647,14 @@ def score(
     collision-free fallback, else the tie-break over all of them (latest bare contact, then most
     violation-free waypoints, then the cheapest). A collision-free escape whose lane change MOBIL wants
     (:func:`escapes_wanted`; ``escape_side``: the side of one under way) then replaces that choice
-    (the cheapest such escape), unless the choice already ends in another lane: the escapes are
-    there for a learned set that stays behind a blocked lane, and where a learned plan changes
-    lanes itself it follows the expert's timing better than the fixed escape profile (on the test
-    split, 8 of the 9 escapes taken had replaced a learned plan that changed lanes already; keeping
-    those plans cut these samples' L2 from 3.2 m to 0.75 m on average; README, "Escapes").
+    (the cheapest such escape), unless the choice already ends in another lane and no escape is
+    under way: the escapes are there for a learned set that stays behind a blocked lane, and where
+    a learned plan changes lanes itself it follows the expert's timing better than the fixed escape
+    profile (on the test split, 8 of the 9 escapes taken had replaced a learned plan that changed
+    lanes already; keeping those plans cut these samples' L2 from 3.2 m to 0.75 m on average). An
+    escape once begun is finished as an escape: handing it to a slower learned lane change half-way
+    lost the free lane in one dense episode (highway-5-2.5 seed 1006, 18.7 -> 15.1 m/s; README,
+    "Escapes").
     """
     points = np.asarray(points, dtype=float)
     if points.ndim != 3 or points.shape[-1] != 2 or points.shape[0] == 0:
@@ -686,7 +689,7 @@ def score(
     selected, tier = _select(free, total, first, check.clear_waypoints(), own, ~escape), 0
     if not (free & own).any():
         selected, tier = _narrower_margin(points, ctx, dt_s, sl, check, own, total, selected)
-    if escape_count and (escape & free).any() and not _changes_lane(sl[1][selected], ctx):
+    if escape_count and (escape & free).any() and (escape_side or not _changes_lane(sl[1][selected], ctx)):
         wanted = escape & free
         wanted[escape] &= escapes_wanted(points[escape], ctx, (sl[0][escape], sl[1][escape]), escape_side)
         if wanted.any():
