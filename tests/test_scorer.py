@@ -365,15 +365,17 @@ def test_an_agent_at_a_junction_keeps_the_lane_it_drives_along():
     fut = S.predict_agents(np.array([[20.5, 5.0]]), np.array([[0.0, -10.0]]), [road, crossing], T)
     assert fut[0, -1] == pytest.approx([20.5, -25.0])
     # a car standing there has no direction: its nearest lane (the crossing one)
-    still = S._own_lanes(*geo.project_to_polylines_with_tangent(np.array([[20.0, 1.0]]), [road, crossing]),
+    at = np.array([[20.0, 1.0]])
+    still = S._own_lanes(at, geo.project_to_polylines_with_tangent(at, [road, crossing])[2],
                          np.zeros((1, 2)), [road, crossing])
     assert still.tolist() == [1]
     # the crossing lane's straight extension past its end does not count as the lane: a car 10 m
     # past the end of a short crossing lane, on it extended, belongs to the road beside it
     stub = np.stack([np.full(5, 40.0), np.linspace(20.0, 10.0, 5)], -1)  # ends at y = 10
     fut = S.predict_agents(np.array([[40.0, 0.5]]), np.array([[0.0, 0.0]]), [road, stub], T)
-    owners = S._own_lanes(*geo.project_to_polylines_with_tangent(np.array([[40.0, 0.5]]), [road, stub]),
-                          np.zeros((1, 2)), [road, stub])
+    at = np.array([[40.0, 0.5]])
+    owners = S._own_lanes(at, geo.project_to_polylines_with_tangent(at, [road, stub])[2], np.zeros((1, 2)),
+                          [road, stub])
     assert owners.tolist() == [0] and fut[0, -1] == pytest.approx([40.0, 0.5])
 
 

@@ -246,11 +246,6 @@ def resample_polyline(polyline: np.ndarray, step_m: float) -> np.ndarray:
     return np.stack([np.interp(s, cum, poly[:, 0]), np.interp(s, cum, poly[:, 1])], axis=1)
 
 
-def polyline_length(polyline: np.ndarray) -> float:
-    """Arc length (m) of a polyline (M, 2)."""
-    return float(np.linalg.norm(np.diff(np.asarray(polyline, dtype=float), axis=0), axis=1).sum())
-
-
 def point_along_polyline(polyline: np.ndarray, s_m: float) -> np.ndarray:
     """The point at arc length ``s_m`` (clamped to the polyline)."""
     poly = np.asarray(polyline, dtype=float)

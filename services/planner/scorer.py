@@ -154,8 +154,8 @@ def predict_agents(pos: np.ndarray, vel: np.ndarray, lanes: list[np.ndarray], ti
     times = np.asarray(times, dtype=float)
     if not lanes or not len(pos):
         return pos[:, None, :] + vel[:, None, :] * times[None, :, None]
-    arc, lateral, tangents = geo.project_to_polylines_with_tangent(pos, lanes)  # (L, A), (L, A, 2)
-    own = _own_lanes(arc, lateral, tangents, vel, lanes)  # (A,)
+    _, lateral, tangents = geo.project_to_polylines_with_tangent(pos, lanes)  # (L, A), (L, A, 2)
+    own = _own_lanes(pos, tangents, vel, lanes)  # (A,)
     cols = np.arange(len(pos))
     u = tangents[own, cols]  # (A, 2) own lane's direction at the agent
     n = np.stack([-u[:, 1], u[:, 0]], axis=1)  # its +90° side
@@ -181,12 +181,10 @@ OWN_LANE_COS_TIE = 0.02
 OWN_LANE_MIN_SPEED_MPS = 1.0
 
 
-def _own_lanes(arc: np.ndarray, lateral: np.ndarray, tangents: np.ndarray, vel: np.ndarray,
-               lanes: list[np.ndarray]) -> np.ndarray:
-    """(A,) index of each agent's lane (:func:`predict_agents`) from the projections (L, A)."""
-    length = np.array([geo.polyline_length(lane) for lane in lanes])[:, None]  # (L, 1)
-    beyond = np.maximum(np.maximum(-arc, arc - length), 0.0)
-    dist = np.hypot(lateral, beyond)  # (L, A) to the lane itself, not to its extension
+def _own_lanes(pos: np.ndarray, tangents: np.ndarray, vel: np.ndarray, lanes: list[np.ndarray]) -> np.ndarray:
+    """(A,) index of each agent's lane (:func:`predict_agents`); ``tangents`` (L, A, 2): each lane's
+    direction at each agent."""
+    dist = geo.distance_to_polylines(pos, lanes)  # (L, A) to the lane itself, not to its extension
     speed = np.linalg.norm(vel, axis=1)
     moving = speed > OWN_LANE_MIN_SPEED_MPS
     align = np.einsum("lak,ak->la", tangents, vel) / np.maximum(speed, 1e-9)[None, :]
