@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import logging
 import os
 import sys
@@ -30,7 +31,7 @@ def _parse_seeds(args: argparse.Namespace) -> list[int]:
 def cmd_eval(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from services.eval.closed_loop import PLANNERS, evaluate
+    from services.eval.closed_loop import PLANNERS, evaluate, worker_pool
     from services.eval.report import table, write_reports
     from services.sim.scenarios import SCENARIOS, ScenarioError, get_scenario
 
@@ -58,28 +59,36 @@ def cmd_eval(args: argparse.Namespace) -> int:
             make_backend(args.style).close()
         except ValueError as exc:
             raise SystemExit(f"comdrive eval: {exc}") from None
-        style_factory = lambda: InProcessStyle(args.style)  # noqa: E731
+        style_factory = functools.partial(InProcessStyle, args.style)
+    if args.workers < 1:
+        raise SystemExit(f"comdrive eval: --workers must be >= 1, got {args.workers}")
     cycle_factory = _diffusion_cycle_factory(args)
     for planner in planners:
         if planner.startswith("diffusion"):
-            cycle_factory(planner)  # fail on a bad checkpoint before any episode runs
+            cycle_factory(planner)()  # fail on a bad checkpoint before any episode runs
     reports = []
-    for scenario in scenarios:
-        for planner in planners:
-            bar = tqdm(total=len(seeds), desc=f"{planner} on {scenario}", unit="ep", file=sys.stderr)
+    pool = worker_pool(args.workers) if args.workers > 1 else None
+    try:
+        for scenario in scenarios:
+            for planner in planners:
+                bar = tqdm(total=len(seeds), desc=f"{planner} on {scenario}", unit="ep", file=sys.stderr)
 
-            def progress(seed: int, summary: dict) -> None:
-                bar.update(1)
-                bar.set_postfix(seed=seed, ok=summary["success"], v=f"{summary['mean_speed_mps']:.1f}")
+                def progress(seed: int, summary: dict) -> None:
+                    bar.update(1)
+                    bar.set_postfix(seed=seed, ok=summary["success"], v=f"{summary['mean_speed_mps']:.1f}")
 
-            report = evaluate(
-                scenario, planner, seeds, progress=progress, style_hook_factory=style_factory,
-                cycle_factory=(lambda p=planner: cycle_factory(p)) if planner.startswith("diffusion") else None,
-            )
-            bar.close()
-            if args.style:
-                report["style_backend"] = args.style
-            reports.append(report)
+                report = evaluate(
+                    scenario, planner, seeds, progress=progress, style_hook_factory=style_factory,
+                    cycle_factory=cycle_factory(planner) if planner.startswith("diffusion") else None,
+                    pool=pool,
+                )
+                bar.close()
+                if args.style:
+                    report["style_backend"] = args.style
+                reports.append(report)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     print(table(reports))
     if args.out:
         print(f"wrote {write_reports(reports, args.out)}")
@@ -87,23 +96,26 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _diffusion_cycle_factory(args: argparse.Namespace):
-    """planner name -> PlanningCycle for the diffusion planners (loaded once, reused: the
-    runner resets it every episode); a bad checkpoint is one line."""
-    from services.planner.core import PlanningCycle, diffusion_options, make_proposer
-
-    cycles: dict = {}
+    """planner name -> a picklable PlanningCycle factory for the diffusion planners
+    (``closed_loop.cycle_builder``: the cycle is built once per process and reused, the runner
+    resets it every episode); a bad checkpoint is one line when the factory is called."""
+    from services.eval.closed_loop import cycle_builder
+    from services.planner.core import diffusion_options
 
     def factory(planner: str):
-        if planner not in cycles:
-            try:
-                proposer = make_proposer(planner, checkpoint=args.checkpoint, n_anchors=args.n_anchors,
-                                         mode=args.sampler, **diffusion_options(args))
-            except ValueError as exc:  # CheckpointError is a ValueError
-                raise SystemExit(f"comdrive eval: {exc}") from None
-            cycles[planner] = PlanningCycle(proposer, average_candidates=planner == "diffusion-avg")
-        return cycles[planner]
+        build = cycle_builder(planner, checkpoint=args.checkpoint, n_anchors=args.n_anchors,
+                              mode=args.sampler, **diffusion_options(args))
+        return functools.partial(_checked_cycle, build)
 
     return factory
+
+
+def _checked_cycle(build):
+    """``build()``, a bad checkpoint or option as one line (picklable: a worker may call it)."""
+    try:
+        return build()
+    except ValueError as exc:  # CheckpointError is a ValueError
+        raise SystemExit(f"comdrive eval: {exc}") from None
 
 
 def _cmd_open_loop(args: argparse.Namespace) -> int:
@@ -197,6 +209,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=10, help="number of episodes")
     p.add_argument("--seed-start", type=int, default=1000, help="first seed (< 1000 is training data)")
     p.add_argument("--out", help="write the JSON report here")
+    p.add_argument("--workers", type=int, default=1,
+                   help="episodes spread over this many spawned processes, one torch thread each "
+                        "(the report equals the serial one but for the latencies)")
     p.add_argument("--style", metavar="BACKEND_URL", default=None,
                    help="run the style stream in-process with this backend (e.g. mock://)")
     p.add_argument("--checkpoint", default=None, help="diffusion checkpoint (default: the shipped one)")

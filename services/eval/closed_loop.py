@@ -7,9 +7,13 @@ service, so a lockstep stack run must reproduce these trajectories exactly.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
+import multiprocessing
+import os
 from collections.abc import Callable
+from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 
 import numpy as np
 
@@ -201,33 +205,37 @@ def evaluate(
     progress: Callable[[int, dict], None] | None = None,
     style_hook_factory: Callable[[], StyleHook] | None = None,
     cycle_factory: Callable[[], PlanningCycle] | None = None,
+    pool: Executor | None = None,
 ) -> dict:
     """Run ``planner`` on every seed (and the expert on the same seeds as the comfort
-    reference) and aggregate."""
+    reference) and aggregate.
+
+    ``pool`` (:func:`worker_pool`): the seeds run in its worker processes, each episode as it
+    would serially (:func:`_seed_job`), and the report is assembled in seed order, so it equals
+    the serial one but for the latencies. The factories must then pickle (module-level
+    callables or ``functools.partial`` of them, e.g. :func:`cycle_builder`); ``progress`` is
+    called as the episodes finish."""
     if planner not in PLANNERS:
         raise ValueError(f"unknown planner {planner!r}; valid: {', '.join(PLANNERS)}")
-    episodes, latencies = [], []
-    style_summaries: list[dict] = []
-    for seed in seeds:
-        reference = _reference(scenario, seed)
-        if planner == "expert":
-            record = reference
-        else:
-            hook = style_hook_factory() if style_hook_factory else None
-            record = run_episode(
-                scenario,
-                seed,
-                planner,
-                cycle=cycle_factory() if cycle_factory else None,
-                style_hook=hook,
-            )
-            if hook is not None and hasattr(hook, "summary"):
-                style_summaries.append(hook.summary())
-        summary = summarise_episode(record, reference)
-        episodes.append(summary)
-        latencies.extend(record.latencies_ms)
-        if progress is not None:
-            progress(seed, summary)
+    jobs = [(scenario, planner, seed, style_hook_factory, cycle_factory) for seed in seeds]
+    if pool is None:
+        results = []
+        for job in jobs:
+            results.append(_seed_job(job))
+            if progress is not None:
+                progress(job[2], results[-1][0])
+    else:
+        futures = {pool.submit(_seed_job, job): i for i, job in enumerate(jobs)}
+        results = [None] * len(jobs)
+        for future in as_completed(futures):
+            i = futures[future]
+            results[i] = future.result()
+            if progress is not None:
+                progress(seeds[i], results[i][0])
+    # in seed order whatever order the workers finished in: the same report as the serial run
+    episodes = [summary for summary, _, _ in results]
+    latencies = [ms for _, lat, _ in results for ms in lat]
+    style_summaries = [s for _, _, s in results if s is not None]
     report = aggregate(scenario, planner, episodes, latencies)
     if style_summaries:
         report["style"] = {
@@ -237,6 +245,59 @@ def evaluate(
             "styles": _sum_counts(s["style_styles"] for s in style_summaries),
         }
     return report
+
+
+def _seed_job(job: tuple) -> tuple[dict, list[float], dict | None]:
+    """One seed of :func:`evaluate`: (episode summary, planner latencies in ms, style summary
+    or None). ``job``: (scenario, planner, seed, style_hook_factory, cycle_factory)."""
+    scenario, planner, seed, style_hook_factory, cycle_factory = job
+    reference = _reference(scenario, seed)
+    style_summary = None
+    if planner == "expert":
+        record = reference
+    else:
+        hook = style_hook_factory() if style_hook_factory else None
+        record = run_episode(
+            scenario,
+            seed,
+            planner,
+            cycle=cycle_factory() if cycle_factory else None,
+            style_hook=hook,
+        )
+        if hook is not None and hasattr(hook, "summary"):
+            style_summary = hook.summary()
+    return summarise_episode(record, reference), list(record.latencies_ms), style_summary
+
+
+@functools.cache
+def _cached_cycle(planner: str, options: tuple[tuple[str, object], ...]) -> PlanningCycle:
+    return PlanningCycle(make_proposer(planner, **dict(options)), average_candidates=planner == "diffusion-avg")
+
+
+def cycle_builder(planner: str, **options) -> Callable[[], PlanningCycle]:
+    """A picklable factory of ``planner``'s cycle with proposer ``options`` (hashable values):
+    built once per process and reused (:func:`run_episode` resets it every episode), so a
+    worker process loads the diffusion model once."""
+    return functools.partial(_cached_cycle, planner, tuple(sorted(options.items())))
+
+
+def _init_worker() -> None:
+    """A worker process of :func:`worker_pool`: one torch thread (several workers share the cores)."""
+    os.environ["OMP_NUM_THREADS"] = "1"
+    import torch
+
+    torch.set_num_threads(1)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+def worker_pool(workers: int) -> ProcessPoolExecutor:
+    """``workers`` processes for :func:`evaluate`'s ``pool``, each on one torch thread. They are
+    spawned, never forked: a fork copies torch's thread pools and any zenoh session of the parent
+    (DESIGN.md, pitfalls)."""
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_init_worker)
 
 
 def _sum_counts(dicts) -> dict[str, int]:
