@@ -18,7 +18,9 @@ from services.style.answer import (
     Decision,
     Rejection,
     answer_schema,
+    factor_grid,
     parse_answer,
+    schema_form,
 )
 
 GOOD: dict[str, Any] = {
@@ -126,14 +128,93 @@ def test_non_text_input_is_rejected_not_raised() -> None:
 
 def test_schema_is_built_from_the_weights_contract(monkeypatch: pytest.MonkeyPatch) -> None:
     schema = answer_schema()
-    items = schema["properties"]["adjustments"]["items"]["properties"]
-    assert items["weight"]["enum"] == list(weights.BASE_WEIGHTS)
-    assert items["level"]["enum"] == list(weights.LEVEL_RANGES)
+    per_weight = schema["properties"]["adjustments"]["properties"]
+    assert list(per_weight) == list(weights.BASE_WEIGHTS)
     assert schema["properties"]["style"]["enum"] == list(weights.STYLES)
+
+    def levels(weight: str) -> dict[str, list[float]]:
+        out = {}
+        for branch in per_weight[weight]["anyOf"][1:]:
+            level = schema["$defs"][branch["$ref"].rsplit("/", 1)[1]]["properties"]
+            out[level["level"]["const"]] = level["factor"]["enum"]
+        return out
+
+    assert per_weight["w_dev"]["anyOf"][0] == {"type": "null"}
+    assert levels("w_dev") == {"I": factor_grid("I"), "II": factor_grid("II"), "III": factor_grid("III")}
+    assert levels("w_coll") == {"I": factor_grid("I"), "II": factor_grid("II")}  # never lowered
+    assert factor_grid("II") == [1.0, 1.05, 1.1, 1.15, 1.2, 1.25, 1.3, 1.35, 1.4]
     monkeypatch.setitem(weights.LEVEL_RANGES, "I", (1.5, 4.0))
-    assert answer_schema()["properties"]["adjustments"]["items"]["properties"]["factor"][
-        "maximum"] == 4.0
+    schema = answer_schema()
+    per_weight = schema["properties"]["adjustments"]["properties"]
+    assert max(levels("w_lon")["I"]) == 4.0
     assert isinstance(parse_answer(_adj(factor=3.5)), Decision)  # validation reads it too
+
+
+#: What OpenAI's strict mode accepts in a schema (its documented subset).
+_STRICT_KEYWORDS = {
+    "type", "properties", "required", "additionalProperties", "enum", "const", "anyOf", "$ref",
+    "$defs", "items", "description", "maxLength", "minLength", "minItems", "maxItems",
+    "minimum", "maximum", "pattern", "format",
+}
+
+
+def test_schema_stays_inside_openai_strict_mode() -> None:
+    schema = answer_schema()
+    assert schema["type"] == "object" and "anyOf" not in schema  # an object at the root
+
+    def walk(node: Any, where: str) -> None:
+        if isinstance(node, dict):
+            if where.endswith("/properties") or where.endswith("/$defs"):
+                for name, sub in node.items():
+                    walk(sub, f"{where}/{name}")
+                return
+            assert set(node) <= _STRICT_KEYWORDS, (where, set(node) - _STRICT_KEYWORDS)
+            if node.get("type") == "object":
+                assert node["additionalProperties"] is False, where
+                assert node["required"] == list(node["properties"]), where
+            if "$ref" in node:
+                assert node["$ref"].removeprefix("#/$defs/") in schema["$defs"], where
+            for key, sub in node.items():
+                walk(sub, f"{where}/{key}")
+        elif isinstance(node, list):
+            for i, sub in enumerate(node):
+                walk(sub, f"{where}[{i}]")
+
+    walk(schema, "#")
+    enums = [len(d["properties"]["factor"]["enum"]) for d in schema["$defs"].values()]
+    assert sum(enums) <= 500  # well inside strict mode's limits on enum values
+
+
+@pytest.mark.parametrize(
+    ("adjustments", "code"),
+    [
+        ({"w_coll": {"level": "I", "factor": 2.0}}, None),
+        ({"w_coll": None, "w_lon": {"level": "III", "factor": 0.5}}, None),
+        ({"w_coll": {"level": "III", "factor": 0.5}}, "lowers_w_coll"),
+        ({"w_dev": {"level": "II", "factor": 1.55}}, "out_of_range"),
+        ({"w_fun": {"level": "I", "factor": 2.0}}, "unknown_weight"),
+        ({"w_dev": {"level": "I"}}, "schema"),
+        ({"w_dev": 2.0}, "schema"),
+    ],
+)
+def test_the_schemas_form_keyed_by_weight_is_parsed(adjustments: dict, code: str | None) -> None:
+    result = parse_answer(_with(adjustments=adjustments))
+    if code is None:
+        assert isinstance(result, Decision)
+        assert result.to_dict()["adjustments"] == [
+            {"weight": w, **a} for w, a in adjustments.items() if a is not None
+        ]
+        assert parse_answer(json.dumps(schema_form(result.to_dict()))) == result
+    else:
+        assert isinstance(result, Rejection) and result.code == code, result
+
+
+def test_a_key_given_twice_is_refused_not_silently_replaced() -> None:
+    twice = _with(adjustments={"w_coll": {"level": "I", "factor": 2.0}}).replace(
+        '"w_coll": {"level": "I", "factor": 2.0}',
+        '"w_coll": {"level": "I", "factor": 2.0}, "w_coll": {"level": "I", "factor": 3.0}')
+    assert parse_answer(twice).code == "duplicate_weight"
+    assert parse_answer(json.dumps(GOOD)[:-1] + ', "style": "aggressive"}').code == "schema"
 
 
 # ----------------------------------------------------------------------------- properties

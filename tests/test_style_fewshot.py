@@ -8,6 +8,7 @@ from typing import Any
 
 import pytest
 
+from services.style.answer import parse_answer, schema_form
 from services.style.facts import SceneFacts
 from services.style.fewshot import (
     KIND_MISMATCH_PENALTY,
@@ -47,7 +48,8 @@ def test_load_valid_dataset(tmp_path: Path) -> None:
     examples = load_examples(tmp_path)
     assert [e.id for e in examples] == ["a", "b"]
     assert examples[0].facts.kind == "merge" and examples[1].image == "b.jpg"
-    assert json.loads(examples[1].answer_json) == ANSWER
+    assert parse_answer(examples[1].answer_json).to_dict() == ANSWER  # said in the schema's form
+    assert json.loads(examples[1].answer_json) == schema_form(ANSWER)
 
 
 def test_empty_dataset_is_empty(tmp_path: Path) -> None:

@@ -10,7 +10,7 @@ import pytest
 
 from services.common import weights
 from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
-from services.style.answer import Decision, parse_answer
+from services.style.answer import Decision, parse_answer, schema_form
 from services.style.facts import SceneFacts, facts_from_scene, scenario_kind
 from services.style.fewshot import Example
 from services.style.prompting import (
@@ -43,7 +43,7 @@ def test_default_templates_build_messages() -> None:
     assert all(set(m) == {"role", "content"} and isinstance(m["content"], str)
                for m in prompt.messages)
     assert isinstance(parse_answer(prompt.messages[2]["content"]), Decision)
-    assert json.loads(prompt.messages[2]["content"]) == ANSWER
+    assert json.loads(prompt.messages[2]["content"]) == schema_form(ANSWER)  # as a constrained decoder writes it
     current = prompt.messages[-1]["content"]
     assert "attached image" in current and "attached image" not in prompt.messages[1]["content"]
     assert "24.5 m/s" in current and "18.2 m" in current and "-2.5 m/s" in current

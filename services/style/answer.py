@@ -5,8 +5,10 @@ A backend's text is accepted *whole* or rejected *whole*:
 1. JSON extraction — the first top-level ``{...}`` span in the text that decodes as a JSON
    object (spans containing a ``"style"`` key are preferred). Code fences and prose around the
    object are tolerated; ``NaN``/``Infinity`` literals are not JSON and are refused.
-2. Schema — exactly the keys ``style``, ``adjustments``, ``rationale``; each adjustment exactly
-   ``weight``, ``level``, ``factor``; ``style`` in :data:`weights.STYLES`; ``level`` in
+2. Schema — exactly the keys ``style``, ``adjustments``, ``rationale`` (no key twice);
+   ``adjustments`` either keyed by weight, each ``null`` or exactly ``level`` and ``factor``
+   (the form :func:`answer_schema` describes), or a list of objects of exactly ``weight``,
+   ``level``, ``factor``; ``style`` in :data:`weights.STYLES`; ``level`` in
    :data:`weights.LEVEL_RANGES`; ``rationale`` at most :data:`MAX_RATIONALE_CHARS` characters.
 3. Contract — :func:`weights.check_adjustments` then :func:`weights.apply` on the base weights
    (known weight, once each, factor inside its level range, ``w_coll`` never lowered).
@@ -91,20 +93,73 @@ class _AnswerWire(msgspec.Struct, forbid_unknown_fields=True):
     rationale: str
 
 
+#: Grid of the factors a constrained decoder may write (the schema's ``enum``s): multiples of
+#: this step inside each level's range. Grammar engines (llama.cpp/Ollama, xgrammar,
+#: llguidance, OpenAI strict mode) enforce ``enum``/``const``/``anyOf`` exactly, but not all
+#: of them enforce a number's ``minimum``/``maximum``. :func:`parse_answer` accepts any factor
+#: inside the range, on the grid or not.
+FACTOR_STEP = 0.05
+
+
+def factor_grid(level: str, weight: str | None = None) -> list[float]:
+    """The factors of ``level`` on the :data:`FACTOR_STEP` grid, ascending; for a weight in
+    :data:`weights.NEVER_LOWERED` only those of at least 1 (may be empty)."""
+    low, high = weights.LEVEL_RANGES[level]
+    first, last = math.ceil(low / FACTOR_STEP - 1e-9), math.floor(high / FACTOR_STEP + 1e-9)
+    grid = [round(k * FACTOR_STEP, 4) for k in range(first, last + 1)]
+    if weight in weights.NEVER_LOWERED:
+        grid = [f for f in grid if f >= 1.0]
+    return grid
+
+
+def _level_ref(weight: str, level: str) -> str:
+    """Name of the ``$defs`` entry of ``weight`` at ``level`` (shared where the grid is)."""
+    shared = factor_grid(level, weight) == factor_grid(level)
+    return f"level_{level}" if shared else f"{weight}_{level}"
+
+
 def answer_schema() -> dict[str, Any]:
     """JSON Schema of the answer, built from :mod:`services.common.weights` at call time.
 
-    Sent to backends as Ollama's ``format`` / OpenAI's ``response_format``. It also satisfies
-    OpenAI's strict mode (every property required, ``additionalProperties: false``). The
-    per-level factor ranges cannot be tied to the level in plain JSON Schema for constrained
-    decoders, so ``factor`` carries the overall envelope and each range in its description;
-    :func:`parse_answer` enforces the exact ranges.
+    Sent to backends as Ollama's ``format`` / OpenAI's ``response_format``. The schema itself
+    carries the rules, so that a decoder constrained by it cannot write an answer that
+    :func:`parse_answer` refuses for its adjustments:
+
+    * ``adjustments`` is an object with one property per weight (so one entry per weight),
+      each ``null`` (unchanged) or one branch per level (``anyOf``): ``level`` a ``const``,
+      ``factor`` an ``enum`` of that level's :func:`factor_grid`;
+    * a weight that may never be lowered (``w_coll``) has only the branches of the levels
+      whose factors are at least 1, and only those factors.
+
+    It stays inside OpenAI's strict subset: every property required, ``additionalProperties:
+    false`` everywhere, an object at the root, ``anyOf``/``const``/``enum``/``$ref`` only.
+    :func:`parse_answer` also accepts the older list form ``[{weight, level, factor}, ...]``.
     """
-    lows = [low for low, _ in weights.LEVEL_RANGES.values()]
-    highs = [high for _, high in weights.LEVEL_RANGES.values()]
-    ranges = "; ".join(
-        f"level {name}: {low:g} to {high:g}" for name, (low, high) in weights.LEVEL_RANGES.items()
-    )
+    defs: dict[str, Any] = {}
+    adjustment_props: dict[str, Any] = {}
+    for weight in weights.BASE_WEIGHTS:
+        branches: list[dict[str, Any]] = []
+        for level in weights.LEVEL_RANGES:
+            grid = factor_grid(level, weight)
+            if not grid:
+                continue
+            name = _level_ref(weight, level)
+            low, high = weights.LEVEL_RANGES[level]
+            defs.setdefault(name, {
+                "type": "object",
+                "additionalProperties": False,
+                "required": ["level", "factor"],
+                "properties": {
+                    "level": {"type": "string", "const": level},
+                    "factor": {
+                        "type": "number",
+                        "enum": grid,
+                        "description": f"multiplier of the base weight, level {level}: {low:g} to {high:g}",
+                    },
+                },
+            })
+            branches.append({"$ref": f"#/$defs/{name}"})
+        adjustment_props[weight] = {"anyOf": [{"type": "null"}, *branches]}
     return {
         "type": "object",
         "additionalProperties": False,
@@ -112,26 +167,26 @@ def answer_schema() -> dict[str, Any]:
         "properties": {
             "style": {"type": "string", "enum": list(weights.STYLES)},
             "adjustments": {
-                "type": "array",
-                "maxItems": len(weights.BASE_WEIGHTS),
-                "items": {
-                    "type": "object",
-                    "additionalProperties": False,
-                    "required": list(_ADJ_KEYS),
-                    "properties": {
-                        "weight": {"type": "string", "enum": list(weights.BASE_WEIGHTS)},
-                        "level": {"type": "string", "enum": list(weights.LEVEL_RANGES)},
-                        "factor": {
-                            "type": "number",
-                            "minimum": min(lows),
-                            "maximum": max(highs),
-                            "description": f"multiplier of the base weight ({ranges})",
-                        },
-                    },
-                },
+                "type": "object",
+                "description": "per weight: null keeps its base value, else a level and a factor of that level",
+                "additionalProperties": False,
+                "required": list(adjustment_props),
+                "properties": adjustment_props,
             },
             "rationale": {"type": "string", "maxLength": MAX_RATIONALE_CHARS},
         },
+        "$defs": defs,
+    }
+
+
+def schema_form(answer: dict[str, Any]) -> dict[str, Any]:
+    """An answer in the list form (``Decision.to_dict``, the few-shot files) rewritten in the
+    form :func:`answer_schema` describes (``adjustments`` keyed by weight, ``null`` if absent)."""
+    by_weight = {a["weight"]: {"level": a["level"], "factor": a["factor"]} for a in answer["adjustments"]}
+    return {
+        "style": answer["style"],
+        "adjustments": {w: by_weight.get(w) for w in weights.BASE_WEIGHTS},
+        "rationale": answer["rationale"],
     }
 
 
@@ -167,6 +222,21 @@ def _object_spans(text: str) -> list[tuple[int, int]]:
     return spans
 
 
+class _JsonObject(dict):
+    """A decoded JSON object that remembers the keys its text gave more than once (plain
+    ``json.loads`` keeps the last and forgets the others)."""
+
+    duplicates: tuple[str, ...] = ()
+
+    @classmethod
+    def of_pairs(cls, pairs: list[tuple[str, Any]]) -> _JsonObject:
+        obj = cls(pairs)
+        if len(obj) != len(pairs):
+            seen: set[str] = set()
+            obj.duplicates = tuple(k for k, _ in pairs if k in seen or seen.add(k))
+        return obj
+
+
 def _refuse_constant(name: str) -> float:
     raise ValueError(f"{name} is not valid JSON")
 
@@ -176,7 +246,8 @@ def _extract_object(text: str) -> dict[str, Any] | None:
     found: list[dict[str, Any]] = []
     for start, end in _object_spans(text):
         try:
-            value = json.loads(text[start:end], parse_constant=_refuse_constant)
+            value = json.loads(text[start:end], parse_constant=_refuse_constant,
+                               object_pairs_hook=_JsonObject.of_pairs)
         except (ValueError, RecursionError):
             continue
         if isinstance(value, dict):
@@ -212,13 +283,40 @@ def _classify(adjustments: list[Adjustment]) -> str:
     return "invalid"
 
 
+def _list_form(by_weight: dict[str, Any]) -> list[dict[str, Any]] | tuple[str, str]:
+    """``{"w_coll": {"level", "factor"} | null, ...}`` as the list form, or (code, reason)."""
+    duplicates = getattr(by_weight, "duplicates", ())
+    if duplicates:
+        return "duplicate_weight", f"adjustments name {duplicates[0]!r} twice"
+    out: list[dict[str, Any]] = []
+    for weight, value in by_weight.items():
+        if value is None:
+            continue
+        if getattr(value, "duplicates", ()):
+            return "schema", f"adjustments.{weight} gives {value.duplicates[0]!r} twice"
+        if not isinstance(value, dict):
+            return "schema", f"adjustments.{weight} must be null or an object, got {type(value).__name__}"
+        keys = sorted(str(k) for k in value)
+        if keys != ["factor", "level"]:
+            return "schema", f"adjustments.{weight} must have exactly 'level' and 'factor', got {keys}"
+        out.append({"weight": weight, **value})
+    return out
+
+
 def _validate(obj: dict[str, Any]) -> Decision | tuple[str, str]:
+    if getattr(obj, "duplicates", ()):
+        return "schema", f"key {obj.duplicates[0]!r} given twice"
     missing = [key for key in _TOP_KEYS if key not in obj]
     if missing:
         return "schema", f"missing key {missing[0]!r}"
     extra = sorted(str(key) for key in obj if key not in _TOP_KEYS)
     if extra:
         return "schema", f"unexpected key {extra[0]!r}"
+    if isinstance(obj["adjustments"], dict):  # the schema's form, keyed by weight
+        converted = _list_form(obj["adjustments"])
+        if isinstance(converted, tuple):
+            return converted
+        obj = {**obj, "adjustments": converted}
     try:
         wire = msgspec.convert(obj, _AnswerWire)
     except msgspec.ValidationError as exc:

@@ -47,7 +47,7 @@ from typing import Any
 
 import msgspec
 
-from services.style.answer import Decision, parse_answer
+from services.style.answer import Decision, parse_answer, schema_form
 from services.style.facts import SceneFacts
 
 log = logging.getLogger(__name__)
@@ -73,8 +73,9 @@ class Example(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
 
     @property
     def answer_json(self) -> str:
-        """The answer as compact JSON text (what the assistant 'said')."""
-        return json.dumps(self.answer, separators=(", ", ": "))
+        """The answer as compact JSON text (what the assistant 'said'), in the form of the
+        answer schema (``answer.schema_form``), as a constrained decoder would write it."""
+        return json.dumps(schema_form(self.answer), separators=(", ", ": "))
 
 
 def load_example(path: Path) -> Example:
