@@ -3,7 +3,14 @@
 1. Hop latency: real SceneState messages (recorded from the sim) published by this process
    and received by a separate subscriber process over loopback zenoh; one-way latency from
    CLOCK_MONOTONIC (system-wide on Linux, so comparable across processes on one machine),
-   carried in the message's ``sim_time_s``.
+   carried in the message's ``sim_time_s``. The receiver takes them the way the services do: a
+   typed :class:`~services.common.bus.Queue` read by the main thread (the sim's control path;
+   the planner's ``Latest`` works the same way).
+   Its baseline, in the same run: raw zenoh between two processes (no project code: a plain
+   session with the same transport config, a publisher putting bytes of the same size at the same
+   rate, a subscriber callback reading the send time from the first 8 bytes). The rounds of the
+   two alternate (raw, bus, raw, bus, …) so that a drift of the machine's speed hits both; the
+   figures are over all rounds of each, and the ratio is bus / raw.
 2. Stack vs in-process: the same seed and duration run through `comdrive up` (sim + FTS
    planner in lockstep, no style, no viz, no camera) and through the in-process runner; steps
    per second of each and the stack's time ratio.
@@ -14,9 +21,11 @@ from __future__ import annotations
 import argparse
 import json
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -32,72 +41,189 @@ def _free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
+RAW_KEY = "comdrive/@v1/bench/raw/scene"
+READY_TIMEOUT_S = 60.0
+
+
 def _receiver(endpoint: str, count: int, out: str, vehicle: str) -> int:
-    """Child process: receive ``count`` scenes, write one-way latencies (ms) to ``out``."""
+    """Child process: receive ``count`` scenes on the project's bus (a typed queue read by the
+    main thread, as the services read theirs), write one-way latencies (ms) to ``out``."""
     from services.common import bus as busmod
     from services.common.messages import SceneState
 
     bus = busmod.open_session(connect=[endpoint], vehicle=vehicle)
     latencies: list[float] = []
-
-    def on_scene(scene: SceneState) -> None:
-        latencies.append((time.monotonic() - scene.sim_time_s) * 1000.0)
-
-    sub = bus.subscribe(bus.topic_key("sim/scene"), SceneState, on_scene, maxsize=count + 10)
+    queue = bus.queue(bus.topic_key("sim/scene"), SceneState, maxsize=count + 100)
     bus.declare_alive("planner")
     deadline = time.monotonic() + 120
     while len(latencies) < count and time.monotonic() < deadline:
-        time.sleep(0.01)
-    Path(out).write_text(json.dumps({"latencies_ms": latencies, "dropped": sub.dropped}))
+        scene = queue.get(timeout_s=1.0)
+        if scene is not None:
+            latencies.append((time.monotonic() - scene.sim_time_s) * 1000.0)
+    Path(out).write_text(json.dumps({"latencies_ms": latencies, "dropped": queue.dropped}))
     bus.close()
     return 0
 
 
-def hop_latency(n: int = 2000, rate_hz: float = 200.0) -> dict:
+def _raw_config(listen: str | None, connect: list[str]):
+    """The same zenoh transport config as the project's sessions (peer, no multicast scouting,
+    these endpoints), as a plain ``zenoh.Config``."""
+    from services.common.bus import BusConfig
+
+    return BusConfig.resolve(listen=listen, connect=connect).to_zenoh()
+
+
+def _raw_receiver(endpoint: str, count: int, out: str) -> int:
+    """Child process, the baseline: a plain zenoh subscriber whose callback reads the send time
+    from the payload's first 8 bytes; no project code on the path."""
+    import zenoh
+
+    latencies: list[float] = []
+    done = threading.Event()
+
+    def on_sample(sample) -> None:
+        sent = struct.unpack_from("<d", sample.payload.to_bytes())[0]
+        latencies.append((time.monotonic() - sent) * 1000.0)
+        if len(latencies) >= count:
+            done.set()
+
+    session = zenoh.open(_raw_config(None, [endpoint]))
+    try:
+        sub = session.declare_subscriber(RAW_KEY, on_sample)
+        token = session.liveliness().declare_token(RAW_KEY + "/ready")
+        done.wait(120)
+        sub.undeclare()
+        token.undeclare()
+        Path(out).write_text(json.dumps({"latencies_ms": latencies[:count], "dropped": {}}))
+    finally:
+        session.close()
+    return 0
+
+
+def _paced(n: int, rate_hz: float, put) -> None:
+    """Call ``put(i)`` ``n`` times at ``rate_hz`` (absolute schedule: no drift)."""
+    period = 1.0 / rate_hz
+    next_t = time.monotonic()
+    for i in range(n):
+        put(i)
+        next_t += period
+        delay = next_t - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+
+
+def _run_child(args: list[str], out: Path, publish) -> list[float]:
+    child = subprocess.Popen([sys.executable, "-m", "services.bench.bus", *args], cwd=REPO)
+    try:
+        publish()
+        child.wait(120)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    return json.loads(out.read_text())["latencies_ms"]
+
+
+def _bus_round(scenes: list, n: int, rate_hz: float, tmp: Path) -> list[float]:
+    """One round of the project's hop: this process publishes typed scenes, a child receives."""
     from services.common import bus as busmod
+
+    endpoint = _free_endpoint()
+    out = tmp / "bus.json"
+    bus = busmod.open_session(listen=endpoint, connect=[], vehicle="bench")
+
+    def publish() -> None:
+        if bus.wait_alive(["planner"], READY_TIMEOUT_S):
+            raise RuntimeError("bench receiver did not come up")
+        pub = bus.publisher(bus.topic_key("sim/scene"), type(scenes[0]), block=True)
+        time.sleep(0.5)
+        _paced(n + 50, rate_hz,  # a few extra in case the first ones race the subscription
+               lambda i: pub.put(msgspec.structs.replace(scenes[i % len(scenes)], sim_time_s=time.monotonic())))
+
+    try:
+        return _run_child(["--receiver", endpoint, str(n), str(out), "bench"], out, publish)[:n]
+    finally:
+        bus.close()
+
+
+def _raw_round(payload: bytes, n: int, rate_hz: float, tmp: Path) -> list[float]:
+    """One round of the baseline: plain zenoh, bytes of ``len(payload)``, the same rate."""
+    import zenoh
+
+    endpoint = _free_endpoint()
+    out = tmp / "raw.json"
+    session = zenoh.open(_raw_config(endpoint, []))
+    buf = bytearray(payload)
+
+    def publish() -> None:
+        ready = session.liveliness().declare_subscriber(RAW_KEY + "/ready", history=True)
+        try:
+            deadline = time.monotonic() + READY_TIMEOUT_S
+            while ready.try_recv() is None:  # until the receiver's token is seen
+                if time.monotonic() > deadline:
+                    raise RuntimeError("raw bench receiver did not come up")
+                time.sleep(0.01)
+        finally:
+            ready.undeclare()
+        pub = session.declare_publisher(RAW_KEY, congestion_control=zenoh.CongestionControl.BLOCK)
+        time.sleep(0.5)
+
+        def put(_i: int) -> None:
+            struct.pack_into("<d", buf, 0, time.monotonic())
+            pub.put(bytes(buf))
+
+        _paced(n + 50, rate_hz, put)
+        pub.undeclare()
+
+    try:
+        return _run_child(["--raw-receiver", endpoint, str(n), str(out)], out, publish)[:n]
+    finally:
+        session.close()
+
+
+def _figures(lat: list[float]) -> dict:
+    arr = np.array(lat)
+    return {"messages": int(arr.size), "p50_ms": float(np.percentile(arr, 50)),
+            "p99_ms": float(np.percentile(arr, 99)), "max_ms": float(arr.max())}
+
+
+def hop_latency(n: int = 2000, rate_hz: float = 200.0, rounds: int = 2) -> dict:
+    """The project's scene hop and the raw zenoh baseline, ``rounds`` alternating rounds of
+    ``n`` messages each (module docstring)."""
     from services.sim.adapter import HighwaySim
 
     sim = HighwaySim("highway-4-2.0", 1000, expert=True, render=False)
     scenes = [sim.reset()] + [sim.step(None) for _ in range(49)]
     sim.close()
-    payload_bytes = int(np.mean([len(msgspec.msgpack.encode(s)) for s in scenes]))
-    endpoint = _free_endpoint()
-    vehicle = "bench"
-    bus = busmod.open_session(listen=endpoint, connect=[], vehicle=vehicle)
+    encoded = [msgspec.msgpack.encode(s) for s in scenes]
+    payload_bytes = int(np.mean([len(e) for e in encoded]))
+    raw_payload = encoded[0][:payload_bytes].ljust(payload_bytes, b"\0")
+    bus_lat: list[float] = []
+    raw_lat: list[float] = []
+    per_round = []
     with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "hop.json"
-        child = subprocess.Popen(
-            [sys.executable, "-m", "services.bench.bus", "--receiver", endpoint, str(n), str(out), vehicle],
-            cwd=REPO,
-        )
-        try:
-            if bus.wait_alive(["planner"], 60):
-                raise RuntimeError("bench receiver did not come up")
-            pub = bus.publisher(bus.topic_key("sim/scene"), type(scenes[0]), block=True)
-            time.sleep(0.5)
-            period = 1.0 / rate_hz
-            next_t = time.monotonic()
-            for i in range(n + 50):  # a few extra in case the first ones race the subscription
-                scene = msgspec.structs.replace(scenes[i % len(scenes)], sim_time_s=time.monotonic())
-                pub.put(scene)
-                next_t += period
-                delay = next_t - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-            child.wait(120)
-        finally:
-            if child.poll() is None:
-                child.kill()
-            bus.close()
-        data = json.loads(out.read_text())
-    lat = np.array(data["latencies_ms"][:n])
+        for _ in range(rounds):
+            raw = _raw_round(raw_payload, n, rate_hz, Path(tmp))
+            hop = _bus_round(scenes, n, rate_hz, Path(tmp))
+            raw_lat += raw
+            bus_lat += hop
+            per_round.append({"raw": _figures(raw), "bus": _figures(hop)})
+    hop, raw = _figures(bus_lat), _figures(raw_lat)
     return {
-        "hop_messages": int(lat.size),
+        "hop_messages": hop["messages"],
         "hop_payload_bytes": payload_bytes,
         "hop_rate_hz": rate_hz,
-        "hop_p50_ms": float(np.percentile(lat, 50)),
-        "hop_p99_ms": float(np.percentile(lat, 99)),
-        "hop_max_ms": float(lat.max()),
+        "hop_rounds": rounds,
+        "hop_p50_ms": hop["p50_ms"],
+        "hop_p99_ms": hop["p99_ms"],
+        "hop_max_ms": hop["max_ms"],
+        "raw_messages": raw["messages"],
+        "raw_p50_ms": raw["p50_ms"],
+        "raw_p99_ms": raw["p99_ms"],
+        "raw_max_ms": raw["max_ms"],
+        "hop_vs_raw_p50": hop["p50_ms"] / raw["p50_ms"],
+        "hop_vs_raw_p99": hop["p99_ms"] / raw["p99_ms"],
+        "hop_per_round": per_round,
     }
 
 
@@ -138,17 +264,27 @@ def stack_vs_inprocess(seed: int = 1000, duration_s: float = 30.0) -> dict:
     }
 
 
-def run_bus_bench(n: int = 2000, duration_s: float = 30.0) -> dict:
-    result = hop_latency(n)
-    result.update(stack_vs_inprocess(duration_s=duration_s))
+def run_bus_bench(n: int = 2000, duration_s: float = 30.0, rounds: int = 2, rate_hz: float = 200.0,
+                  stack: bool = True) -> dict:
+    result = hop_latency(n, rate_hz=rate_hz, rounds=rounds)
+    if stack:
+        result.update(stack_vs_inprocess(duration_s=duration_s))
     return result
 
 
 def print_report(result: dict) -> None:
     print("bus benchmark (this machine)")
     print(f"  scene -> planner hop ({result['hop_messages']} msgs, {result['hop_payload_bytes']} B, "
-          f"{result['hop_rate_hz']:.0f} Hz): p50 {result['hop_p50_ms']:.3f} ms  p99 {result['hop_p99_ms']:.3f} ms"
-          f"  max {result['hop_max_ms']:.3f} ms")
+          f"{result['hop_rate_hz']:.0f} Hz, {result['hop_rounds']} rounds): p50 {result['hop_p50_ms']:.3f} ms  "
+          f"p99 {result['hop_p99_ms']:.3f} ms  max {result['hop_max_ms']:.3f} ms")
+    print(f"  raw zenoh, same size and rate ({result['raw_messages']} msgs, alternating rounds): "
+          f"p50 {result['raw_p50_ms']:.3f} ms  p99 {result['raw_p99_ms']:.3f} ms  max {result['raw_max_ms']:.3f} ms")
+    print(f"  hop / raw: p50 {result['hop_vs_raw_p50']:.2f}x  p99 {result['hop_vs_raw_p99']:.2f}x")
+    for i, r in enumerate(result["hop_per_round"]):
+        print(f"    round {i + 1}: raw p50 {r['raw']['p50_ms']:.3f} / p99 {r['raw']['p99_ms']:.3f} ms, "
+              f"bus p50 {r['bus']['p50_ms']:.3f} / p99 {r['bus']['p99_ms']:.3f} ms")
+    if "stack_steps_per_s" not in result:
+        return
     print(f"  lockstep stack: {result['stack_steps_per_s']:.1f} steps/s   in-process: "
           f"{result['inprocess_steps_per_s']:.1f} steps/s   stack time ratio: {result['stack_time_ratio']:.2f}x"
           f"   (seed {result['seed']}, {result['steps']} steps, {result['stack_deadline_misses']} deadline misses)")
@@ -157,7 +293,11 @@ def print_report(result: dict) -> None:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser()
     parser.add_argument("--receiver", nargs=4, metavar=("ENDPOINT", "COUNT", "OUT", "VEHICLE"))
+    parser.add_argument("--raw-receiver", nargs=3, metavar=("ENDPOINT", "COUNT", "OUT"))
     ns = parser.parse_args()
     if ns.receiver:
         endpoint, count, out, vehicle = ns.receiver
         sys.exit(_receiver(endpoint, int(count), out, vehicle))
+    if ns.raw_receiver:
+        endpoint, count, out = ns.raw_receiver
+        sys.exit(_raw_receiver(endpoint, int(count), out))

@@ -23,7 +23,11 @@ def machine() -> dict:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("which", choices=BENCHES, nargs="?", default="all")
     parser.add_argument("--out", help="write the figures as JSON")
-    parser.add_argument("--messages", type=int, default=2000, help="bus hop messages")
+    parser.add_argument("--messages", type=int, default=2000, help="bus hop messages per round")
+    parser.add_argument("--rounds", type=int, default=2,
+                        help="bus: alternating rounds of the raw zenoh baseline and the project's hop")
+    parser.add_argument("--rate-hz", type=float, default=200.0, help="bus: publishing rate of both")
+    parser.add_argument("--hop-only", action="store_true", help="bus: skip the lockstep stack vs in-process run")
     parser.add_argument("--duration", type=float, default=30.0, help="sim seconds for stack vs in-process")
     parser.add_argument("--iters", type=int, default=300, help="planner cycles per variant")
     parser.add_argument("--minutes", type=float, default=10.0, help="soak: wall minutes")
@@ -35,7 +39,10 @@ def run(args: argparse.Namespace) -> int:
     if args.which in ("bus", "all"):
         from services.bench.bus import print_report, run_bus_bench
 
-        bus = run_bus_bench(args.messages, args.duration)
+        if args.rounds < 1 or args.messages < 10 or args.rate_hz <= 0:
+            raise SystemExit("comdrive bench bus: --rounds >= 1, --messages >= 10 and --rate-hz > 0")
+        bus = run_bus_bench(args.messages, args.duration, rounds=args.rounds, rate_hz=args.rate_hz,
+                            stack=not args.hop_only)
         print_report(bus)
         result.update(bus)
     if args.which in ("planner", "all"):

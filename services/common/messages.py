@@ -17,6 +17,7 @@ Frames and units
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import msgspec
@@ -32,6 +33,12 @@ def _check_finite(name: str, *values: float) -> None:
 
 
 def _check_points(name: str, points: list[tuple[float, float]]) -> None:
+    # A NaN or an infinity makes the sum non-finite, so a finite sum proves every coordinate
+    # finite in one C-level pass (a scene's lanes hold ~160 points; checking them one by one was
+    # half of a SceneState's decode). Otherwise the point-wise check finds the culprit (or lets
+    # through finite values whose sum overflowed).
+    if math.isfinite(sum(itertools.chain.from_iterable(points))):
+        return
     for point in points:
         _check_finite(name, *point)
 

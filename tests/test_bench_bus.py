@@ -1,0 +1,35 @@
+"""`comdrive bench bus`: the project's hop and its raw zenoh baseline, and the lane-point check
+that the hop's decode relies on."""
+
+import math
+
+import pytest
+
+from services.bench.bus import hop_latency
+from services.common.messages import LaneGeometry
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("where", [0, 7, 40])
+def test_a_non_finite_lane_point_is_rejected_wherever_it_is(bad, where):
+    points = [(float(i), 0.5 * i) for i in range(41)]
+    points[where] = (points[where][0], bad)
+    with pytest.raises(ValueError, match="must be finite"):
+        LaneGeometry(id="a>b#0", centerline=points, width_m=4.0, speed_limit_mps=30.0)
+
+
+def test_finite_lane_points_whose_sum_overflows_are_still_accepted():
+    lane = LaneGeometry(id="a>b#0", centerline=[(1e308, 1e308), (1e308, 1e308)], width_m=4.0,
+                        speed_limit_mps=30.0)
+    assert lane.centerline[1] == (1e308, 1e308)
+
+
+@pytest.mark.slow
+def test_hop_bench_reports_the_bus_and_its_raw_baseline_of_the_same_size():
+    result = hop_latency(n=60, rate_hz=200.0, rounds=2)
+    assert result["hop_messages"] == result["raw_messages"] == 120
+    assert len(result["hop_per_round"]) == 2
+    for key in ("hop_p50_ms", "hop_p99_ms", "raw_p50_ms", "raw_p99_ms"):
+        assert 0.0 < result[key] < 1000.0
+    assert result["hop_vs_raw_p50"] == pytest.approx(result["hop_p50_ms"] / result["raw_p50_ms"])
+    assert result["hop_payload_bytes"] > 1000  # a real scene, not a toy payload
