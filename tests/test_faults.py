@@ -9,7 +9,7 @@ Each run is a few sim seconds: the machine these run on is small and shared.
 
 from __future__ import annotations
 
-import os
+import json
 import signal
 import subprocess
 import sys
@@ -25,7 +25,7 @@ from services.common import weights as W
 from services.common.messages import Control, SceneState
 from services.common.wire import EpisodeSummary, PlanMessage, StyleDecision, StyleStatus
 from services.sim.service import FALLBACK_DECEL_MPS2
-from services.bench.soak import children_of
+from tests.procs import clean_up, is_running, kill_group, send, services_left, wait_for_services
 from tests.test_stack import free_endpoint, spawn, stop
 
 pytestmark = pytest.mark.slow
@@ -77,58 +77,14 @@ def log_tail(path: Path, chars: int = 2000) -> str:
         return f"<no {path.name}>"
 
 
-def cmdline(pid: int) -> list[str]:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return [a.decode(errors="replace") for a in f.read().split(b"\0") if a]
-    except OSError:
-        return []
-
-
-def service_name(pid: int) -> str:
-    """``planner`` for ``python -m services.cli planner …``."""
-    argv = cmdline(pid)
-    return argv[argv.index("services.cli") + 1] if "services.cli" in argv[:-1] else "?"
-
-
-def running(pid: int) -> bool:
-    """True while ``pid`` exists and is not a zombie (an orphan may stay unreaped)."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            state = f.read().rsplit(")", 1)[1].split()[0]
-    except (OSError, IndexError):
-        return False
-    return state not in ("Z", "X")
-
-
-def processes_using(endpoint: str) -> list[str]:
-    """Processes (other than this one) whose command line names ``endpoint``: one test's stack."""
-    found = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit() and int(entry) != os.getpid() and running(int(entry)):
-            argv = cmdline(int(entry))
-            if endpoint in argv:
-                found.append(f"{entry}: {' '.join(argv)}")
-    return found
-
-
 def up_argv(endpoint: str, run_dir: Path, *extra: str) -> list[str]:
     return [sys.executable, "-m", "services.cli", "up", "--no-reference", "--zenoh-listen", endpoint,
             "--run-dir", str(run_dir), *extra]
 
 
-def wait_for_stack(proc: subprocess.Popen, run_dir: Path, names: set[str], timeout_s: float = 120) -> dict[str, int]:
-    """Wait until the launcher ``proc`` runs every service in ``names``; name -> pid."""
-    found: dict[str, int] = {}
-
-    def ready() -> bool:
-        assert proc.poll() is None, f"launcher exited early with {proc.returncode}"
-        found.clear()
-        found.update({service_name(pid): pid for pid in children_of(proc.pid)})
-        return names <= set(found) and (run_dir / "sim.log").exists()
-
-    wait_until(ready, timeout_s, f"services {sorted(names)} under the launcher", poll_s=0.2)
-    return found
+def up_popen(argv: list[str], **kwargs) -> subprocess.Popen:
+    """The launcher in a process group of its own: only it is ever signalled."""
+    return subprocess.Popen(argv, cwd=REPO, start_new_session=True, **kwargs)
 
 
 # ------------------------------------------------------------------- a. style killed
@@ -155,7 +111,7 @@ def test_style_killed_planner_misses_no_cycle_and_returns_to_base_weights(tmp_pa
 
         wait_until(lambda: style_in_force() or sim.poll() is not None, 120, "the 5 s style decision in force")
         assert sim.poll() is None, "the episode ended before the style service was killed"
-        os.killpg(style.pid, signal.SIGKILL)
+        kill_group(style)
         killed_at = tap.sim_time_s()
         assert sim.wait(120) == 0, log_tail(tmp_path / "sim.log")
         wait_until(lambda: tap.episodes, 5, "the episode summary")
@@ -163,8 +119,9 @@ def test_style_killed_planner_misses_no_cycle_and_returns_to_base_weights(tmp_pa
         stop(style)
         if sim is not None:
             stop(sim)
-        assert stop(planner) == 0
+        planner_code = stop(planner)
         bus.close()
+    assert planner_code == 0
 
     summary = tap.episodes[0]
     missed = [k for k in range(summary.steps) if k not in tap.plans]
@@ -293,7 +250,7 @@ def test_planner_killed_sim_brakes_on_fallback_and_resumes_with_a_new_planner(tm
                     "--deadline-s", str(deadline_s), "--fallback-after", str(fallback_after),
                     log_path=tmp_path / "sim.log")
         wait_until(lambda: tap.sim_time_s() >= 3.0, 120, "t = 3 s")
-        os.killpg(planner.pid, signal.SIGKILL)
+        kill_group(planner)
         planner.wait()
         kill_step = tap.latest.step
         wait_until(lambda: tap.latest.step >= kill_step + 25 or sim.poll() is not None, 60, "25 steps on fallback")
@@ -305,9 +262,9 @@ def test_planner_killed_sim_brakes_on_fallback_and_resumes_with_a_new_planner(tm
         if sim is not None:
             stop(sim)
         stop(planner)
-        if planner2 is not None:
-            assert stop(planner2) == 0
+        planner2_code = stop(planner2) if planner2 is not None else None
         bus.close()
+    assert planner2_code == 0
 
     summary = tap.episodes[0]
     answered = sorted(tap.controls)
@@ -345,28 +302,105 @@ def test_planner_killed_sim_brakes_on_fallback_and_resumes_with_a_new_planner(tm
 
 
 def test_up_stops_with_the_planners_name_when_it_is_killed(tmp_path):
+    """SIGKILL the planner under `comdrive up`: the run ends at once, exit 1, the message and the
+    partial summary name the planner, and none of the run's processes is left."""
     endpoint = free_endpoint()
     run_dir = tmp_path / "run"
-    proc = subprocess.Popen(up_argv(endpoint, run_dir, "--no-viz", "--duration", "60"), cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = up_popen(up_argv(endpoint, run_dir, "--no-viz", "--duration", "60"),
+                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        pids = wait_for_stack(proc, run_dir, {"planner", "style", "sim"})
+        services = wait_for_services(proc, run_dir, {"planner", "style", "sim"})
         time.sleep(1.0)
         t0 = time.monotonic()
-        os.kill(pids["planner"], signal.SIGKILL)
+        assert send(services["planner"], signal.SIGKILL)
         _, err = proc.communicate(timeout=60)
         stop_s = time.monotonic() - t0
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        clean_up(proc, run_dir)
     message = next((line for line in err.splitlines() if line.startswith("comdrive up:")), "")
-    left = [pid for pid in pids.values() if running(pid)]
+    left = services_left(run_dir)
     print(f"\n[up, planner killed] exit {proc.returncode} after {stop_s:.1f} s: {message!r}; "
-          f"processes left: {len(left) + len(processes_using(endpoint))}")
+          f"processes left: {len(left)}")
     assert proc.returncode == 1, err[-2000:]
     assert "service 'planner' exited with code -9" in message
-    assert not left and not processes_using(endpoint)
+    assert not left
+    report = json.loads((run_dir / "summary.json").read_text())
+    assert not report["complete"] and "service 'planner' exited with code -9" in report["end_reason"]
+
+
+def test_up_keeps_driving_when_the_style_service_is_killed(tmp_path):
+    """SIGKILL the style service under `comdrive up` once its 5 s decision is in force: the
+    run finishes its episode with no deadline miss, the summary says when the service was lost,
+    and the planner was on base weights within its TTL + 1 s of sim time after the loss."""
+    ttl = 3.0
+    stack = tmp_path / "stack.toml"
+    stack.write_text(
+        f'[[service]]\nname = "planner"\nargs = ["--planner", "fts", "--threads", "1", "--weights-ttl-s", "{ttl}"]\n\n'
+        '[[service]]\nname = "style"\nargs = ["--backend", "mock://"]\nrequired = false\n\n'
+        '[[service]]\nname = "sim"\nargs = ["--camera-hz", "1"]\n'
+    )
+    endpoint = free_endpoint()
+    run_dir = tmp_path / "run"
+    bus = busmod.open_session(connect=[endpoint])
+    tap = Tap(bus)
+    proc = up_popen(up_argv(endpoint, run_dir, "--stack", str(stack), "--duration", "16"),
+                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        services = wait_for_services(proc, run_dir, {"planner", "style", "sim"})
+
+        def style_in_force() -> bool:
+            return any(p.sim_time_s >= 5.0 and p.style for p in list(tap.plans.values()))
+
+        wait_until(lambda: style_in_force() or proc.poll() is not None, 180, "the 5 s style decision in force")
+        assert send(services["style"], signal.SIGKILL)
+        killed_at = tap.sim_time_s()
+        out, err = proc.communicate(timeout=240)
+    finally:
+        clean_up(proc, run_dir)
+        bus.close()
+    assert proc.returncode == 0, err[-3000:]
+    report = json.loads((run_dir / "summary.json").read_text())
+    lost = report["services_lost"]
+    assert [e["service"] for e in lost] == ["style"], lost
+    entry = lost[0]
+    print(f"\n[up, style killed] killed at t={killed_at:.1f} s; launcher saw it at t={entry['sim_time_s']:.1f} s; "
+          f"base weights from t={entry['base_weights_from_sim_time_s']} s ({entry['base_weights_after_s']} s "
+          f"after the loss, TTL {ttl:g} s); deadline misses {report['deadline_misses']}; "
+          f"steps {report['per_episode'][0]['steps']}")
+    assert report["complete"] and report["end_reason"] == "completed"
+    assert report["episodes"] == 1 and report["per_episode"][0]["steps"] == 160
+    assert report["deadline_misses"] == 0
+    assert entry["exit_code"] == -signal.SIGKILL and entry["sim_time_s"] >= killed_at - 0.5
+    assert entry["base_weights_after_s"] is not None and entry["base_weights_after_s"] <= ttl + 1.0
+    assert "lost: style exited with code -9" in out
+    assert not services_left(run_dir)
+
+
+def test_up_keeps_every_finished_episode_when_the_sim_is_killed(tmp_path):
+    """Two episodes asked; SIGKILL the sim during the second: exit 1 naming the sim, and the
+    partial summary holds the first episode in full."""
+    endpoint = free_endpoint()
+    run_dir = tmp_path / "run"
+    bus = busmod.open_session(connect=[endpoint])
+    tap = Tap(bus)
+    proc = up_popen(up_argv(endpoint, run_dir, "--no-viz", "--no-style", "--episodes", "2", "--duration", "4"),
+                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        services = wait_for_services(proc, run_dir, {"planner", "sim"})
+        wait_until(lambda: tap.episodes and tap.latest is not None and tap.latest.seed != tap.episodes[0].seed
+                   or proc.poll() is not None, 180, "the second episode")
+        assert send(services["sim"], signal.SIGKILL)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        clean_up(proc, run_dir)
+        bus.close()
+    assert proc.returncode == 1, err[-2000:]
+    assert "service 'sim' exited with code -9" in err
+    report = json.loads((run_dir / "summary.json").read_text())
+    assert not report["complete"] and "service 'sim' exited with code -9" in report["end_reason"]
+    assert report["episodes"] == 1 and report["episodes_requested"] == 2
+    assert report["per_episode"][0]["steps"] == 40 and report["per_episode"][0]["seed"] == tap.episodes[0].seed
+    assert not services_left(run_dir)
 
 
 # ------------------------------------------------------------------ d. listener restart
@@ -378,10 +412,11 @@ def test_launcher_killed_takes_its_services_along(tmp_path):
     (services.common.bus.watch_parent, polling every 0.5 s)."""
     endpoint = free_endpoint()
     run_dir = tmp_path / "run"
-    proc = subprocess.Popen(up_argv(endpoint, run_dir, "--duration", "60"), cwd=REPO,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = up_popen(up_argv(endpoint, run_dir, "--duration", "60"),
+                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    pids: dict = {}
     try:
-        pids = wait_for_stack(proc, run_dir, {"planner", "style", "viz", "sim"})
+        pids = wait_for_services(proc, run_dir, {"planner", "style", "viz", "sim"})
         time.sleep(2.0)
         t0 = time.monotonic()
         proc.kill()
@@ -390,16 +425,11 @@ def test_launcher_killed_takes_its_services_along(tmp_path):
         deadline = t0 + 15.0
         while len(exited) < len(pids) and time.monotonic() < deadline:
             for name, pid in pids.items():
-                if name not in exited and not running(pid):
+                if name not in exited and not is_running(pid):
                     exited[name] = time.monotonic() - t0
             time.sleep(0.05)
     finally:
-        for pid in pids.values():  # whatever is left: cleaned up, the assert below says so
-            if running(pid):
-                try:
-                    os.killpg(pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
+        clean_up(proc, run_dir)  # whatever is left of this run: cleaned up, the assert below says so
     logs = {name: log_tail(run_dir / f"{name}.log", 4000) for name in pids}
     print("\n[launcher killed] services exited after: "
           + ", ".join(f"{n} {exited[n]:.1f} s" if n in exited else f"{n} STILL RUNNING" for n in sorted(pids)))
@@ -407,7 +437,7 @@ def test_launcher_killed_takes_its_services_along(tmp_path):
     assert max(exited.values()) <= 5.0
     for name, text in logs.items():
         assert "parent process" in text and "is gone" in text, (name, text[-800:])
-    assert not processes_using(endpoint)
+    assert not services_left(run_dir)
 
 
 def test_peers_reconnect_when_the_listener_restarts(tmp_path):
@@ -446,10 +476,11 @@ def test_peers_reconnect_when_the_listener_restarts(tmp_path):
     finally:
         if sim is not None:
             stop(sim)
-        assert stop(planner) == 0
+        planner_code = stop(planner)
         bus.close()
         if bus2 is not None:
             bus2.close()
+    assert planner_code == 0
     assert tap2.episodes, f"no episode summary on the new session; scenes seen {len(tap2.scenes)}"
     summary = tap2.episodes[0]
     first_step = min(tap2.scenes) if tap2.scenes else None

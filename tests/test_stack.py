@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import socket
 import subprocess
@@ -19,6 +18,7 @@ from services.common.messages import SceneState
 from services.common.wire import EpisodeSummary, WeightsInForce
 from services.eval.closed_loop import run_episode
 from services.sim.scenarios import get_scenario
+from tests.procs import clean_up, kill_group, send, services_left, stop, wait_for_services
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[1]
@@ -37,20 +37,10 @@ def spawn(name: str, endpoint: str, *args: str, log_path: Path) -> subprocess.Po
     )
 
 
-def stop(proc: subprocess.Popen) -> int:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            return proc.wait(15)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            return proc.wait()
-    return proc.returncode
-
-
-def leftover_services() -> list[str]:
-    out = subprocess.run(["pgrep", "-af", "services.cli"], capture_output=True, text=True).stdout
-    return [line for line in out.splitlines() if "pytest" not in line and "pgrep" not in line]
+def up_popen(*args: str, stdout=subprocess.PIPE, stderr=subprocess.PIPE) -> subprocess.Popen:
+    """``comdrive up ARGS`` in a process group of its own (so that only it is ever signalled)."""
+    return subprocess.Popen([sys.executable, "-m", "services.cli", "up", *args], cwd=REPO,
+                            stdout=stdout, stderr=stderr, text=True, start_new_session=True)
 
 
 def test_lockstep_stack_reproduces_the_in_process_run(tmp_path):
@@ -79,11 +69,13 @@ def test_lockstep_stack_reproduces_the_in_process_run(tmp_path):
         weights = bus.query(bus.topic_key("planner/weights"), WeightsInForce, timeout_s=5.0)
         assert weights is not None and weights.seq == -1  # no style: base weights
         assert episodes[0].deadline_misses == 0
+        assert sim.wait(30) == 0
     finally:
         if sim is not None:
-            assert sim.wait(30) == 0
-        assert stop(planner) == 0
+            stop(sim)
+        planner_code = stop(planner)
         bus.close()
+    assert planner_code == 0
     planner_log = (tmp_path / "planner.log").read_text()
     assert "dropped:" in planner_log and "'malformed'" in planner_log, planner_log[-1500:]
 
@@ -109,7 +101,8 @@ def test_up_runs_the_stack_and_leaves_no_process(tmp_path):
     assert times[:2] == [0.0, 5.0]
     assert "style_ticks_skipped" in report and "style_rejections" in report
     assert "success" in proc.stdout and "style decisions" in proc.stdout
-    assert not leftover_services()
+    assert report["complete"] and report["end_reason"] == "completed" and report["services_lost"] == []
+    assert not services_left(tmp_path / "run")
     # the recording, read back: every part of the picture is there, one plan per step
     from rerun.chunk import RrdReader
 
@@ -127,23 +120,22 @@ def test_up_runs_the_stack_and_leaves_no_process(tmp_path):
 
 def test_killing_the_viz_does_not_stop_the_run(tmp_path):
     summary = tmp_path / "summary.json"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "up", "--duration", "20", "--no-reference", "--no-style",
-         "--zenoh-listen", free_endpoint(), "--run-dir", str(tmp_path / "run"), "--summary", str(summary)],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not (tmp_path / "run" / "sim.log").exists():
-        time.sleep(0.2)
-    out = subprocess.run(["pgrep", "-f", "services.cli viz"], capture_output=True, text=True).stdout.split()
-    assert out, "viz process not found"
-    for pid in out:
-        os.kill(int(pid), signal.SIGKILL)
-    stdout, stderr = proc.communicate(timeout=240)
+    run_dir = tmp_path / "run"
+    proc = up_popen("--duration", "20", "--no-reference", "--no-style", "--zenoh-listen", free_endpoint(),
+                    "--run-dir", str(run_dir), "--summary", str(summary))
+    try:
+        services = wait_for_services(proc, run_dir, {"planner", "viz", "sim"})
+        assert send(services["viz"], signal.SIGKILL), "the run's viz is not running"
+        stdout, stderr = proc.communicate(timeout=240)
+    finally:
+        clean_up(proc, run_dir)
     assert proc.returncode == 0, stderr[-2000:]
     assert "'viz' exited" in stderr and "the run goes on" in stderr
     report = json.loads(summary.read_text())
     assert report["episodes"] == 1 and report["per_episode"][0]["steps"] == 200
+    assert report["complete"] and [e["service"] for e in report["services_lost"]] == ["viz"]
+    assert report["services_lost"][0]["exit_code"] == -signal.SIGKILL
+    assert not services_left(run_dir)
 
 
 def test_up_names_the_service_that_failed(tmp_path):
@@ -160,7 +152,10 @@ def test_up_names_the_service_that_failed(tmp_path):
     assert proc.returncode == 1
     assert "service 'planner' exited with code 1" in proc.stderr
     assert "weights-ttl-s" in proc.stderr  # the service's own message comes along
-    assert not leftover_services()
+    assert not services_left(tmp_path / "run")
+    report = json.loads((tmp_path / "run" / "summary.json").read_text())  # partial, with the reason
+    assert not report["complete"] and "service 'planner' exited with code 1" in report["end_reason"]
+    assert report["episodes"] == 0 and report["per_episode"] == []
 
 
 def test_bad_stack_file_fails_with_one_line(tmp_path):
@@ -173,20 +168,21 @@ def test_bad_stack_file_fails_with_one_line(tmp_path):
 
 
 def test_ctrl_c_stops_everything(tmp_path):
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "up", "--duration", "300", "--no-reference",
-         "--zenoh-listen", free_endpoint(), "--run-dir", str(tmp_path / "run")],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not (tmp_path / "run" / "sim.log").exists():
-        time.sleep(0.2)
-    time.sleep(2.0)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    run_dir = tmp_path / "run"
+    proc = up_popen("--duration", "300", "--no-reference", "--zenoh-listen", free_endpoint(),
+                    "--run-dir", str(run_dir))
+    try:
+        wait_for_services(proc, run_dir, {"planner", "style", "viz", "sim"})
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGINT)  # our own launcher, not yet reaped
+        _, err = proc.communicate(timeout=60)
+    finally:
+        clean_up(proc, run_dir)
     assert proc.returncode == 130, err[-2000:]
     assert "interrupted" in err
-    assert not leftover_services()
+    assert not services_left(run_dir)
+    report = json.loads((run_dir / "summary.json").read_text())
+    assert not report["complete"] and report["end_reason"] == "interrupted"
 
 
 def test_style_decisions_reach_the_planner_and_expire_when_style_dies(tmp_path):
@@ -220,14 +216,17 @@ def test_style_decisions_reach_the_planner_and_expire_when_style_dies(tmp_path):
                 frame = bus.query(bus.topic_key("sim/camera_latest"), CameraFrame, timeout_s=5.0)
                 assert frame is not None and frame.jpeg[:2] == b"\xff\xd8" and frame.width == 560
             if killed_at is None and latest and latest[-1].sim_time_s >= 11.0:
-                os.killpg(style.pid, signal.SIGKILL)
+                kill_group(style)
                 killed_at = latest[-1].sim_time_s
             time.sleep(0.02)
         assert sim.wait(30) == 0
     finally:
         stop(style)
-        assert stop(planner) == 0
+        if sim is not None:
+            stop(sim)
+        planner_code = stop(planner)
         bus.close()
+    assert planner_code == 0
     assert killed_at is not None
     accepted = [d for d in decisions if d.accepted]
     times = [d.sim_time_s for d in accepted]
@@ -262,12 +261,15 @@ def test_faulty_backend_never_applies_an_invalid_update(tmp_path):
     faults = "mock://?malformed=0.3&unknown_weight=0.2&out_of_range=0.2&seed=3"
     planner = spawn("planner", endpoint, log_path=tmp_path / "planner.log")
     style = spawn("style", endpoint, "--backend", faults, "--period-s", "1", log_path=tmp_path / "style.log")
+    sim = None
     try:
         assert not bus.wait_alive(["planner", "style"], 60)
         sim = spawn("sim", endpoint, "--duration", "20", log_path=tmp_path / "sim.log")
         assert sim.wait(180) == 0
         time.sleep(0.5)
     finally:
+        if sim is not None:
+            stop(sim)
         stop(style)
         stop(planner)
         bus.close()

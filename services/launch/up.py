@@ -3,9 +3,14 @@
 Each service is its own OS process (``subprocess``; nothing forks after a zenoh session is
 open), connected to the launcher's listening endpoint. The launcher waits for every
 liveliness token, starts the sim last, shows a one-line live status, and ends with a summary
-table and JSON. A required service that dies stops the run with its name and exit code;
-Ctrl-C stops everything. No process is left behind: every child runs in its own process
-group, gets SIGTERM, then SIGKILL after a grace period; and a launcher killed outright
+table and JSON. A required service (the sim, the planner) that dies stops the run with its
+name and exit code; an optional one (the style advisor, the viz) is reported, the time of its
+loss goes into the summary, and the run goes on (the planner falls back to base weights after
+its TTL). Ctrl-C stops everything. Whatever the ending, ``summary.json`` is written, atomically
+and as valid JSON: complete, or partial with every finished episode and the reason
+(``complete``, ``end_reason``). No process is left behind: every child runs in its own process
+group, gets SIGTERM, then SIGKILL after a grace period — signalled only while its leader is
+not yet reaped, so the group id cannot belong to anyone else; and a launcher killed outright
 (SIGKILL, no chance to stop anything) takes its children along: each child gets
 ``COMDRIVE_PARENT_PID`` and stops once it is re-parented (:func:`services.common.bus.watch_parent`).
 """
@@ -14,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import logging
 import math
 import os
@@ -28,6 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from services.common import bus as busmod
+from services.common import jsonio
+from services.common import weights as W
+from services.common.runs import new_run_dir
 from services.common.messages import SceneState
 from services.common.wire import EpisodeSummary, PlanMessage, StyleDecision, StyleStatus
 from services.launch.stack import Stack, StackError, load
@@ -42,6 +49,62 @@ class ServiceFailed(RuntimeError):
     def __init__(self, name: str, message: str) -> None:
         super().__init__(message)
         self.name = name
+
+
+def process_start_ticks(pid: int) -> int | None:
+    """When ``pid`` started (clock ticks since boot, ``/proc/PID/stat`` field 22), or None if
+    there is no such process: with the pid it names one process, even after pid reuse."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[19])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+#: The file in a run directory naming every process the launcher started: ``{name: {"pid",
+#: "start_ticks"}}`` (see :func:`process_start_ticks`). Tests use it to look at, and signal,
+#: exactly the processes of their own run.
+PROCESSES_FILE = "processes.json"
+
+
+def exit_status(proc: subprocess.Popen) -> int | None:
+    """``proc``'s exit code (negative: killed by that signal) once it has exited, else None,
+    *without reaping it*: while it is an unreaped zombie its pid — the id of its process group
+    — cannot be given to another process, so signalling that group is safe."""
+    if proc.returncode is not None:
+        return proc.returncode
+    try:
+        info = os.waitid(os.P_PID, proc.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT)
+    except ChildProcessError:  # reaped elsewhere
+        return proc.poll()
+    if info is None:
+        return None
+    return info.si_status if info.si_code == os.CLD_EXITED else -info.si_status
+
+
+def stop_process_group(proc: subprocess.Popen, grace_s: float = GRACE_S, name: str = "") -> int:
+    """Stop ``proc`` and its process group (``start_new_session=True``): SIGTERM, SIGKILL after
+    ``grace_s``, then reap it. The group is signalled only before ``proc`` is reaped (see
+    :func:`exit_status`); a ``proc`` already reaped is left alone. Returns its exit code."""
+
+    def signal_group(signum: int) -> None:
+        if proc.returncode is None:  # not reaped: the group id is still ours
+            try:
+                os.killpg(proc.pid, signum)
+            except (ProcessLookupError, PermissionError):
+                pass
+
+    if exit_status(proc) is None:
+        signal_group(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        while exit_status(proc) is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        if exit_status(proc) is None:
+            log.warning("%s did not stop in %.0f s: killing", name or proc.pid, grace_s)
+    signal_group(signal.SIGKILL)  # the leader, if still there, and whatever it left in its group
+    if exit_status(proc) is None:  # not a group leader after all (started without a session)
+        proc.kill()
+    return proc.wait()
 
 
 class Child:
@@ -62,10 +125,12 @@ class Child:
             # the child stops by itself if this launcher dies without stopping it (SIGKILL)
             env={**os.environ, busmod.ENV_PARENT_PID: str(os.getpid())},
         )
+        self.start_ticks = process_start_ticks(self.proc.pid)
         self.reported = False
 
     def poll(self) -> int | None:
-        return self.proc.poll()
+        """Exit code once exited (the process is not reaped until :meth:`stop`)."""
+        return exit_status(self.proc)
 
     def tail(self, lines: int = 5) -> str:
         try:
@@ -75,25 +140,7 @@ class Child:
         return " | ".join(text[-lines:])
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                self.proc.wait(GRACE_S)
-            except subprocess.TimeoutExpired:
-                log.warning("%s did not stop in %.0f s: killing", self.name, GRACE_S)
-                try:
-                    os.killpg(self.proc.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                self.proc.wait()
-        else:  # its own children, if any, must go too
-            try:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-            except (ProcessLookupError, PermissionError):
-                pass
+        stop_process_group(self.proc, GRACE_S, self.name)
         self._log.close()
 
 
@@ -119,6 +166,38 @@ class Collector:
         self.style_status: StyleStatus | None = None
         self.first_scene_wall: dict[int, float] = {}
         self.episode_wall: dict[int, float] = {}
+        self.started_wall = time.monotonic()
+        self.lost: dict[str, dict] = {}  # optional services that exited, by name
+
+    def note_lost(self, name: str, exit_code: int) -> dict:
+        """An optional service exited: when (wall time since the launcher started, and sim
+        time and step of the newest scene), with which code."""
+        with self._lock:
+            scene = self.latest_scene
+            entry = {
+                "service": name,
+                "exit_code": exit_code,
+                "wall_s": round(time.monotonic() - self.started_wall, 3),
+                "seed": scene.seed if scene is not None else None,
+                "sim_time_s": scene.sim_time_s if scene is not None else None,
+                "step": scene.step if scene is not None else None,
+            }
+            if name == "style":  # filled in by the first plan on base weights after the loss
+                entry["base_weights_from_sim_time_s"] = None
+                entry["base_weights_after_s"] = None
+            self.lost[name] = entry
+            return entry
+
+    def _note_base_weights(self, plan: PlanMessage) -> None:
+        """After the style service's loss: the first plan of that episode on base weights."""
+        entry = self.lost.get("style")
+        if entry is None or entry["base_weights_from_sim_time_s"] is not None or entry["sim_time_s"] is None:
+            return
+        scene = self.latest_scene
+        same_episode = scene is not None and scene.seed == entry["seed"]
+        if same_episode and plan.style == "" and plan.weights == W.BASE_WEIGHTS and plan.sim_time_s >= entry["sim_time_s"]:
+            entry["base_weights_from_sim_time_s"] = plan.sim_time_s
+            entry["base_weights_after_s"] = round(plan.sim_time_s - entry["sim_time_s"], 3)
 
     def _on_scene(self, scene: SceneState) -> None:
         with self._lock:
@@ -132,6 +211,7 @@ class Collector:
             self.plans.setdefault((seed, plan.step), plan)
             self.plan_times.append(time.monotonic())
             self.latest_style = plan.style
+            self._note_base_weights(plan)
 
     def _on_decision(self, decision: StyleDecision) -> None:
         with self._lock:
@@ -222,8 +302,11 @@ def run(args: argparse.Namespace) -> int:
         stack = stack.without("viz")
     if args.no_style:
         stack = stack.without("style")
-    run_dir = Path(args.run_dir or Path("runs") / time.strftime("%Y%m%d-%H%M%S"))
-    run_dir.mkdir(parents=True, exist_ok=True)
+    if args.run_dir:
+        run_dir = Path(args.run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+    else:
+        run_dir = new_run_dir(Path("runs"))  # runs/<time>[-N]/, never shared with another run
     endpoint = args.zenoh_listen or stack.listen
     recording = run_dir / "recording.rrd" if stack.get("viz") else None
 
@@ -250,12 +333,13 @@ def run(args: argparse.Namespace) -> int:
             argv = _service_argv(spec.name, _service_args(spec.name, list(spec.args), args, recording), endpoint, extra_bus)
             log.info("starting %s: %s", spec.name, " ".join(argv[3:]))
             children.append(Child(spec.name, argv, run_dir / f"{spec.name}.log", spec.required))
+            _write_processes(run_dir, children)
         names = [c.name for c in children]
         deadline = time.monotonic() + stack.ready_timeout_s
         missing = set(names)
         while missing and time.monotonic() < deadline and not stop.is_set():
-            _check_children(children, stop_on_optional=True)
-            missing = bus.wait_alive(names, 0.2)
+            _check_children(children, collector)
+            missing = bus.wait_alive([c.name for c in children if c.poll() is None], 0.2)
         if stop.is_set():
             raise KeyboardInterrupt
         if missing:
@@ -264,25 +348,17 @@ def run(args: argparse.Namespace) -> int:
         argv = _service_argv("sim", _service_args("sim", list(sim_spec.args), args, recording), endpoint, extra_bus)
         log.info("all services alive; starting sim: %s", " ".join(argv[3:]))
         children.append(Child("sim", argv, run_dir / "sim.log", True))
+        _write_processes(run_dir, children)
 
         done = 0
         last_status = 0.0
         tty = sys.stderr.isatty()
         while done < args.episodes and not stop.is_set():
             time.sleep(0.05)
-            _check_children(children)
-            while len(collector.episodes) > done:
-                summary = collector.episodes[done]
-                time.sleep(0.2)  # let the last plan and scene arrive
-                scenes, plans = collector.take_episode(summary.seed)
-                report = episode_report(scenes, plans, summary, reference=not args.no_reference)
-                wall = collector.episode_wall.get(summary.seed, float("nan"))
-                report["wall_s"] = wall
-                report["steps_per_s"] = summary.steps / wall if wall and wall > 0 else float("nan")
-                reports.append(report)
-                latencies.extend(p.cycle_latency_ms for p in plans)
-                done += 1
-                log.info("episode %d/%d done: seed %d, %s", done, args.episodes, summary.seed, summary.reason)
+            done = _collect_episodes(collector, done, args, reports, latencies)
+            if done >= args.episodes:
+                break
+            _check_children(children, collector)
             now = time.monotonic()
             if now - last_status > (0.5 if tty else 5.0):
                 line = status_line(collector)
@@ -301,23 +377,31 @@ def run(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         interrupted = True
     finally:
+        try:
+            # an episode the sim finished just before a failure still counts
+            _collect_episodes(collector, len(reports), args, reports, latencies, settle_s=0.0)
+        except Exception:  # noqa: BLE001 - the summary of what was finished comes first
+            log.exception("could not summarise the last episode")
         for child in reversed(children):
             child.stop()
         decisions = list(collector.decisions)
         style_status = collector.style_status
         dropped = collector.dropped()
+        lost = [dict(entry) for entry in collector.lost.values()]
         bus.close()
 
     if failure is not None:
-        print(f"comdrive up: {failure}", file=sys.stderr)
-        print(f"logs: {run_dir}/", file=sys.stderr)
-        return 1
-    if interrupted:
-        print(f"comdrive up: interrupted; stopped all services (logs: {run_dir}/)", file=sys.stderr)
-        return 130
-
+        end_reason = str(failure)
+    elif interrupted:
+        end_reason = "interrupted"
+    else:
+        end_reason = "completed"
     summary = aggregate(args.scenario, _planner_name(stack, args), reports, latencies)
+    summary["complete"] = failure is None and not interrupted and len(reports) >= args.episodes
+    summary["end_reason"] = end_reason
+    summary["episodes_requested"] = args.episodes
     summary["deadline_misses"] = sum(r["deadline_misses"] for r in reports)
+    summary["services_lost"] = lost
     summary["recording"] = str(recording) if recording else None
     segments = segment_files(recording) if recording else []
     summary["recording_segments"] = [str(p) for p in segments]
@@ -328,12 +412,21 @@ def run(args: argparse.Namespace) -> int:
         summary["style_ticks"] = style_status.ticks
         summary["style_ticks_skipped"] = style_status.skipped
         summary["style_requests_abandoned"] = style_status.abandoned
+    out = Path(args.summary) if args.summary else run_dir / "summary.json"
+    jsonio.write_atomic(out, summary)
+
+    if failure is not None or interrupted:
+        what = "interrupted; stopped all services" if failure is None else str(failure)
+        print(f"comdrive up: {what}", file=sys.stderr)
+        print(f"logs: {run_dir}/", file=sys.stderr)
+        print(f"partial summary ({len(reports)} of {args.episodes} episodes finished): {out}", file=sys.stderr)
+        return 1 if failure is not None else 130
+
     print(table([summary]))
     if stack.get("style"):
         print(style_table(summary))
-    out = Path(args.summary) if args.summary else run_dir / "summary.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(summary, indent=2, default=_json_default))
+    for entry in lost:
+        print(_lost_line(entry))
     print(f"summary: {out}")
     if recording:
         if len(segments) > 1:
@@ -342,6 +435,39 @@ def run(args: argparse.Namespace) -> int:
         else:
             print(f"recording: {recording}  (open with: rerun {recording})")
     return 0
+
+
+def _write_processes(run_dir: Path, children: list[Child]) -> None:
+    jsonio.write_atomic(run_dir / PROCESSES_FILE, {
+        "launcher": {"pid": os.getpid(), "start_ticks": process_start_ticks(os.getpid())},
+        **{c.name: {"pid": c.proc.pid, "start_ticks": c.start_ticks} for c in children},
+    })
+
+
+def _collect_episodes(collector: Collector, done: int, args: argparse.Namespace, reports: list[dict],
+                      latencies: list[float], settle_s: float = 0.2) -> int:
+    """Summarise every episode the sim has finished since ``done``; the new count."""
+    while len(collector.episodes) > done and done < args.episodes:
+        summary = collector.episodes[done]
+        time.sleep(settle_s)  # let the last plan and scene arrive
+        scenes, plans = collector.take_episode(summary.seed)
+        report = episode_report(scenes, plans, summary, reference=not args.no_reference)
+        wall = collector.episode_wall.get(summary.seed, math.nan)
+        report["wall_s"] = wall
+        report["steps_per_s"] = summary.steps / wall if wall and wall > 0 else math.nan
+        reports.append(report)
+        latencies.extend(p.cycle_latency_ms for p in plans)
+        done += 1
+        log.info("episode %d/%d done: seed %d, %s", done, args.episodes, summary.seed, summary.reason)
+    return done
+
+
+def _lost_line(entry: dict) -> str:
+    when = f"t={entry['sim_time_s']:.1f}s (seed {entry['seed']})" if entry["sim_time_s"] is not None else "before the first scene"
+    line = f"lost: {entry['service']} exited with code {entry['exit_code']} at {when}"
+    if entry.get("base_weights_after_s") is not None:
+        line += f"; base weights from t={entry['base_weights_from_sim_time_s']:.1f}s ({entry['base_weights_after_s']:.1f} s later)"
+    return line
 
 
 def style_summary(decisions: list[StyleDecision]) -> dict:
@@ -374,14 +500,6 @@ def style_table(summary: dict) -> str:
     if "style_ticks_skipped" in summary:
         lines.append(f"  ticks skipped (request in flight): {summary['style_ticks_skipped']}")
     return "\n".join(lines)
-
-
-def _json_default(value):
-    if isinstance(value, float) and math.isnan(value):
-        return None
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
-    raise TypeError(f"not JSON serialisable: {type(value)}")
 
 
 def _planner_name(stack: Stack, args: argparse.Namespace) -> str:
@@ -421,7 +539,9 @@ def _service_args(name: str, base: list[str], args: argparse.Namespace, recordin
     return out
 
 
-def _check_children(children: list[Child], stop_on_optional: bool = False) -> None:
+def _check_children(children: list[Child], collector: Collector | None = None) -> None:
+    """Raise :class:`ServiceFailed` for a required child that exited; report (and record in
+    ``collector``) an optional one, once."""
     for child in children:
         code = child.poll()
         if code is None or child.reported:
@@ -430,6 +550,10 @@ def _check_children(children: list[Child], stop_on_optional: bool = False) -> No
         message = f"service {child.name!r} exited with code {code}: {child.tail(3)}"
         if child.required:
             raise ServiceFailed(child.name, message)
+        if collector is not None:
+            entry = collector.note_lost(child.name, code)
+            if entry["sim_time_s"] is not None:
+                message += f" (at sim time {entry['sim_time_s']:.1f} s)"
         log.warning("%s (optional: the run goes on)", message)
 
 

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from services.common import bus as busmod
+from services.common.runs import new_run_dir
 from services.common.messages import SceneState
 from services.common.wire import CameraFrame, EpisodeSummary, PlanMessage, StyleDecision
 from services.viz.recording import (
@@ -51,9 +52,9 @@ QUEUE_SIZES = {
 
 
 def default_save_path(now: float | None = None) -> Path:
-    """``runs/<YYYYmmdd-HHMMSS>/recording.rrd`` (relative to the working directory)."""
-    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(now))
-    return Path("runs") / stamp / "recording.rrd"
+    """``runs/<YYYYmmdd-HHMMSS>[-N]/recording.rrd`` (relative to the working directory), in a
+    run directory of its own (:func:`services.common.runs.new_run_dir`)."""
+    return new_run_dir(Path("runs"), now) / "recording.rrd"
 
 
 class PoseBook:
