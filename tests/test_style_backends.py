@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import json
+import socket
 import threading
 import time
 from collections import Counter
@@ -25,6 +26,7 @@ from services.style.backends import (
     OllamaBackend,
     OpenAIBackend,
     make_backend,
+    redact_url,
 )
 
 VALID_TEXT = json.dumps(
@@ -518,3 +520,175 @@ def test_mock_bad_image_is_a_backend_error() -> None:
     with pytest.raises(BackendError) as info:
         make_backend("mock://").ask(b"\xff\xd8\xff\xe0garbage", MESSAGES, {}, 1.0)
     assert info.value.code == "image"
+
+
+# ----------------------------------------------------------------------------- credentials
+@pytest.mark.parametrize(
+    "url",
+    ["ollama://user:hunter2@gpu-box:11434/llava", "ollama://hunter2@gpu-box/llava",
+     "openai+https://user:hunter2@api.example.com/v1?model=m", "mock://user:hunter2@/"],
+)
+def test_credentials_in_any_backend_url_are_refused_and_never_shown(url: str) -> None:
+    with pytest.raises(ValueError) as info:
+        make_backend(url)
+    assert "credentials" in str(info.value) and "hunter2" not in str(info.value)
+    assert "hunter2" not in redact_url(url) and "***@" in redact_url(url)
+
+
+def test_the_backend_url_on_the_bus_and_in_logs_is_redacted(caplog: pytest.LogCaptureFixture) -> None:
+    """StyleDecision.backend / StyleStatus.backend (bus, .rrd) and the launcher's log line."""
+    from services.launch.up import _shown_argv
+    from services.style.stream import StyleStream
+
+    url = "ollama://user:hunter2@gpu-box:11434/llava"
+    stream = StyleStream(make_backend("mock://"), url)
+    assert "hunter2" not in stream.status(0.0).backend
+    assert stream.backend_url == "ollama://***@gpu-box:11434/llava"
+    shown = " ".join(_shown_argv(["style", "--backend", url, "--period-s", "5"]))
+    assert "hunter2" not in shown and "--backend ollama://***@gpu-box:11434/llava" in shown
+
+
+# ----------------------------------------------------------------------------- deadlines
+class RawServer:
+    """A loopback TCP server whose every connection is handled by ``serve(conn)`` (raw bytes:
+    a server that trickles, floods or never answers). Records when each connection closed."""
+
+    def __init__(self, serve) -> None:
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(8)
+        self.port = self.sock.getsockname()[1]
+        self.closed_by_client: list[float] = []
+        self._serve = serve
+        self._stop = threading.Event()
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        self.sock.settimeout(0.1)
+        while not self._stop.is_set():
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                continue
+            threading.Thread(target=self._handle, args=(conn,), daemon=True).start()
+
+    def _handle(self, conn: socket.socket) -> None:
+        with conn:
+            conn.settimeout(0.05)
+            request = b""
+            while b"\r\n\r\n" not in request and not self._stop.is_set():
+                try:
+                    request += conn.recv(65536)
+                except TimeoutError:
+                    continue
+            try:
+                self._serve(conn, self._stop)
+            except OSError:  # the client cut the connection: what the tests want to see
+                self.closed_by_client.append(time.monotonic())
+
+    def close(self) -> None:
+        self._stop.set()
+        self.sock.close()
+
+
+def _trickle(data: bytes, every_s: float):
+    def serve(conn: socket.socket, stop: threading.Event) -> None:
+        for i in range(len(data)):
+            if stop.is_set():
+                return
+            conn.sendall(data[i : i + 1])
+            time.sleep(every_s)
+        while not stop.is_set():  # then keep the connection open, silently
+            conn.sendall(b" ")
+            time.sleep(every_s)
+
+    return serve
+
+
+_BODY = json.dumps({"message": {"content": VALID_TEXT}}).encode()
+_HEAD = b"HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nContent-Length: %d\r\n\r\n"
+
+
+@pytest.mark.parametrize(
+    "serve",
+    [
+        _trickle(_HEAD % len(_BODY) + _BODY, 0.05),                      # headers trickled
+        _trickle(_HEAD % (len(_BODY) + 100000) + _BODY, 0.05),           # body trickled, never ends
+    ],
+    ids=["headers", "body"],
+)
+def test_a_trickling_server_meets_one_total_deadline(serve, tiny_jpeg: bytes) -> None:
+    server = RawServer(serve)
+    backend = make_backend(f"ollama://127.0.0.1:{server.port}/m")
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(BackendError) as info:
+            backend.ask(tiny_jpeg, MESSAGES, answer_schema(), timeout_s=1.0)
+        elapsed = time.monotonic() - t0
+    finally:
+        backend.close()
+        server.close()
+    assert info.value.code == "timeout"
+    assert 0.9 <= elapsed <= 1.6, elapsed
+
+
+def test_a_response_body_has_a_byte_cap(tiny_jpeg: bytes) -> None:
+    from services.style.backends import MAX_RESPONSE_BYTES
+
+    def flood(conn: socket.socket, stop: threading.Event) -> None:
+        conn.sendall(_HEAD % (4 * MAX_RESPONSE_BYTES))
+        chunk = b" " * 65536
+        for _ in range(4 * MAX_RESPONSE_BYTES // len(chunk)):
+            conn.sendall(chunk)
+
+    server = RawServer(flood)
+    backend = make_backend(f"ollama://127.0.0.1:{server.port}/m")
+    try:
+        with pytest.raises(BackendError) as info:
+            backend.ask(tiny_jpeg, MESSAGES, answer_schema(), timeout_s=10.0)
+    finally:
+        backend.close()
+        server.close()
+    assert info.value.code == "bad_response" and "bytes" in info.value.reason
+
+
+def test_an_abandoned_request_is_cut_off_and_its_connection_closed(tiny_jpeg: bytes) -> None:
+    """The style stream abandons a request past its timeout and calls ``abort``: the blocked
+    request ends at once (as a timeout) and the server sees its connection closed."""
+
+    def silent(conn: socket.socket, stop: threading.Event) -> None:
+        conn.settimeout(0.05)
+        while not stop.is_set():
+            try:
+                if conn.recv(1) == b"":
+                    raise ConnectionResetError("closed by the client")
+            except TimeoutError:
+                pass
+
+    server = RawServer(silent)
+    backend = make_backend(f"ollama://127.0.0.1:{server.port}/m")
+    errors: list[BackendError] = []
+
+    def ask() -> None:
+        try:
+            backend.ask(tiny_jpeg, MESSAGES, answer_schema(), timeout_s=60.0)
+        except BackendError as exc:
+            errors.append(exc)
+
+    worker = threading.Thread(target=ask, daemon=True)
+    try:
+        worker.start()
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        backend.abort()
+        worker.join(5.0)
+        ended_s = time.monotonic() - t0
+        deadline = time.monotonic() + 2.0
+        while not server.closed_by_client and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        backend.close()
+        server.close()
+    assert not worker.is_alive() and ended_s < 1.0
+    assert errors and errors[0].code == "timeout"
+    assert server.closed_by_client, "the server never saw the connection closed"

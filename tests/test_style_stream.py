@@ -149,3 +149,28 @@ def test_gate_resets_when_the_clock_goes_back():
     gate.apply(update(1), 10.0)
     gate.tick(0.0)
     assert gate.weights == W.BASE_WEIGHTS
+
+
+def test_the_stream_aborts_the_request_it_abandons(scene):
+    """A request past its timeout is abandoned and the backend told to cut it off (its
+    connection closed), not left hanging in its thread."""
+
+    class Hanging(FakeBackend):
+        def __init__(self):
+            super().__init__()
+            self.aborted = threading.Event()
+
+        def ask(self, image_jpeg, messages, schema, timeout_s):
+            self.aborted.wait(30.0)
+            raise BackendError("timeout", "cut off")
+
+        def abort(self):
+            self.aborted.set()
+
+    backend = Hanging()
+    stream = StyleStream(backend, "hanging://", timeout_s=0.2, shots=0)
+    assert stream.tick(0.0, scene[0], scene[1])
+    decision, update = wait_result(stream)
+    assert decision.rejection_reason.startswith("timeout") and update is None
+    assert backend.aborted.wait(1.0), "the abandoned request was not aborted"
+    assert stream.abandoned == 1

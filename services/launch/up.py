@@ -155,6 +155,7 @@ class Collector:
         self._lock = threading.Lock()
         self.latest_scene: SceneState | None = None
         self.latest_style = ""
+        self.latest_sampler = ""  # the planner's sampler setting, "*" appended while degraded
         self.plan_times: collections.deque[float] = collections.deque(maxlen=50)
         self._subs = [
             bus.subscribe(bus.topic_key("sim/scene"), SceneState, self._on_scene, maxsize=4096),
@@ -211,6 +212,7 @@ class Collector:
             self.plans.setdefault((seed, plan.step), plan)
             self.plan_times.append(time.monotonic())
             self.latest_style = plan.style
+            self.latest_sampler = plan.sampler + ("*" if plan.degraded else "")
             self._note_base_weights(plan)
 
     def _on_decision(self, decision: StyleDecision) -> None:
@@ -251,8 +253,16 @@ def status_line(collector: Collector) -> str:
     return (
         f"t={scene.sim_time_s:6.1f}s  v={scene.ego.speed_mps:5.1f} m/s  lane={scene.lane_index}"
         f"/{scene.lane_count}  style={collector.latest_style or 'base'}  "
-        f"planner={collector.planner_hz():5.1f} Hz  decisions={len(collector.decisions)}"
+        f"planner={collector.planner_hz():5.1f} Hz{' ' + collector.latest_sampler if collector.latest_sampler else ''}"
+        f"  decisions={len(collector.decisions)}"
     )
+
+
+def _shown_argv(argv: list[str]) -> list[str]:
+    """``argv`` as logged: a backend URL's credentials masked (``backends.redact_url``)."""
+    from services.style.backends import redact_url
+
+    return [redact_url(a) if i and argv[i - 1] == "--backend" else a for i, a in enumerate(argv)]
 
 
 def _service_argv(name: str, args: list[str], endpoint: str, extra_bus: list[str]) -> list[str]:
@@ -263,6 +273,7 @@ def episode_report(
     scenes: list[SceneState], plans: list[PlanMessage], summary: EpisodeSummary, reference: bool
 ) -> dict:
     """Per-episode figures with the same keys as `comdrive eval`."""
+    from services.eval import metrics as M
     from services.eval.closed_loop import EpisodeRecord, run_episode, summarise_episode
 
     record = EpisodeRecord(
@@ -285,6 +296,12 @@ def episode_report(
     out = summarise_episode(record, ref)
     out["deadline_misses"] = summary.deadline_misses
     out["end_reason"] = summary.reason
+    # real time: how old each control and the plan it followed were, and the planner's samplers
+    out["control_age_ms"] = M.percentiles(summary.control_age_ms)
+    out["plan_age_s"] = M.percentiles(summary.plan_age_s)
+    out["stale_plans"] = summary.stale_plans
+    out["samplers"] = dict(collections.Counter(p.sampler for p in plans if p.sampler))
+    out["degraded_plans"] = sum(p.degraded for p in plans)
     return out
 
 
@@ -331,7 +348,7 @@ def run(args: argparse.Namespace) -> int:
             if spec.name == "sim":
                 continue
             argv = _service_argv(spec.name, _service_args(spec.name, list(spec.args), args, recording), endpoint, extra_bus)
-            log.info("starting %s: %s", spec.name, " ".join(argv[3:]))
+            log.info("starting %s: %s", spec.name, " ".join(_shown_argv(argv[3:])))
             children.append(Child(spec.name, argv, run_dir / f"{spec.name}.log", spec.required))
             _write_processes(run_dir, children)
         names = [c.name for c in children]
@@ -346,7 +363,7 @@ def run(args: argparse.Namespace) -> int:
             raise ServiceFailed(sorted(missing)[0], f"service(s) {sorted(missing)} not alive after {stack.ready_timeout_s:.0f} s")
         sim_spec = stack.get("sim")
         argv = _service_argv("sim", _service_args("sim", list(sim_spec.args), args, recording), endpoint, extra_bus)
-        log.info("all services alive; starting sim: %s", " ".join(argv[3:]))
+        log.info("all services alive; starting sim: %s", " ".join(_shown_argv(argv[3:])))
         children.append(Child("sim", argv, run_dir / "sim.log", True))
         _write_processes(run_dir, children)
 
@@ -355,7 +372,7 @@ def run(args: argparse.Namespace) -> int:
         tty = sys.stderr.isatty()
         while done < args.episodes and not stop.is_set():
             time.sleep(0.05)
-            done = _collect_episodes(collector, done, args, reports, latencies)
+            done = _collect_episodes(collector, done, args, reports, latencies, ages)
             if done >= args.episodes:
                 break
             _check_children(children, collector)
@@ -379,7 +396,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         try:
             # an episode the sim finished just before a failure still counts
-            _collect_episodes(collector, len(reports), args, reports, latencies, settle_s=0.0)
+            _collect_episodes(collector, len(reports), args, reports, latencies, ages, settle_s=0.0)
         except Exception:  # noqa: BLE001 - the summary of what was finished comes first
             log.exception("could not summarise the last episode")
         for child in reversed(children):
@@ -401,6 +418,10 @@ def run(args: argparse.Namespace) -> int:
     summary["end_reason"] = end_reason
     summary["episodes_requested"] = args.episodes
     summary["deadline_misses"] = sum(r["deadline_misses"] for r in reports)
+    summary["stale_plans"] = sum(r["stale_plans"] for r in reports)
+    summary["control_age_ms"] = M.percentiles(ages["control_age_ms"])
+    summary["plan_age_s"] = M.percentiles(ages["plan_age_s"])
+    summary["samplers"] = dict(sum((collections.Counter(r["samplers"]) for r in reports), collections.Counter()))
     summary["services_lost"] = lost
     summary["recording"] = str(recording) if recording else None
     segments = segment_files(recording) if recording else []

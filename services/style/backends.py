@@ -12,8 +12,9 @@ URL forms (:func:`make_backend`)::
     ollama://HOST:PORT/MODEL          (MODEL defaults to llama3.2-vision:11b, PORT to 11434)
     openai+http://HOST:PORT/v1?model=NAME[&api_key_env=VAR]   (also openai+https://)
 
-Timeouts: ``timeout_s`` is httpx's per-operation timeout (connect, write, each read), which
-for a non-streaming request bounds the wait for the answer.
+Timeouts: ``timeout_s`` is one total deadline per request (connect, send, headers, the whole
+body): a server that trickles bytes is cut off at it, and so is a request the caller abandons
+(:meth:`_HttpBackend.abort`); a response body is read up to ``MAX_RESPONSE_BYTES``.
 
 Secrets: an API key is read only from the environment variable named by ``api_key_env``
 (default ``OPENAI_API_KEY``); a key or credentials in the URL are refused, and no key appears
@@ -30,14 +31,17 @@ import math
 import os
 import random
 import re
+import socket
+import ssl
 import threading
 import time
+import weakref
 from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 from urllib.parse import parse_qsl, urlsplit
 
 import cv2
-import httpx
+import httpcore
 import msgspec
 import numpy as np
 
@@ -135,54 +139,155 @@ def _int_or_none(value: Any) -> int | None:
     return value if isinstance(value, int) and not isinstance(value, bool) else None
 
 
+#: Largest response body read from a VLM server; past it the request fails (``bad_response``).
+#: An answer is a few hundred bytes of JSON inside the server's envelope.
+MAX_RESPONSE_BYTES = 1024 * 1024
+
+
+class _TrackedNetwork(httpcore.NetworkBackend):
+    """httpcore's blocking network backend, remembering the sockets it opened, so that another
+    thread can cut a request off: ``shutdown`` wakes a read blocked on the socket (``close``
+    from another thread does not)."""
+
+    def __init__(self) -> None:
+        self._inner = httpcore.SyncBackend()
+        self._lock = threading.Lock()
+        self._sockets: weakref.WeakSet[socket.socket] = weakref.WeakSet()
+
+    def connect_tcp(self, host: str, port: int, timeout: float | None = None,
+                    local_address: str | None = None, socket_options: Any = None) -> httpcore.NetworkStream:
+        stream = self._inner.connect_tcp(host, port, timeout, local_address, socket_options)
+        sock = stream.get_extra_info("socket")
+        if sock is not None:
+            with self._lock:
+                self._sockets.add(sock)
+        return stream
+
+    def connect_unix_socket(self, path: str, timeout: float | None = None,
+                            socket_options: Any = None) -> httpcore.NetworkStream:
+        return self._inner.connect_unix_socket(path, timeout, socket_options)
+
+    def sleep(self, seconds: float) -> None:
+        self._inner.sleep(seconds)
+
+    def cut_all(self) -> int:
+        """Shut down every socket opened so far; how many were still open."""
+        with self._lock:
+            sockets = list(self._sockets)
+            self._sockets.clear()
+        cut = 0
+        for sock in sockets:
+            try:
+                sock.shutdown(socket.SHUT_RDWR)
+                cut += 1
+            except OSError:  # already closed
+                pass
+        return cut
+
+
 class _HttpBackend:
-    """Shared httpx plumbing and error mapping for the HTTP backends."""
+    """Shared HTTP plumbing and error mapping for the HTTP backends (httpcore, one request at
+    a time).
+
+    Each request has one total deadline of ``timeout_s``: connect, send, the response headers
+    and the whole body, however slowly the server trickles bytes. At the deadline a watchdog
+    shuts the connection down, which ends a blocked read at once; :meth:`abort` does the same
+    from another thread (the style stream calls it when it abandons a request). A body larger
+    than :data:`MAX_RESPONSE_BYTES` is refused. A connection that was cut is never reused.
+    """
 
     name = "http"
 
     def __init__(self, base_url: str, model: str, headers: dict[str, str] | None = None) -> None:
         self.base_url = base_url.rstrip("/")
         self.model = model
-        self._client = httpx.Client(headers=headers or {})
+        self._headers = [("Content-Type", "application/json"), ("Accept", "application/json"),
+                         *(headers or {}).items()]
+        self._lock = threading.Lock()
+        self._network = _TrackedNetwork()
+        self._pool = self._new_pool()
+        self._cut = threading.Event()  # set when the request in flight was cut off
+
+    def _new_pool(self) -> httpcore.ConnectionPool:
+        return httpcore.ConnectionPool(
+            ssl_context=ssl.create_default_context(), max_connections=1, network_backend=self._network,
+        )
 
     def close(self) -> None:
-        self._client.close()
+        self.abort()
+        self._pool.close()
+
+    def abort(self) -> None:
+        """Cut off the request in flight, if any (from any thread): it fails as a timeout."""
+        self._cut.set()
+        self._network.cut_all()
 
     def _post(self, path: str, body: dict[str, Any], timeout_s: float) -> tuple[Any, float]:
         url = f"{self.base_url}{path}"
+        content = json.dumps(body).encode("utf-8")
         t0 = time.perf_counter()
-        try:
-            response = self._client.post(url, json=body, timeout=httpx.Timeout(timeout_s))
-        except httpx.TimeoutException:
-            raise BackendError("timeout", f"no answer from {url} within {timeout_s:g} s") from None
-        except httpx.ConnectError as exc:
-            raise BackendError("connect", f"cannot connect to {url}: {exc}") from None
-        except httpx.HTTPError as exc:
-            raise BackendError("transport", f"{url}: {type(exc).__name__}: {exc}") from None
-        latency_s = time.perf_counter() - t0
-        if response.status_code >= 400:
-            detail = response.text
+        deadline = time.monotonic() + timeout_s
+        self._cut.clear()
+        watchdog = threading.Timer(timeout_s, self.abort)
+        watchdog.daemon = True
+        status, raw = 0, b""
+        with self._lock:
+            watchdog.start()
             try:
-                payload = response.json()
+                limits = {"connect": timeout_s, "read": timeout_s, "write": timeout_s, "pool": timeout_s}
+                with self._pool.stream("POST", url, headers=self._headers, content=content,
+                                       extensions={"timeout": limits}) as response:
+                    status = response.status
+                    chunks, size = [], 0
+                    for chunk in response.iter_stream():
+                        size += len(chunk)
+                        if size > MAX_RESPONSE_BYTES:
+                            raise BackendError("bad_response", f"{url} answered more than {MAX_RESPONSE_BYTES} bytes")
+                        if time.monotonic() > deadline:
+                            raise BackendError("timeout", f"no whole answer from {url} within {timeout_s:g} s")
+                        chunks.append(chunk)
+                    raw = b"".join(chunks)
+            except BackendError:
+                self._reset_pool()
+                raise
+            except Exception as exc:  # noqa: BLE001 - every failure becomes one BackendError
+                self._reset_pool()
+                if self._cut.is_set() or time.monotonic() >= deadline or isinstance(exc, httpcore.TimeoutException):
+                    raise BackendError("timeout", f"no whole answer from {url} within {timeout_s:g} s") from None
+                if isinstance(exc, httpcore.ConnectError):
+                    raise BackendError("connect", f"cannot connect to {url}: {exc}") from None
+                raise BackendError("transport", f"{url}: {type(exc).__name__}: {exc}") from None
+            finally:
+                watchdog.cancel()
+            if self._cut.is_set():  # the watchdog fired just as the answer completed
+                self._reset_pool()
+        latency_s = time.perf_counter() - t0
+        text = raw.decode("utf-8", errors="replace")
+        if status >= 400:
+            detail = text
+            try:
+                payload = json.loads(text)
                 if isinstance(payload, dict) and "error" in payload:
                     error = payload["error"]
                     detail = error.get("message", error) if isinstance(error, dict) else error
             except ValueError:
                 pass
-            raise BackendError(
-                "http", f"HTTP {response.status_code} from {url}: {_short(str(detail))}"
-            )
+            raise BackendError("http", f"HTTP {status} from {url}: {_short(str(detail))}")
         try:
-            payload = response.json()
+            payload = json.loads(text)
         except ValueError:
-            raise BackendError(
-                "bad_response", f"{url} answered non-JSON: {_short(response.text)!r}"
-            ) from None
+            raise BackendError("bad_response", f"{url} answered non-JSON: {_short(text)!r}") from None
         if not isinstance(payload, dict):
-            raise BackendError(
-                "bad_response", f"{url} answered {type(payload).__name__}, not an object"
-            )
+            raise BackendError("bad_response", f"{url} answered {type(payload).__name__}, not an object")
         return payload, latency_s
+
+    def _reset_pool(self) -> None:
+        """A connection that failed or was cut is not reused: a fresh pool for the next request."""
+        try:
+            self._pool.close()
+        except Exception:  # noqa: BLE001
+            pass
+        self._pool = self._new_pool()
 
 
 # ----------------------------------------------------------------------------- ollama
@@ -544,6 +649,12 @@ def _secret_option(key: str, value: str = "x") -> bool:
     return key != "api_key_env" and any(word in key.lower() for word in _SECRET_WORDS)
 
 
+def redact_url(url: str) -> str:
+    """``url`` as it may be shown anywhere (logs, the bus, recordings, messages): credentials
+    (``user:pass@``) and secret-looking option values masked, for every scheme."""
+    return _redact(url)
+
+
 def _redact(url: str) -> str:
     """``url`` as shown in messages: credentials and secret-looking option values masked."""
     if "://" not in url:
@@ -620,6 +731,9 @@ def make_backend(url: str) -> Backend:
         raise _bad(str(url), "expected SCHEME://...")
     parts = urlsplit(url)
     scheme = parts.scheme.lower()
+    if "@" in parts.netloc:  # any backend: user:password@ would reach logs, the bus, the .rrd
+        hint = _SECRET_HINT if scheme.startswith("openai") else "put credentials in no backend URL"
+        raise _bad(url, f"credentials in the URL: {hint}")
     if scheme == "mock":
         if parts.netloc or parts.path not in ("", "/"):
             raise _bad(url, "mock takes no host or path, only ?options")
@@ -646,8 +760,6 @@ def make_backend(url: str) -> Backend:
             f"http://{host}:{port}", model, params.get("keep_alive", OLLAMA_KEEP_ALIVE)
         )
     if scheme in ("openai+http", "openai+https"):
-        if "@" in parts.netloc:
-            raise _bad(url, f"credentials in the URL: {_SECRET_HINT}")
         host, port = _host_port(url, parts, 443 if scheme.endswith("s") else 80)
         params = _query(url, parts.query, ("model", "api_key_env"))
         model = params.get("model", "")

@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
-import json
 import logging
 import math
 import sys
@@ -41,8 +40,9 @@ from typing import Any
 import numpy as np
 
 from services.common.weights import WEIGHT_NAMES
+from services.common import jsonio
 from services.style.answer import Decision, answer_schema, parse_answer
-from services.style.backends import Backend, BackendError, make_backend
+from services.style.backends import Backend, BackendError, make_backend, redact_url
 from services.style.fewshot import Example, FewShotError, load_examples, select_examples
 from services.style.prompting import DEFAULT_TEMPLATE_DIR, PromptBuilder, PromptTemplateError
 from services.style.stream import DEFAULT_EXAMPLES, DEFAULT_SHOTS
@@ -310,7 +310,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"comdrive prompts eval: {exc}", file=sys.stderr)
         return 2
     report = {
-        "backend": args.backend,
+        "backend": redact_url(args.backend),
         "set": str(set_dir),
         "examples": str(examples_dir) if args.shots > 0 else None,
         "shots": args.shots,
@@ -320,7 +320,7 @@ def run(args: argparse.Namespace) -> int:
     print(side_by_side(reports))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2) + "\n")
+    jsonio.write_atomic(out, report)
     print(f"wrote {out}")
     return 0
 

@@ -19,7 +19,7 @@ from pathlib import Path
 from services.common.messages import SceneState
 from services.common.wire import StyleDecision, StyleStatus, WeightUpdate
 from services.style.answer import Decision, Rejection, answer_schema, parse_answer
-from services.style.backends import Backend, BackendError
+from services.style.backends import Backend, BackendError, redact_url
 from services.style.facts import facts_from_scene
 from services.style.fewshot import Example, load_examples, select_examples
 from services.style.prompting import PromptBuilder
@@ -58,7 +58,7 @@ class StyleStream:
         if period_s <= 0 or timeout_s <= 0 or shots < 0:
             raise ValueError("period_s and timeout_s must be positive, shots >= 0")
         self.backend = backend
-        self.backend_url = backend_url
+        self.backend_url = redact_url(backend_url)  # published on the bus: never a credential
         self.period_s = period_s
         self.timeout_s = timeout_s
         self.shots = shots
@@ -137,6 +137,12 @@ class StyleStream:
                 return None
             self.request = None
             self.abandoned += 1
+            abort = getattr(self.backend, "abort", None)  # HTTP backends: close its connection
+            if abort is not None:
+                try:
+                    abort()
+                except Exception:  # noqa: BLE001 - abandoning must not fail
+                    log.exception("backend %s: abort failed", self.backend_url)
             return self._reject(request, "timeout", f"abandoned after {elapsed:.1f} s", "", elapsed), None
         self.request = None
         result = request.result
