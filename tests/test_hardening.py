@@ -261,6 +261,16 @@ ESCAPES = {
     "format_width": ("{{ '%01000000000d' % 1 }}", "sandbox violation: format widths above 100000"),
     "format_method": ("{{ '{:>1000000000}'.format(1) }}", "sandbox violation: format widths above"),
     "format_filter": ("{{ '%01000000000d'|format(1) }}", "sandbox violation: format widths above"),
+    "join_of_repeats": ("{{ (['a' * 99999] * 99999)|join }}",
+                        "sandbox violation: repetition longer than 100000"),
+    "join_of_a_generator": ("{{ range(1000)|map('string')|map('center', 99999)|join }}",
+                            "sandbox violation: iterating past 100000 characters"),
+    "method_join_of_a_generator": ("{{ ''.join(range(1000)|map('string')|map('center', 99999)) }}",
+                                   "sandbox violation: iterating past 100000 characters"),
+    "list_of_a_generator": ("{{ (range(1000)|map('string')|map('center', 99999)|list)|length }}",
+                            "sandbox violation: iterating past 100000 characters"),
+    "busy_loops": ("{% for a in [1] * 1000 %}{% for b in [1] * 1000 %}{% for c in [1] * 1000 %}"
+                   "{% endfor %}{% endfor %}{% endfor %}", "sandbox violation: rendering took longer than 1 s"),
     "nested_ranges": ("{% for i in range(100000) %}{% for j in range(100000) %}{% endfor %}{% endfor %}",
                       "sandbox violation: range() calls of one render may yield at most 100000"),
 }

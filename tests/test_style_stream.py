@@ -174,3 +174,31 @@ def test_the_stream_aborts_the_request_it_abandons(scene):
     assert decision.rejection_reason.startswith("timeout") and update is None
     assert backend.aborted.wait(1.0), "the abandoned request was not aborted"
     assert stream.abandoned == 1
+
+
+def test_the_prompt_is_rendered_off_the_callers_loop(scene):
+    """tick() returns at once even when rendering the prompt is slow; a template that fails
+    becomes a 'prompt' rejection, not an exception on the service's loop."""
+    from services.style.prompting import PromptBuilder, PromptTemplateError
+
+    class SlowTemplates(PromptBuilder):
+        def build(self, facts, examples=()):
+            time.sleep(0.5)
+            return super().build(facts, examples)
+
+    class BrokenTemplates(PromptBuilder):
+        def build(self, facts, examples=()):
+            raise PromptTemplateError("question.md.j2", 3, "sandbox violation: too big")
+
+    stream = StyleStream(FakeBackend(), "fake://", shots=0, templates=SlowTemplates())
+    t0 = time.monotonic()
+    assert stream.tick(0.0, scene[0], scene[1])
+    assert time.monotonic() - t0 < 0.2
+    decision, update = wait_result(stream)
+    assert decision.accepted and decision.prompt_hash and decision.question
+
+    stream = StyleStream(FakeBackend(), "fake://", shots=0, templates=BrokenTemplates())
+    assert stream.tick(0.0, scene[0], scene[1])
+    decision, update = wait_result(stream)
+    assert not decision.accepted and update is None
+    assert decision.rejection_reason.startswith("prompt: ") and "sandbox violation" in decision.rejection_reason

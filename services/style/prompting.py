@@ -19,11 +19,14 @@ last user message. A template that does not compile or render raises
 
 from __future__ import annotations
 
+import collections.abc
 import functools
 import hashlib
 import json
 import logging
 import re
+import sys
+import time
 import traceback
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -56,15 +59,63 @@ QUESTION_TEMPLATE = "question.md.j2"
 #: calls of one render share MAX_RANGE_ITEMS items (nested loops); the rendered prompt is cut off
 #: with an error once it passes MAX_PROMPT_CHARS. Each is a "sandbox violation" naming the file
 #: and line. (Prompt templates are the user's own files; the limits are for shared ones.)
+#: Sizes count content, not items: a list of 99,999 strings of 99,999 characters is 10^10, so
+#: ``(['a'*99999]*99999)|join`` is refused at the repetition, before anything is built; an
+#: iterator handed to a filter or a method (``range(n)|map(...)|join``) is consumed through a
+#: counter that stops it at MAX_PROMPT_CHARS. Time: one render may take at most
+#: MAX_RENDER_S seconds (checked on every line and call of the template's code, so a loop
+#: that builds nothing stops too).
 MAX_PROMPT_CHARS = 100_000
 MAX_TEMPLATE_INT = 100_000
 MAX_TEMPLATE_EXPONENT = 64
 MAX_RANGE_ITEMS = 100_000
+MAX_RENDER_S = 1.0
 _BIG_FORMAT_WIDTH = re.compile(r"[%{:][^%{}:]{0,8}?\d{6,}")
 
 
+def _size(value: Any, limit: int = MAX_PROMPT_CHARS) -> int:
+    """Content size of ``value``: characters of a string, items plus the sizes of the items of
+    a list, tuple, set or dict (recursively); counting stops once past ``limit``."""
+    if isinstance(value, (str, bytes)):
+        return len(value)
+    if isinstance(value, dict):
+        value = [*value.keys(), *value.values()]
+    if isinstance(value, (list, tuple, set, frozenset)):
+        total = len(value)
+        for item in value:
+            if total > limit:
+                break
+            if isinstance(item, (str, bytes, list, tuple, set, frozenset, dict)):
+                total += _size(item, limit - total)
+        return total
+    return 0
+
+
 def _too_long(value: Any) -> bool:
-    return isinstance(value, (str, bytes, list, tuple)) and len(value) > MAX_PROMPT_CHARS
+    return _size(value) > MAX_PROMPT_CHARS
+
+
+def _bounded_iter(items: Any) -> Any:
+    """``items`` consumed through a counter: at most MAX_PROMPT_CHARS of content in all."""
+    total = 0
+    for item in items:
+        total += max(_size(item), 1)
+        if total > MAX_PROMPT_CHARS:
+            raise _violation(f"iterating past {MAX_PROMPT_CHARS} characters of content is not allowed")
+        yield item
+
+
+def _bounded_args(args: Sequence[Any]) -> list[Any]:
+    """Arguments for a filter or a method: containers size-checked, iterators counted."""
+    out = []
+    for value in args:
+        if isinstance(value, (str, bytes, list, tuple, set, frozenset, dict)):
+            if _too_long(value):
+                raise _violation(f"values longer than {MAX_PROMPT_CHARS} are not allowed")
+        elif isinstance(value, collections.abc.Iterator):
+            value = _bounded_iter(value)
+        out.append(value)
+    return out
 
 
 def _violation(reason: str) -> jinja2.exceptions.SecurityError:
@@ -125,7 +176,7 @@ class BoundedSandbox(jinja2.sandbox.SandboxedEnvironment):
         if operator == "*":
             seq, n = (left, right) if isinstance(right, int) else (right, left)
             if isinstance(n, int) and isinstance(seq, (str, bytes, list, tuple)) and \
-                    len(seq) * max(n, 0) > MAX_PROMPT_CHARS:
+                    max(_size(seq), 1) * max(n, 0) > MAX_PROMPT_CHARS:
                 raise _violation(f"repetition longer than {MAX_PROMPT_CHARS} items is not allowed")
         elif operator == "**":
             if isinstance(right, (int, float)) and abs(right) > MAX_TEMPLATE_EXPONENT and \
@@ -142,6 +193,7 @@ class BoundedSandbox(jinja2.sandbox.SandboxedEnvironment):
 
     def call(__self, __context: Any, __obj: Any, *args: Any, **kwargs: Any) -> Any:  # noqa: N805
         _check_numbers(args, kwargs)
+        args = tuple(_bounded_args(args))
         return _check_result(super().call(__context, __obj, *args, **kwargs))
 
 
@@ -151,7 +203,7 @@ def _bounded_filter(fn: Any) -> Any:
         _check_numbers(args[1:], kwargs)
         if fn is jinja2.filters.do_format and args:
             _check_format(args[0])
-        return _check_result(fn(*args, **kwargs))
+        return _check_result(fn(*_bounded_args(args), **kwargs))
 
     return wrapper
 
@@ -267,14 +319,17 @@ class PromptBuilder:
     def _render(self, name: str, context: dict[str, Any]) -> str:
         template = self._templates[name]
         filename = template.filename or self._path(name)
+        previous_trace = sys.gettrace()
         try:
             self._env.range_left = MAX_RANGE_ITEMS
             parts, size = [], 0
+            sys.settrace(self._deadline_tracer(time.monotonic() + MAX_RENDER_S))
             for part in template.generate(context):
                 parts.append(part)
                 size += len(part)
                 if size > MAX_PROMPT_CHARS:
                     raise _violation(f"rendered prompt has more than {MAX_PROMPT_CHARS} characters")
+            sys.settrace(previous_trace)
             return "".join(parts).strip() + "\n"
         except jinja2.exceptions.SecurityError as exc:
             raise PromptTemplateError(
@@ -298,6 +353,27 @@ class PromptBuilder:
             raise PromptTemplateError(
                 filename, _template_line(exc, filename), f"{type(exc).__name__}: {exc}"
             ) from None
+        finally:
+            sys.settrace(previous_trace)
+
+    def _deadline_tracer(self, deadline: float) -> Any:
+        """A ``sys.settrace`` function for this thread that raises a sandbox violation once
+        ``deadline`` (monotonic) passes: on every call, and on every line of template code (a
+        template's compiled code carries its file name, inside the template directory)."""
+        directory = str(self.template_dir)
+        message = f"rendering took longer than {MAX_RENDER_S:g} s"
+
+        def on_line(frame: Any, event: str, arg: Any) -> Any:
+            if time.monotonic() > deadline:
+                raise _violation(message)
+            return on_line
+
+        def on_call(frame: Any, event: str, arg: Any) -> Any:
+            if time.monotonic() > deadline:
+                raise _violation(message)
+            return on_line if frame.f_code.co_filename.startswith(directory) else None
+
+        return on_call
 
     def render_system(self) -> str:
         """The rendered system prompt."""

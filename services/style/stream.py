@@ -4,7 +4,10 @@ Pure logic (no bus): the service feeds it the clock, the latest scene and camera
 publishes what :meth:`StyleStream.poll` returns. The backend request runs in a worker
 thread, so the caller never waits on the VLM; a tick that finds a request in flight is
 skipped and counted (requests never overlap); a request past its timeout is abandoned (its
-late answer, if any, is discarded) and counted.
+late answer, if any, is discarded; an HTTP backend's connection is cut) and counted. The
+prompt is rendered in that worker thread as well (bounded in size and time by
+:mod:`services.style.prompting`), so a slow template never holds up the service's loop; a
+template that fails is a ``prompt`` rejection.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from services.style.answer import Decision, Rejection, answer_schema, parse_answ
 from services.style.backends import Backend, BackendError, redact_url
 from services.style.facts import facts_from_scene
 from services.style.fewshot import Example, load_examples, select_examples
-from services.style.prompting import PromptBuilder
+from services.style.prompting import PromptBuilder, PromptTemplateError
 
 log = logging.getLogger(__name__)
 
@@ -96,22 +99,27 @@ class StyleStream:
             self.skipped += 1
             log.warning("tick at %.1f s skipped: no camera frame yet", now_s)
             return False
-        facts = facts_from_scene(scene)
-        shots = select_examples(self.examples, facts, self.shots) if self.shots and self.examples else []
-        prompt = self.prompts.build(facts, shots)
         self.seq += 1
         request = _Request(
             seq=self.seq,
             sim_time_s=now_s,
             started_wall=time.monotonic(),
-            question=prompt.messages[-1]["content"],
-            prompt_hash=prompt.prompt_hash,
+            question="",
+            prompt_hash="",
             thread=None,  # type: ignore[arg-type]
         )
 
-        def work() -> None:
+        def work() -> None:  # the prompt is rendered here too: never on the caller's loop
             try:
+                facts = facts_from_scene(scene)
+                shots = select_examples(self.examples, facts, self.shots) if self.shots and self.examples else []
+                prompt = self.prompts.build(facts, shots)
+                request.question = prompt.messages[-1]["content"]
+                request.prompt_hash = prompt.prompt_hash
                 request.result = self.backend.ask(jpeg, prompt.messages, self.schema, self.timeout_s)
+            except PromptTemplateError as err:
+                log.error("style prompt failed: %s", err)
+                request.result = BackendError("prompt", str(err))
             except BackendError as err:
                 request.result = err
             except Exception as err:  # a backend bug must not kill the service
