@@ -533,3 +533,35 @@ def test_processes_exit_promptly_and_deaths_are_seen(
         proc.kill()
         proc.wait(timeout=10)
         assert wait_until(lambda: "child" not in watch.alive(), timeout_s=12.0)
+
+
+def test_an_oversize_message_is_refused_by_its_publisher(pair: tuple[Bus, Bus]) -> None:
+    """Checked when it is encoded: a receiver would drop it anyway, so it is never sent."""
+    a, b = pair
+    key = a.topic_key("style/decision")
+    sub = b.queue(key, StyleDecision)
+    pub = a.publisher(key, StyleDecision)
+    wait_matched(pub)
+    huge = msgspec.structs.replace(SAMPLES["StyleDecision"], raw_answer="x" * (busmod.MAX_PAYLOAD_BYTES + 1))
+    assert pub.put(huge) is False and pub.refused == 1 and pub.sent == 0
+    with pytest.raises(busmod.PayloadTooLarge, match="over the 1048576 bytes limit"):
+        busmod.encode_checked(huge)
+    assert pub.put(SAMPLES["StyleDecision"]) is True
+    assert sub.get(timeout_s=5.0) == SAMPLES["StyleDecision"]
+    assert sub.received == 1  # the oversize one never reached the wire
+
+
+def test_zenohs_receive_limit_is_set(tmp_path: Path) -> None:
+    """zenoh's own rx limit (1 GiB by default) is cut to the largest ComDrive payload plus
+    framing, for the defaults and for a config file that leaves it at its default; a file's
+    smaller limit is kept."""
+    key = "transport/link/rx/max_message_size"
+    config = busmod.BusConfig.resolve(listen="tcp/127.0.0.1:0").to_zenoh()
+    assert int(config.get_json(key)) == busmod.ZENOH_RX_MAX_MESSAGE_BYTES
+    assert busmod.ZENOH_RX_MAX_MESSAGE_BYTES >= busmod.IMAGE_PAYLOAD_BYTES
+    plain = tmp_path / "peer.json5"
+    plain.write_text('{ mode: "peer" }')
+    assert int(busmod.BusConfig.resolve(str(plain)).to_zenoh().get_json(key)) == busmod.ZENOH_RX_MAX_MESSAGE_BYTES
+    small = tmp_path / "small.json5"
+    small.write_text('{ mode: "peer", transport: { link: { rx: { max_message_size: 100000 } } } }')
+    assert int(busmod.BusConfig.resolve(str(small)).to_zenoh().get_json(key)) == 100000

@@ -163,10 +163,33 @@ MAX_PAYLOAD_BYTES = 1024 * 1024
 IMAGE_PAYLOAD_BYTES = wire.MAX_IMAGE_BYTES + 64 * 1024
 
 
+#: zenoh's own receive limit (``transport/link/rx/max_message_size``, 1 GiB by default): the
+#: largest payload any ComDrive message may have plus room for zenoh's framing, so a peer
+#: cannot make this process buffer a gigabyte before our size check even sees it.
+ZENOH_RX_MAX_MESSAGE_BYTES = IMAGE_PAYLOAD_BYTES + 64 * 1024
+
+
+class PayloadTooLarge(ValueError):
+    """A message to publish is larger than its type's payload limit (never sent)."""
+
+
 def payload_limit(msg_type: type) -> int:
     """Bytes a payload of ``msg_type`` may have."""
     fields = getattr(msg_type, "__struct_fields__", ())
     return IMAGE_PAYLOAD_BYTES if "jpeg" in fields else MAX_PAYLOAD_BYTES
+
+
+def encode_checked(msg: msgspec.Struct) -> bytes:
+    """``msg`` encoded, refused (:class:`PayloadTooLarge`) past its type's payload limit: an
+    image is checked before encoding (it alone would be over), the payload as encoded."""
+    limit = payload_limit(type(msg))
+    jpeg = getattr(msg, "jpeg", None)
+    if isinstance(jpeg, (bytes, bytearray)) and len(jpeg) > limit:
+        raise PayloadTooLarge(f"{type(msg).__name__}: image of {len(jpeg)} bytes, over the {limit} bytes limit")
+    payload = _ENCODER.encode(msg)
+    if len(payload) > limit:
+        raise PayloadTooLarge(f"{type(msg).__name__}: {len(payload)} bytes, over the {limit} bytes limit")
+    return payload
 
 
 class Codec(Generic[T]):
@@ -261,8 +284,10 @@ class Publisher(Generic[T]):
         self.msg_type = msg_type
         self.tag = encoding_tag(msg_type)
         self.sent = 0
+        self.refused = 0  # messages over the payload limit, not sent
         self._bus = bus
         self._failed_once = False
+        self._refused_once = False
         self._zpub = bus._session.declare_publisher(
             key_expr,
             encoding=zenoh.Encoding(MIME).with_schema(f"{msg_type.__name__}/v{SCHEMA_VERSION}"),
@@ -295,7 +320,15 @@ class Publisher(Generic[T]):
             log.debug("not publishing on %s: bus closed", self.key)
             return False
         try:
-            self._zpub.put(_ENCODER.encode(msg))  # encoding tag set on the publisher
+            payload = encode_checked(msg)
+        except PayloadTooLarge as err:  # a receiver would drop it: never sent
+            self.refused += 1
+            if not self._refused_once:
+                self._refused_once = True
+                log.warning("not publishing on %s: %s", self.key, err)
+            return False
+        try:
+            self._zpub.put(payload)  # encoding tag set on the publisher
         except zenoh.ZError as err:
             if not self._failed_once:
                 self._failed_once = True
@@ -329,6 +362,10 @@ class Subscription(Generic[T]):
         try:
             if sample.kind != zenoh.SampleKind.PUT:
                 raise DecodeFailure("delete", "DELETE sample")
+            size = len(sample.payload)
+            if size > self._codec.max_bytes:  # before copying it out of zenoh
+                raise DecodeFailure("oversize", f"{size} bytes, over the {self._codec.max_bytes} bytes "
+                                                f"of a {self.msg_type.__name__}")
             msg = self._codec.decode(sample.payload.to_bytes(), str(sample.encoding))
         except DecodeFailure as failure:
             with self._cond:
@@ -541,7 +578,12 @@ class Queryable:
             )
             self._reply_err(query, "server error: wrong reply type")
             return
-        payload, tag = encode(msg)
+        try:
+            payload, tag = encode_checked(msg), encoding_tag(type(msg))
+        except PayloadTooLarge as err:
+            log.error("queryable %s: %s", self.key, err)
+            self._reply_err(query, "server error: reply too large")
+            return
         try:
             query.reply(self.key, payload, encoding=tag)
             self.answered += 1
@@ -702,6 +744,12 @@ class BusConfig:
                 "mode": "peer",
                 "scouting": {"multicast": {"enabled": False}},
             }))
+        try:  # zenoh's receive limit: ours, unless the file already sets a smaller one
+            configured = int(json.loads(config.get_json("transport/link/rx/max_message_size")))
+        except (zenoh.ZError, ValueError, TypeError):
+            configured = None
+        if configured is None or configured > ZENOH_RX_MAX_MESSAGE_BYTES:
+            config.insert_json5("transport/link/rx/max_message_size", str(ZENOH_RX_MAX_MESSAGE_BYTES))
         for field, endpoints in (("listen", self.listen), ("connect", self.connect)):
             if endpoints is None:
                 continue
