@@ -169,12 +169,20 @@ class Trajectory(msgspec.Struct, frozen=True):
 
 
 class Control(msgspec.Struct, frozen=True):
-    """Actuation for one sim step: answers the scene of ``step``."""
+    """Actuation for one sim step: answers the scene of ``step``.
+
+    ``plan_age_s``: in real-time mode, the age (sim s) of the plan the tracker followed, made for
+    an earlier scene and shifted to this one (0 in lockstep: the plan of this very scene).
+    ``stale_plan``: the planner had no plan of this episode yet, or only one older than its bound
+    (a fault), and brakes along the lane instead (``planner.realtime``).
+    """
 
     step: int
     accel_mps2: float
     steering_rad: float
     fallback: bool = False  # True when produced by a safety fallback, not the planner
+    plan_age_s: float = 0.0
+    stale_plan: bool = False
 
     def __post_init__(self) -> None:
-        _check_finite("Control", self.accel_mps2, self.steering_rad)
+        _check_finite("Control", self.accel_mps2, self.steering_rad, self.plan_age_s)

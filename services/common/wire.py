@@ -124,6 +124,10 @@ class EpisodeSummary(msgspec.Struct, frozen=True):
     """Outcome of one closed-loop episode (sim, once at its end).
 
     ``reason``: why it ended, e.g. ``"crashed"``, ``"time_limit"``, ``"offroad"``, ``"stopped"``.
+    ``control_age_ms``: per step whose control arrived, scene published → its control received
+    (wall clock, at the sim). ``plan_age_s``: per such step, the age of the plan that control
+    followed (``Control.plan_age_s``). ``stale_plans``: steps whose control braked along the
+    fallback for want of a fresh plan (``Control.stale_plan``).
     """
 
     scenario: str
@@ -134,10 +138,13 @@ class EpisodeSummary(msgspec.Struct, frozen=True):
     offroad: bool
     deadline_misses: int
     reason: str
+    control_age_ms: list[float] = msgspec.field(default_factory=list)
+    plan_age_s: list[float] = msgspec.field(default_factory=list)
+    stale_plans: int = 0
 
     def __post_init__(self) -> None:
-        _check_finite("EpisodeSummary.sim_time_s", self.sim_time_s)
-        if self.steps < 0 or self.deadline_misses < 0:
+        _check_finite("EpisodeSummary.sim_time_s", self.sim_time_s, *self.control_age_ms, *self.plan_age_s)
+        if self.steps < 0 or self.deadline_misses < 0 or self.stale_plans < 0:
             raise ValueError("EpisodeSummary counts must be non-negative")
 
 
@@ -155,7 +162,8 @@ class PlanMessage(msgspec.Struct, frozen=True):
     ``candidates``: (n_anchors, T, 2) ego frame of ``step``, metres, points every ``dt_s``.
     ``costs``: per cost term (``c_coll``, ``c_lat``, …, and ``C_total``) one value per
     candidate. ``weights``: the scorer weights used. ``cycle_latency_ms``: scene received →
-    control published, wall clock. ``fallback_count``: the last that many candidates are the
+    control published, wall clock (in real-time mode, where the control does not wait for the
+    plan: the planning worker's propose + score + track of that scene). ``fallback_count``: the last that many candidates are the
     proposer's fallbacks (braking members appended to a learned set; 0 for FTS). ``escape_count``:
     the that many candidates before the fallbacks are its escapes (MOBIL-gated lane changes).
     ``back_off``: the ego executed a back-off this cycle (``planner.backoff``: straight backwards,
@@ -175,6 +183,10 @@ class PlanMessage(msgspec.Struct, frozen=True):
     fallback_count: int = 0
     escape_count: int = 0
     back_off: bool = False
+    #: the sampler setting of this cycle (``planner.realtime.level_name``, e.g. "ddim-10x8"; "" for FTS)
+    sampler: str = ""
+    #: the planner runs a faster sampler than configured because the configured one could not keep up
+    degraded: bool = False
 
     @property
     def fallback(self) -> bool:

@@ -306,6 +306,7 @@ def episode_report(
 
 
 def run(args: argparse.Namespace) -> int:
+    from services.eval import metrics as M
     from services.eval.closed_loop import aggregate
     from services.eval.report import table
     from services.sim.scenarios import ScenarioError, get_scenario
@@ -342,6 +343,7 @@ def run(args: argparse.Namespace) -> int:
     interrupted = False
     reports: list[dict] = []
     latencies: list[float] = []
+    ages: dict[str, list[float]] = {"control_age_ms": [], "plan_age_s": []}
     try:
         # 1. everything but the sim; 2. wait for liveliness; 3. the sim
         for spec in stack.services:
@@ -466,8 +468,10 @@ def _write_processes(run_dir: Path, children: list[Child]) -> None:
 
 
 def _collect_episodes(collector: Collector, done: int, args: argparse.Namespace, reports: list[dict],
-                      latencies: list[float], settle_s: float = 0.2) -> int:
-    """Summarise every episode the sim has finished since ``done``; the new count."""
+                      latencies: list[float], ages: dict[str, list[float]] | None = None,
+                      settle_s: float = 0.2) -> int:
+    """Summarise every episode the sim has finished since ``done``; the new count. ``ages``
+    collects every step's control age and plan age (``EpisodeSummary``) for the run's figures."""
     while len(collector.episodes) > done and done < args.episodes:
         summary = collector.episodes[done]
         time.sleep(settle_s)  # let the last plan and scene arrive
@@ -478,6 +482,9 @@ def _collect_episodes(collector: Collector, done: int, args: argparse.Namespace,
         report["steps_per_s"] = summary.steps / wall if wall and wall > 0 else math.nan
         reports.append(report)
         latencies.extend(p.cycle_latency_ms for p in plans)
+        if ages is not None:
+            ages["control_age_ms"].extend(summary.control_age_ms)
+            ages["plan_age_s"].extend(summary.plan_age_s)
         done += 1
         log.info("episode %d/%d done: seed %d, %s", done, args.episodes, summary.seed, summary.reason)
     return done
@@ -552,6 +559,7 @@ def _service_args(name: str, base: list[str], args: argparse.Namespace, recordin
         override("--mode", args.mode)
     elif name == "planner":
         override("--planner", args.planner)
+        override("--mode", args.mode)
     elif name == "style":
         override("--backend", args.backend)
         override("--mode", args.mode)

@@ -5,6 +5,18 @@ Consumes ``sim/scene`` (latest value only: a late scene is superseded, never que
 ``planner/control`` and ``planner/plan``; answers ``planner/weights`` with the weights in
 force. It never waits on the style service: a missing, slow or dead style stream only means
 base weights after the TTL.
+
+Lockstep (``--mode lockstep``, the default): every scene runs the whole planning cycle before
+its control goes out, exactly as the in-process evaluation does.
+
+Real time (``--mode realtime``): the control is decoupled from planning. The main thread answers
+every scene at once with the tracker following the latest selected plan shifted to that scene's
+time (``planner.realtime``), while a worker thread runs propose + score on the newest scene
+(older ones are superseded, never queued) and publishes ``planner/plan``. A plan older than
+``--max-plan-age-s`` is a fault: the control brakes along the lane and says so
+(``Control.stale_plan``; the sim counts it). When the diffusion sampler's cycles do not fit the
+budget the worker steps down to faster settings (truncated-2 × 8, then × 4) and back up when the
+slower one would fit again (``realtime.Degrader``); each plan message names its setting.
 """
 
 from __future__ import annotations
@@ -17,7 +29,8 @@ import time
 from services.common import bus as busmod
 from services.common.messages import Control, SceneState
 from services.common.wire import PlanMessage, WeightsInForce, WeightUpdate
-from services.planner.core import PlanningCycle, add_diffusion_arguments, diffusion_options, make_proposer
+from services.planner import realtime as rt
+from services.planner.core import CycleResult, PlanningCycle, add_diffusion_arguments, diffusion_options, make_proposer
 from services.planner.style_gate import DEFAULT_TTL_S, StyleGate
 
 log = logging.getLogger(__name__)
@@ -26,10 +39,20 @@ PLANNERS = ("fts", "diffusion", "diffusion-avg")
 
 
 class PlannerService:
-    def __init__(self, bus: busmod.Bus, cycle: PlanningCycle, planner_name: str, ttl_s: float) -> None:
+    def __init__(self, bus: busmod.Bus, cycle: PlanningCycle, planner_name: str, ttl_s: float,
+                 mode: str = "lockstep", max_plan_age_s: float = rt.DEFAULT_MAX_PLAN_AGE_S,
+                 degrader: rt.Degrader | None = None) -> None:
         self.bus = bus
         self.cycle = cycle
         self.planner_name = planner_name
+        self.mode = mode
+        self.max_plan_age_s = max_plan_age_s
+        self.degrader = degrader
+        self._held: rt.HeldPlan | None = None  # newest finished plan (real time)
+        self._held_lock = threading.Lock()
+        self._work = threading.Condition(threading.Lock())
+        self._newest: SceneState | None = None  # newest scene not yet planned (real time)
+        self.stale_controls = 0
         self.gate = StyleGate(ttl_s)
         self._gate_lock = threading.Lock()
         self.scenes = bus.latest(bus.topic_key("sim/scene"), SceneState)
@@ -62,7 +85,11 @@ class PlannerService:
             self.control_pub.put(self._last[2])  # a re-sent scene: answer again, plan once
             return
         if scene.step == 0 or (self._last is not None and scene.sim_time_s < self._last[1]):
-            self.cycle.reset()  # new episode
+            if self.mode == "realtime":  # the worker resets the cycle itself, between two of its runs
+                with self._held_lock:
+                    self._held = None
+            else:
+                self.cycle.reset()  # new episode
             with self._gate_lock:
                 self.gate.reset()
         self._now_s = scene.sim_time_s
@@ -70,11 +97,20 @@ class PlannerService:
         with self._gate_lock:
             self.gate.tick(scene.sim_time_s)
             weights, style = dict(self.gate.weights), self.gate.style
+        if self.mode == "realtime":
+            self._answer_now(scene)
+            return
         result = self.cycle.run(scene, weights, style)
         self.control_pub.put(result.control)
         latency_ms = (time.perf_counter() - start) * 1000.0
         self._last = (scene.step, scene.sim_time_s, result.control)
         self.cycles += 1
+        self._publish_plan(scene, result, weights, style, latency_ms)
+
+    def _publish_plan(self, scene: SceneState, result: CycleResult, weights: dict, style: str | None,
+                      latency_ms: float) -> None:
+        proposer = self.cycle.proposer
+        mode = getattr(proposer, "mode", None)
         self.plan_pub.put(
             PlanMessage(
                 step=scene.step,
@@ -86,20 +122,82 @@ class PlannerService:
                 style=style or "",
                 cycle_latency_ms=latency_ms,
                 planner=self.planner_name,
-                fallback_count=int(self.cycle.proposer.fallback_count),
-                escape_count=int(self.cycle.proposer.escape_count),
+                fallback_count=int(proposer.fallback_count),
+                escape_count=int(proposer.escape_count),
                 back_off=result.back_off,
+                sampler=rt.level_name(mode, proposer.n_anchors) if mode else "",
+                degraded=self.degrader is not None and self.degrader.degraded,
             )
         )
 
-    def run(self) -> int:
+    # ------------------------------------------------------------------ real time
+    def _answer_now(self, scene: SceneState) -> None:
+        """Real time: the control for ``scene`` from the newest finished plan, at once; the scene
+        goes to the planning worker (replacing one it has not started on)."""
+        with self._work:
+            self._newest = scene
+            self._work.notify()
+        with self._held_lock:
+            held = self._held
+        answer = rt.realtime_control(scene, held, self.max_plan_age_s, self.cycle.tracker)
+        self.control_pub.put(answer.control)
+        self._last = (scene.step, scene.sim_time_s, answer.control)
+        if answer.stale:
+            self.stale_controls += 1
+            if not answer.missing and self.stale_controls == 1:
+                log.warning("plan %.2f s old at step %d (bound %.2f s): braking along the lane",
+                            answer.plan_age_s, scene.step, self.max_plan_age_s)
+
+    def _plan_worker(self) -> None:
+        """Real time: propose + score (+ track, for the history) on the newest scene, over and over."""
+        last: SceneState | None = None
         while not self.stop.is_set():
-            scene = self.scenes.wait(timeout_s=0.1)
+            with self._work:
+                self._work.wait_for(lambda: self._newest is not None or self.stop.is_set(), 0.1)
+                scene, self._newest = self._newest, None
             if scene is None:
-                self._apply_updates(self._now_s)
                 continue
-            self.handle(scene)
-        log.info("planner stopping after %d cycles; dropped: %s", self.cycles, self.bus.dropped())
+            if last is None or scene.step == 0 or scene.seed != last.seed or scene.sim_time_s < last.sim_time_s:
+                self.cycle.reset()  # a new episode: no history from the last one
+            last = scene
+            with self._gate_lock:
+                weights, style = dict(self.gate.weights), self.gate.style
+            start = time.perf_counter()
+            result = self.cycle.run(scene, weights, style)
+            latency_ms = (time.perf_counter() - start) * 1000.0
+            sampler = self.degrader.name if self.degrader is not None else ""
+            with self._held_lock:
+                self._held = rt.HeldPlan.from_cycle(scene, result.plan, result.back_off, sampler)
+            self.cycles += 1
+            self._publish_plan(scene, result, weights, style, latency_ms)
+            if self.degrader is not None:
+                change = self.degrader.observe(latency_ms)
+                if change is not None:
+                    old, new = self.degrader.changes[-1][1:]
+                    log.warning("planner cycle median over %.0f ms budget or back under it: sampler %s -> %s",
+                                self.degrader.budget_ms, old, new)
+                    self.cycle.proposer.mode, self.cycle.proposer.n_anchors = change
+
+    def run(self) -> int:
+        worker = None
+        if self.mode == "realtime":
+            worker = threading.Thread(target=self._plan_worker, name="planner-worker", daemon=True)
+            worker.start()
+        try:
+            while not self.stop.is_set():
+                scene = self.scenes.wait(timeout_s=0.1)
+                if scene is None:
+                    self._apply_updates(self._now_s)
+                    continue
+                self.handle(scene)
+        finally:
+            self.stop.set()
+            if worker is not None:
+                with self._work:
+                    self._work.notify_all()
+                worker.join(5.0)
+        log.info("planner stopping after %d cycles (%d stale-plan controls); dropped: %s",
+                 self.cycles, self.stale_controls, self.bus.dropped())
         return 0
 
 
@@ -112,6 +210,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights-ttl-s", type=float, default=DEFAULT_TTL_S,
                         help="back to base weights after this long without an update (sim s)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the sim shares the CPU)")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                        help="realtime: control at once from the latest plan, planning in a worker")
+    parser.add_argument("--max-plan-age-s", type=float, default=rt.DEFAULT_MAX_PLAN_AGE_S,
+                        help="real time: a plan older than this is a fault (brake along the lane)")
+    parser.add_argument("--cycle-budget-ms", type=float, default=80.0,
+                        help="real time: median cycle above this steps the diffusion sampler down")
+    parser.add_argument("--no-degrade", action="store_true",
+                        help="real time: keep the configured diffusion sampler however slow it runs")
     busmod.add_bus_arguments(parser)
 
 
@@ -134,6 +240,14 @@ def run(args: argparse.Namespace) -> int:
         cycle = build_cycle(args)  # load the model before joining the bus
     except ValueError as exc:  # CheckpointError (a bad or tampered checkpoint), bad options
         raise SystemExit(f"comdrive planner: {exc}") from None
+    if args.max_plan_age_s <= 0 or args.cycle_budget_ms <= 0:
+        raise SystemExit("comdrive planner: --max-plan-age-s and --cycle-budget-ms must be positive")
+    degrader = None
+    proposer = cycle.proposer
+    if args.mode == "realtime" and not args.no_degrade and hasattr(proposer, "mode"):
+        levels = rt.degrade_levels(proposer.mode, proposer.n_anchors, bool(proposer.model.anchors_fitted))
+        degrader = rt.Degrader(levels, budget_ms=args.cycle_budget_ms)
     return busmod.run_service(
-        args, "planner", lambda bus: PlannerService(bus, cycle, args.planner, args.weights_ttl_s)
+        args, "planner", lambda bus: PlannerService(bus, cycle, args.planner, args.weights_ttl_s, mode=args.mode,
+                                                    max_plan_age_s=args.max_plan_age_s, degrader=degrader)
     )

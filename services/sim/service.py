@@ -97,7 +97,9 @@ class SimService:
         sim = HighwaySim(scenario, seed, render=True)
         scene = sim.reset()
         camera_every = max(int(round(1.0 / (args.camera_hz * sim.dt_s))), 1) if args.camera_hz > 0 else 0
-        misses = consecutive = 0
+        misses = consecutive = stale = 0
+        control_age_ms: list[float] = []  # scene published -> its control received, per answered step
+        plan_age_s: list[float] = []
         last = Control(step=0, accel_mps2=0.0, steering_rad=0.0)
         offroad = False
         reason = "time_limit"
@@ -110,6 +112,8 @@ class SimService:
                 if camera_every and scene.step % camera_every == 0:
                     self._publish_camera(sim, scene)
                 self.scene_pub.put(scene)
+                published = time.monotonic()
+                answered = math.nan
                 if sim.done:
                     reason = "crashed" if scene.crashed else ("terminated" if sim.terminated else "time_limit")
                     break
@@ -118,12 +122,15 @@ class SimService:
                         args.first_deadline_s if scene.step == 0 else args.deadline_s
                     )
                     control = self._wait_control(scene.step, deadline, scene)
+                    answered = time.monotonic()
                 else:
                     next_tick += period
                     control = None
                     while (remaining := next_tick - time.monotonic()) > 0:
                         got = self.controls.get(timeout_s=remaining)
                         if got is not None and got.step == scene.step:
+                            if control is None:
+                                answered = time.monotonic()
                             control = got
                     if next_tick < time.monotonic() - period:  # fell behind: do not burst
                         next_tick = time.monotonic()
@@ -139,6 +146,9 @@ class SimService:
                 else:
                     consecutive = 0
                     last = control
+                    control_age_ms.append((answered - published) * 1000.0)
+                    plan_age_s.append(control.plan_age_s)
+                    stale += control.stale_plan
                 scene = sim.step(control)
             else:
                 reason = "stopped"
@@ -153,9 +163,13 @@ class SimService:
             offroad=offroad,
             deadline_misses=misses,
             reason=reason,
+            control_age_ms=control_age_ms,
+            plan_age_s=plan_age_s,
+            stale_plans=stale,
         )
         self.episode_pub.put(summary)
-        log.info("episode end: %s", summary)
+        log.info("episode end: %s seed %d, %d steps, %s, %d deadline misses, %d stale-plan controls",
+                 summary.scenario, seed, summary.steps, summary.reason, misses, stale)
         return summary
 
     def run(self) -> int:

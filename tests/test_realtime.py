@@ -1,0 +1,138 @@
+"""Real-time planning pieces (``planner.realtime``): plan shifting, the control from the latest
+plan, the stale-plan fault and the sampler degradation; and the planner service in real time."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import msgspec
+import numpy as np
+import pytest
+
+from services.planner import realtime as rt
+from services.planner.core import FixedTrajectorySet, PlanningCycle
+from services.planner.diffusion.bench import demo_scene
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _later(scene, dt_s: float, dx_m: float):
+    """``scene`` ``dt_s`` later with the ego moved ``dx_m`` along x (same episode)."""
+    steps = int(round(dt_s / scene.dt_s))
+    ego = msgspec.structs.replace(scene.ego, x_m=scene.ego.x_m + dx_m)
+    return msgspec.structs.replace(scene, step=scene.step + steps, sim_time_s=scene.sim_time_s + dt_s, ego=ego)
+
+
+def test_a_plan_of_this_very_scene_is_tracked_as_the_cycle_tracks_it():
+    scene = demo_scene(step=3)
+    result = PlanningCycle(FixedTrajectorySet()).run(scene)
+    held = rt.HeldPlan.from_cycle(scene, result.plan)
+    answer = rt.realtime_control(scene, held)
+    assert answer.control == result.control  # bit for bit: no shift, no age
+    assert not answer.stale and answer.plan_age_s == 0.0
+
+
+def test_shift_moves_the_plan_along_its_own_time_and_into_the_new_frame():
+    scene = demo_scene(step=0)
+    ego = scene.ego
+    # 20 m/s along the ego's heading: waypoint k at 10·k m
+    plan = np.stack([10.0 * np.arange(1, 7), np.zeros(6)], axis=1)
+    held = rt.HeldPlan.from_cycle(scene, plan)
+    # 0.2 s later the ego has followed the plan exactly (4 m along its heading)
+    later = msgspec.structs.replace(
+        scene, step=2, sim_time_s=scene.sim_time_s + 0.2,
+        ego=msgspec.structs.replace(ego, x_m=ego.x_m + 4 * math.cos(ego.heading_rad),
+                                    y_m=ego.y_m + 4 * math.sin(ego.heading_rad)))
+    shifted = rt.shift_plan(held, later)
+    assert shifted.shape == (6, 2)
+    # the same straight line, still 10 m per 0.5 s, beyond the horizon extended at its velocity
+    np.testing.assert_allclose(shifted, plan, atol=1e-9)
+
+
+def test_no_plan_yet_eases_off_and_a_stale_plan_brakes_both_flagged():
+    scene = demo_scene(step=0)
+    missing = rt.realtime_control(scene, None)
+    assert missing.stale and missing.missing and missing.control.stale_plan
+    plan = np.stack([12.5 * np.arange(1, 7), np.zeros(6)], axis=1)  # 25 m/s, the ego's speed
+    held = rt.HeldPlan.from_cycle(scene, plan)
+    fresh = rt.realtime_control(_later(scene, 0.3, 7.5), held, max_age_s=0.5)
+    assert not fresh.stale and fresh.plan_age_s == pytest.approx(0.3)
+    assert fresh.control.plan_age_s == pytest.approx(0.3) and not fresh.control.stale_plan
+    stale = rt.realtime_control(_later(scene, 0.8, 20.0), held, max_age_s=0.5)
+    assert stale.stale and not stale.missing and stale.control.stale_plan
+    assert stale.control.accel_mps2 < fresh.control.accel_mps2  # brakes along the lane
+    other_episode = msgspec.structs.replace(_later(scene, 0.1, 2.5), seed=scene.seed + 1)
+    assert rt.realtime_control(other_episode, held).missing  # a plan of another episode is none
+
+
+class _Clock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self):
+        return self.t
+
+
+def test_degrader_steps_down_when_over_budget_and_back_up_when_the_slower_level_would_fit():
+    clock = _Clock()
+    deg = rt.Degrader(budget_ms=80.0, window=5, dwell_s=1.0, up_fraction=0.7, clock=clock)
+    assert deg.name == "ddim-10x8" and not deg.degraded
+
+    def feed(ms, n=5):
+        changes = []
+        for _ in range(n):
+            clock.t += 0.1
+            change = deg.observe(ms)
+            if change is not None:
+                changes.append(change)
+        return changes
+
+    assert feed(60.0, 20) == []  # under budget: stays
+    assert feed(120.0, 3) == [("truncated", 8)]  # median over budget: one level down
+    assert deg.degraded and deg.name == "truncated-2x8"
+    feed(40.0, 5)  # first window there: DDIM ran 3x slower than truncated (120 / 40)
+    assert deg.ratio[0] == pytest.approx(3.0)
+    assert feed(40.0, 20) == []  # 40 x 3 = 120 ms would not fit: stays down
+    assert feed(15.0, 20) == [("ddim", 8)]  # 15 x 3 = 45 ms <= 56 ms: back up
+    assert [c[1:] for c in deg.changes] == [("ddim-10x8", "truncated-2x8"), ("truncated-2x8", "ddim-10x8")]
+
+
+def test_degrade_levels_never_add_candidates_or_a_sampler_the_checkpoint_lacks():
+    assert rt.degrade_levels("ddim", 8, True) == (("ddim", 8), ("truncated", 8), ("truncated", 4))
+    assert rt.degrade_levels("ddim", 8, False) == (("ddim", 8),)
+    assert rt.degrade_levels("truncated", 8, True) == (("truncated", 8), ("truncated", 4))
+    assert rt.degrade_levels("ddim", 4, True) == (("ddim", 4), ("truncated", 4))
+
+
+@pytest.mark.slow
+def test_realtime_stack_with_diffusion_reports_ages_and_degrades_when_forced(tmp_path):
+    """The stack in real time: every step answered, the ages reported, and with a budget no cycle
+    can meet the planner steps down to truncated-2 and says so in its plans and the summary."""
+    stack = tmp_path / "stack.toml"
+    stack.write_text(
+        '[[service]]\nname = "planner"\nargs = ["--planner", "diffusion", "--cycle-budget-ms", "0.5"]\n\n'
+        '[[service]]\nname = "sim"\nargs = ["--camera-hz", "0"]\n'
+    )
+    summary = tmp_path / "summary.json"
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.cli", "up", "--stack", str(stack), "--scenario", "highway-4-2.0",
+         "--duration", "6", "--mode", "realtime", "--no-reference", "--zenoh-listen", endpoint,
+         "--run-dir", str(tmp_path), "--summary", str(summary)],
+        cwd=REPO, capture_output=True, text=True, timeout=240,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    report = json.loads(summary.read_text())
+    episode = report["per_episode"][0]
+    assert episode["steps"] == 60
+    assert set(episode["control_age_ms"]) == {"p50", "p99"} and episode["control_age_ms"]["p50"] > 0
+    assert episode["plan_age_s"]["p99"] >= 0.0
+    samplers = report["samplers"]
+    assert "ddim-10x8" in samplers and "truncated-2x8" in samplers, samplers
+    assert episode["degraded_plans"] > 0
