@@ -202,3 +202,37 @@ def test_the_prompt_is_rendered_off_the_callers_loop(scene):
     decision, update = wait_result(stream)
     assert not decision.accepted and update is None
     assert decision.rejection_reason.startswith("prompt: ") and "sandbox violation" in decision.rejection_reason
+
+
+def test_gate_rejects_replayed_and_out_of_order_updates():
+    """A replay never renews the TTL; an older update never replaces a newer one; after the
+    TTL (or a new episode) a restarted style service's seq 1 is accepted again."""
+    gate = StyleGate(ttl_s=15.0)
+    assert gate.apply(update(5), now_s=0.0) is None
+    assert "replayed or out of order" in gate.apply(update(5), now_s=10.0)  # replay
+    gate.tick(15.5)  # the replay did not renew the TTL: expired 15 s after seq 5
+    assert gate.weights == W.BASE_WEIGHTS and gate.expired == 1
+    assert gate.apply(update(1), now_s=16.0) is None  # back on base: any seq again
+    assert gate.apply(update(3, "aggressive", [Adjustment("w_speed", "I", 2.0)]), now_s=17.0) is None
+    assert gate.apply(update(2), now_s=18.0) is not None  # out of order
+    assert gate.style == "aggressive" and gate.seq == 3
+    assert gate.rejected == {"stale_seq": 2}
+
+
+def test_gate_rejection_counter_keys_are_bounded_and_logging_throttled(caplog):
+    import types
+
+    import msgspec
+
+    from services.planner.style_gate import REJECTION_CODES
+
+    gate = StyleGate()
+    with caplog.at_level("WARNING", logger="services.planner.style_gate"):
+        for i in range(500):  # 500 different out-of-range factors, each its own reason text
+            bad = msgspec.structs.replace(update(i + 1), adjustments=[Adjustment("w_lon", "I", 3.0 + (i + 1) / 1000)])
+            assert "outside level I" in gate.apply(bad, float(i))
+        gate.apply(types.SimpleNamespace(seq=1000, style="sporty", adjustments=[]), 600.0)  # a duck: no checks
+    assert gate.rejected == {"out_of_range": 500, "unknown_style": 1}
+    assert set(gate.rejected) <= set(REJECTION_CODES)
+    logged = [r for r in caplog.records if "rejected" in r.getMessage()]
+    assert len(logged) == 2, [r.getMessage() for r in logged]  # once per code, not 501 lines

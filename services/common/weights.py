@@ -43,12 +43,21 @@ STYLES: tuple[str, ...] = ("aggressive", "conservative")
 NEVER_LOWERED: tuple[str, ...] = ("w_coll",)
 
 
-class WeightUpdateError(ValueError):
-    """An adjustment set was rejected as a whole; ``reason`` is one short line."""
+#: Machine codes of a :class:`WeightUpdateError` (a fixed set: counters keyed by them stay small).
+UPDATE_ERROR_CODES: tuple[str, ...] = (
+    "malformed", "unknown_weight", "duplicate_weight", "unknown_level", "not_finite",
+    "out_of_range", "lowers_w_coll", "bad_base",
+)
 
-    def __init__(self, reason: str) -> None:
+
+class WeightUpdateError(ValueError):
+    """An adjustment set was rejected as a whole; ``reason`` is one short line, ``code`` one
+    of :data:`UPDATE_ERROR_CODES`."""
+
+    def __init__(self, reason: str, code: str = "malformed") -> None:
         super().__init__(reason)
         self.reason = reason
+        self.code = code
 
 
 class Adjustment(msgspec.Struct, frozen=True):
@@ -70,30 +79,30 @@ def check_adjustments(adjustments: Iterable[Adjustment]) -> list[Adjustment]:
             raise WeightUpdateError(f"adjustment #{i} is a {type(adj).__name__}, not an Adjustment")
         if not isinstance(adj.weight, str) or adj.weight not in BASE_WEIGHTS:
             raise WeightUpdateError(
-                f"unknown weight {adj.weight!r} (valid: {', '.join(WEIGHT_NAMES)})"
+                f"unknown weight {adj.weight!r} (valid: {', '.join(WEIGHT_NAMES)})", "unknown_weight"
             )
         if adj.weight in seen:
-            raise WeightUpdateError(f"weight {adj.weight!r} adjusted twice")
+            raise WeightUpdateError(f"weight {adj.weight!r} adjusted twice", "duplicate_weight")
         seen.add(adj.weight)
         if not isinstance(adj.level, str) or adj.level not in LEVEL_RANGES:
             raise WeightUpdateError(
-                f"unknown level {adj.level!r} for {adj.weight} (valid: I, II, III)"
+                f"unknown level {adj.level!r} for {adj.weight} (valid: I, II, III)", "unknown_level"
             )
         factor = adj.factor
         if isinstance(factor, bool) or not isinstance(factor, (int, float)):
             raise WeightUpdateError(f"factor for {adj.weight} is not a number: {factor!r}")
         if isinstance(factor, int) and not -1e300 < factor < 1e300:  # float() would overflow
-            raise WeightUpdateError(f"factor for {adj.weight} is not finite: an integer too large")
+            raise WeightUpdateError(f"factor for {adj.weight} is not finite: an integer too large", "not_finite")
         if not math.isfinite(factor):
-            raise WeightUpdateError(f"factor for {adj.weight} is not finite: {factor!r}")
+            raise WeightUpdateError(f"factor for {adj.weight} is not finite: {factor!r}", "not_finite")
         low, high = LEVEL_RANGES[adj.level]
         if not low <= factor <= high:
             raise WeightUpdateError(
                 f"factor {factor} for {adj.weight} outside level {adj.level} range "
-                f"{low}-{high}"
+                f"{low}-{high}", "out_of_range",
             )
         if adj.weight in NEVER_LOWERED and factor < 1.0:
-            raise WeightUpdateError(f"{adj.weight} may not be lowered (factor {factor})")
+            raise WeightUpdateError(f"{adj.weight} may not be lowered (factor {factor})", "lowers_w_coll")
         checked.append(adj)
     return checked
 
@@ -107,7 +116,7 @@ def apply(
     """
     if set(base) != set(BASE_WEIGHTS):
         raise WeightUpdateError(
-            f"base weights must name exactly {', '.join(WEIGHT_NAMES)}"
+            f"base weights must name exactly {', '.join(WEIGHT_NAMES)}", "bad_base"
         )
     checked = check_adjustments(adjustments)
     weights = {name: float(base[name]) for name in WEIGHT_NAMES}
@@ -115,7 +124,7 @@ def apply(
         weights[adj.weight] = float(base[adj.weight]) * float(adj.factor)
     for name in NEVER_LOWERED:
         if weights[name] < BASE_WEIGHTS[name]:
-            raise WeightUpdateError(f"{name} would drop below base ({weights[name]})")
+            raise WeightUpdateError(f"{name} would drop below base ({weights[name]})", "lowers_w_coll")
     return weights
 
 
