@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
 import sys
 import time
 from pathlib import Path
 
 
+from services.common import jsonio
 from services.eval.collect import expert_samples
 from services.eval.open_loop import OPEN_LOOP_NOISE_PER, WARMUP_STEPS, _Totals, read_test_split, sample_metrics
 from services.planner.core import executed_plan
@@ -207,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
         report["closed_loop"] = cl
     report["seconds"] = time.perf_counter() - t0
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(report, indent=2, default=float))
+    jsonio.write_atomic(args.out, report)  # strict JSON: NaN -> null
     if args.plot:
         plot(rows, Path(args.plot))
         print(f"plot: {args.plot}")

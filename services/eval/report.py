@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
+
+from services.common import jsonio
 
 EVAL_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("scenario", "scenario", "s"),
@@ -66,7 +67,5 @@ def table(
 
 def write_reports(reports: Sequence[dict], path: str | Path) -> Path:
     """Write one report as itself, several as ``{"runs": [...]}``; returns the path."""
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(reports[0] if len(reports) == 1 else {"runs": list(reports)}, indent=2))
-    return out
+    # strict JSON (a missing figure is null, never a bare NaN), written atomically
+    return jsonio.write_atomic(path, reports[0] if len(reports) == 1 else {"runs": list(reports)})
