@@ -21,12 +21,11 @@ from services.style.fewshot_build import (
     MANIFEST_NAME,
     RECIPES,
     add_arguments,
-    label,
     read_manifest,
-    risk_terms,
     run,
     run_check,
 )
+from services.style.labelling import label, risk_terms
 
 REPO = Path(__file__).resolve().parents[1]
 CURATED = REPO / "fewshot_dataset" / "curated"

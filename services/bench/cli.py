@@ -13,7 +13,7 @@ from pathlib import Path
 
 import os
 
-BENCHES = ("bus", "planner", "style", "all", "soak")  # soak is long: not part of "all"
+BENCHES = ("bus", "planner", "style", "all", "soak", "style-authority")  # the last two: long, not in "all"
 
 
 def machine() -> dict:
@@ -32,6 +32,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iters", type=int, default=300, help="planner cycles per variant")
     parser.add_argument("--minutes", type=float, default=10.0, help="soak: wall minutes")
     parser.add_argument("--realtime", action="store_true", help="soak: sim in real-time mode")
+    parser.add_argument("--planners", default="diffusion,fts", help="style-authority: comma-separated planners")
+    parser.add_argument("--scenarios", default="highway-4-2.0,highway-5-2.5", help="comma-separated scenarios")
+    parser.add_argument("--seeds", type=int, default=10, help="style-authority: episodes per regime, seeds from 1000")
+    parser.add_argument("--regimes", default="base,aggressive,conservative",
+                        help="style-authority: base, aggressive, conservative (forced extremes) or backend URLs "
+                             "(the style stream on, e.g. mock://,oracle://)")
+    parser.add_argument("--workers", type=int, default=1, help="style-authority: parallel episode processes")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -63,6 +70,12 @@ def run(args: argparse.Namespace) -> int:
         soak = run_soak(args.minutes, args.realtime)
         print_soak(soak)
         result["soak"] = soak
+    if args.which == "style-authority":
+        from services.bench.style_authority import print_report as print_sa, run_style_authority
+
+        result["style_authority"] = run_style_authority(
+            args.planners.split(","), args.scenarios.split(","), args.regimes.split(","), args.seeds, args.workers)
+        print_sa(result["style_authority"])
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(result, indent=2))

@@ -22,10 +22,14 @@ from services.eval import metrics as M
 from services.planner.core import PlanningCycle, make_proposer
 from services.sim.adapter import ExpertParams, HighwaySim
 from services.sim.scenarios import Scenario, get_scenario
+from services.style.facts import facts_from_scene
 
 log = logging.getLogger(__name__)
 
 PLANNERS = ("expert", "fts", "diffusion", "diffusion-avg")
+#: The per-episode figures of :func:`driving_style_figures`, averaged over episodes in the report.
+STYLE_FIGURES = ("time_headway_s_mean", "time_headway_s_p10", "headway_under_1s_share", "lane_changes_per_km",
+                 "rms_accel_mps2", "rms_jerk_mps3")
 
 #: Called every step before planning; returns (weights, style) in force, or None to keep them.
 StyleHook = Callable[[SceneState, HighwaySim], "tuple[dict[str, float], str | None] | None"]
@@ -52,9 +56,14 @@ class EpisodeRecord:
     offroad: bool = False
     steps: int = 0
     styles: list[str | None] = dataclasses.field(default_factory=list)
+    #: Time headway to the leader in the ego's lane (s) per step, nan without one within 100 m.
+    headways_s: list[float] = dataclasses.field(default_factory=list)
+    lane_indices: list[int] = dataclasses.field(default_factory=list)
 
     def add_scene(self, scene: SceneState) -> None:
         """Record the ego's state of one step."""
+        self.headways_s.append(time_headway_s(scene))
+        self.lane_indices.append(scene.lane_index)
         self.xs.append(scene.ego.x_m)
         self.ys.append(scene.ego.y_m)
         self.headings.append(scene.ego.heading_rad)
@@ -68,6 +77,34 @@ class EpisodeRecord:
     def progress_m(self) -> float:
         xy = np.stack([self.xs, self.ys], axis=1)
         return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
+
+
+def time_headway_s(scene: SceneState) -> float:
+    """Bumper gap to the leader in the ego's lane over the ego's speed (s; speed floored at
+    1 m/s), nan without a leader within ``facts.GAP_HORIZON_M``."""
+    gap = facts_from_scene(scene).nearest_ahead_gap_m
+    return math.nan if gap is None else gap / max(scene.ego.speed_mps, 1.0)
+
+
+def driving_style_figures(record: EpisodeRecord) -> dict:
+    """How the car drove: time headway to the leader (mean and 10th percentile over the steps
+    with one), the share of all steps under 1 s of headway, lane changes per km, and the RMS of the
+    executed longitudinal acceleration and jerk."""
+    thw = np.array(record.headways_s, dtype=float)
+    known = thw[np.isfinite(thw)]
+    lanes = np.array(record.lane_indices)
+    changes = int((np.diff(lanes) != 0).sum()) if len(lanes) > 1 else 0
+    km = record.progress_m() / 1000.0
+    k = record.kinematics()
+    return {
+        "time_headway_s_mean": float(known.mean()) if known.size else math.nan,
+        "time_headway_s_p10": float(np.percentile(known, 10)) if known.size else math.nan,
+        "headway_under_1s_share": float((known < 1.0).sum() / len(thw)) if len(thw) else math.nan,
+        "lane_changes": changes,
+        "lane_changes_per_km": changes / km if km > 0 else math.nan,
+        "rms_accel_mps2": float(np.sqrt(np.mean(k.a_t**2))) if len(k.a_t) else math.nan,
+        "rms_jerk_mps3": float(np.sqrt(np.mean(k.j_t**2))) if len(k.j_t) else math.nan,
+    }
 
 
 def run_episode(
@@ -155,6 +192,7 @@ def summarise_episode(record: EpisodeRecord, reference: EpisodeRecord | None) ->
         "escape_rate": record.escapes / len(record.plans) if record.plans else float("nan"),
         "back_off_rate": record.back_offs / len(record.plans) if record.plans else float("nan"),
         "planner_latency_ms": lat,
+        **driving_style_figures(record),
     }
 
 
@@ -182,6 +220,7 @@ def aggregate(scenario: str, planner: str, episodes: list[dict], latencies: list
         "fallback_rate": _nanmean([e.get("fallback_rate", float("nan")) for e in episodes]),
         "escape_rate": _nanmean([e.get("escape_rate", float("nan")) for e in episodes]),
         "back_off_rate": _nanmean([e.get("back_off_rate", float("nan")) for e in episodes]),
+        **{key: _nanmean([e.get(key, math.nan) for e in episodes]) for key in STYLE_FIGURES},
         "planner_latency_ms": M.percentiles(latencies),
         "per_episode": episodes,
     }

@@ -18,6 +18,7 @@ from services.common.wire import candidate_kind
 from services.planner import fts
 from services.planner.backoff import back_off_plan
 from services.planner.scorer import ScoreResult, ScoringContext, score
+from services.planner.style_costs import pace_variants
 from services.planner.tracker import TrackerConfig, track
 
 
@@ -71,6 +72,7 @@ class CycleResult:
     fallback: bool = False  # the selected candidate is one of the proposer's fallbacks
     escape: bool = False  # the selected candidate is one of the proposer's escapes
     back_off: bool = False  # the plan is a back-off (``backoff.back_off_plan``), not the selected candidate
+    pace_variant: bool = False  # the selected candidate is a pace variant of an own one (a style in force)
 
 
 class PlanningCycle:
@@ -97,19 +99,51 @@ class PlanningCycle:
     ) -> CycleResult:
         start = time.perf_counter()
         ctx = ScoringContext.from_scene(scene)
-        candidates = self.proposer.propose(scene, ctx)
+        proposed = self.proposer.propose(scene, ctx)
+        candidates, n_variants = with_pace_variants(proposed, ctx, style, self.proposer.escape_count,
+                                                    self.proposer.fallback_count)
         result = score(candidates, ctx, weights, style, fallback_count=self.proposer.fallback_count,
                        escape_count=self.proposer.escape_count, escape_side=self.proposer.escape_side)
         plan, index, backwards = executed_plan(scene, candidates, result.selected, self.average_candidates)
         control = track(plan, scene.ego.speed_mps, step=scene.step, config=self.tracker,
                         accel_now_mps2=scene.ego.accel_mps2, yaw_rate_now_radps=scene.ego.yaw_rate_radps,
                         reverse=backwards)
-        self.proposer.observe_selected(scene, plan, index)
+        self.proposer.observe_selected(scene, plan, proposed_index(index, len(proposed), n_variants,
+                                                                   self.proposer.escape_count,
+                                                                   self.proposer.fallback_count))
         latency_ms = (time.perf_counter() - start) * 1000.0
         kind = None if index is None else candidate_kind(
             index, len(candidates), self.proposer.escape_count, self.proposer.fallback_count)
         return CycleResult(candidates, result, plan, control, latency_ms, fallback=kind == "fallback",
-                           escape=kind == "escape", back_off=backwards)
+                           escape=kind == "escape", back_off=backwards, pace_variant=kind == "own"
+                           and index >= len(proposed) - self.proposer.escape_count - self.proposer.fallback_count)
+
+
+def with_pace_variants(proposed: np.ndarray, ctx: ScoringContext, style: str | None, escape_count: int,
+                       fallback_count: int) -> tuple[np.ndarray, int]:
+    """(candidates, number of variants added): with a style in force, the own candidates, then their
+    pace variants (``style_costs.pace_variants``), then the escapes and fallbacks; without one the
+    proposer's set as it is."""
+    if style is None:
+        return proposed, 0
+    own = len(proposed) - escape_count - fallback_count
+    cap = max(ctx.speed_max_mps, ctx.ego_speed_mps)
+    variants = pace_variants(proposed[:own], cap)
+    return np.concatenate([proposed[:own], variants, proposed[own:]], axis=0), len(variants)
+
+
+def proposed_index(index: int | None, n_proposed: int, n_variants: int, escape_count: int,
+                   fallback_count: int) -> int | None:
+    """Index in the proposer's own set of candidate ``index`` of :func:`with_pace_variants`' set:
+    None for a pace variant (a plan that is none of the proposer's)."""
+    if index is None or not n_variants:
+        return index
+    own = n_proposed - escape_count - fallback_count
+    if index < own:
+        return index
+    if index < own + n_variants:
+        return None
+    return index - n_variants
 
 
 def executed_plan(scene: SceneState, candidates: np.ndarray, selected: int,

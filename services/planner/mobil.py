@@ -58,14 +58,16 @@ def idm_accel(speed: np.ndarray | float, desired_speed: float, gap_m: np.ndarray
 def lane_changes_wanted(agents_pos: np.ndarray, agents_vel: np.ndarray, reference: np.ndarray,
                         lane_width_m: float, ego_speed_mps: float, desired_speed_mps: float,
                         sides: np.ndarray, committed_side: int = 0, mandatory: bool = False,
-                        s_ego: float | None = None) -> np.ndarray:
+                        s_ego: float | None = None, min_gain_mps2: float = MIN_GAIN_MPS2,
+                        max_braking_imposed_mps2: float = MAX_BRAKING_IMPOSED_MPS2) -> np.ndarray:
     """For each side in ``sides`` (-1: the lane at −1 lane widths, +1: at +1), whether MOBIL
     wants the ego (at the origin, heading +x, ``ego_speed_mps``) to change into it. Agents
     ``agents_pos``, ``agents_vel`` (A, 2) ego frame; ``reference`` the ego lane's centreline.
     ``committed_side``: a lane change under way to that side needs the safety criterion only
     (hysteresis: it is finished once begun, unless it became unsafe); ``mandatory``: so does
     every lane change (the ego's lane ends). ``s_ego``: the ego's arc length on ``reference``,
-    when the caller has it."""
+    when the caller has it. ``min_gain_mps2``, ``max_braking_imposed_mps2``: MOBIL's thresholds (a
+    style's eagerness)."""
     sides = np.asarray(sides, dtype=int)
     if not len(agents_pos):
         s = lateral = speed = np.zeros(0)
@@ -96,7 +98,7 @@ def lane_changes_wanted(agents_pos: np.ndarray, agents_vel: np.ndarray, referenc
         if behind.any():
             j = int(np.argmax(np.where(behind, s, -np.inf)))
             a_follower = idm_accel(speed[j], desired_speed_mps, -s[j], ego_speed_mps)
-        safe = min(a_new, a_follower) >= -MAX_BRAKING_IMPOSED_MPS2
-        incentive = a_new - a_now > MIN_GAIN_MPS2 or (side != 0 and (mandatory or side == committed_side))
+        safe = min(a_new, a_follower) >= -max_braking_imposed_mps2
+        incentive = a_new - a_now > min_gain_mps2 or (side != 0 and (mandatory or side == committed_side))
         out[k] = bool(safe and incentive)
     return out

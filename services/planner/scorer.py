@@ -55,6 +55,7 @@ from services.common import geometry as geo
 from services.common.messages import SceneState
 from services.common.weights import BASE_WEIGHTS, WEIGHT_NAMES
 from services.planner import mobil
+from services.planner import style_costs as sc
 
 DT_S = 0.5  # waypoint spacing: the real one (a public re-implementation used 0.1 s: a bug)
 J_MAX_MPS3 = 5.0
@@ -218,6 +219,8 @@ class ScoringContext:
     agents_vel: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2)))
     ego_speed_mps: float = 0.0
     lane_width_m: float = 4.0
+    #: The ego's measured longitudinal acceleration (m/s²): where a style's C_lon starts from.
+    ego_accel_mps2: float = 0.0
 
     @classmethod
     def from_scene(cls, scene: SceneState, horizon: int = 6, dt_s: float = DT_S) -> ScoringContext:
@@ -268,6 +271,7 @@ class ScoringContext:
             agents_vel=vel,
             ego_speed_mps=ego.speed_mps,
             lane_width_m=scene.lanes[scene.ego_lane].width_m if scene.lanes else 4.0,
+            ego_accel_mps2=ego.accel_mps2,
         )
 
 
@@ -595,12 +599,14 @@ def _lanes_go_on(ctx: ScoringContext, sides: np.ndarray, s0: float | None = None
 
 
 def escapes_wanted(points: np.ndarray, ctx: ScoringContext,
-                   frenet_sl: tuple[np.ndarray, np.ndarray] | None = None, escape_side: int = 0) -> np.ndarray:
+                   frenet_sl: tuple[np.ndarray, np.ndarray] | None = None, escape_side: int = 0,
+                   gate: sc.MobilParams = sc.MOBIL_BY_STYLE[None]) -> np.ndarray:
     """(E,) whether MOBIL wants the lane change of each escape candidate ``points`` (E, T, 2):
     the lane on the side it moves to (``frenet_sl``: :func:`frenet` of the points, when the caller
     has it), which must go on ahead (:func:`lane_goes_on`). ``escape_side``: the side of a lane
     change under way (0: none), which needs MOBIL's safety criterion only; so does every lane
-    change when the ego's own lane ends ahead."""
+    change when the ego's own lane ends ahead. ``gate``: MOBIL's thresholds (the style's eagerness,
+    ``style_costs.MOBIL_BY_STYLE``)."""
     s, lateral = frenet(points, ctx.reference) if frenet_sl is None else frenet_sl
     s_ego = float(s[0, 0])  # the origin comes first
     sides = np.sign(lateral[:, -1] - lateral[:, 0]).astype(int)
@@ -609,7 +615,8 @@ def escapes_wanted(points: np.ndarray, ctx: ScoringContext,
     ends = bool(sides.any()) and not goes_on[-1]  # the ego's lane ends: leave it where safe
     wanted = mobil.lane_changes_wanted(ctx.agents_pos, ctx.agents_vel, ctx.reference, ctx.lane_width_m,
                                        ctx.ego_speed_mps, ctx.speed_max_mps, sides, committed_side=escape_side,
-                                       mandatory=ends, s_ego=s_ego)
+                                       mandatory=ends, s_ego=s_ego, min_gain_mps2=gate.min_gain_mps2,
+                                       max_braking_imposed_mps2=gate.max_braking_imposed_mps2)
     return wanted & (sides != 0)
 
 
@@ -679,6 +686,8 @@ def score(
         "c_lon": c_lon(points, dt_s),
         "c_cent": c_cent(points, dt_s),
     }
+    if style is not None:
+        costs.update(style_terms(points, ctx, style, coll, dt_s))
     total = sum(w[WEIGHT_OF[name]] * value for name, value in costs.items())
     free = coll == 0
     index = np.arange(n)
@@ -689,11 +698,31 @@ def score(
         selected, tier = _narrower_margin(points, ctx, dt_s, sl, check, own, total, selected)
     if escape_count and (escape & free).any() and (escape_side or not _changes_lane(sl[1][selected], ctx)):
         wanted = escape & free
-        wanted[escape] &= escapes_wanted(points[escape], ctx, (sl[0][escape], sl[1][escape]), escape_side)
+        wanted[escape] &= escapes_wanted(points[escape], ctx, (sl[0][escape], sl[1][escape]), escape_side,
+                                         sc.MOBIL_BY_STYLE.get(style, sc.MOBIL_BY_STYLE[None]))
         if wanted.any():
             selected, tier = int(np.argmin(np.where(wanted, total, np.inf))), 0
     return ScoreResult(costs=costs, total=total, first_contact_s=first, selected=selected, weights=w,
                        margin_tier=tier)
+
+
+def style_terms(points: np.ndarray, ctx: ScoringContext, style: str, hard: np.ndarray,
+                dt_s: float = DT_S) -> dict[str, np.ndarray]:
+    """The terms a style in force replaces (``style_costs``): C_speed and C_dis against the style's
+    target speed, C_lon from the measured state, and C_coll = the hard rule ``hard`` (N,) ∈ {0, 1}
+    plus, for a collision-free candidate, ``RISK_SHARE`` × its graded risk."""
+    if style not in ("aggressive", "conservative"):
+        raise ValueError(f"unknown style {style!r} (valid: aggressive, conservative, None)")
+    lead = sc.leader_speed(ctx.agents_pos, ctx.agents_vel)
+    v_target = sc.target_speed(style, ctx.speed_min_mps, ctx.speed_max_mps, lead)
+    horizon_s = dt_s * points.shape[1]
+    risk = sc.c_risk(points, ctx.agents_future, ctx.agents_length, ctx.ego_length_m, dt_s)
+    return {
+        "c_coll": np.where(hard > 0, hard, sc.RISK_SHARE * risk),
+        "c_dis": sc.c_dis_style(points, ctx.target, v_target, ctx.speed_max_mps, horizon_s),
+        "c_speed": sc.c_speed_style(points, v_target, dt_s),
+        "c_lon": sc.c_lon_style(points, ctx.ego_speed_mps, ctx.ego_accel_mps2, dt_s),
+    }
 
 
 def _changes_lane(lateral: np.ndarray, ctx: ScoringContext) -> bool:

@@ -9,6 +9,8 @@ dicts as built by :mod:`services.style.prompting`.
 URL forms (:func:`make_backend`)::
 
     mock://?latency_s=S&malformed=P&unknown_weight=P&out_of_range=P&hang=P&seed=N&px_per_m=X
+    mock://?style=aggressive|conservative   (a fixed answer: the extreme update, for benchmarks)
+    oracle://                         (the few-shot labelling rule on the live scene facts)
     ollama://HOST:PORT/MODEL          (MODEL defaults to llama3.2-vision:11b, PORT to 11434)
     openai+http://HOST:PORT/v1?model=NAME[&api_key_env=VAR]   (also openai+https://)
 
@@ -47,6 +49,8 @@ import numpy as np
 
 from services.common import weights
 from services.common.wire import check_image_size
+from services.style import judges
+from services.style.facts import SceneFacts
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +61,7 @@ SCHEMA_NAME = "style_decision"
 
 VALID_FORMS = (
     "mock://[?latency_s=S&malformed=P&unknown_weight=P&out_of_range=P&hang=P&seed=N"
-    "&px_per_m=X], ollama://HOST:PORT/MODEL, "
+    "&px_per_m=X&style=aggressive|conservative], oracle://, ollama://HOST:PORT/MODEL, "
     "openai+http(s)://HOST:PORT/v1?model=NAME[&api_key_env=VAR]"
 )
 
@@ -532,7 +536,7 @@ def mock_decision(scene: FrameScene) -> dict[str, Any]:
 
 
 _MOCK_KEYS = ("latency_s", "malformed", "unknown_weight", "out_of_range", "hang", "seed",
-              "px_per_m")
+              "px_per_m", "style")
 _FAULT_KINDS = ("hang", "malformed", "unknown_weight", "out_of_range")
 
 
@@ -547,6 +551,8 @@ class MockBackend:
     """
 
     name = "mock"
+    #: Given the scene facts the prompt states (``ask(..., facts=)``), it judges from them.
+    reads_facts = True
 
     def __init__(
         self,
@@ -558,7 +564,11 @@ class MockBackend:
         seed: int = 0,
         px_per_m: float | None = None,
         sleep: Callable[[float], None] = time.sleep,
+        style: str | None = None,
     ) -> None:
+        if style is not None:
+            judges.extreme_answer(style)  # unknown: ValueError naming the valid ones
+        self.style = style
         self.latency_s = latency_s
         self.probabilities = {
             "hang": hang, "malformed": malformed,
@@ -584,8 +594,10 @@ class MockBackend:
         return None, sub
 
     def ask(self, image_jpeg: bytes, messages: list[dict], schema: dict,
-            timeout_s: float) -> BackendAnswer:
-        """See :meth:`Backend.ask`; the messages and schema are checked but not read."""
+            timeout_s: float, facts: SceneFacts | None = None) -> BackendAnswer:
+        """See :meth:`Backend.ask`; the messages and schema are checked but not read. The answer:
+        the fixed extreme update with ``style``; else, given ``facts`` and an ego found in the frame,
+        the driver rule (``judges.driver_judgement``); else the frame rule (:func:`mock_decision`)."""
         _check_request(image_jpeg, messages, timeout_s)
         t0 = time.perf_counter()
         fault, rng = self._draw()
@@ -595,7 +607,12 @@ class MockBackend:
             raise BackendError("timeout", f"mock backend gave no answer within {timeout_s:g} s")
         if self.latency_s > 0:
             self._sleep(self.latency_s)
-        answer = mock_decision(analyse_frame(image_jpeg, self.px_per_m))
+        if self.style is not None:
+            answer = judges.extreme_answer(self.style)
+        else:
+            frame = analyse_frame(image_jpeg, self.px_per_m)
+            answer = judges.driver_judgement(facts) if facts is not None and frame.ego_found \
+                else mock_decision(frame)
         if fault == "malformed":
             text = self._malformed(answer, rng)
         else:
@@ -630,6 +647,29 @@ class MockBackend:
         if variant == 1:  # prose, no JSON at all
             return "I would drive " + answer["style"] + " here because " + answer["rationale"]
         return good.replace('"', "'")  # Python-style quotes: not JSON
+
+
+class OracleBackend:
+    """The few-shot labelling rule applied to the live scene facts (``judges.oracle_answer``): the
+    answer of a VLM that had learned the few-shot examples perfectly, as an upper bound."""
+
+    name = "oracle"
+    reads_facts = True
+    model = "labelling-rule-v1"
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+    def ask(self, image_jpeg: bytes, messages: list[dict], schema: dict,
+            timeout_s: float, facts: SceneFacts | None = None) -> BackendAnswer:
+        """See :meth:`Backend.ask`; answers from ``facts`` (required), the image is checked only."""
+        _check_request(image_jpeg, messages, timeout_s)
+        if facts is None:
+            raise BackendError("facts", "oracle:// answers from the scene facts, and none were given")
+        t0 = time.perf_counter()
+        text = json.dumps(judges.oracle_answer(facts))
+        return BackendAnswer(text=text, latency_s=time.perf_counter() - t0, prompt_tokens=None,
+                             completion_tokens=None, model=self.model, backend=self.name)
 
 
 # ----------------------------------------------------------------------------- factory
@@ -749,9 +789,17 @@ def make_backend(url: str) -> Backend:
                 kwargs[key] = _number(url, key, value, 0.0, 3600.0)
             elif key == "px_per_m":
                 kwargs[key] = _number(url, key, value, 0.5, 100.0)
+            elif key == "style":
+                if value not in judges.EXTREME_ANSWERS:
+                    raise _bad(url, f"style={value!r}: valid are {', '.join(judges.EXTREME_ANSWERS)}")
+                kwargs[key] = value
             else:
                 kwargs[key] = _number(url, key, value, 0.0, 1.0)
         return MockBackend(**kwargs)
+    if scheme == "oracle":
+        if parts.netloc or parts.path not in ("", "/") or parts.query:
+            raise _bad(url, "oracle takes no host, path or options")
+        return OracleBackend()
     if scheme == "ollama":
         host, port = _host_port(url, parts, DEFAULT_OLLAMA_PORT)
         params = _query(url, parts.query, ("keep_alive",))

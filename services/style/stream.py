@@ -116,7 +116,10 @@ class StyleStream:
                 prompt = self.prompts.build(facts, shots)
                 request.question = prompt.messages[-1]["content"]
                 request.prompt_hash = prompt.prompt_hash
-                request.result = self.backend.ask(jpeg, prompt.messages, self.schema, self.timeout_s)
+                # a backend that judges from the facts themselves (mock, oracle) gets them as data;
+                # a VLM reads them in the prompt
+                extra = {"facts": facts} if getattr(self.backend, "reads_facts", False) else {}
+                request.result = self.backend.ask(jpeg, prompt.messages, self.schema, self.timeout_s, **extra)
             except PromptTemplateError as err:
                 log.error("style prompt failed: %s", err)
                 request.result = BackendError("prompt", str(err))

@@ -1,0 +1,69 @@
+"""`comdrive bench style-authority`: the same seeds driven under each style regime, side by side.
+
+Regimes (``services.eval.style_authority``): ``base`` (base weights, no style), ``aggressive`` /
+``conservative`` (the extreme updates forced for whole episodes) and backend URLs (the style stream
+on). Prints one table row per planner × scenario × regime and, where both forced regimes ran, the
+ratios the style's authority is judged by.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+from services.eval import style_authority as SA
+from services.eval.closed_loop import PLANNERS, cycle_builder, evaluate, worker_pool
+from services.sim.scenarios import SCENARIOS
+
+SEED_START = 1000
+
+
+def run_style_authority(planners: list[str], scenarios: list[str], regimes: list[str], seeds: int,
+                        workers: int = 1) -> dict:
+    """Every planner × scenario × regime on seeds ``SEED_START …``; rows, ratios and the reports."""
+    for planner in planners:
+        if planner not in PLANNERS or planner == "expert":
+            raise SystemExit(f"comdrive bench style-authority: unknown planner {planner!r}; valid: "
+                             f"{', '.join(p for p in PLANNERS if p != 'expert')}")
+    for scenario in scenarios:
+        if scenario not in SCENARIOS:
+            raise SystemExit(f"comdrive bench style-authority: unknown scenario {scenario!r}; valid: "
+                             f"{', '.join(SCENARIOS)}")
+    if seeds < 1 or workers < 1:
+        raise SystemExit("comdrive bench style-authority: --seeds and --workers must be >= 1")
+    try:
+        hooks = {regime: SA.hook_factory(regime) for regime in regimes}
+    except ValueError as err:
+        raise SystemExit(f"comdrive bench style-authority: {err}") from None
+    seed_list = list(range(SEED_START, SEED_START + seeds))
+    rows, reports = [], []
+    pool = worker_pool(workers) if workers > 1 else None
+    t0 = time.monotonic()
+    try:
+        for planner in planners:
+            cycle = cycle_builder(planner)
+            for scenario in scenarios:
+                for regime in regimes:
+                    report = evaluate(scenario, planner, seed_list, style_hook_factory=hooks[regime],
+                                      cycle_factory=cycle, pool=pool)
+                    report["regime"] = regime
+                    reports.append(report)
+                    rows.append(SA.row(planner, scenario, regime, report))
+                    print(f"[{time.monotonic() - t0:6.0f} s] {planner} {scenario} {regime}: "
+                          f"speed {rows[-1]['mean_speed_mps']:.2f} m/s, "
+                          f"headway {rows[-1]['time_headway_s_mean']:.2f} s", file=sys.stderr, flush=True)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return {"seeds": seed_list, "rows": rows, "ratios": SA.ratios(rows), "reports": reports}
+
+
+def print_report(result: dict) -> None:
+    print(SA.format_table(result["rows"]))
+    for r in result["ratios"]:
+        line = (f"{r['planner']} {r['scenario']}: aggressive/conservative speed "
+                f"{r['speed_ratio_aggressive_over_conservative']:.3f}x, conservative headway "
+                f"{r['headway_gain_conservative_s']:+.2f} s over aggressive")
+        if "comfort_conservative_minus_base" in r:
+            line += f", conservative comfort {r['comfort_conservative_minus_base']:+.3f} vs base"
+        print(line)

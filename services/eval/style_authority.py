@@ -1,0 +1,127 @@
+"""Style authority: does a style decision change how the car drives? (``comdrive bench style-authority``)
+
+Each regime runs the same planner on the same seeds, in-process (no bus):
+
+* ``base``: base weights, no style (the paper's DATS);
+* ``aggressive`` / ``conservative``: the most aggressive / most conservative update the levels
+  allow, forced for whole episodes (:data:`FORCED`), through the same reset-then-adjust gate as
+  the planner's (``weights.apply``);
+* a backend URL (``mock://``, ``oracle://``, ``ollama://…``): the style stream on, every 5 s of
+  sim time, as ``comdrive eval --style URL`` runs it.
+
+The report gives per regime: success, collisions, mean speed, time headway to the leader (mean and
+p10), the share of time under 1 s of headway, lane changes per km, the RMS of the executed
+longitudinal acceleration and jerk, and the executed comfort rate.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+
+from services.common import weights as W
+from services.common.messages import SceneState
+
+#: The two extreme updates: the top of level I / II on the weights that push a style, the bottom of
+#: level III on those that hold it back.
+FORCED: dict[str, tuple[tuple[W.Adjustment, ...], str]] = {
+    "aggressive": ((W.Adjustment("w_speed", "I", 3.0), W.Adjustment("w_dis", "II", 1.4),
+                    W.Adjustment("w_lat", "III", 0.1), W.Adjustment("w_lon", "III", 0.1),
+                    W.Adjustment("w_cent", "III", 0.1)), "aggressive"),
+    "conservative": ((W.Adjustment("w_coll", "I", 3.0), W.Adjustment("w_lon", "I", 3.0),
+                      W.Adjustment("w_lat", "I", 3.0), W.Adjustment("w_cent", "I", 3.0),
+                      W.Adjustment("w_speed", "III", 0.1), W.Adjustment("w_dis", "III", 0.1)), "conservative"),
+}
+REGIME_NAMES = ("base", *FORCED)
+
+
+class ForcedStyle:
+    """A closed-loop StyleHook holding one update (reset-then-adjust on the base weights) and its
+    style for the whole episode."""
+
+    def __init__(self, regime: str) -> None:
+        if regime not in FORCED:
+            raise ValueError(f"unknown forced regime {regime!r}; valid: {', '.join(FORCED)}")
+        adjustments, self.style = FORCED[regime]
+        self.weights = W.apply(W.BASE_WEIGHTS, adjustments)
+
+    def __call__(self, scene: SceneState, sim) -> tuple[dict[str, float], str | None]:
+        return dict(self.weights), self.style
+
+
+def hook_factory(regime: str) -> Callable | None:
+    """A picklable StyleHook factory for ``regime``: None for base, a forced update, or the style
+    stream with the backend URL ``regime``."""
+    if regime == "base":
+        return None
+    if regime in FORCED:
+        return functools.partial(ForcedStyle, regime)
+    if "://" in regime:
+        from services.eval.style_hook import InProcessStyle
+        from services.style.backends import make_backend
+
+        make_backend(regime).close()  # a bad URL fails here, with its reason
+        return functools.partial(InProcessStyle, regime)
+    raise ValueError(f"unknown regime {regime!r}; valid: {', '.join(REGIME_NAMES)} or a backend URL (mock://)")
+
+
+COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("success", "success_rate", "{:.2f}"),
+    ("collisions", "collisions", "{}"),
+    ("speed m/s", "mean_speed_mps", "{:.2f}"),
+    ("THW mean s", "time_headway_s_mean", "{:.2f}"),
+    ("THW p10 s", "time_headway_s_p10", "{:.2f}"),
+    ("<1 s share", "headway_under_1s_share", "{:.3f}"),
+    ("lane ch./km", "lane_changes_per_km", "{:.2f}"),
+    ("RMS acc", "rms_accel_mps2", "{:.2f}"),
+    ("RMS jerk", "rms_jerk_mps3", "{:.2f}"),
+    ("comfort exec", "comfort_rate_executed", "{:.3f}"),
+)
+
+
+def row(planner: str, scenario: str, regime: str, report: dict) -> dict:
+    """One line of the authority table from an ``evaluate`` report."""
+    out = {"planner": planner, "scenario": scenario, "regime": regime,
+           "episodes": report["episodes"],
+           "collisions": sum(bool(e["collision"]) for e in report["per_episode"])}
+    for _, key, _ in COLUMNS:
+        if key not in out:
+            out[key] = report.get(key, math.nan)
+    return out
+
+
+def format_table(rows: list[dict]) -> str:
+    """The authority table (markdown)."""
+    head = ["planner", "scenario", "regime", *(c[0] for c in COLUMNS)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r["planner"], r["scenario"], r["regime"]]
+        for _, key, fmt in COLUMNS:
+            value = r[key]
+            if key == "collisions":
+                cells.append(f"{value}/{r['episodes']}")
+            elif isinstance(value, float) and not math.isfinite(value):
+                cells.append("—")
+            else:
+                cells.append(fmt.format(value))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def ratios(rows: list[dict]) -> list[dict]:
+    """Per planner and scenario with both forced regimes (and base): aggressive / conservative
+    mean speed, conservative − aggressive mean headway, conservative − base executed comfort."""
+    out = []
+    by = {(r["planner"], r["scenario"], r["regime"]): r for r in rows}
+    for planner, scenario in dict.fromkeys((r["planner"], r["scenario"]) for r in rows):
+        agg, con, base = (by.get((planner, scenario, k)) for k in ("aggressive", "conservative", "base"))
+        if agg is None or con is None:
+            continue
+        item = {"planner": planner, "scenario": scenario,
+                "speed_ratio_aggressive_over_conservative": agg["mean_speed_mps"] / con["mean_speed_mps"],
+                "headway_gain_conservative_s": con["time_headway_s_mean"] - agg["time_headway_s_mean"]}
+        if base is not None:
+            item["comfort_conservative_minus_base"] = con["comfort_rate_executed"] - base["comfort_rate_executed"]
+        out.append(item)
+    return out

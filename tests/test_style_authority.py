@@ -1,0 +1,341 @@
+"""Style authority: every weight is a lever with a documented direction, the hard rule moves for no
+weight, the candidate set spans paces, and the mock / oracle judge from the scene facts."""
+
+from __future__ import annotations
+
+import itertools
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+
+from services.common import weights as W
+from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
+from services.eval.closed_loop import EpisodeRecord, driving_style_figures, time_headway_s
+from services.eval.style_authority import FORCED, ForcedStyle, format_table, hook_factory, ratios
+from services.planner import fts
+from services.planner import scorer as S
+from services.planner import style_costs as sc
+from services.planner.core import FixedTrajectorySet, PlanningCycle, proposed_index, with_pace_variants
+from services.style import judges
+from services.style.answer import Decision, answer_schema, parse_answer
+from services.style.backends import BackendError, make_backend
+from services.style.facts import SceneFacts
+from services.style.labelling import label
+from tests.test_scorer import road_ctx
+
+# ----------------------------------------------------------------------------- scenes
+#: (scene, style) where each weight's lever is measured: a free road, a slower leader 35 m ahead
+#: with a free lane beside, a leader at 1.15 s.
+SCENES = {
+    "free": dict(agents=[], ego_speed=20.0),
+    "leader": dict(agents=[(35.0, 0.0, 17.0)], ego_speed=20.0),
+    "close": dict(agents=[(28.0, 0.0, 18.0), (10.0, 4.0, 20.0)], ego_speed=20.0),
+}
+
+
+def spread(ctx: S.ScoringContext) -> np.ndarray:
+    """FTS's eight members at 20 m/s and their pace variants."""
+    own = fts.propose(ctx, ctx.ego_speed_mps, lane_width_m=4.0)
+    return np.concatenate([own, sc.pace_variants(own, 30.0)])
+
+
+def select(scene: str, style: str, adjustment: W.Adjustment | None) -> tuple[int, S.ScoreResult, np.ndarray]:
+    ctx = road_ctx(**SCENES[scene])
+    pts = spread(ctx)
+    w = W.apply(W.BASE_WEIGHTS, [adjustment] if adjustment else [])
+    result = S.score(pts, ctx, w, style)
+    return result.selected, result, pts
+
+
+def lever(weight: str, scene: str, style: str) -> tuple[dict, dict]:
+    """(raised, cut): the selected candidate's costs and plan with ``weight`` at the top of level I
+    and at the bottom of level III (w_coll, never lowered: at base)."""
+    out = []
+    for adj in (W.Adjustment(weight, "I", 3.0),
+                None if weight in W.NEVER_LOWERED else W.Adjustment(weight, "III", 0.1)):
+        i, result, pts = select(scene, style, adj)
+        out.append({"index": i, "costs": {k: float(v[i]) for k, v in result.costs.items()}, "plan": pts[i]})
+    return out[0], out[1]
+
+
+def end_speed(plan: np.ndarray) -> float:
+    return float(np.linalg.norm(plan[-1] - plan[-2]) / S.DT_S)
+
+
+# ----------------------------------------------------------------------------- one lever per weight
+def test_w_speed_aggressive_raised_drives_faster_cut_holds_speed():
+    raised, cut = lever("w_speed", "free", "aggressive")
+    assert raised["index"] != cut["index"]
+    assert end_speed(raised["plan"]) > end_speed(cut["plan"]) + 1.0
+    assert raised["costs"]["c_speed"] < cut["costs"]["c_speed"]
+
+
+def test_w_speed_conservative_raised_slows_towards_the_conservative_target():
+    raised, cut = lever("w_speed", "free", "conservative")
+    assert raised["index"] != cut["index"]
+    assert end_speed(raised["plan"]) < end_speed(cut["plan"]) - 1.0
+
+
+def test_w_dis_raised_makes_the_progress_the_style_asks_for():
+    raised, cut = lever("w_dis", "free", "aggressive")  # aggressive: further
+    assert raised["index"] != cut["index"] and raised["plan"][-1, 0] > cut["plan"][-1, 0] + 1.0
+    raised, cut = lever("w_dis", "free", "conservative")  # conservative: no further than its pace
+    assert raised["index"] != cut["index"] and raised["plan"][-1, 0] < cut["plan"][-1, 0] - 1.0
+
+
+def test_w_coll_raised_buys_headway():
+    raised, base = lever("w_coll", "close", "conservative")
+    assert raised["index"] != base["index"]
+    assert raised["costs"]["c_coll"] < base["costs"]["c_coll"]  # less graded risk ...
+    assert raised["plan"][-1, 0] < base["plan"][-1, 0] - 1.0  # ... by staying further back
+    assert raised["costs"]["c_coll"] < 1.0 and base["costs"]["c_coll"] < 1.0  # both collision-free
+
+
+def test_w_lon_raised_accelerates_less():
+    raised, cut = lever("w_lon", "free", "aggressive")
+    assert raised["index"] != cut["index"]
+    assert raised["costs"]["c_lon"] < cut["costs"]["c_lon"]
+    assert abs(end_speed(raised["plan"]) - 20.0) < abs(end_speed(cut["plan"]) - 20.0)
+
+
+def test_w_lat_raised_stays_in_lane():
+    raised, cut = lever("w_lat", "leader", "conservative")
+    assert raised["index"] != cut["index"]
+    assert abs(raised["plan"][-1, 1]) < 1.0 < abs(cut["plan"][-1, 1])  # cut: changes lanes
+
+
+def test_w_cent_raised_stays_in_lane():
+    raised, cut = lever("w_cent", "leader", "aggressive")
+    assert raised["index"] != cut["index"]
+    assert raised["costs"]["c_cent"] < cut["costs"]["c_cent"]
+    assert abs(raised["plan"][-1, 1]) < 1.0 < abs(cut["plan"][-1, 1])
+
+
+def test_w_dev_raised_heads_for_the_target():
+    raised, cut = lever("w_dev", "leader", "conservative")
+    assert raised["index"] != cut["index"]
+    assert raised["costs"]["c_dev"] < cut["costs"]["c_dev"]
+
+
+# ----------------------------------------------------------------------------- the hard rule
+def test_no_weight_in_the_levels_makes_a_colliding_candidate_win():
+    """Every level extreme of every weight, under both styles: where a collision-free candidate
+    exists the choice is collision-free, and the collision margin itself is the same."""
+    ctx = road_ctx(agents=[(40.0, 0.0, 15.0), (5.0, -4.0, 20.0)], ego_speed=20.0)
+    pts = spread(ctx)
+    hard = S.collision_check(pts, ctx).c_coll
+    assert hard.min() == 0.0 and hard.max() == 1.0  # the scene has both kinds
+    extremes = [[W.Adjustment(name, level, factor)] for name in W.WEIGHT_NAMES
+                for level, factor in (("I", 3.0), ("III", 0.1)) if not (name in W.NEVER_LOWERED and level == "III")]
+    extremes += [list(adj) for adj, _ in FORCED.values()]
+    for adjustments, style in itertools.product(extremes, ("aggressive", "conservative", None)):
+        result = S.score(pts, ctx, W.apply(W.BASE_WEIGHTS, adjustments), style)
+        assert hard[result.selected] == 0.0, (adjustments, style)
+        assert np.array_equal(result.costs["c_coll"] >= 1.0, hard == 1.0)  # graded risk stays below 1
+
+
+def test_without_a_style_the_scorer_is_the_base_dats():
+    ctx = road_ctx(agents=[(35.0, 0.0, 17.0)], ego_speed=20.0)
+    pts = fts.propose(ctx, 20.0, lane_width_m=4.0)
+    result = S.score(pts, ctx, None, None)
+    assert np.array_equal(result.costs["c_lon"], S.c_lon(pts))
+    assert np.array_equal(result.costs["c_dis"], S.c_dis(pts, ctx.target, ctx.speed_max_mps))
+    assert set(np.unique(result.costs["c_coll"])) <= {0.0, 1.0}
+
+
+# ----------------------------------------------------------------------------- cost terms
+def test_graded_risk_falls_with_the_gap_and_the_closing_speed():
+    ctx = road_ctx(agents=[(30.0, 0.0, 20.0)], ego_speed=20.0)
+    t = S.DT_S * np.arange(1, 7)
+    plans = np.stack([np.stack([v * t, np.zeros(6)], -1) for v in (22.0, 20.0, 18.0, 15.0)])
+    risk = sc.c_risk(plans, ctx.agents_future, ctx.agents_length, ctx.ego_length_m)
+    assert np.all(np.diff(risk) < 0) and risk[0] > 0.1
+    far = road_ctx(agents=[(150.0, 0.0, 20.0)], ego_speed=20.0)
+    assert np.all(sc.c_risk(plans, far.agents_future, far.agents_length, far.ego_length_m) == 0.0)
+
+
+def test_c_lon_counts_the_step_from_the_measured_acceleration():
+    t = S.DT_S * np.arange(1, 7)
+    braking = np.stack([20.0 * t - 0.5 * 2.0 * t**2, np.zeros(6)], -1)[None]
+    steady = sc.c_lon_style(braking, 20.0, -2.0)  # already braking at 2 m/s²: no step
+    sudden = sc.c_lon_style(braking, 20.0, 0.0)  # from cruising: a step of 2 m/s²
+    assert sudden[0] > steady[0] > 0.0
+
+
+def test_target_speeds_by_style():
+    assert sc.target_speed("aggressive", 20.0, 30.0, 17.0) == 30.0
+    assert sc.target_speed("conservative", 20.0, 30.0, None) == pytest.approx(16.0)
+    assert sc.target_speed("conservative", 20.0, 30.0, 12.0) == 12.0  # at most the leader's speed
+    assert sc.target_speed("conservative", 20.0, 30.0, 0.0) == sc.MIN_TARGET_SPEED_MPS
+    with pytest.raises(ValueError, match="unknown style"):
+        sc.target_speed("sporty", 20.0, 30.0, None)
+
+
+def test_pace_variants_keep_the_path_and_move_the_timing():
+    t = S.DT_S * np.arange(1, 7)
+    curve = np.stack([20.0 * t, 0.02 * (20.0 * t) ** 2 / 20.0], -1)[None]  # a gentle bend
+    slow, fast = sc.pace_variants(curve, 30.0, (-1.0, 1.0))
+    arc = lambda p: np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(np.vstack([[0, 0], p]), axis=0), axis=1))])
+    assert arc(fast)[-1] > arc(curve[0])[-1] + 3.0 > arc(slow)[-1] + 6.0
+    for p in slow:  # the slow variant lies on the original path (within the polyline's chord error)
+        assert abs(p[1] - 0.02 * p[0] ** 2 / 20.0) < 0.1
+    standing = np.zeros((1, 6, 2))
+    slower = sc.pace_variants(standing, 30.0, (-1.0,))
+    assert np.all(slower == 0.0)  # never backwards
+    capped = sc.pace_variants(np.stack([29.0 * t, np.zeros(6)], -1)[None], 30.0, (3.0,))
+    assert np.all(np.diff(np.vstack([[0, 0], capped[0]])[:, 0]) <= 30.0 * S.DT_S + 1e-9)
+
+
+def test_styles_change_how_eager_the_escapes_are():
+    agg, base, con = (sc.MOBIL_BY_STYLE[k] for k in ("aggressive", None, "conservative"))
+    assert agg.min_gain_mps2 < base.min_gain_mps2 < con.min_gain_mps2
+    assert agg.max_braking_imposed_mps2 > base.max_braking_imposed_mps2 > con.max_braking_imposed_mps2
+
+
+# ----------------------------------------------------------------------------- the planning cycle
+def _scene(step: int = 0) -> SceneState:
+    xs = np.linspace(-50.0, 250.0, 31)
+    lanes = [LaneGeometry(id=f"l{i}", centerline=np.stack([xs, np.full_like(xs, 4.0 * i)], -1).tolist(),
+                          width_m=4.0, speed_limit_mps=30.0) for i in range(3)]
+    return SceneState(
+        step=step, sim_time_s=0.1 * step, dt_s=0.1, seed=1, scenario="highway-4-2.0",
+        ego=EgoState(x_m=0.0, y_m=4.0, heading_rad=0.0, speed_mps=20.0, length_m=5.0, width_m=2.0),
+        agents=[AgentState(id=1, x_m=40.0, y_m=4.0, heading_rad=0.0, speed_mps=17.0, vx_mps=17.0, vy_mps=0.0,
+                           length_m=5.0, width_m=2.0)],
+        lanes=lanes, ego_lane=1, lane_index=1, lane_count=3, target_x_m=90.0, target_y_m=4.0,
+        speed_min_mps=20.0, speed_max_mps=30.0)
+
+
+def test_a_style_in_force_adds_pace_variants_and_none_leaves_the_set_alone():
+    cycle = PlanningCycle(FixedTrajectorySet())
+    base = cycle.run(_scene())
+    assert len(base.candidates) == len(fts.PROFILES)
+    styled = cycle.run(_scene(), W.apply(W.BASE_WEIGHTS, list(FORCED["conservative"][0])), "conservative")
+    assert len(styled.candidates) == len(fts.PROFILES) * (1 + len(sc.PACE_OFFSETS_MPS2))
+    assert styled.pace_variant == (styled.result.selected >= len(fts.PROFILES))
+
+
+def test_with_pace_variants_keeps_escapes_and_fallbacks_last():
+    ctx = road_ctx(ego_speed=20.0)
+    proposed = np.arange(7 * 6 * 2, dtype=float).reshape(7, 6, 2)  # 4 own, 1 escape, 2 fallbacks
+    out, n = with_pace_variants(proposed, ctx, "aggressive", escape_count=1, fallback_count=2)
+    assert n == 4 * len(sc.PACE_OFFSETS_MPS2)
+    assert np.array_equal(out[:4], proposed[:4]) and np.array_equal(out[-3:], proposed[-3:])
+    assert proposed_index(2, 7, n, 1, 2) == 2
+    assert proposed_index(4, 7, n, 1, 2) is None  # a variant
+    assert proposed_index(4 + n, 7, n, 1, 2) == 4  # the escape
+    assert proposed_index(len(out) - 1, 7, n, 1, 2) == 6
+    same, zero = with_pace_variants(proposed, ctx, None, 1, 2)
+    assert same is proposed and zero == 0
+
+
+# ----------------------------------------------------------------------------- forced regimes
+def test_forced_regimes_are_the_level_extremes_through_the_gate():
+    agg, con = ForcedStyle("aggressive"), ForcedStyle("conservative")
+    assert agg.style == "aggressive" and agg.weights["w_speed"] == 3.0 * W.BASE_WEIGHTS["w_speed"]
+    assert con.weights["w_coll"] == 3.0 * W.BASE_WEIGHTS["w_coll"] and con.weights["w_dis"] == pytest.approx(0.15)
+    for style in ("aggressive", "conservative"):  # the same updates the fixed mock answers with
+        decision = parse_answer(json.dumps(judges.extreme_answer(style)))
+        assert isinstance(decision, Decision)
+        assert decision.resolved_weights() == pytest.approx(ForcedStyle(style).weights)
+    assert hook_factory("base") is None
+    with pytest.raises(ValueError, match="unknown regime"):
+        hook_factory("sporty")
+
+
+def test_the_authority_table_and_ratios():
+    def rep(speed, thw, comfort):
+        return {"planner": "fts", "scenario": "s", "episodes": 2, "collisions": 0, "success_rate": 1.0,
+                "mean_speed_mps": speed, "time_headway_s_mean": thw, "time_headway_s_p10": thw,
+                "headway_under_1s_share": 0.0, "lane_changes_per_km": 1.0, "rms_accel_mps2": 0.5,
+                "rms_jerk_mps3": 1.0, "comfort_rate_executed": comfort}
+    rows = [{**rep(18.0, 1.8, 0.95), "regime": "base"}, {**rep(20.0, 1.4, 0.9), "regime": "aggressive"},
+            {**rep(16.0, 2.6, 0.99), "regime": "conservative"}]
+    (r,) = ratios(rows)
+    assert r["speed_ratio_aggressive_over_conservative"] == pytest.approx(1.25)
+    assert r["headway_gain_conservative_s"] == pytest.approx(1.2)
+    assert r["comfort_conservative_minus_base"] == pytest.approx(0.04)
+    assert "| fts | s | conservative | 1.00 | 0/2 | 16.00 | 2.60 |" in format_table(rows)
+
+
+# ----------------------------------------------------------------------------- driving figures
+def test_time_headway_and_lane_changes_from_the_scenes():
+    scene = _scene()
+    assert time_headway_s(scene) == pytest.approx((40.0 - 5.0) / 20.0)
+    record = EpisodeRecord(scenario="s", seed=1, planner="fts", dt_s=0.1)
+    for k in range(20):
+        s = _scene(k)
+        record.add_scene(SceneState(**{**{f: getattr(s, f) for f in s.__struct_fields__},
+                                       "ego": EgoState(x_m=2.0 * k, y_m=4.0, heading_rad=0.0, speed_mps=20.0,
+                                                       length_m=5.0, width_m=2.0),
+                                       "lane_index": 1 if k < 10 else 2}))
+    figures = driving_style_figures(record)
+    assert figures["lane_changes"] == 1
+    assert figures["lane_changes_per_km"] == pytest.approx(1 / 0.038)
+    # the gap 40 - x - 5 m at 20 m/s falls under 1 s once x > 15 m: steps 8..19 of 20
+    assert figures["headway_under_1s_share"] == pytest.approx(12 / 20)
+    assert figures["time_headway_s_mean"] == pytest.approx(np.mean([max(35.0 - 2.0 * k, 0.0) / 20.0 for k in range(20)]))
+
+
+# ----------------------------------------------------------------------------- mock and oracle
+BASE_FACTS: dict[str, Any] = {
+    "kind": "highway", "speed_mps": 20.0, "lane_index": 1, "lane_count": 3, "n_vehicles_50m": 4,
+    "nearest_ahead_gap_m": None, "nearest_ahead_rel_speed_mps": None, "nearest_behind_gap_m": None,
+    "left_lane_free": False, "right_lane_free": False, "speed_min_mps": 20.0, "speed_max_mps": 30.0,
+}
+
+
+def facts(**changes: Any) -> SceneFacts:
+    return SceneFacts(**{**BASE_FACTS, **changes})
+
+
+def test_the_mock_judges_by_the_leader_and_the_way_past_not_by_a_count():
+    crowded_but_free = facts(n_vehicles_50m=9, nearest_ahead_gap_m=70.0, nearest_ahead_rel_speed_mps=0.0)
+    assert judges.driver_judgement(crowded_but_free)["style"] == "aggressive"
+    boxed_close = facts(n_vehicles_50m=2, nearest_ahead_gap_m=18.0, nearest_ahead_rel_speed_mps=-1.0)
+    assert judges.driver_judgement(boxed_close)["style"] == "conservative"
+    closing_fast = facts(nearest_ahead_gap_m=60.0, nearest_ahead_rel_speed_mps=-12.0)
+    assert judges.driver_judgement(closing_fast)["style"] == "conservative"
+    way_past = facts(nearest_ahead_gap_m=25.0, nearest_ahead_rel_speed_mps=-2.0, left_lane_free=True)
+    assert judges.driver_judgement(way_past)["style"] == "aggressive"
+    assert judges.driver_judgement(facts(kind="roundabout"))["style"] == "conservative"
+    for f in (crowded_but_free, boxed_close, closing_fast, way_past):
+        assert isinstance(parse_answer(json.dumps(judges.driver_judgement(f))), Decision)
+
+
+def _ego_frame() -> bytes:
+    import cv2
+
+    img = np.full((200, 200, 3), 100, np.uint8)
+    cv2.rectangle(img, (90, 95), (117, 105), (0, 200, 50), -1)  # the ego, BGR of RGB(50, 200, 0)
+    ok, jpeg = cv2.imencode(".jpg", img)
+    assert ok
+    return jpeg.tobytes()
+
+
+MESSAGES = [{"role": "user", "content": "How should the car drive?"}]
+
+
+def test_mock_answers_from_the_facts_given_and_fixed_styles_answer_the_extremes():
+    frame = _ego_frame()
+    close = facts(nearest_ahead_gap_m=15.0, nearest_ahead_rel_speed_mps=-3.0)
+    answer = parse_answer(make_backend("mock://").ask(frame, MESSAGES, answer_schema(), 1.0, facts=close).text)
+    assert isinstance(answer, Decision) and answer.style == "conservative"
+    for style in ("aggressive", "conservative"):
+        fixed = make_backend(f"mock://?style={style}").ask(frame, MESSAGES, answer_schema(), 1.0, facts=close)
+        assert json.loads(fixed.text) == judges.extreme_answer(style)
+    with pytest.raises(ValueError, match="style='sporty'"):
+        make_backend("mock://?style=sporty")
+
+
+def test_oracle_answers_with_the_labelling_rule_and_needs_the_facts():
+    oracle = make_backend("oracle://")
+    frame = _ego_frame()
+    for f in (facts(), facts(nearest_ahead_gap_m=15.0, nearest_ahead_rel_speed_mps=-3.0), facts(kind="merge")):
+        assert json.loads(oracle.ask(frame, MESSAGES, answer_schema(), 1.0, facts=f).text) == label(f)
+    with pytest.raises(BackendError, match="scene facts"):
+        oracle.ask(frame, MESSAGES, answer_schema(), 1.0)
+    with pytest.raises(ValueError, match="oracle takes no"):
+        make_backend("oracle://host:1/x")
