@@ -80,23 +80,29 @@ def test_degrader_steps_down_when_over_budget_and_back_up_when_the_slower_level_
     deg = rt.Degrader(budget_ms=80.0, window=5, dwell_s=1.0, up_fraction=0.7, clock=clock)
     assert deg.name == "ddim-10x8" and not deg.degraded
 
-    def feed(ms, n=5):
-        changes = []
-        for _ in range(n):
+    def until_change(ms, limit=200):
+        """Cycles of ``ms`` every 0.1 s until the level changes: (new setting, cycles fed)."""
+        for n in range(1, limit + 1):
             clock.t += 0.1
             change = deg.observe(ms)
             if change is not None:
-                changes.append(change)
-        return changes
+                return change, n
+        return None, limit
 
-    assert feed(60.0, 20) == []  # under budget: stays
-    assert feed(120.0, 3) == [("truncated", 8)]  # median over budget: one level down
+    assert until_change(60.0, 50) == (None, 50)  # under budget: stays
+    assert until_change(120.0) == (("truncated", 8), 3)  # median of 5 over budget: one level down
     assert deg.degraded and deg.name == "truncated-2x8"
-    feed(40.0, 5)  # first window there: DDIM ran 3x slower than truncated (120 / 40)
+    assert until_change(40.0, 30) == (None, 30)  # DDIM ran 3x slower (120 / 40): 120 ms would not fit
     assert deg.ratio[0] == pytest.approx(3.0)
-    assert feed(40.0, 20) == []  # 40 x 3 = 120 ms would not fit: stays down
-    assert feed(15.0, 20) == [("ddim", 8)]  # 15 x 3 = 45 ms <= 56 ms: back up
-    assert [c[1:] for c in deg.changes] == [("ddim-10x8", "truncated-2x8"), ("truncated-2x8", "ddim-10x8")]
+    assert until_change(15.0) == (("ddim", 8), 3)  # median 15 x 3 = 45 ms <= 0.7 x 80: back up
+    # that step up fails at once: down again after the dwell, and the next try waits twice as long
+    change, n = until_change(120.0)
+    assert change == ("truncated", 8) and n in (10, 11) and deg.up_dwell_s == pytest.approx(2.0)
+    change, n = until_change(10.0)  # ratio 12 now: 10 x 12 = 120 ms: stays; 4 x 12 = 48 ms fits
+    assert change is None or n > 5
+    _, n = until_change(4.0)
+    assert [c[1:] for c in deg.changes][-1] == ("truncated-2x8", "ddim-10x8")
+    assert clock.t - deg.changes[-2][0] >= 2.0  # not before the doubled wait
 
 
 def test_degrade_levels_never_add_candidates_or_a_sampler_the_checkpoint_lacks():

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import os
 
-BENCHES = ("bus", "planner", "style", "all", "soak", "style-authority")  # the last two: long, not in "all"
+BENCHES = ("bus", "planner", "style", "all", "soak", "realtime", "style-authority")  # the last three: long, not in "all"
 
 
 def machine() -> dict:
@@ -32,9 +32,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iters", type=int, default=300, help="planner cycles per variant")
     parser.add_argument("--minutes", type=float, default=10.0, help="soak: wall minutes")
     parser.add_argument("--realtime", action="store_true", help="soak: sim in real-time mode")
+    parser.add_argument("--planner", default=None, help="soak: override the stack's planner (e.g. diffusion)")
+    parser.add_argument("--scenarios", default="highway-4-2.0,highway-5-2.5",
+                        help="realtime, style-authority: comma-separated scenarios")
+    parser.add_argument("--seeds", type=int, default=None,
+                        help="episodes per scenario (realtime: default 3) or per regime (style-authority: "
+                             "default 10), seeds from 1000")
+    parser.add_argument("--no-viz", action="store_true", help="realtime: leave the viz out")
     parser.add_argument("--planners", default="diffusion,fts", help="style-authority: comma-separated planners")
-    parser.add_argument("--scenarios", default="highway-4-2.0,highway-5-2.5", help="comma-separated scenarios")
-    parser.add_argument("--seeds", type=int, default=10, help="style-authority: episodes per regime, seeds from 1000")
     parser.add_argument("--regimes", default="base,aggressive,conservative",
                         help="style-authority: base, aggressive, conservative (forced extremes) or backend URLs "
                              "(the style stream on, e.g. mock://,oracle://)")
@@ -67,14 +72,25 @@ def run(args: argparse.Namespace) -> int:
     if args.which == "soak":
         from services.bench.soak import print_report as print_soak, run_soak
 
-        soak = run_soak(args.minutes, args.realtime)
+        soak = run_soak(args.minutes, args.realtime, planner=args.planner)
         print_soak(soak)
         result["soak"] = soak
+    if args.which == "realtime":
+        from services.bench.realtime import print_report as print_rt, run_realtime_bench
+
+        seeds = 3 if args.seeds is None else args.seeds
+        if seeds < 1:
+            raise SystemExit("comdrive bench realtime: --seeds must be >= 1")
+        rt = run_realtime_bench(tuple(args.scenarios.split(",")), seeds=seeds, duration_s=args.duration,
+                                no_viz=args.no_viz)
+        print_rt(rt)
+        result.update(rt)
     if args.which == "style-authority":
         from services.bench.style_authority import print_report as print_sa, run_style_authority
 
         result["style_authority"] = run_style_authority(
-            args.planners.split(","), args.scenarios.split(","), args.regimes.split(","), args.seeds, args.workers)
+            args.planners.split(","), args.scenarios.split(","), args.regimes.split(","),
+            10 if args.seeds is None else args.seeds, args.workers)
         print_sa(result["style_authority"])
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -126,7 +126,8 @@ class _EpisodeTally:
     def _on_episode(self, summary) -> None:
         with self._lock:
             self.episodes.append({"seed": summary.seed, "steps": summary.steps, "reason": summary.reason,
-                                  "deadline_misses": summary.deadline_misses, "crashed": summary.crashed})
+                                  "deadline_misses": summary.deadline_misses, "crashed": summary.crashed,
+                                  "stale_plans": summary.stale_plans, "control_age_ms": summary.control_age_ms})
 
     def snapshot(self) -> list[dict]:
         with self._lock:
@@ -148,6 +149,7 @@ def run_soak(
     run_dir: str | Path | None = None,
     vehicle: str = "soak",
     progress: bool = True,
+    planner: str | None = None,
 ) -> dict:
     """Run the stack for ``duration_min`` minutes of wall time and sample it; see the module doc.
 
@@ -170,6 +172,8 @@ def run_soak(
             "--summary", str(run_dir / "summary.json")]
     if no_viz:
         argv.append("--no-viz")
+    if planner:
+        argv += ["--planner", planner]
     if stack:
         argv += ["--stack", stack]
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -277,7 +281,15 @@ def summarise(samples: list[dict], episodes: list[dict], warmup_s: float) -> dic
         "deadline_misses": misses,
         "deadline_miss_rate": misses / steps if steps else None,
         "crashes": sum(e["crashed"] for e in episodes),
+        "stale_plans": sum(e.get("stale_plans", 0) for e in episodes),
+        "control_age_ms": _percentiles([a for e in episodes for a in e.get("control_age_ms", [])]),
     }
+
+
+def _percentiles(values: list[float]) -> dict:
+    if not values:
+        return {"p50": None, "p99": None}
+    return {"p50": float(np.percentile(values, 50)), "p99": float(np.percentile(values, 99))}
 
 
 def print_report(report: dict) -> None:
@@ -296,6 +308,10 @@ def print_report(report: dict) -> None:
     print(f"episodes {report['episodes']} ({report['episodes_completed']} completed, {report['crashes']} crashed), "
           f"steps {report['steps']}, deadline misses {report['deadline_misses']}"
           + (f" ({1000 * rate:.2f} per 1000 steps)" if rate is not None else ""))
+    age = report.get("control_age_ms") or {}
+    if age.get("p50") is not None:
+        print(f"control age p50 {age['p50']:.1f} ms  p99 {age['p99']:.1f} ms, stale-plan controls "
+              f"{report.get('stale_plans', 0)}")
     if report.get("recording_mb") is not None:
         print(f"viz recording: {report['recording_mb']:.1f} MB in {report['recording_segments']} segment(s)")
     if report.get("failed"):
@@ -309,6 +325,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sample-s", type=float, default=10.0, help="seconds between samples")
     parser.add_argument("--episode-s", type=float, default=EPISODE_S, help="sim seconds per episode")
     parser.add_argument("--no-viz", action="store_true", help="leave the viz service out")
+    parser.add_argument("--planner", default=None, help="override the stack's planner (e.g. diffusion)")
     parser.add_argument("--stack", default=None, help="stack file (default: deploy/stack.toml)")
     parser.add_argument("--run-dir", default=None, help="logs and summary (default: a temporary dir)")
     parser.add_argument("--out", default=None, help="write the report (with every sample) as JSON")
@@ -317,7 +334,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     try:
         report = run_soak(args.minutes, args.realtime, sample_s=args.sample_s, episode_s=args.episode_s,
-                          no_viz=args.no_viz, stack=args.stack, run_dir=args.run_dir)
+                          no_viz=args.no_viz, stack=args.stack, run_dir=args.run_dir, planner=args.planner)
     except (ValueError, RuntimeError) as exc:
         raise SystemExit(f"comdrive bench soak: {exc}") from None
     print_report(report)

@@ -127,7 +127,8 @@ class EpisodeSummary(msgspec.Struct, frozen=True):
     ``control_age_ms``: per step whose control arrived, scene published → its control received
     (wall clock, at the sim). ``plan_age_s``: per such step, the age of the plan that control
     followed (``Control.plan_age_s``). ``stale_plans``: steps whose control braked along the
-    fallback for want of a fresh plan (``Control.stale_plan``).
+    fallback for want of a fresh plan (``Control.stale_plan``). ``sim_overruns``: real time, ticks
+    the sim itself finished after their time (its own step, scene and camera took over a period).
     """
 
     scenario: str
@@ -141,6 +142,7 @@ class EpisodeSummary(msgspec.Struct, frozen=True):
     control_age_ms: list[float] = msgspec.field(default_factory=list)
     plan_age_s: list[float] = msgspec.field(default_factory=list)
     stale_plans: int = 0
+    sim_overruns: int = 0
 
     def __post_init__(self) -> None:
         _check_finite("EpisodeSummary.sim_time_s", self.sim_time_s, *self.control_age_ms, *self.plan_age_s)

@@ -300,6 +300,7 @@ def episode_report(
     out["control_age_ms"] = M.percentiles(summary.control_age_ms)
     out["plan_age_s"] = M.percentiles(summary.plan_age_s)
     out["stale_plans"] = summary.stale_plans
+    out["sim_overruns"] = summary.sim_overruns
     out["samplers"] = dict(collections.Counter(p.sampler for p in plans if p.sampler))
     out["degraded_plans"] = sum(p.degraded for p in plans)
     return out
@@ -421,6 +422,7 @@ def run(args: argparse.Namespace) -> int:
     summary["episodes_requested"] = args.episodes
     summary["deadline_misses"] = sum(r["deadline_misses"] for r in reports)
     summary["stale_plans"] = sum(r["stale_plans"] for r in reports)
+    summary["sim_overruns"] = sum(r["sim_overruns"] for r in reports)
     summary["control_age_ms"] = M.percentiles(ages["control_age_ms"])
     summary["plan_age_s"] = M.percentiles(ages["plan_age_s"])
     summary["samplers"] = dict(sum((collections.Counter(r["samplers"]) for r in reports), collections.Counter()))

@@ -142,13 +142,15 @@ class Degrader:
     worker cannot keep the sim's rate), after at least ``dwell_s`` at the level. The first full
     window after a step down measures how much faster the new level runs than the one left, on
     the same machine state (``ratio``); up again when this level's median times that ratio fits
-    ``up_fraction`` of the budget, after ``dwell_s``. ``levels`` slowest (best) first; the first
-    is where it starts (the configured sampler).
+    ``up_fraction`` of the budget, after ``dwell_s``. A step up that had to be taken back within
+    twice its wait doubles the wait before the next one (up to ``max_up_dwell_s``): on a machine
+    whose speed swings, the slower sampler is retried ever more rarely instead of every few
+    seconds. ``levels`` slowest (best) first; the first is where it starts (the configured sampler).
     """
 
     def __init__(self, levels: tuple[tuple[str, int], ...] = LEVELS, budget_ms: float = 80.0,
                  window: int = 10, dwell_s: float = 2.0, up_fraction: float = 0.7,
-                 clock=time.monotonic) -> None:
+                 max_up_dwell_s: float = 60.0, clock=time.monotonic) -> None:
         if not levels:
             raise ValueError("Degrader needs at least one level")
         self.levels = tuple(levels)
@@ -156,6 +158,9 @@ class Degrader:
         self.window = window
         self.dwell_s = dwell_s
         self.up_fraction = up_fraction
+        self.max_up_dwell_s = max_up_dwell_s
+        self.up_dwell_s = dwell_s
+        self._last_up: float | None = None
         self.level = 0
         self._clock = clock
         self._since = clock()
@@ -186,13 +191,18 @@ class Degrader:
             level, left_median = self._left
             self.ratio[level] = left_median / max(median, 1e-6)
             self._left = None
-        if self._clock() - self._since < self.dwell_s:
+        now = self._clock()
+        if now - self._since < self.dwell_s:
             return None
         if median > self.budget_ms and self.level + 1 < len(self.levels):
+            if self._last_up is not None and now - self._last_up < 2.0 * self.up_dwell_s:
+                self.up_dwell_s = min(2.0 * self.up_dwell_s, self.max_up_dwell_s)  # that step up failed
             self._left = (self.level, median)
             return self._move(self.level + 1)
         ratio = self.ratio.get(self.level - 1)
-        if self.level > 0 and ratio is not None and median * ratio <= self.up_fraction * self.budget_ms:
+        if self.level > 0 and ratio is not None and now - self._since >= self.up_dwell_s \
+                and median * ratio <= self.up_fraction * self.budget_ms:
+            self._last_up = now
             return self._move(self.level - 1)
         return None
 

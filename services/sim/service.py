@@ -97,7 +97,7 @@ class SimService:
         sim = HighwaySim(scenario, seed, render=True)
         scene = sim.reset()
         camera_every = max(int(round(1.0 / (args.camera_hz * sim.dt_s))), 1) if args.camera_hz > 0 else 0
-        misses = consecutive = stale = 0
+        misses = consecutive = stale = overruns = 0
         control_age_ms: list[float] = []  # scene published -> its control received, per answered step
         plan_age_s: list[float] = []
         last = Control(step=0, accel_mps2=0.0, steering_rad=0.0)
@@ -126,12 +126,21 @@ class SimService:
                 else:
                     next_tick += period
                     control = None
-                    while (remaining := next_tick - time.monotonic()) > 0:
-                        got = self.controls.get(timeout_s=remaining)
-                        if got is not None and got.step == scene.step:
-                            if control is None:
-                                answered = time.monotonic()
-                            control = got
+                    # read the queue at least once, also when this tick is already late (a sim
+                    # behind its clock would otherwise never see a control and count every step
+                    # as missed while the controls pile up); stale answers are skipped
+                    while True:
+                        remaining = next_tick - time.monotonic()
+                        got = self.controls.get(timeout_s=max(remaining, 0.0))
+                        if got is not None:
+                            if got.step == scene.step:
+                                if control is None:
+                                    answered = time.monotonic()
+                                control = got
+                        elif remaining <= 0:
+                            break
+                    if time.monotonic() > next_tick + 1e-3:
+                        overruns += 1  # the sim itself took longer than its period
                     if next_tick < time.monotonic() - period:  # fell behind: do not burst
                         next_tick = time.monotonic()
                 if control is None:
@@ -166,10 +175,11 @@ class SimService:
             control_age_ms=control_age_ms,
             plan_age_s=plan_age_s,
             stale_plans=stale,
+            sim_overruns=overruns,
         )
         self.episode_pub.put(summary)
-        log.info("episode end: %s seed %d, %d steps, %s, %d deadline misses, %d stale-plan controls",
-                 summary.scenario, seed, summary.steps, summary.reason, misses, stale)
+        log.info("episode end: %s seed %d, %d steps, %s, %d deadline misses, %d stale-plan controls, "
+                 "%d sim overruns", summary.scenario, seed, summary.steps, summary.reason, misses, stale, overruns)
         return summary
 
     def run(self) -> int:
