@@ -23,10 +23,12 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import threading
 import time
 
 from services.common import bus as busmod
+from services.common import cpu
 from services.common.messages import Control, SceneState
 from services.common.wire import PlanMessage, WeightsInForce, WeightUpdate
 from services.planner import realtime as rt
@@ -41,13 +43,14 @@ PLANNERS = ("fts", "diffusion", "diffusion-avg")
 class PlannerService:
     def __init__(self, bus: busmod.Bus, cycle: PlanningCycle, planner_name: str, ttl_s: float,
                  mode: str = "lockstep", max_plan_age_s: float = rt.DEFAULT_MAX_PLAN_AGE_S,
-                 degrader: rt.Degrader | None = None) -> None:
+                 degrader: rt.Degrader | None = None, worker_nice: int = 0) -> None:
         self.bus = bus
         self.cycle = cycle
         self.planner_name = planner_name
         self.mode = mode
         self.max_plan_age_s = max_plan_age_s
         self.degrader = degrader
+        self.worker_nice = worker_nice
         self._held: rt.HeldPlan | None = None  # newest finished plan (real time)
         self._held_lock = threading.Lock()
         self._work = threading.Condition(threading.Lock())
@@ -149,7 +152,15 @@ class PlannerService:
                             answer.plan_age_s, scene.step, self.max_plan_age_s)
 
     def _plan_worker(self) -> None:
-        """Real time: propose + score (+ track, for the history) on the newest scene, over and over."""
+        """Real time: propose + score (+ track, for the history) on the newest scene, over and over.
+        It runs ``worker_nice`` nicer than the control thread (Linux niceness is per thread): the
+        answer to a scene comes first, the next plan after it."""
+        if self.worker_nice:
+            try:
+                tid = threading.get_native_id()
+                os.setpriority(os.PRIO_PROCESS, tid, min(os.getpriority(os.PRIO_PROCESS, tid) + self.worker_nice, 19))
+            except OSError as exc:
+                log.warning("could not lower the planning worker's priority: %s", exc)
         last: SceneState | None = None
         while not self.stop.is_set():
             with self._work:
@@ -218,6 +229,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="real time: median cycle above this steps the diffusion sampler down")
     parser.add_argument("--no-degrade", action="store_true",
                         help="real time: keep the configured diffusion sampler however slow it runs")
+    parser.add_argument("--worker-nice", type=int, default=3,
+                        help="real time: niceness of the planning worker thread above the control thread")
+    cpu.add_arguments(parser)
     busmod.add_bus_arguments(parser)
 
 
@@ -234,6 +248,7 @@ def build_cycle(args: argparse.Namespace) -> PlanningCycle:
 
 
 def run(args: argparse.Namespace) -> int:
+    cpu.apply_from_args(args, "planner")  # before anything starts a thread (deploy/stack.toml)
     if args.weights_ttl_s <= 0:
         raise SystemExit("comdrive planner: --weights-ttl-s must be positive")
     try:
@@ -249,5 +264,6 @@ def run(args: argparse.Namespace) -> int:
         degrader = rt.Degrader(levels, budget_ms=args.cycle_budget_ms)
     return busmod.run_service(
         args, "planner", lambda bus: PlannerService(bus, cycle, args.planner, args.weights_ttl_s, mode=args.mode,
-                                                    max_plan_age_s=args.max_plan_age_s, degrader=degrader)
+                                                    max_plan_age_s=args.max_plan_age_s, degrader=degrader,
+                                                    worker_nice=max(0, min(args.worker_nice, 19)))
     )

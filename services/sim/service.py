@@ -23,6 +23,7 @@ import time
 import numpy as np
 
 from services.common import bus as busmod
+from services.common import cpu
 from services.common.geometry import project_to_polyline, world_to_ego
 from services.common.messages import Control, SceneState
 from services.common.wire import CameraFrame, EpisodeSummary
@@ -210,10 +211,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wait-for", type=lambda s: [x for x in s.split(",") if x], default=[],
                         help="comma-separated services whose liveliness to await first")
     parser.add_argument("--wait-timeout-s", type=float, default=60.0)
+    cpu.add_arguments(parser)
     busmod.add_bus_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
+    cpu.apply_from_args(args, "sim")  # before anything starts a thread (deploy/stack.toml)
     try:  # the same call as run_episode's, so a bad --duration fails here, in one line
         get_scenario(args.scenario, **({"duration": args.duration} if args.duration else {}))
     except ScenarioError as exc:

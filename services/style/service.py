@@ -16,6 +16,7 @@ import threading
 import time
 
 from services.common import bus as busmod
+from services.common import cpu
 from services.common.messages import SceneState
 from services.common.wire import CameraFrame, StyleDecision, StyleStatus, WeightUpdate
 from services.style.backends import make_backend
@@ -99,10 +100,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--templates", default=None, help="prompt template dir (default: prompts/)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                         help="lockstep: the period is sim time; realtime: wall time")
+    cpu.add_arguments(parser)
     busmod.add_bus_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
+    cpu.apply_from_args(args, "style")  # before anything starts a thread (deploy/stack.toml)
     try:
         backend = make_backend(args.backend)
         examples = load_default_examples(args.examples)

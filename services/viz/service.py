@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from services.common import bus as busmod
+from services.common import cpu
 from services.common.runs import new_run_dir
 from services.common.messages import SceneState
 from services.common.wire import CameraFrame, EpisodeSummary, PlanMessage, StyleDecision
@@ -201,6 +202,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                             "0: a single file; default %(default)s)")
     group.add_argument("--exit-on-episode-end", action="store_true",
                        help="stop after the sim's end-of-episode summary")
+    cpu.add_arguments(parser)
     busmod.add_bus_arguments(parser)
 
 
@@ -224,6 +226,7 @@ def open_recorder(args: argparse.Namespace) -> Recorder:
 
 
 def run(args: argparse.Namespace) -> int:
+    cpu.apply_from_args(args, "viz")  # before anything starts a thread (deploy/stack.toml)
     stop = threading.Event()
     busmod.install_signal_handlers(stop)  # first: a signal while starting up still stops cleanly
     recorder = open_recorder(args)
