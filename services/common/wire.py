@@ -127,8 +127,9 @@ class EpisodeSummary(msgspec.Struct, frozen=True):
     ``control_age_ms``: per step whose control arrived, scene published → its control received
     (wall clock, at the sim). ``plan_age_s``: per such step, the age of the plan that control
     followed (``Control.plan_age_s``). ``stale_plans``: steps whose control braked along the
-    fallback for want of a fresh plan (``Control.stale_plan``). ``sim_overruns``: real time, ticks
-    the sim itself finished after their time (its own step, scene and camera took over a period).
+    fallback for want of a fresh plan (``Control.stale_plan``). ``sim_overruns``: real time, steps
+    whose scene the sim itself published too late to leave the planner ``--answer-grace-s`` before
+    the tick (its own step, scene and camera took most of a period); it then waits that long.
     """
 
     scenario: str

@@ -6,7 +6,9 @@ after ``--fallback-after`` consecutive misses the sim applies a safe fallback in
 the lane, brake smoothly) — a dead planner must not keep the car on its last command.
 
 Real time: step on the wall clock at 10 Hz with the newest control; a step whose control
-did not arrive in time counts as a deadline miss.
+did not arrive in time counts as a deadline miss. A step the sim itself published late (its
+own step took most of the period) still gives the planner ``--answer-grace-s`` to answer and
+counts as a sim overrun instead.
 
 Publishes ``sim/scene`` every step, ``sim/camera`` at ``--camera-hz`` (sim time), answers
 ``sim/camera_latest`` with the newest frame, and ``sim/episode`` at the end of each episode.
@@ -126,12 +128,16 @@ class SimService:
                     answered = time.monotonic()
                 else:
                     next_tick += period
+                    # the control is due at the next tick; a sim whose own step left less than
+                    # --answer-grace-s of it (an overrun, counted) waits that long after publishing,
+                    # so its own lateness is not counted as the planner's deadline miss
+                    deadline = max(next_tick, published + args.answer_grace_s)
+                    if deadline > next_tick:
+                        overruns += 1
                     control = None
-                    # read the queue at least once, also when this tick is already late (a sim
-                    # behind its clock would otherwise never see a control and count every step
-                    # as missed while the controls pile up); stale answers are skipped
-                    while True:
-                        remaining = next_tick - time.monotonic()
+                    while True:  # reads the queue at least once; stale answers are skipped
+                        until = next_tick if control is not None else deadline
+                        remaining = until - time.monotonic()
                         got = self.controls.get(timeout_s=max(remaining, 0.0))
                         if got is not None:
                             if got.step == scene.step:
@@ -140,8 +146,6 @@ class SimService:
                                 control = got
                         elif remaining <= 0:
                             break
-                    if time.monotonic() > next_tick + 1e-3:
-                        overruns += 1  # the sim itself took longer than its period
                     if next_tick < time.monotonic() - period:  # fell behind: do not burst
                         next_tick = time.monotonic()
                 if control is None:
@@ -207,6 +211,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--first-deadline-s", type=float, default=10.0, help="deadline of step 0")
     parser.add_argument("--resend-s", type=float, default=0.2, help="re-publish an unanswered scene")
     parser.add_argument("--fallback-after", type=int, default=3, help="misses before the safe fallback")
+    parser.add_argument("--answer-grace-s", type=float, default=0.03,
+                        help="real time: least wall time a control has after its scene went out (a late sim)")
     parser.add_argument("--camera-hz", type=float, default=1.0)
     parser.add_argument("--wait-for", type=lambda s: [x for x in s.split(",") if x], default=[],
                         help="comma-separated services whose liveliness to await first")
