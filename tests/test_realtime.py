@@ -142,3 +142,56 @@ def test_realtime_stack_with_diffusion_reports_ages_and_degrades_when_forced(tmp
     samplers = report["samplers"]
     assert "ddim-10x8" in samplers and "truncated-2x8" in samplers, samplers
     assert episode["degraded_plans"] > 0
+
+
+@pytest.mark.slow
+def test_lockstep_stack_with_diffusion_still_reproduces_the_in_process_run(tmp_path):
+    """The real-time machinery must leave lockstep alone: the planner service with the diffusion
+    planner (lockstep, the default) drives the same trajectory as the in-process runner."""
+    from services.common import bus as busmod
+    from services.common.messages import SceneState
+    from services.common.wire import EpisodeSummary
+    from services.eval.closed_loop import run_episode
+    from services.sim.scenarios import get_scenario
+    from tests.procs import stop
+
+    import socket
+    import time
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    duration, seed = 4.0, 1004
+    bus = busmod.open_session(listen=endpoint, connect=[])
+    scenes: dict[int, SceneState] = {}
+    episodes: list[EpisodeSummary] = []
+    bus.subscribe(bus.topic_key("sim/scene"), SceneState, lambda sc: scenes.setdefault(sc.step, sc), maxsize=4096)
+    bus.subscribe(bus.topic_key("sim/episode"), EpisodeSummary, episodes.append)
+
+    def spawn(name, *args):
+        return subprocess.Popen([sys.executable, "-m", "services.cli", name, *args, "--zenoh-connect", endpoint],
+                                cwd=REPO, stdout=open(tmp_path / f"{name}.log", "wb"), stderr=subprocess.STDOUT,
+                                start_new_session=True)
+
+    planner = spawn("planner", "--planner", "diffusion")
+    sim = None
+    try:
+        assert not bus.wait_alive(["planner"], 120), (tmp_path / "planner.log").read_text()
+        sim = spawn("sim", "--scenario", "highway-5-2.5", "--seed", str(seed), "--duration", str(duration),
+                    "--camera-hz", "0", "--deadline-s", "5")
+        deadline = time.monotonic() + 240
+        while not episodes and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert episodes, (tmp_path / "sim.log").read_text()[-2000:]
+        assert episodes[0].deadline_misses == 0
+        assert episodes[0].plan_age_s == [0.0] * episodes[0].steps and episodes[0].stale_plans == 0
+    finally:
+        if sim is not None:
+            stop(sim)
+        stop(planner)
+        bus.close()
+    record = run_episode(get_scenario("highway-5-2.5", duration=duration), seed, "diffusion")
+    stack_xy = np.array([[scenes[k].ego.x_m, scenes[k].ego.y_m] for k in sorted(scenes)])
+    local_xy = np.stack([record.xs, record.ys], axis=1)
+    assert stack_xy.shape == local_xy.shape == (int(duration * 10) + 1, 2)
+    assert np.abs(stack_xy - local_xy).max() < 1e-6
