@@ -27,6 +27,8 @@ SCHEMA_VERSION = 1
 
 
 def _check_finite(name: str, *values: float) -> None:
+    if math.isfinite(sum(values)):  # a NaN or an infinity makes the sum non-finite (see below)
+        return
     for value in values:
         if not math.isfinite(value):
             raise ValueError(f"{name} must be finite, got {value!r}")
