@@ -154,6 +154,26 @@ def test_recorder_needs_a_sink() -> None:
 
 
 # --------------------------------------------------------------------------- recorder
+def test_a_recording_to_a_file_is_written_in_few_large_chunks(tmp_path: Path) -> None:
+    """rerun 0.41 keeps an index entry per chunk written for as long as the stream lives: with
+    its default batching (a chunk per entity every 200 ms) the viz grew ~3 MB a minute. To a
+    file, chunks are cut every BATCH_FLUSH_S at most: 2 s of logging is one chunk per entity."""
+    path = tmp_path / "rec.rrd"
+    with Recorder.open(save_path=path) as recorder:
+        assert recorder.flush_every_s == rec.BATCH_FLUSH_S >= 10.0
+        t_end = time.monotonic() + 2.0
+        step = 0
+        while time.monotonic() < t_end:
+            scene = make_scene(step % 300, n_agents=8)
+            recorder.log_scene(scene)
+            recorder.log_plan(make_plan(step % 300), Pose2D.of_scene(scene))
+            step += 1
+            time.sleep(0.01)
+    chunks = collections.Counter(c.entity_path for c in RrdReader(path).stream() if not c.is_static)
+    assert step > 50 and len(chunks) >= 10 and max(chunks.values()) <= 2, chunks
+    assert rec.segment_files(path) == [path]  # one file: rotation is off by default
+
+
 def test_recorder_rolls_over_to_segments_of_one_recording(tmp_path: Path) -> None:
     path = tmp_path / "rec.rrd"
     with Recorder.open(save_path=path, segment_mb=0.02) as recorder:
@@ -376,7 +396,7 @@ class _FakeRecorder:
         self.counts: dict[str, int] = {}
 
     def log_scene(self, _scene: SceneState) -> None:
-        pass
+        assert recorder.flush_every_s == rec.BATCH_FLUSH_S >= 10.0
 
     def log_plan(self, plan: PlanMessage, pose: Pose2D | None) -> None:
         self.plans.append((plan.step, pose))

@@ -49,6 +49,7 @@ costs and the text log on the right; speed and latency under the world view.
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import logging
 import uuid
 from collections.abc import Mapping, Sequence
@@ -72,8 +73,22 @@ APPLICATION_ID = "comdrive"
 #: rerun's default viewer proxy URL (``rerun`` listens there; ``--connect`` without a URL).
 DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
 
-#: Default size of one recording segment file (see :meth:`Recorder.maybe_rotate`).
-DEFAULT_SEGMENT_MB = 16.0
+#: Default size of one recording segment file (see :meth:`Recorder.maybe_rotate`); 0: the
+#: whole run in one file (no rotation: each new stream keeps ~2-3 MB that rerun 0.41 never
+#: gives back, and with the batching below one stream no longer grows).
+DEFAULT_SEGMENT_MB = 0.0
+
+#: Chunk batching of a recording written to a file only. rerun 0.41's stream keeps an index
+#: entry for every chunk it has written (for the .rrd footer) as long as it lives; with its
+#: default batching (a chunk per entity every 200 ms, and at every explicit flush) that index
+#: grew the viz by ~3 MB a minute. Chunks cut at most every BATCH_FLUSH_S (or BATCH_FLUSH_BYTES)
+#: keep it small: a recording is then written every BATCH_FLUSH_S. With a live viewer the
+#: default batching stays (data shows as it comes).
+BATCH_FLUSH_S = 10.0
+BATCH_FLUSH_BYTES = 16 * 2**20
+#: How often the viz service flushes (and may rotate): file only, or with a live viewer.
+FILE_FLUSH_EVERY_S = BATCH_FLUSH_S
+LIVE_FLUSH_EVERY_S = 1.0
 
 #: Port of a viewer started with ``--spawn``.
 DEFAULT_VIEWER_PORT = 9876
@@ -319,6 +334,8 @@ class Recorder:
             "scene": 0, "plan": 0, "plan_unplaced": 0, "camera": 0, "decision": 0, "episode": 0,
         }
         self._closed = False
+        #: how often the owner should call :meth:`flush` (see BATCH_FLUSH_S)
+        self.flush_every_s = LIVE_FLUSH_EVERY_S if connect_url is not None else FILE_FLUSH_EVERY_S
         self._last_time: tuple[int, float, float] | None = None  # (step, sim_time_s, dt_s)
         self._crashed = False
         self._offroad = False
@@ -371,7 +388,14 @@ class Recorder:
     def _new_stream(self, path: Path | None) -> rr.RecordingStream:
         """A stream of this recording (same id: the viewer joins the segments) to ``path`` and
         the viewer, if any."""
-        stream = rr.RecordingStream(APPLICATION_ID, recording_id=self._recording_id or uuid.uuid4())
+        batcher = None
+        if self._connect_url is None:  # file only: few, large chunks (see BATCH_FLUSH_S)
+            batcher = rr.ChunkBatcherConfig(
+                flush_tick=datetime.timedelta(seconds=BATCH_FLUSH_S), flush_num_bytes=BATCH_FLUSH_BYTES,
+                flush_num_rows=2**20,
+            )
+        stream = rr.RecordingStream(APPLICATION_ID, recording_id=self._recording_id or uuid.uuid4(),
+                                    batcher_config=batcher)
         sinks: list[object] = []
         try:
             if path is not None:
@@ -390,9 +414,8 @@ class Recorder:
     def maybe_rotate(self) -> bool:
         """Go on in a new segment file once the current one holds ``segment_bytes``.
 
-        Why: rerun 0.41's stream keeps memory in step with what it has written (a 10-minute
-        soak grew the viz by ~20 MB/min, as fast as its .rrd); a new stream starts from
-        nothing. Segments are ``recording.rrd``, ``recording.1.rrd``, … with one recording id,
+        For file size only: memory is held flat by the chunk batching (BATCH_FLUSH_S), and each
+        new stream costs ~2-3 MB that rerun 0.41 keeps. Segments are ``recording.rrd``, ``recording.1.rrd``, … with one recording id,
         so ``rerun runs/<dir>/recording*.rrd`` shows them as one recording.
         """
         if not self.segment_bytes or not self.segment_paths or self._closed:

@@ -39,7 +39,8 @@ log = logging.getLogger(__name__)
 #: Main-loop period: how often the queues are drained (wall clock, seconds).
 POLL_S = 0.05
 #: The recording is flushed (and rolled over to a new segment when the current one is full,
-#: see ``Recorder.maybe_rotate``) this often.
+#: see ``Recorder.maybe_rotate``) every ``Recorder.flush_every_s`` (10 s to a file, 1 s with a
+#: live viewer: see ``recording.BATCH_FLUSH_S``); this for a recorder without one.
 FLUSH_EVERY_S = 1.0
 
 #: Scene poses kept to place plans (10 Hz scenes: 5 s).
@@ -167,8 +168,9 @@ class VizService:
         last_flush = time.monotonic()
         while not self.stop.is_set():
             self.drain_once()
-            if time.monotonic() - last_flush >= FLUSH_EVERY_S:
-                self.recorder.flush(timeout_s=FLUSH_EVERY_S)
+            every_s = getattr(self.recorder, "flush_every_s", FLUSH_EVERY_S)
+            if time.monotonic() - last_flush >= every_s:
+                self.recorder.flush(timeout_s=max(every_s, 2.0))
                 self.recorder.maybe_rotate()
                 last_flush = time.monotonic()
             self.stop.wait(POLL_S)
