@@ -112,6 +112,7 @@ class HighwaySim:
     # ------------------------------------------------------------------ lifecycle
     def reset(self) -> SceneState:
         self.env.reset(seed=self.seed)
+        self._skip_observation()
         self.step_index = 0
         self.terminated = False
         self.truncated = False
@@ -173,6 +174,17 @@ class HighwaySim:
         env.road.vehicles[env.road.vehicles.index(old)] = expert
         env.controlled_vehicles[0] = expert
         env.action_type.controlled_vehicle = expert
+
+    def _skip_observation(self) -> None:
+        """highway-env computes its own observation (a pandas table of the nearest vehicles) in
+        every step; the adapter builds the SceneState itself and drops it, and it cost about a
+        quarter of a step. The observation type is made anew by every reset, so this runs after
+        each: ``observe`` then returns zeros of the observation space (reading the road has no
+        side effect: the traffic moves exactly as before)."""
+        obs_type = self.unwrapped.observation_type
+        space = obs_type.space()
+        blank = np.zeros(space.shape, dtype=space.dtype)
+        obs_type.observe = lambda: blank
 
     # ------------------------------------------------------------------ stepping
     def step(self, control: Control | None) -> SceneState:
