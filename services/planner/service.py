@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import sys
 import threading
 import time
 
@@ -130,6 +131,7 @@ class PlannerService:
                 back_off=result.back_off,
                 sampler=rt.level_name(mode, proposer.n_anchors) if mode else "",
                 degraded=self.degrader is not None and self.degrader.degraded,
+                target_speed_mps=result.result.target_speed_mps,
             )
         )
 
@@ -192,6 +194,9 @@ class PlannerService:
     def run(self) -> int:
         worker = None
         if self.mode == "realtime":
+            # the worker holds the GIL through the scorer's Python; hand it over every 1 ms, not 5,
+            # so that a scene is answered within about a millisecond of arriving
+            sys.setswitchinterval(0.001)
             worker = threading.Thread(target=self._plan_worker, name="planner-worker", daemon=True)
             worker.start()
         try:
@@ -229,8 +234,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="real time: median cycle above this steps the diffusion sampler down")
     parser.add_argument("--no-degrade", action="store_true",
                         help="real time: keep the configured diffusion sampler however slow it runs")
-    parser.add_argument("--worker-nice", type=int, default=3,
-                        help="real time: niceness of the planning worker thread above the control thread")
+    parser.add_argument("--worker-nice", type=int, default=0,
+                        help="real time: niceness of the planning worker thread above the control thread "
+                             "(a descheduled worker holding the GIL also stalls the control thread: 0 by default)")
     cpu.add_arguments(parser)
     busmod.add_bus_arguments(parser)
 
