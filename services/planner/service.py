@@ -184,11 +184,12 @@ class PlannerService:
             self.cycles += 1
             self._publish_plan(scene, result, weights, style, latency_ms)
             if self.degrader is not None:
+                before = self.degrader.level
                 change = self.degrader.observe(latency_ms)
                 if change is not None:
                     old, new = self.degrader.changes[-1][1:]
-                    log.warning("planner cycle median over %.0f ms budget or back under it: sampler %s -> %s",
-                                self.degrader.budget_ms, old, new)
+                    why = "its cycles are over" if self.degrader.level > before else "the slower one fits"
+                    log.warning("sampler %s -> %s (%s the %.0f ms budget)", old, new, why, self.degrader.budget_ms)
                     self.cycle.proposer.mode, self.cycle.proposer.n_anchors = change
 
     def run(self) -> int:
