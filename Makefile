@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 up: install
-	$(BIN)/comdrive up --scenario highway-4-2.0 --duration 30
+	$(BIN)/comdrive up --scenario highway-4-2.0 --duration 30 --planner diffusion
 
 test: install
 	$(BIN)/python -m pytest -q

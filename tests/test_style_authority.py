@@ -26,12 +26,15 @@ from services.style.labelling import label
 from tests.test_scorer import road_ctx
 
 # ----------------------------------------------------------------------------- scenes
-#: (scene, style) where each weight's lever is measured: a free road, a slower leader 35 m ahead
-#: with a free lane beside, a leader at 1.15 s.
+#: Scenes where the levers are measured: a free road, a slower leader 35 m ahead with a free lane
+#: beside, a slower leader 30 m ahead (1.25 s), a navigation target in the next lane behind a
+#: leader 45 m ahead (and behind a slower one 40 m ahead).
 SCENES = {
     "free": dict(agents=[], ego_speed=20.0),
     "leader": dict(agents=[(35.0, 0.0, 17.0)], ego_speed=20.0),
-    "close": dict(agents=[(28.0, 0.0, 18.0), (10.0, 4.0, 20.0)], ego_speed=20.0),
+    "close": dict(agents=[(30.0, 0.0, 15.0)], target=(60.0, 0.0), ego_speed=20.0),
+    "target_left": dict(agents=[(45.0, 0.0, 18.0)], target=(60.0, -4.0), ego_speed=20.0),
+    "slow_target_left": dict(agents=[(40.0, 0.0, 15.0)], target=(60.0, -4.0), ego_speed=20.0),
 }
 
 
@@ -101,7 +104,7 @@ def test_w_lon_raised_accelerates_less():
 
 
 def test_w_lat_raised_stays_in_lane():
-    raised, cut = lever("w_lat", "leader", "conservative")
+    raised, cut = lever("w_lat", "target_left", "conservative")
     assert raised["index"] != cut["index"]
     assert abs(raised["plan"][-1, 1]) < 1.0 < abs(cut["plan"][-1, 1])  # cut: changes lanes
 
@@ -114,9 +117,10 @@ def test_w_cent_raised_stays_in_lane():
 
 
 def test_w_dev_raised_heads_for_the_target():
-    raised, cut = lever("w_dev", "leader", "conservative")
+    raised, cut = lever("w_dev", "slow_target_left", "aggressive")  # the target lies in the next lane
     assert raised["index"] != cut["index"]
     assert raised["costs"]["c_dev"] < cut["costs"]["c_dev"]
+    assert raised["plan"][-1, 1] < -2.0 < cut["plan"][-1, 1]  # raised: into the target's lane
 
 
 # ----------------------------------------------------------------------------- the hard rule
@@ -150,10 +154,12 @@ def test_graded_risk_falls_with_the_gap_and_the_closing_speed():
     ctx = road_ctx(agents=[(30.0, 0.0, 20.0)], ego_speed=20.0)
     t = S.DT_S * np.arange(1, 7)
     plans = np.stack([np.stack([v * t, np.zeros(6)], -1) for v in (22.0, 20.0, 18.0, 15.0)])
-    risk = sc.c_risk(plans, ctx.agents_future, ctx.agents_length, ctx.ego_length_m)
+    risk = sc.c_risk(plans, ctx.agents_future, ctx.agents_length, ctx.ego_length_m, 3.0)
     assert np.all(np.diff(risk) < 0) and risk[0] > 0.1
     far = road_ctx(agents=[(150.0, 0.0, 20.0)], ego_speed=20.0)
-    assert np.all(sc.c_risk(plans, far.agents_future, far.agents_length, far.ego_length_m) == 0.0)
+    assert np.all(sc.c_risk(plans, far.agents_future, far.agents_length, far.ego_length_m, 3.0) == 0.0)
+    shorter = sc.c_risk(plans, ctx.agents_future, ctx.agents_length, ctx.ego_length_m, 1.5)
+    assert np.all(shorter <= risk) and shorter[-1] < risk[-1]  # a shorter wanted gap: less risk
 
 
 def test_c_lon_counts_the_step_from_the_measured_acceleration():
@@ -191,7 +197,8 @@ def test_pace_variants_keep_the_path_and_move_the_timing():
 def test_styles_change_how_eager_the_escapes_are():
     agg, base, con = (sc.MOBIL_BY_STYLE[k] for k in ("aggressive", None, "conservative"))
     assert agg.min_gain_mps2 < base.min_gain_mps2 < con.min_gain_mps2
-    assert agg.max_braking_imposed_mps2 > base.max_braking_imposed_mps2 > con.max_braking_imposed_mps2
+    assert agg.max_braking_imposed_mps2 == base.max_braking_imposed_mps2 > con.max_braking_imposed_mps2
+    assert agg.by_cost and not base.by_cost and not con.by_cost
 
 
 # ----------------------------------------------------------------------------- the planning cycle
@@ -339,3 +346,37 @@ def test_oracle_answers_with_the_labelling_rule_and_needs_the_facts():
         oracle.ask(frame, MESSAGES, answer_schema(), 1.0)
     with pytest.raises(ValueError, match="oracle takes no"):
         make_backend("oracle://host:1/x")
+
+
+def test_style_effect_splits_the_episode_by_the_style_in_force():
+    from services.eval.closed_loop import merge_style_effects, style_effect
+
+    record = EpisodeRecord(scenario="s", seed=1, planner="fts", dt_s=0.1)
+    record.speeds = [10.0] * 4 + [20.0] * 6
+    record.headways_s = [1.0] * 4 + [float("nan")] * 3 + [3.0] * 3
+    record.styles = [None] * 4 + ["aggressive"] * 6
+    effect = style_effect(record)
+    assert effect["base"] == {"share": 0.4, "mean_speed_mps": 10.0, "time_headway_s_mean": 1.0}
+    assert effect["aggressive"] == {"share": 0.6, "mean_speed_mps": 20.0, "time_headway_s_mean": 3.0}
+    merged = merge_style_effects([{"steps": 10, "style_effect": effect},
+                                  {"steps": 30, "style_effect": {"aggressive": {"share": 1.0, "mean_speed_mps": 24.0,
+                                                                               "time_headway_s_mean": 2.0}}}])
+    assert merged["base"]["share"] == pytest.approx(4 / 40)
+    assert merged["aggressive"]["mean_speed_mps"] == pytest.approx((6 * 20.0 + 30 * 24.0) / 36)
+
+
+def test_the_plan_message_carries_the_style_target_speed():
+    import msgspec
+
+    from services.common.wire import PlanMessage
+
+    cycle = PlanningCycle(FixedTrajectorySet())
+    result = cycle.run(_scene(), W.apply(W.BASE_WEIGHTS, list(FORCED["conservative"][0])), "conservative")
+    assert result.result.target_speed_mps == pytest.approx(16.0)  # 0.8 × 20 m/s, the leader is faster
+    assert cycle.run(_scene()).result.target_speed_mps == 0.0
+    msg = PlanMessage(step=0, sim_time_s=0.0, candidates=[[(1.0, 0.0)]], costs={"C_total": [0.0]}, selected=0,
+                      weights=dict(W.BASE_WEIGHTS), style="conservative", cycle_latency_ms=1.0, planner="fts",
+                      target_speed_mps=16.0)
+    assert msgspec.msgpack.decode(msgspec.msgpack.encode(msg), type=PlanMessage).target_speed_mps == 16.0
+    with pytest.raises(ValueError, match="target_speed_mps"):
+        PlanMessage(**{**{f: getattr(msg, f) for f in msg.__struct_fields__}, "target_speed_mps": -1.0})

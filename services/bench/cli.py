@@ -1,4 +1,4 @@
-"""`comdrive bench [bus|planner|all] [--out FILE.json]`: benchmarks that print figures.
+"""`comdrive bench [bus|planner|style|all|soak|realtime|style-authority|set-speed] [--out FILE.json]`: benchmarks that print figures.
 
 Every comparison (stack vs in-process, optimised vs eager) runs side by side in one run on
 this machine; nothing here asserts a time.
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import os
 
-BENCHES = ("bus", "planner", "style", "all", "soak", "realtime", "style-authority")  # the last three: long, not in "all"
+BENCHES = ("bus", "planner", "style", "all", "soak", "realtime", "style-authority", "set-speed")  # the last four: long, not in "all"
 
 
 def machine() -> dict:
@@ -44,6 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="style-authority: base, aggressive, conservative (forced extremes) or backend URLs "
                              "(the style stream on, e.g. mock://,oracle://)")
     parser.add_argument("--workers", type=int, default=1, help="style-authority: parallel episode processes")
+    parser.add_argument("--seed-start", type=int, default=None,
+                        help="style-authority: the first seed (default 1000); set-speed: (default 2000)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -90,8 +92,14 @@ def run(args: argparse.Namespace) -> int:
 
         result["style_authority"] = run_style_authority(
             args.planners.split(","), args.scenarios.split(","), args.regimes.split(","),
-            10 if args.seeds is None else args.seeds, args.workers)
+            10 if args.seeds is None else args.seeds, args.workers, 1000 if args.seed_start is None else args.seed_start)
         print_sa(result["style_authority"])
+    if args.which == "set-speed":
+        from services.bench.set_speed import print_report as print_ss, run_set_speed_bench
+
+        result["set_speed"] = run_set_speed_bench(args.scenarios.split(","), 2 if args.seeds is None else args.seeds,
+                                                  2000 if args.seed_start is None else args.seed_start)
+        print_ss(result["set_speed"])
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(json.dumps(result, indent=2))

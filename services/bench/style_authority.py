@@ -19,8 +19,8 @@ SEED_START = 1000
 
 
 def run_style_authority(planners: list[str], scenarios: list[str], regimes: list[str], seeds: int,
-                        workers: int = 1) -> dict:
-    """Every planner × scenario × regime on seeds ``SEED_START …``; rows, ratios and the reports."""
+                        workers: int = 1, seed_start: int = SEED_START) -> dict:
+    """Every planner × scenario × regime on seeds ``seed_start …``; rows, ratios and the reports."""
     for planner in planners:
         if planner not in PLANNERS or planner == "expert":
             raise SystemExit(f"comdrive bench style-authority: unknown planner {planner!r}; valid: "
@@ -35,7 +35,7 @@ def run_style_authority(planners: list[str], scenarios: list[str], regimes: list
         hooks = {regime: SA.hook_factory(regime) for regime in regimes}
     except ValueError as err:
         raise SystemExit(f"comdrive bench style-authority: {err}") from None
-    seed_list = list(range(SEED_START, SEED_START + seeds))
+    seed_list = list(range(seed_start, seed_start + seeds))
     rows, reports = [], []
     pool = worker_pool(workers) if workers > 1 else None
     t0 = time.monotonic()
@@ -51,7 +51,9 @@ def run_style_authority(planners: list[str], scenarios: list[str], regimes: list
                     rows.append(SA.row(planner, scenario, regime, report))
                     print(f"[{time.monotonic() - t0:6.0f} s] {planner} {scenario} {regime}: "
                           f"speed {rows[-1]['mean_speed_mps']:.2f} m/s, "
-                          f"headway {rows[-1]['time_headway_s_mean']:.2f} s", file=sys.stderr, flush=True)
+                          f"headway {rows[-1]['time_headway_s_mean']:.2f} s, comfort "
+                          f"{rows[-1]['comfort_rate_executed']:.3f}, collisions {rows[-1]['collisions']}",
+                          file=sys.stderr, flush=True)
     finally:
         if pool is not None:
             pool.shutdown()

@@ -190,6 +190,8 @@ class PlanMessage(msgspec.Struct, frozen=True):
     sampler: str = ""
     #: the planner runs a faster sampler than configured because the configured one could not keep up
     degraded: bool = False
+    #: the target speed of the style in force (m/s, ``planner.style_costs.target_speed``); 0: no style
+    target_speed_mps: float = 0.0
 
     @property
     def fallback(self) -> bool:
@@ -205,7 +207,9 @@ class PlanMessage(msgspec.Struct, frozen=True):
         return candidate_kind(self.selected, len(self.candidates), self.escape_count, self.fallback_count)
 
     def __post_init__(self) -> None:
-        _check_finite("PlanMessage", self.sim_time_s, self.cycle_latency_ms, self.dt_s)
+        _check_finite("PlanMessage", self.sim_time_s, self.cycle_latency_ms, self.dt_s, self.target_speed_mps)
+        if self.target_speed_mps < 0:
+            raise ValueError(f"PlanMessage.target_speed_mps must be >= 0, got {self.target_speed_mps}")
         n = len(self.candidates)
         if n == 0:
             raise ValueError("PlanMessage needs at least one candidate")

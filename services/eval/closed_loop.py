@@ -107,6 +107,44 @@ def driving_style_figures(record: EpisodeRecord) -> dict:
     }
 
 
+def style_effect(record: EpisodeRecord) -> dict[str, dict]:
+    """Per style in force ("base" where none): the share of the episode's steps it was in force, and
+    the mean speed and time headway to the leader over those steps."""
+    n = min(len(record.styles), len(record.speeds))
+    out: dict[str, dict] = {}
+    if not n:
+        return out
+    styles = np.array([s or "base" for s in record.styles[:n]])
+    speeds = np.array(record.speeds[:n], dtype=float)
+    thw = np.array(record.headways_s[:n], dtype=float)
+    for style in dict.fromkeys(styles):
+        mask = styles == style
+        known = thw[mask & np.isfinite(thw)]
+        out[str(style)] = {"share": float(mask.mean()), "mean_speed_mps": float(speeds[mask].mean()),
+                           "time_headway_s_mean": float(known.mean()) if known.size else math.nan}
+    return out
+
+
+def merge_style_effects(episodes: list[dict]) -> dict[str, dict]:
+    """:func:`style_effect` over several episodes (each summary's ``style_effect`` and ``steps``),
+    weighted by steps."""
+    acc: dict[str, list[float]] = {}
+    total = 0
+    for e in episodes:
+        total += e.get("steps", 0)
+        for style, fig in e.get("style_effect", {}).items():
+            steps = fig["share"] * e.get("steps", 0)
+            a = acc.setdefault(style, [0.0, 0.0, 0.0, 0.0])
+            a[0] += steps
+            a[1] += steps * fig["mean_speed_mps"]
+            if math.isfinite(fig["time_headway_s_mean"]):
+                a[2] += steps * fig["time_headway_s_mean"]
+                a[3] += steps
+    return {style: {"share": a[0] / total if total else math.nan,
+                    "mean_speed_mps": a[1] / a[0] if a[0] else math.nan,
+                    "time_headway_s_mean": a[2] / a[3] if a[3] else math.nan} for style, a in acc.items()}
+
+
 def run_episode(
     scenario: Scenario | str,
     seed: int,
@@ -193,6 +231,7 @@ def summarise_episode(record: EpisodeRecord, reference: EpisodeRecord | None) ->
         "back_off_rate": record.back_offs / len(record.plans) if record.plans else float("nan"),
         "planner_latency_ms": lat,
         **driving_style_figures(record),
+        **({"style_effect": style_effect(record)} if any(record.styles) else {}),
     }
 
 

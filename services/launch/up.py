@@ -155,6 +155,7 @@ class Collector:
         self._lock = threading.Lock()
         self.latest_scene: SceneState | None = None
         self.latest_style = ""
+        self.latest_target_speed = 0.0  # the style's target speed in force (m/s), 0 without a style
         self.latest_sampler = ""  # the planner's sampler setting, "*" appended while degraded
         self.plan_times: collections.deque[float] = collections.deque(maxlen=50)
         self._subs = [
@@ -212,6 +213,7 @@ class Collector:
             self.plans.setdefault((seed, plan.step), plan)
             self.plan_times.append(time.monotonic())
             self.latest_style = plan.style
+            self.latest_target_speed = plan.target_speed_mps
             self.latest_sampler = plan.sampler + ("*" if plan.degraded else "")
             self._note_base_weights(plan)
 
@@ -247,12 +249,19 @@ class Collector:
 
 
 def status_line(collector: Collector) -> str:
+    from services.eval.closed_loop import time_headway_s
+
     scene = collector.latest_scene
     if scene is None:
         return "waiting for the first scene…"
+    thw = time_headway_s(scene)
+    style = collector.latest_style or "base"
+    if collector.latest_target_speed > 0:
+        style += f" (target {collector.latest_target_speed:4.1f} m/s)"
     return (
-        f"t={scene.sim_time_s:6.1f}s  v={scene.ego.speed_mps:5.1f} m/s  lane={scene.lane_index}"
-        f"/{scene.lane_count}  style={collector.latest_style or 'base'}  "
+        f"t={scene.sim_time_s:6.1f}s  v={scene.ego.speed_mps:5.1f} m/s  "
+        f"headway={'  — ' if thw != thw else f'{thw:4.1f}'} s  lane={scene.lane_index}"
+        f"/{scene.lane_count}  style={style}  "
         f"planner={collector.planner_hz():5.1f} Hz{' ' + collector.latest_sampler if collector.latest_sampler else ''}"
         f"  decisions={len(collector.decisions)}"
     )
@@ -285,6 +294,7 @@ def episode_report(
     record.steps = summary.steps
     record.plans = [np.asarray(p.candidates[p.selected], dtype=float) for p in plans]
     record.latencies_ms = [p.cycle_latency_ms for p in plans]
+    record.styles = [p.style or None for p in plans]
     record.fallbacks = sum(p.fallback for p in plans)
     record.escapes = sum(p.escape for p in plans)
     ref = None
@@ -308,7 +318,7 @@ def episode_report(
 
 def run(args: argparse.Namespace) -> int:
     from services.eval import metrics as M
-    from services.eval.closed_loop import aggregate
+    from services.eval.closed_loop import aggregate, merge_style_effects
     from services.eval.report import table
     from services.sim.scenarios import ScenarioError, get_scenario
 
@@ -433,6 +443,7 @@ def run(args: argparse.Namespace) -> int:
     summary["run_dir"] = str(run_dir)
     summary["bus_messages_dropped"] = dropped
     summary.update(style_summary(decisions))
+    summary["style_effect"] = merge_style_effects(reports)
     if style_status is not None:
         summary["style_ticks"] = style_status.ticks
         summary["style_ticks_skipped"] = style_status.skipped
@@ -529,6 +540,13 @@ def style_table(summary: dict) -> str:
         lines.append(f"  t={d['sim_time_s']:5.1f}s  {verdict}")
     if "style_ticks_skipped" in summary:
         lines.append(f"  ticks skipped (request in flight): {summary['style_ticks_skipped']}")
+    effect = summary.get("style_effect") or {}
+    if effect:
+        lines.append("what each style in force drove like (share of the time, mean speed, mean headway):")
+        for style, fig in effect.items():
+            thw = fig["time_headway_s_mean"]
+            lines.append(f"  {style:<12} {100 * fig['share']:5.1f} %  {fig['mean_speed_mps']:5.2f} m/s  "
+                         + ("no leader" if thw is None or thw != thw else f"{thw:4.2f} s"))
     return "\n".join(lines)
 
 

@@ -287,6 +287,8 @@ class ScoreResult:
     #: Index in ``MARGIN_TIERS`` of the margin the selected candidate keeps where it is an own
     #: candidate taken at a narrower margin than the full one; 0 otherwise.
     margin_tier: int = 0
+    #: The style's target speed (m/s, ``style_costs.target_speed``); 0 without a style.
+    target_speed_mps: float = 0.0
 
     def as_lists(self) -> dict[str, list[float]]:
         out = {name: [float(v) for v in values] for name, values in self.costs.items()}
@@ -686,8 +688,10 @@ def score(
         "c_lon": c_lon(points, dt_s),
         "c_cent": c_cent(points, dt_s),
     }
+    v_target = 0.0
     if style is not None:
-        costs.update(style_terms(points, ctx, style, coll, dt_s))
+        styled, v_target = style_terms(points, ctx, style, coll, dt_s)
+        costs.update(styled)
     total = sum(w[WEIGHT_OF[name]] * value for name, value in costs.items())
     free = coll == 0
     index = np.arange(n)
@@ -697,32 +701,34 @@ def score(
     if not (free & own).any():
         selected, tier = _narrower_margin(points, ctx, dt_s, sl, check, own, total, selected)
     if escape_count and (escape & free).any() and (escape_side or not _changes_lane(sl[1][selected], ctx)):
+        gate = sc.MOBIL_BY_STYLE.get(style, sc.MOBIL_BY_STYLE[None])
         wanted = escape & free
-        wanted[escape] &= escapes_wanted(points[escape], ctx, (sl[0][escape], sl[1][escape]), escape_side,
-                                         sc.MOBIL_BY_STYLE.get(style, sc.MOBIL_BY_STYLE[None]))
+        wanted[escape] &= escapes_wanted(points[escape], ctx, (sl[0][escape], sl[1][escape]), escape_side, gate)
+        if gate.by_cost and not escape_side:  # the escape competes with the choice on cost
+            wanted[selected] = free[selected] and own[selected]
         if wanted.any():
-            selected, tier = int(np.argmin(np.where(wanted, total, np.inf))), 0
+            selected, tier = int(np.argmin(np.where(wanted, total, np.inf))), (tier if wanted[selected] else 0)
     return ScoreResult(costs=costs, total=total, first_contact_s=first, selected=selected, weights=w,
-                       margin_tier=tier)
+                       margin_tier=tier, target_speed_mps=v_target)
 
 
 def style_terms(points: np.ndarray, ctx: ScoringContext, style: str, hard: np.ndarray,
-                dt_s: float = DT_S) -> dict[str, np.ndarray]:
-    """The terms a style in force replaces (``style_costs``): C_speed and C_dis against the style's
-    target speed, C_lon from the measured state, and C_coll = the hard rule ``hard`` (N,) ∈ {0, 1}
-    plus, for a collision-free candidate, ``RISK_SHARE`` × its graded risk."""
+                dt_s: float = DT_S) -> tuple[dict[str, np.ndarray], float]:
+    """The terms a style in force replaces (``style_costs``), and its target speed (m/s): C_speed
+    and C_dis against that target, C_lon from the measured state, and C_coll = the hard rule
+    ``hard`` (N,) ∈ {0, 1} or, for a collision-free candidate, ``RISK_SHARE`` × its graded risk."""
     if style not in ("aggressive", "conservative"):
         raise ValueError(f"unknown style {style!r} (valid: aggressive, conservative, None)")
     lead = sc.leader_speed(ctx.agents_pos, ctx.agents_vel)
     v_target = sc.target_speed(style, ctx.speed_min_mps, ctx.speed_max_mps, lead)
     horizon_s = dt_s * points.shape[1]
-    risk = sc.c_risk(points, ctx.agents_future, ctx.agents_length, ctx.ego_length_m, dt_s)
+    risk = sc.c_risk(points, ctx.agents_future, ctx.agents_length, ctx.ego_length_m, sc.RISK_TIME_GAP_S[style], dt_s)
     return {
         "c_coll": np.where(hard > 0, hard, sc.RISK_SHARE * risk),
         "c_dis": sc.c_dis_style(points, ctx.target, v_target, ctx.speed_max_mps, horizon_s),
         "c_speed": sc.c_speed_style(points, v_target, dt_s),
         "c_lon": sc.c_lon_style(points, ctx.ego_speed_mps, ctx.ego_accel_mps2, dt_s),
-    }
+    }, v_target
 
 
 def _changes_lane(lateral: np.ndarray, ctx: ScoringContext) -> bool:

@@ -18,8 +18,8 @@ the scorer is the paper's base DATS on the proposer's own set, unchanged. With a
   as the target speed goes in the horizon, so progress beyond the conservative pace costs instead
   of paying (:func:`c_dis_style`).
 * **C_coll** keeps the hard rule (0/1, lexicographic, the margin unchanged) and adds a graded
-  risk below it for collision-free candidates (:func:`c_risk`): intrusion into a
-  ``RISK_TIME_GAP_S`` time gap to the car ahead in the plan's path where the plan ends, and time to
+  risk below it for collision-free candidates (:func:`c_risk`): intrusion into the style's time gap
+  (``RISK_TIME_GAP_S``) to the car ahead in the plan's path where the plan ends, and time to
   collision under ``RISK_TTC_S``, scaled by ``RISK_SHARE``. Raising w_coll buys headway; no weight
   moves the hard rule.
 * **C_lon** counts longitudinal acceleration and jerk from the measured state
@@ -49,9 +49,10 @@ CONSERVATIVE_SPEED_SHARE = 0.8
 LEADER_RANGE_M = 80.0
 #: The floor of any target speed (m/s): a style never asks the car to stand.
 MIN_TARGET_SPEED_MPS = 3.0
-#: Graded risk: the time gap a plan should keep to the car ahead, the time to collision under
-#: which closing in counts, and the most a collision-free plan's risk can cost (C_coll < 1).
-RISK_TIME_GAP_S = 3.0
+#: Graded risk: the time gap a plan should keep to the car ahead, by style (the expert drivers of
+#: the training data want 1 to 2 s), the time to collision under which closing in counts, and the
+#: most a collision-free plan's risk can cost (C_coll < 1).
+RISK_TIME_GAP_S: dict[str, float] = {"aggressive": 1.5, "conservative": 4.0}
 RISK_TTC_S = 6.0
 RISK_SHARE = 1.0
 #: An agent is in the plan's path at a waypoint within this lateral distance of it (m).
@@ -61,16 +62,22 @@ A_LON_REF_MPS2 = 4.0
 
 
 class MobilParams(NamedTuple):
-    """MOBIL gain threshold (m/s²) and the braking a lane change may impose (m/s²)."""
+    """MOBIL gain threshold (m/s²) and the braking a lane change may impose (m/s²). ``by_cost``: an
+    escape MOBIL finds safe (whatever its gain) competes with the scorer's choice on C_total instead
+    of replacing it where MOBIL wants it."""
 
     min_gain_mps2: float
     max_braking_imposed_mps2: float
+    by_cost: bool = False
 
 
-#: Lane-change eagerness per style; None: the base gate (``mobil`` defaults).
+#: Lane-change eagerness per style; None: the base gate (``mobil`` defaults). Aggressive: a lane
+#: change is taken whenever it is safe and pays in the scorer's terms (progress, target speed) —
+#: highway-env's IDM traffic moves at about the same speed in every lane, so MOBIL's acceleration
+#: gain seldom clears even 0.1 m/s², while a free lane beside still lets the car make progress.
 MOBIL_BY_STYLE: dict[str | None, MobilParams] = {
     None: MobilParams(1.0, 2.0),
-    "aggressive": MobilParams(0.4, 2.5),
+    "aggressive": MobilParams(-np.inf, 2.0, by_cost=True),
     "conservative": MobilParams(2.0, 1.0),
 }
 
@@ -140,13 +147,13 @@ def c_lon_style(points: np.ndarray, speed_mps: float, accel_mps2: float, dt_s: f
 
 
 def c_risk(points: np.ndarray, agents_future: np.ndarray, agents_length: np.ndarray, ego_length_m: float,
-           dt_s: float = DT_S) -> np.ndarray:
+           time_gap_s: float, dt_s: float = DT_S) -> np.ndarray:
     """Graded risk (N,) in [0, 1] towards the nearest agent ahead in the plan's path
     (``agents_future`` (A, T, 2) at the waypoint times): the larger of
 
     * the time-gap intrusion ``((τ − THW)/τ)²`` where the plan ends (THW: bumper gap over the plan's
       speed there; the headway the plan leads to, which a 3 s plan can change, unlike the headway
-      along the way), τ = ``RISK_TIME_GAP_S``;
+      along the way), τ = ``time_gap_s`` (the style's, ``RISK_TIME_GAP_S``);
     * the closing-in ``((TTC* − TTC)/TTC*)²`` at its worst waypoint (TTC: gap over closing speed),
       TTC* = ``RISK_TTC_S``.
 
@@ -170,7 +177,7 @@ def c_risk(points: np.ndarray, agents_future: np.ndarray, agents_length: np.ndar
     g = np.take_along_axis(gap, nearest[:, None], axis=1)[:, 0]  # (N, T)
     v_lead = np.take_along_axis(agent_along, nearest[:, None], axis=1)[:, 0]
     thw_end = np.where(np.isfinite(g[:, -1]), g[:, -1] / np.maximum(speed[:, -1], 1.0), np.inf)
-    intrusion = np.clip((RISK_TIME_GAP_S - thw_end) / RISK_TIME_GAP_S, 0.0, 1.0) ** 2
+    intrusion = np.clip((time_gap_s - thw_end) / time_gap_s, 0.0, 1.0) ** 2
     closing = speed - v_lead
     ttc = np.where(np.isfinite(g) & (closing > 0.1), g / np.maximum(closing, 0.1), np.inf)
     closing_in = np.clip((RISK_TTC_S - ttc) / RISK_TTC_S, 0.0, 1.0).max(axis=1) ** 2

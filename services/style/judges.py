@@ -14,9 +14,8 @@ from __future__ import annotations
 import copy
 from typing import Any
 
-from services.common import weights
 from services.style.facts import SceneFacts
-from services.style.labelling import label
+from services.style.labelling import clip01, label, level_factor
 
 #: The most aggressive and the most conservative update the levels allow: the top of level I / II on
 #: the weights that push a style, the bottom of level III on those that hold it back.
@@ -63,15 +62,6 @@ KIND_RISK: dict[str, float] = {"highway": 0.0, "merge": 0.25, "roundabout": 0.5}
 CONSERVATIVE_AT = 0.5
 
 
-def _clip01(value: float) -> float:
-    return min(max(value, 0.0), 1.0)
-
-
-def _factor(level: str, value: float) -> float:
-    low, high = weights.LEVEL_RANGES[level]
-    return round(min(max(value, low), high), 2)
-
-
 def extreme_answer(style: str) -> dict[str, Any]:
     """A fresh copy of the extreme update for ``style``."""
     if style not in EXTREME_ANSWERS:
@@ -86,16 +76,16 @@ def driver_risk(facts: SceneFacts) -> tuple[float, float | None, float | None]:
     leader_risk = 0.0
     if gap is not None:
         thw = gap / max(facts.speed_mps, 1.0)
-        leader_risk = _clip01((SAFE_HEADWAY_S - thw) / HEADWAY_SPAN_S)
+        leader_risk = clip01((SAFE_HEADWAY_S - thw) / HEADWAY_SPAN_S)
         if rel is not None and rel < -CLOSING_MIN_MPS:
             ttc = gap / -rel
-            leader_risk = max(leader_risk, _clip01((SAFE_TTC_S - ttc) / TTC_SPAN_S))
+            leader_risk = max(leader_risk, clip01((SAFE_TTC_S - ttc) / TTC_SPAN_S))
     way_past = facts.left_lane_free or facts.right_lane_free
     risk = leader_risk * (WAY_PAST_SHARE if way_past else 1.0)
     if not way_past and leader_risk > 0.0:
         risk += BOXED_IN
     risk += KIND_RISK.get(facts.kind, 0.0)
-    return _clip01(risk), thw, ttc
+    return clip01(risk), thw, ttc
 
 
 def driver_judgement(facts: SceneFacts) -> dict[str, Any]:
@@ -116,9 +106,9 @@ def driver_judgement(facts: SceneFacts) -> dict[str, Any]:
         return {
             "style": "conservative",
             "adjustments": [
-                {"weight": "w_coll", "level": "I", "factor": _factor("I", 1.5 + 1.5 * c)},
-                {"weight": "w_lon", "level": "I", "factor": _factor("I", 1.5 + 1.0 * c)},
-                {"weight": "w_dis", "level": "III", "factor": _factor("III", 0.9 - 0.5 * c)},
+                {"weight": "w_coll", "level": "I", "factor": level_factor("I", 1.5 + 1.5 * c)},
+                {"weight": "w_lon", "level": "I", "factor": level_factor("I", 1.5 + 1.0 * c)},
+                {"weight": "w_dis", "level": "III", "factor": level_factor("III", 0.9 - 0.5 * c)},
             ],
             "rationale": f"{seen}, {way}: keep the gap and drive smoothly",
         }
@@ -126,8 +116,8 @@ def driver_judgement(facts: SceneFacts) -> dict[str, Any]:
     return {
         "style": "aggressive",
         "adjustments": [
-            {"weight": "w_speed", "level": "I", "factor": _factor("I", 1.5 + 1.5 * f)},
-            {"weight": "w_dis", "level": "II", "factor": _factor("II", 1.0 + 0.4 * f)},
+            {"weight": "w_speed", "level": "I", "factor": level_factor("I", 1.5 + 1.5 * f)},
+            {"weight": "w_dis", "level": "II", "factor": level_factor("II", 1.0 + 0.4 * f)},
         ],
         "rationale": f"{seen}, {way}: make progress",
     }

@@ -37,11 +37,11 @@ from services.style.facts import GAP_HORIZON_M, SceneFacts
 LABEL_RULE_VERSION = 1
 
 
-def _clip01(value: float) -> float:
+def clip01(value: float) -> float:
     return min(max(value, 0.0), 1.0)
 
 
-def _factor(level: str, value: float) -> float:
+def level_factor(level: str, value: float) -> float:
     """``value`` rounded to 2 decimals and clamped into the level's range."""
     low, high = weights.LEVEL_RANGES[level]
     return round(min(max(value, low), high), 2)
@@ -72,17 +72,17 @@ CONSERVATIVE_AT = 0.5
 
 def risk_terms(facts: SceneFacts) -> Risk:
     """The labelling rule's risk terms (see module docstring)."""
-    crowding = _clip01((facts.n_vehicles_50m - 2) / 6.0)
+    crowding = clip01((facts.n_vehicles_50m - 2) / 6.0)
     gap = facts.nearest_ahead_gap_m
     rel = facts.nearest_ahead_rel_speed_mps
     time_gap = ttc = None
     headway = closing = 0.0
     if gap is not None:
         time_gap = gap / max(facts.speed_mps, 1.0)
-        headway = _clip01((2.0 - time_gap) / 1.5)
+        headway = clip01((2.0 - time_gap) / 1.5)
         if rel is not None and rel < -0.5:
             ttc = gap / -rel
-            closing = _clip01((10.0 - ttc) / 6.0)
+            closing = clip01((10.0 - ttc) / 6.0)
     return Risk(
         crowding=crowding,
         headway=headway,
@@ -134,7 +134,7 @@ def label(facts: SceneFacts) -> dict[str, Any]:
     adjustments: list[dict[str, Any]] = []
 
     def adjust(weight: str, level: str, value: float) -> None:
-        adjustments.append({"weight": weight, "level": level, "factor": _factor(level, value)})
+        adjustments.append({"weight": weight, "level": level, "factor": level_factor(level, value)})
 
     overtake = False
     if risk >= CONSERVATIVE_AT:

@@ -208,7 +208,9 @@ def evaluate(
                 raise EvalError(f"template {exc}") from None
             t0 = time.perf_counter()
             try:
-                text = backend.ask(images[example.id], prompt.messages, schema, timeout_s).text
+                # a backend that judges from the facts (mock, oracle) gets them as data, as in the stream
+                extra = {"facts": example.facts} if getattr(backend, "reads_facts", False) else {}
+                text = backend.ask(images[example.id], prompt.messages, schema, timeout_s, **extra).text
             except ValueError as exc:  # the request itself is invalid (e.g. not a JPEG)
                 raise EvalError(f"{set_dir}: example {example.id!r}: {exc}") from None
             except BackendError as exc:
