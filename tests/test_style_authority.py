@@ -194,7 +194,22 @@ def test_pace_variants_keep_the_path_and_move_the_timing():
     assert np.all(np.diff(np.vstack([[0, 0], capped[0]])[:, 0]) <= 30.0 * S.DT_S + 1e-9)
 
 
+def _escape_taken(agents, style) -> bool:
+    ctx = road_ctx(agents=agents, ego_speed=20.0)
+    own = fts.propose(ctx, 20.0, lane_width_m=4.0, profiles=tuple(p for p in fts.PROFILES if p[1] == 0))
+    if style is not None:
+        own = np.concatenate([own, sc.pace_variants(own, 30.0)])
+    esc = fts.propose_escapes(ctx, 20.0, lane_width_m=4.0)
+    fb = fts.propose(ctx, 20.0, lane_width_m=4.0, profiles=fts.SAFETY_PROFILES)
+    r = S.score(np.concatenate([own, esc, fb]), ctx, None, style, fallback_count=len(fb), escape_count=len(esc))
+    return len(own) <= r.selected < len(own) + len(esc)
+
+
 def test_styles_change_how_eager_the_escapes_are():
+    far_leader = [(80.0, 0.0, 18.0)]  # MOBIL's gain is small: only the aggressive driver passes
+    assert [_escape_taken(far_leader, s) for s in (None, "aggressive", "conservative")] == [False, True, False]
+    nearer = [(50.0, 0.0, 20.0), (100.0, -4.0, 20.0), (100.0, 4.0, 20.0)]  # the conservative one stays
+    assert [_escape_taken(nearer, s) for s in (None, "aggressive", "conservative")] == [True, True, False]
     agg, base, con = (sc.MOBIL_BY_STYLE[k] for k in ("aggressive", None, "conservative"))
     assert agg.min_gain_mps2 < base.min_gain_mps2 < con.min_gain_mps2
     assert agg.max_braking_imposed_mps2 == base.max_braking_imposed_mps2 > con.max_braking_imposed_mps2

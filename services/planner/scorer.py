@@ -702,10 +702,14 @@ def score(
         selected, tier = _narrower_margin(points, ctx, dt_s, sl, check, own, total, selected)
     if escape_count and (escape & free).any() and (escape_side or not _changes_lane(sl[1][selected], ctx)):
         gate = sc.MOBIL_BY_STYLE.get(style, sc.MOBIL_BY_STYLE[None])
+        esc_sl = (sl[0][escape], sl[1][escape])
         wanted = escape & free
-        wanted[escape] &= escapes_wanted(points[escape], ctx, (sl[0][escape], sl[1][escape]), escape_side, gate)
-        if gate.by_cost and not escape_side:  # the escape competes with the choice on cost
-            wanted[selected] = free[selected] and own[selected]
+        wanted[escape] &= escapes_wanted(points[escape], ctx, esc_sl, escape_side, gate)
+        if gate.by_cost and not escape_side and not wanted.any():
+            # no gain MOBIL counts: a safe escape still competes with the choice on C_total
+            wanted = escape & free
+            wanted[escape] &= escapes_wanted(points[escape], ctx, esc_sl, 0, gate._replace(min_gain_mps2=-np.inf))
+            wanted[selected] = bool(wanted.any()) and bool(free[selected] and own[selected])
         if wanted.any():
             selected, tier = int(np.argmin(np.where(wanted, total, np.inf))), (tier if wanted[selected] else 0)
     return ScoreResult(costs=costs, total=total, first_contact_s=first, selected=selected, weights=w,

@@ -62,22 +62,23 @@ A_LON_REF_MPS2 = 4.0
 
 
 class MobilParams(NamedTuple):
-    """MOBIL gain threshold (m/s²) and the braking a lane change may impose (m/s²). ``by_cost``: an
-    escape MOBIL finds safe (whatever its gain) competes with the scorer's choice on C_total instead
-    of replacing it where MOBIL wants it."""
+    """MOBIL gain threshold (m/s²) and the braking a lane change may impose (m/s²). ``by_cost``:
+    where MOBIL wants no escape, one it finds safe (whatever its gain) still competes with the
+    scorer's choice on C_total."""
 
     min_gain_mps2: float
     max_braking_imposed_mps2: float
     by_cost: bool = False
 
 
-#: Lane-change eagerness per style; None: the base gate (``mobil`` defaults). Aggressive: a lane
-#: change is taken whenever it is safe and pays in the scorer's terms (progress, target speed) —
-#: highway-env's IDM traffic moves at about the same speed in every lane, so MOBIL's acceleration
-#: gain seldom clears even 0.1 m/s², while a free lane beside still lets the car make progress.
+#: Lane-change eagerness per style; None: the base gate (``mobil`` defaults). Aggressive: a lower
+#: gain threshold, and a lane change MOBIL finds safe is also taken wherever it pays in the
+#: scorer's terms (progress, target speed): highway-env's IDM traffic moves at about the same speed
+#: in every lane, so MOBIL's acceleration gain seldom clears even 0.1 m/s² there, while a free lane
+#: beside still lets the car make progress.
 MOBIL_BY_STYLE: dict[str | None, MobilParams] = {
     None: MobilParams(1.0, 2.0),
-    "aggressive": MobilParams(-np.inf, 2.0, by_cost=True),
+    "aggressive": MobilParams(0.4, 2.0, by_cost=True),
     "conservative": MobilParams(2.0, 1.0),
 }
 
