@@ -9,6 +9,7 @@ import argparse
 import ast
 import builtins
 import json
+import http.server
 import logging
 import math
 import pickle
@@ -16,6 +17,7 @@ import random
 import shutil
 import socket
 import subprocess
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -508,21 +510,39 @@ def test_api_key_from_the_environment_never_shows(monkeypatch: pytest.MonkeyPatc
 
     caplog.set_level(logging.DEBUG)
     monkeypatch.setenv("COMDRIVE_TEST_KEY", SECRET)
-    backend = make_backend("openai+http://vlm.invalid:8000/v1?model=m&api_key_env=COMDRIVE_TEST_KEY")
     seen: list[str] = []
 
-    def server(request: httpx.Request) -> httpx.Response:
-        seen.append(request.headers.get("authorization", ""))
-        if len(seen) == 1:  # a server that echoes the key into its error text
-            return httpx.Response(401, json={"error": {"message": f"Incorrect API key {SECRET}"}})
-        return httpx.Response(200, json={"choices": [{"message": {"content": "{}"}}]})
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def log_message(self, *args: object) -> None:
+            pass
 
-    backend._client = httpx.Client(transport=httpx.MockTransport(server),
-                                   headers=backend._client.headers)
-    with pytest.raises(BackendError) as err:
-        backend.ask(tiny_jpeg(), MESSAGES, {}, 1.0)
+        def do_POST(self) -> None:  # noqa: N802 (http.server API)
+            self.rfile.read(int(self.headers.get("Content-Length", 0)))
+            seen.append(self.headers.get("Authorization", ""))
+            if len(seen) == 1:  # a server that echoes the key into its error text
+                status, body = 401, {"error": {"message": f"Incorrect API key {SECRET}"}}
+            else:
+                status, body = 200, {"choices": [{"message": {"content": "{}"}}]}
+            payload = json.dumps(body).encode()
+            self.send_response(status)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(payload)))
+            self.end_headers()
+            self.wfile.write(payload)
+
+    httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True).start()
+    port = httpd.server_address[1]
+    backend = make_backend(f"openai+http://127.0.0.1:{port}/v1?model=m&api_key_env=COMDRIVE_TEST_KEY")
+    try:
+        with pytest.raises(BackendError) as err:
+            backend.ask(tiny_jpeg(), MESSAGES, {}, 5.0)
+        answer = backend.ask(tiny_jpeg(), MESSAGES, {}, 5.0)
+    finally:
+        backend.close()
+        httpd.shutdown()
+        httpd.server_close()
     assert err.value.code == "http" and "[redacted]" in str(err.value)
-    answer = backend.ask(tiny_jpeg(), MESSAGES, {}, 1.0)
     assert seen == [f"Bearer {SECRET}"] * 2  # the key is sent, as a header only
     shown = [str(err.value), err.value.reason, repr(err.value), repr(backend), str(backend),
              repr(answer), *(r.getMessage() for r in caplog.records)]
