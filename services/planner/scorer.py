@@ -711,7 +711,8 @@ def score(
             wanted[escape] &= escapes_wanted(points[escape], ctx, esc_sl, 0, gate._replace(min_gain_mps2=-np.inf))
             wanted[selected] = bool(wanted.any()) and bool(free[selected] and own[selected])
         if wanted.any():
-            selected, tier = int(np.argmin(np.where(wanted, total, np.inf))), (tier if wanted[selected] else 0)
+            chosen = int(np.argmin(np.where(wanted, total, np.inf)))
+            selected, tier = chosen, (tier if chosen == selected else 0)
     return ScoreResult(costs=costs, total=total, first_contact_s=first, selected=selected, weights=w,
                        margin_tier=tier, target_speed_mps=v_target)
 
