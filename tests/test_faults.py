@@ -417,6 +417,9 @@ def test_launcher_killed_takes_its_services_along(tmp_path):
     pids: dict = {}
     try:
         pids = wait_for_services(proc, run_dir, {"planner", "style", "viz", "sim"})
+        # running, not still importing: a service notices its parent once its bus is up
+        wait_until(lambda: "(lockstep)" in log_tail(run_dir / "sim.log", 100_000), 120,
+                   "the sim's first episode", poll_s=0.2)
         time.sleep(2.0)
         t0 = time.monotonic()
         proc.kill()
