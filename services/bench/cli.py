@@ -7,11 +7,12 @@ this machine; nothing here asserts a time.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import subprocess
 import sys
 from pathlib import Path
+
+from services.common import jsonio
 
 import os
 
@@ -115,6 +116,6 @@ def run(args: argparse.Namespace) -> int:
         print_ss(result["set_speed"])
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(result, indent=2))
+        jsonio.write_atomic(args.out, result)  # strict JSON: a missing figure is null, never NaN
         print(f"wrote {args.out}")
     return 0

@@ -16,7 +16,6 @@ start and end. Figures from a loaded machine vary; nothing here asserts.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import os
@@ -31,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.common import jsonio
 from services.viz.segments import segment_files
 
 log = logging.getLogger(__name__)
@@ -340,7 +340,7 @@ def run(args: argparse.Namespace) -> int:
     print_report(report)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(report, indent=2))
+        jsonio.write_atomic(args.out, report)
         print(f"wrote {args.out}")
     return 0 if not report["failed"] else 1
 
