@@ -22,16 +22,14 @@ from collections.abc import Callable
 
 from services.common import weights as W
 from services.common.messages import SceneState
+from services.style.judges import EXTREME_ANSWERS
 
-#: The two extreme updates: the top of level I / II on the weights that push a style, the bottom of
-#: level III on those that hold it back.
+#: The two extreme updates (``judges.EXTREME_ANSWERS``, the answers of ``mock://?style=``) as
+#: adjustments: the top of level I / II on the weights that push a style, the bottom of level III on
+#: those that hold it back.
 FORCED: dict[str, tuple[tuple[W.Adjustment, ...], str]] = {
-    "aggressive": ((W.Adjustment("w_speed", "I", 3.0), W.Adjustment("w_dis", "II", 1.4),
-                    W.Adjustment("w_lat", "III", 0.1), W.Adjustment("w_lon", "III", 0.1),
-                    W.Adjustment("w_cent", "III", 0.1)), "aggressive"),
-    "conservative": ((W.Adjustment("w_coll", "I", 3.0), W.Adjustment("w_lon", "I", 3.0),
-                      W.Adjustment("w_lat", "I", 3.0), W.Adjustment("w_cent", "I", 3.0),
-                      W.Adjustment("w_speed", "III", 0.1), W.Adjustment("w_dis", "III", 0.1)), "conservative"),
+    style: (tuple(W.Adjustment(**a) for a in answer["adjustments"]), answer["style"])
+    for style, answer in EXTREME_ANSWERS.items()
 }
 REGIME_NAMES = ("base", *FORCED)
 
