@@ -1,4 +1,4 @@
-"""Style authority: what a style in force changes in the scorer (docs/design/scorer.md, "Style").
+"""Style authority: what a style in force changes in the scorer (docs/design/style.md).
 
 The VLM moves the scorer's weights and names a style; the car drives differently only if the
 candidate set holds behaviourally different options and each weighted term varies across them in
@@ -8,9 +8,8 @@ the scorer is the paper's base DATS on the proposer's own set, unchanged. With a
 * **Pace variants** (:func:`pace_variants`): every own candidate's path is also offered driven
   ``PACE_OFFSETS_MPS2`` slower and faster (the same geometry, its arc length moved by
   ``Δa·t²/2``). The diffusion model's planned speed barely follows its ``set_speed`` condition
-  (from 8 to 32 m/s of set speed its mean planned speed moves by 0.2 to 1 m/s on held-out highway
-  scenes; docs/design/diffusion.md), so its start noise alone spans no speed choice; the variants
-  keep the learned path and give the weights something to choose between.
+  (``comdrive bench set-speed``; docs/design/style.md), so its start noise alone spans no speed
+  choice; the variants keep the learned path and give the weights something to choose between.
 * **C_speed** is two-sided against the style's target speed (:func:`target_speed`): aggressive,
   the road's top speed; conservative, ``CONSERVATIVE_SPEED_SHARE`` of the band's lower edge and
   at most the leader's speed. ``|v_end − v*| / v*``, at the speed the plan ends at.
