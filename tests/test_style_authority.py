@@ -154,11 +154,12 @@ def test_graded_risk_falls_with_the_gap_and_the_closing_speed():
     ctx = road_ctx(agents=[(30.0, 0.0, 20.0)], ego_speed=20.0)
     t = S.DT_S * np.arange(1, 7)
     plans = np.stack([np.stack([v * t, np.zeros(6)], -1) for v in (22.0, 20.0, 18.0, 15.0)])
-    risk = sc.c_risk(plans, ctx.agents_future, ctx.agents_length, ctx.ego_length_m, 3.0)
+    _, unit, speed = S._ego_poses(*S._segments(plans), S.DT_S)
+    risk = sc.c_risk(plans, unit, speed, ctx.agents_future, ctx.agents_length, ctx.ego_length_m, 3.0)
     assert np.all(np.diff(risk) < 0) and risk[0] > 0.1
     far = road_ctx(agents=[(150.0, 0.0, 20.0)], ego_speed=20.0)
-    assert np.all(sc.c_risk(plans, far.agents_future, far.agents_length, far.ego_length_m, 3.0) == 0.0)
-    shorter = sc.c_risk(plans, ctx.agents_future, ctx.agents_length, ctx.ego_length_m, 1.5)
+    assert np.all(sc.c_risk(plans, unit, speed, far.agents_future, far.agents_length, far.ego_length_m, 3.0) == 0.0)
+    shorter = sc.c_risk(plans, unit, speed, ctx.agents_future, ctx.agents_length, ctx.ego_length_m, 1.5)
     assert np.all(shorter <= risk) and shorter[-1] < risk[-1]  # a shorter wanted gap: less risk
 
 

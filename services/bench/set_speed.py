@@ -18,7 +18,7 @@ STEPS = (15, 60, 110, 160, 210)
 def run_set_speed_bench(scenarios: list[str], seeds: int, seed_start: int = 2000) -> dict:
     from services.planner.core import PlanningCycle, make_proposer
     from services.planner.diffusion.features import featurize
-    from services.planner.style_costs import plan_speeds
+    from services.planner.scorer import mean_speed
     from services.sim.adapter import HighwaySim
     from services.sim.scenarios import get_scenario
 
@@ -40,7 +40,7 @@ def run_set_speed_bench(scenarios: list[str], seeds: int, seed_start: int = 2000
                             plans = proposer.model.predict(features, n_anchors=proposer.n_anchors, mode=proposer.mode,
                                                            generator=proposer.generator(scene),
                                                            noise_scale=proposer.noise_scale)
-                            planned.append(float(plan_speeds(plans[0].numpy().astype(float)).mean()))
+                            planned.append(float(mean_speed(plans[0].numpy().astype(float)).mean()))
                         rows.append({"scenario": scenario, "seed": seed, "step": scene.step,
                                      "speed_mps": scene.ego.speed_mps, "planned_mps": planned,
                                      "spread_mps": planned[-1] - planned[0]})

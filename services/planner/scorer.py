@@ -727,7 +727,9 @@ def style_terms(points: np.ndarray, ctx: ScoringContext, style: str, hard: np.nd
     lead = sc.leader_speed(ctx.agents_pos, ctx.agents_vel)
     v_target = sc.target_speed(style, ctx.speed_min_mps, ctx.speed_max_mps, lead)
     horizon_s = dt_s * points.shape[1]
-    risk = sc.c_risk(points, ctx.agents_future, ctx.agents_length, ctx.ego_length_m, sc.RISK_TIME_GAP_S[style], dt_s)
+    _, unit, speed = _ego_poses(*_segments(points), dt_s)
+    risk = sc.c_risk(points, unit, speed, ctx.agents_future, ctx.agents_length, ctx.ego_length_m,
+                     sc.RISK_TIME_GAP_S[style], dt_s)
     return {
         "c_coll": np.where(hard > 0, hard, sc.RISK_SHARE * risk),
         "c_dis": sc.c_dis_style(points, ctx.target, v_target, ctx.speed_max_mps, horizon_s),

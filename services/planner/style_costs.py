@@ -82,11 +82,6 @@ MOBIL_BY_STYLE: dict[str | None, MobilParams] = {
 }
 
 
-def plan_speeds(points: np.ndarray, dt_s: float = DT_S) -> np.ndarray:
-    """(N, T) mean speed over each segment of the plan, the ego (origin) first."""
-    return np.linalg.norm(np.diff(geo.with_origin(points), axis=-2), axis=-1) / dt_s
-
-
 def leader_speed(agents_pos: np.ndarray, agents_vel: np.ndarray, half_width_m: float = PATH_HALF_WIDTH_M,
                  range_m: float = LEADER_RANGE_M) -> float | None:
     """Speed along +x of the nearest agent ahead of the ego (ego frame) within ``half_width_m``
@@ -117,7 +112,7 @@ def c_speed_style(points: np.ndarray, v_target: float, dt_s: float = DT_S) -> np
     """|v_end − v*| / v* (N,): v_end the speed over the plan's last segment, the speed it leads to.
     (Within a 3 s horizon the mean speed of a plan that closes a large gap to the target moves by
     half as much: too little to weigh against the acceleration it takes.)"""
-    return np.abs(plan_speeds(points, dt_s)[:, -1] - v_target) / v_target
+    return np.abs(geo.speeds(geo.with_origin(points), dt_s)[:, -1] - v_target) / v_target
 
 
 def c_dis_style(points: np.ndarray, target: np.ndarray, v_target: float, v_max: float,
@@ -137,7 +132,7 @@ def c_lon_style(points: np.ndarray, speed_mps: float, accel_mps2: float, dt_s: f
     acceleration on: the first acceleration is from the speed now to the first segment's (half a
     segment later), the first jerk the step from the measured acceleration. Quadratic, so that a
     gentle 0.75 m/s² change from rest costs 0.05 and a 1.5 m/s² one four times that."""
-    v = plan_speeds(points, dt_s)  # (N, T) at the segments' mid-times
+    v = geo.speeds(geo.with_origin(points), dt_s)  # (N, T) at the segments' mid-times
     n = v.shape[0]
     dv = np.diff(np.concatenate([np.full((n, 1), speed_mps), v], axis=1), axis=1)
     spans = np.concatenate([[0.5 * dt_s], np.full(v.shape[1] - 1, dt_s)])
@@ -146,8 +141,8 @@ def c_lon_style(points: np.ndarray, speed_mps: float, accel_mps2: float, dt_s: f
     return ((accel / A_LON_REF_MPS2) ** 2).mean(axis=1) + ((jerk / j_max) ** 2).mean(axis=1)
 
 
-def c_risk(points: np.ndarray, agents_future: np.ndarray, agents_length: np.ndarray, ego_length_m: float,
-           time_gap_s: float, dt_s: float = DT_S) -> np.ndarray:
+def c_risk(points: np.ndarray, unit: np.ndarray, speed: np.ndarray, agents_future: np.ndarray,
+           agents_length: np.ndarray, ego_length_m: float, time_gap_s: float, dt_s: float = DT_S) -> np.ndarray:
     """Graded risk (N,) in [0, 1] towards the nearest agent ahead in the plan's path
     (``agents_future`` (A, T, 2) at the waypoint times): the larger of
 
@@ -157,14 +152,12 @@ def c_risk(points: np.ndarray, agents_future: np.ndarray, agents_length: np.ndar
     * the closing-in ``((TTC* − TTC)/TTC*)²`` at its worst waypoint (TTC: gap over closing speed),
       TTC* = ``RISK_TTC_S``.
 
-    Squared, so the headway a weight buys grows with the weight (the marginal gain shrinks towards τ)."""
+    Squared, so the headway a weight buys grows with the weight (the marginal gain shrinks towards τ).
+    ``unit`` (N, T, 2) and ``speed`` (N, T): the ego's heading and speed at each waypoint (the
+    scorer's ``_ego_poses``)."""
     n, t = points.shape[:2]
     if not agents_future.shape[0]:
         return np.zeros(n)
-    seg = np.diff(geo.with_origin(points), axis=-2)  # (N, T, 2)
-    length = np.linalg.norm(seg, axis=-1)
-    speed = length / dt_s
-    unit = np.where(length[..., None] > 1e-2, seg / np.maximum(length, 1e-9)[..., None], np.array([1.0, 0.0]))
     rel = agents_future[None] - points[:, None]  # (N, A, T, 2)
     along = np.einsum("natk,ntk->nat", rel, unit)
     side = np.abs(rel[..., 0] * unit[:, None, :, 1] - rel[..., 1] * unit[:, None, :, 0])
