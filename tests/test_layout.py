@@ -1,0 +1,119 @@
+"""The layout keeps the rules the README states, checked by walking every module's imports.
+
+* No service imports another: a module of ``services/{sim,planner,style,viz}`` imports only
+  its own package, ``services.common`` and libraries — never another of the four, nor the
+  offline tools (``eval``, ``bench``), nor the launcher (``launch``), which may import them all.
+* ``services.common`` imports no other ``services`` package.
+* Only ``service.py`` files and the bus modules of ``common`` know zenoh (and the bus
+  benchmark, whose baseline is plain zenoh with no project code on the path).
+* No file in ``services/`` is over :data:`MAX_LINES` lines.
+
+Imports are read with :mod:`ast` (nothing is imported), so a lazy import inside a function
+counts like one at the top of the module.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SERVICES = ROOT / "services"
+SERVICE_PACKAGES = ("sim", "planner", "style", "viz")
+TOOL_PACKAGES = ("eval", "bench", "launch")
+MAX_LINES = 600
+#: modules of services/common allowed to import zenoh (the transport lives behind them)
+COMMON_ZENOH = ("bus", "endpoints", "lifecycle")
+#: other modules allowed to import zenoh, each with its reason
+ZENOH_ALSO = {
+    "services/bench/bus.py": "its baseline is a plain zenoh session, no project code on the path",
+}
+
+
+def _modules() -> list[Path]:
+    return sorted(SERVICES.rglob("*.py"))
+
+
+def _imports(path: Path, source: str | None = None) -> list[tuple[int, str]]:
+    """(line, absolute dotted name) of every import in ``path`` (or in ``source``, read as if
+    it were ``path``); ``from a import b`` also yields ``a.b`` so that ``from services import
+    eval`` is seen as ``services.eval``."""
+    package = path.relative_to(ROOT).with_suffix("").parts[:-1]
+    source = path.read_text() if source is None else source
+    out: list[tuple[int, str]] = []
+    for node in ast.walk(ast.parse(source, str(path))):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, alias.name) for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = list(package[: len(package) - node.level + 1]) if node.level else []
+            module = ".".join(base + ([node.module] if node.module else []))
+            out.append((node.lineno, module))
+            out += [(node.lineno, f"{module}.{alias.name}") for alias in node.names]
+    return out
+
+
+def _package(path: Path) -> str | None:
+    """``sim`` for services/sim/adapter.py; None for modules directly under services/."""
+    parts = path.relative_to(SERVICES).parts
+    return parts[0] if len(parts) > 1 else None
+
+
+def _where(path: Path, line: int) -> str:
+    return f"{path.relative_to(ROOT)}:{line}"
+
+
+def test_no_service_imports_another_or_the_tools() -> None:
+    bad = []
+    for path in _modules():
+        own = _package(path)
+        if own not in SERVICE_PACKAGES:
+            continue
+        for line, name in _imports(path):
+            parts = name.split(".")
+            if parts[0] != "services" or len(parts) < 2:
+                continue
+            if parts[1] != own and parts[1] in SERVICE_PACKAGES + TOOL_PACKAGES + ("cli",):
+                bad.append(f"{_where(path, line)} imports {name}")
+    assert not bad, "a service imports another service or a tool:\n" + "\n".join(sorted(set(bad)))
+
+
+def test_common_imports_no_service() -> None:
+    bad = [
+        f"{_where(path, line)} imports {name}"
+        for path in _modules() if _package(path) == "common"
+        for line, name in _imports(path)
+        if name.startswith("services.") and name.split(".")[1] != "common"
+    ]
+    assert not bad, "services/common imports a service:\n" + "\n".join(sorted(set(bad)))
+
+
+def test_only_service_modules_and_the_bus_know_zenoh() -> None:
+    bad = []
+    for path in _modules():
+        if path.name == "service.py" or (_package(path) == "common" and path.stem in COMMON_ZENOH):
+            continue
+        if str(path.relative_to(ROOT)) in ZENOH_ALSO:
+            continue
+        for line, name in _imports(path):
+            if name.split(".")[0] == "zenoh":
+                bad.append(f"{_where(path, line)} imports {name}")
+    assert not bad, "zenoh outside service.py and the bus modules:\n" + "\n".join(sorted(set(bad)))
+
+
+def test_no_module_over_the_size_limit() -> None:
+    sizes = {path: len(path.read_text().splitlines()) for path in _modules()}
+    big = [f"{p.relative_to(ROOT)}: {n} lines" for p, n in sorted(sizes.items()) if n > MAX_LINES]
+    assert not big, f"files over {MAX_LINES} lines (split them by role):\n" + "\n".join(big)
+
+
+@pytest.mark.parametrize("source, expected", [
+    ("from services.sim import adapter\n", "services.sim.adapter"),
+    ("from ..eval.report import table\n", "services.eval.report"),
+    ("from . import scorer\n", "services.planner.scorer"),
+    ("import services.viz.segments as s\n", "services.viz.segments"),
+])
+def test_the_walk_sees_each_form_of_import(source: str, expected: str) -> None:
+    probe = SERVICES / "planner" / "probe.py"  # not on disk: the source is given
+    assert expected in {name for _, name in _imports(probe, source)}
