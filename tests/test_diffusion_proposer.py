@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from services.planner import collision as C
 from services.planner import diffusion_proposer as dp
 from services.planner import fts
 from services.planner import scorer as S
@@ -102,7 +103,7 @@ def test_escape_members_change_lane_to_either_side_within_the_cars_reach(checkpo
     left, right = plans[8], plans[9]  # fts.ESCAPE_PROFILES, before the braking members
     assert left[-1, 1] < -0.5 and right[-1, 1] > 0.5  # moving towards the lane on each side
     assert np.all(np.diff(left[:, 0]) > 0) and np.all(np.diff(right[:, 0]) > 0)  # and forwards
-    assert not S.inside_turning_circle(plans[8:10]).any()  # no sideways slide at low speed
+    assert not C.inside_turning_circle(plans[8:10]).any()  # no sideways slide at low speed
     assert [fts.escape_change_distance_m(v) for v in (0.0, 5.0, 20.0)] == [15.0, 15.0, 60.0]
 
 

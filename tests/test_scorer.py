@@ -6,43 +6,13 @@ import pytest
 from services.common import geometry as geo
 from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
 from services.common.weights import BASE_WEIGHTS
+from services.planner import collision as C
+from services.planner import prediction as P
 from services.planner import scorer as S
+from tests.conftest import road_ctx, straight
 
 DT = 0.5
 T = DT * np.arange(1, 7)
-
-
-def straight(speed: float, accel: float = 0.0, y: float = 0.0) -> np.ndarray:
-    x = speed * T + 0.5 * accel * T**2
-    return np.stack([x, np.full_like(x, y)], axis=-1)
-
-
-def road_ctx(agents=(), lanes=(-4.0, 0.0, 4.0), target=(90.0, 0.0), ego_speed=0.0) -> S.ScoringContext:
-    """Straight road of lanes centred at the given y, ego at the origin heading +x; agents
-    (x, y, vx) keep their lanes at constant speed."""
-    xs = np.linspace(-50, 200, 60)
-    lane_lines = [np.stack([xs, np.full_like(xs, y)], -1) for y in lanes]
-    fut, head, length, width = [], [], [], []
-    for x, y, vx in agents:
-        fut.append(np.stack([x + vx * T, np.full_like(T, y)], -1))
-        head.append(0.0)
-        length.append(5.0)
-        width.append(2.0)
-    return S.ScoringContext(
-        target=np.array(target),
-        reference=lane_lines[list(lanes).index(0.0)] if 0.0 in lanes else lane_lines[0],
-        lanes=lane_lines,
-        lane_half_widths=np.full(len(lanes), 2.0),
-        agents_future=np.array(fut).reshape(-1, 6, 2),
-        agents_heading=np.array(head),
-        agents_length=np.array(length),
-        agents_width=np.array(width),
-        speed_min_mps=20.0,
-        speed_max_mps=30.0,
-        agents_pos=np.array([(x, y) for x, y, _ in agents], dtype=float).reshape(-1, 2),
-        agents_vel=np.array([(vx, 0.0) for _, _, vx in agents], dtype=float).reshape(-1, 2),
-        ego_speed_mps=ego_speed,
-    )
 
 
 def test_constant_speed_straight_line_has_zero_jerk_and_centripetal_cost():
@@ -111,26 +81,26 @@ def test_c_speed_conservative_branch_penalises_fast_plans_only():
 
 def test_path_through_stopped_car_collides():
     ctx = road_ctx(agents=[(30.0, 0.0, 0.0)])
-    check = S.collision_check(straight(20.0)[None], ctx)
+    check = C.collision_check(straight(20.0)[None], ctx)
     assert check.c_coll[0] == 1.0
     assert check.contact.any()
     # the same car one lane over does not collide
     ctx2 = road_ctx(agents=[(30.0, 4.0, 0.0)])
-    assert S.collision_check(straight(20.0)[None], ctx2).c_coll[0] == 0.0
+    assert C.collision_check(straight(20.0)[None], ctx2).c_coll[0] == 0.0
 
 
 def test_leaving_the_road_collides():
     ctx = road_ctx(lanes=(0.0,))
     off = np.stack([20 * T, 1.2 * T**2], -1)[None]  # drifts 43 m sideways
-    check = S.collision_check(off, ctx)
+    check = C.collision_check(off, ctx)
     assert check.c_coll[0] == 1.0 and check.offroad.any()
-    assert S.collision_check(straight(20.0)[None], ctx).c_coll[0] == 0.0
+    assert C.collision_check(straight(20.0)[None], ctx).c_coll[0] == 0.0
 
 
 def test_outer_road_edge_keeps_a_margin_but_shared_lane_edges_do_not():
     ctx = road_ctx(lanes=(0.0, 4.0))  # two lanes: outer edges at y = -2 and y = 6, shared at 2
     ys = [0.0, -1.6, -1.8, -2.1, 2.0, 1.9, 5.8]
-    check = S.collision_check(np.stack([straight(20.0, y=y) for y in ys]), ctx)
+    check = C.collision_check(np.stack([straight(20.0, y=y) for y in ys]), ctx)
     edge, off = check.edge_hit.all(axis=1), check.offroad.all(axis=1)
     assert list(edge) == [False, False, True, False, False, False, True]
     assert list(off) == [False, False, False, True, False, False, False]
@@ -144,7 +114,7 @@ def test_a_plan_that_reverses_violates_but_standstill_jitter_does_not():
     back = np.stack([np.array([0.4, 0.2, -0.3, -0.9, -1.6, -2.2]), np.zeros(6)], -1)  # creeps, then backs up
     jitter = rng.uniform(-0.1, 0.1, (6, 2))  # a standing plan's scatter: steps < 0.25 m
     turn = np.stack([10 * np.sin(T / 3), 10 * (1 - np.cos(T / 3))], -1)  # a 10 m-radius arc, 3.3 m/s
-    rev = S.reversing(np.stack([back, jitter, straight(20.0), turn, straight(0.0)]))
+    rev = C.reversing(np.stack([back, jitter, straight(20.0), turn, straight(0.0)]))
     assert rev[0].tolist() == [False, False, True, True, True, True]  # from the first backward step
     assert not rev[1:].any()
     # behind a stopped car: backing up would keep clear of it and cost less, but it is not chosen
@@ -163,7 +133,7 @@ def test_a_sideways_step_at_standstill_is_out_of_reach_but_a_lane_change_at_spee
     arc = np.stack([5.2 * np.sin(T / 2), 5.2 * (1 - np.cos(T / 2))], -1)  # just wider than the circle
     tight = np.stack([4.0 * np.sin(T / 2), 4.0 * (1 - np.cos(T / 2))], -1)  # a 4 m radius, 2 m/s
     scatter = np.random.default_rng(1).uniform(-0.15, 0.15, (6, 2))  # standing plan's jitter
-    inside = S.inside_turning_circle(np.stack([slow_change, fast_change, arc, tight, scatter, straight(0.0)]))
+    inside = C.inside_turning_circle(np.stack([slow_change, fast_change, arc, tight, scatter, straight(0.0)]))
     assert inside[0].any() and not inside[0][0]  # from the waypoint that leaves the circle's reach
     assert inside[0].tolist() == np.logical_or.accumulate(inside[0]).tolist()
     assert inside[3].any()
@@ -173,7 +143,7 @@ def test_a_sideways_step_at_standstill_is_out_of_reach_but_a_lane_change_at_spee
     ctx = road_ctx(agents=[(5.2, 0.0, 0.0)])
     result = S.score(np.stack([slow_change, straight(0.0)]), ctx)
     assert result.selected == 1
-    assert bool(S.collision_check(slow_change[None], road_ctx()).violations.any())
+    assert bool(C.collision_check(slow_change[None], road_ctx()).violations.any())
 
 
 def test_fallback_candidates_win_only_when_every_own_candidate_collides():
@@ -278,9 +248,9 @@ def test_speed_dependent_margin_flags_closing_leader_before_contact():
     # leader 25 m ahead (centre to centre) at 15 m/s; ego holds 25 m/s: bare contact only
     # after ~1.5 s, but the time-gap margin flags it at the first waypoint
     ctx = road_ctx(agents=[(25.0, 0.0, 15.0)])
-    check = S.collision_check(straight(25.0)[None], ctx)
+    check = C.collision_check(straight(25.0)[None], ctx)
     assert check.margin_hit[0, 0]
-    assert S.collision_check(straight(12.0)[None], ctx).c_coll[0] == 0.0
+    assert C.collision_check(straight(12.0)[None], ctx).c_coll[0] == 0.0
 
 
 def _lane_change(speed: float = 15.0, lateral_m: float = -4.0) -> np.ndarray:
@@ -296,21 +266,21 @@ def test_margin_gap_runs_along_the_lane_during_a_lane_change():
     # the 17 m gap would reach y = -6.2 and flag it; along the lane it does not.
     ctx = road_ctx(agents=[(12.0, -8.0, 15.0)], lanes=(-8.0, -4.0, 0.0))
     plan = _lane_change()[None]
-    assert not S.collision_check(plan, ctx).margin_hit.any()
-    poses = S._ego_poses(*S._segments(plan), DT)
-    along_plan = S._boxes(plan, poses, 5.0, 2.0, True)[:, None]
+    assert not C.collision_check(plan, ctx).margin_hit.any()
+    poses = C._ego_poses(*C._segments(plan), DT)
+    along_plan = C._boxes(plan, poses, 5.0, 2.0, True)[:, None]
     agents = S.geo.box_corners(ctx.agents_future, np.zeros((1, 6)), np.full((1, 6), 5.0), np.full((1, 6), 2.0))[None]
     assert S.geo.boxes_overlap(along_plan, agents).any()  # the old box did flag it
     # a slower car in the target lane ahead is still inside the gap
     ctx = road_ctx(agents=[(20.0, -4.0, 10.0)], lanes=(-8.0, -4.0, 0.0))
-    assert S.collision_check(plan, ctx).margin_hit[0, 1:].any()
+    assert C.collision_check(plan, ctx).margin_hit[0, 1:].any()
 
 
 def test_shared_frenet_projection_gives_the_same_check():
     ctx = road_ctx(agents=[(20.0, -4.0, 10.0), (30.0, 0.0, 12.0)], lanes=(-8.0, -4.0, 0.0))
     plans = np.stack([_lane_change(), straight(15.0), straight(20.0, -2.0)])
-    a = S.collision_check(plans, ctx)
-    b = S.collision_check(plans, ctx, frenet_sl=S.frenet(plans, ctx.reference))
+    a = C.collision_check(plans, ctx)
+    b = C.collision_check(plans, ctx, frenet_sl=S.frenet(plans, ctx.reference))
     assert all(np.array_equal(getattr(a, k), getattr(b, k)) for k in ("margin_hit", "contact", "edge_hit"))
     assert S.c_lat(plans, ctx.reference) == pytest.approx(S.c_lat(plans, ctx.reference, frenet_sl=S.frenet(plans, ctx.reference)))
 
@@ -318,10 +288,10 @@ def test_shared_frenet_projection_gives_the_same_check():
 def test_margin_box_contains_the_bare_box_at_any_heading():
     rng = np.random.default_rng(0)
     points = rng.normal(0.0, 10.0, (50, 6, 2)) + np.array([30.0, 0.0])
-    poses = S._ego_poses(*S._segments(points), DT)
+    poses = C._ego_poses(*C._segments(points), DT)
     lane_heading = rng.uniform(-1.0, 1.0, (50, 6))
-    margin = S._margin_boxes(points, poses, 5.0, 2.0, lane_heading)  # (50, 6, 4, 2)
-    bare = S._boxes(points, poses, 5.0, 2.0, False)
+    margin = C._margin_boxes(points, poses, 5.0, 2.0, lane_heading)  # (50, 6, 4, 2)
+    bare = C._boxes(points, poses, 5.0, 2.0, False)
     # every bare corner lies inside its margin box (half-plane test against the box's edges)
     for n in range(50):
         for t in range(6):
@@ -337,20 +307,20 @@ def test_agent_prediction_ends_a_lane_change_in_the_next_lane():
     lanes = [np.stack([np.linspace(-50, 200, 60), np.full(60, y)], -1) for y in (-4.0, 0.0, 4.0)]
     times = T
     # changing from y = 4 towards the ego lane at 3 m/s sideways: stops at y = 0, not at y = -14
-    fut = S.predict_agents(np.array([[20.0, 3.5]]), np.array([[15.0, -3.0]]), lanes, times)
+    fut = P.predict_agents(np.array([[20.0, 3.5]]), np.array([[15.0, -3.0]]), lanes, times)
     assert fut[0, -1] == pytest.approx([20.0 + 15.0 * 3.0, 0.0])
     assert fut[0, 0, 1] == pytest.approx(2.0)  # sideways at its measured speed until then
     # leaving its lane (just started at y = 0.3, moving +): ends at the next centreline, y = 4
-    fut = S.predict_agents(np.array([[0.0, 0.3]]), np.array([[20.0, 2.0]]), lanes, times)
+    fut = P.predict_agents(np.array([[0.0, 0.3]]), np.array([[20.0, 2.0]]), lanes, times)
     assert fut[0, -1, 1] == pytest.approx(4.0)
     # towards the road edge, with no lane beyond: keeps its lateral place
-    fut = S.predict_agents(np.array([[0.0, 4.5]]), np.array([[20.0, 2.0]]), lanes, times)
+    fut = P.predict_agents(np.array([[0.0, 4.5]]), np.array([[20.0, 2.0]]), lanes, times)
     assert fut[0, :, 1] == pytest.approx(np.full(6, 4.5))
     # lane keeping with a small sideways drift: constant velocity, as measured
-    fut = S.predict_agents(np.array([[0.0, 0.0]]), np.array([[20.0, 0.1]]), lanes, times)
+    fut = P.predict_agents(np.array([[0.0, 0.0]]), np.array([[20.0, 0.1]]), lanes, times)
     assert fut[0, -1] == pytest.approx([60.0, 0.3])
     # no lanes: plain constant velocity
-    fut = S.predict_agents(np.array([[0.0, 0.0]]), np.array([[20.0, -3.0]]), [], times)
+    fut = P.predict_agents(np.array([[0.0, 0.0]]), np.array([[20.0, -3.0]]), [], times)
     assert fut[0, -1] == pytest.approx([60.0, -9.0])
 
 
@@ -359,22 +329,22 @@ def test_an_agent_at_a_junction_keeps_the_lane_it_drives_along():
     # a car at 15 m/s along +x right where the two meet is nearer the crossing lane's centreline
     road = np.stack([np.linspace(-50.0, 100.0, 30), np.zeros(30)], -1)
     crossing = np.stack([np.full(20, 20.0), np.linspace(40.0, -40.0, 20)], -1)
-    fut = S.predict_agents(np.array([[20.0, 1.0]]), np.array([[15.0, 0.0]]), [road, crossing], T)
+    fut = P.predict_agents(np.array([[20.0, 1.0]]), np.array([[15.0, 0.0]]), [road, crossing], T)
     assert fut[0, -1] == pytest.approx([20.0 + 15.0 * 3.0, 1.0])  # on along the road, not standing
     # one on the crossing lane, driving along it, is predicted along it
-    fut = S.predict_agents(np.array([[20.5, 5.0]]), np.array([[0.0, -10.0]]), [road, crossing], T)
+    fut = P.predict_agents(np.array([[20.5, 5.0]]), np.array([[0.0, -10.0]]), [road, crossing], T)
     assert fut[0, -1] == pytest.approx([20.5, -25.0])
     # a car standing there has no direction: its nearest lane (the crossing one)
     at = np.array([[20.0, 1.0]])
-    still = S._own_lanes(at, geo.project_to_polylines_with_tangent(at, [road, crossing])[2],
+    still = P._own_lanes(at, geo.project_to_polylines_with_tangent(at, [road, crossing])[2],
                          np.zeros((1, 2)), [road, crossing])
     assert still.tolist() == [1]
     # the crossing lane's straight extension past its end does not count as the lane: a car 10 m
     # past the end of a short crossing lane, on it extended, belongs to the road beside it
     stub = np.stack([np.full(5, 40.0), np.linspace(20.0, 10.0, 5)], -1)  # ends at y = 10
-    fut = S.predict_agents(np.array([[40.0, 0.5]]), np.array([[0.0, 0.0]]), [road, stub], T)
+    fut = P.predict_agents(np.array([[40.0, 0.5]]), np.array([[0.0, 0.0]]), [road, stub], T)
     at = np.array([[40.0, 0.5]])
-    owners = S._own_lanes(at, geo.project_to_polylines_with_tangent(at, [road, stub])[2], np.zeros((1, 2)),
+    owners = P._own_lanes(at, geo.project_to_polylines_with_tangent(at, [road, stub])[2], np.zeros((1, 2)),
                           [road, stub])
     assert owners.tolist() == [0] and fut[0, -1] == pytest.approx([40.0, 0.5])
 
@@ -458,7 +428,7 @@ def test_opening_gap_tier_follows_a_faster_car_closely_instead_of_braking_hard()
     hold, brake = straight(14.0), straight(14.0, accel=-7.0)
     pts = np.stack([hold, brake])
     ctx = road_ctx(agents=[(15.0, 0.0, 20.0)], ego_speed=14.0)
-    assert S.collision_check(hold[None], ctx).c_coll[0] == 1.0  # the full margin is violated
+    assert C.collision_check(hold[None], ctx).c_coll[0] == 1.0  # the full margin is violated
     result = S.score(pts, ctx, fallback_count=1)
     assert result.selected == 0 and result.margin_tier == 1
     # a car as fast as the ego, or slower, keeps the full margin: the fallback brakes

@@ -14,6 +14,7 @@ from services.common import weights as W
 from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
 from services.eval.closed_loop import EpisodeRecord, driving_style_figures, time_headway_s
 from services.eval.style_authority import FORCED, ForcedStyle, format_table, hook_factory, ratios
+from services.planner import collision as C
 from services.planner import fts
 from services.planner import scorer as S
 from services.planner import style_costs as sc
@@ -23,7 +24,7 @@ from services.style.answer import Decision, answer_schema, parse_answer
 from services.style.backends import BackendError, make_backend
 from services.style.facts import SceneFacts
 from services.style.labelling import label
-from tests.test_scorer import road_ctx
+from tests.conftest import road_ctx
 
 # ----------------------------------------------------------------------------- scenes
 #: Scenes where the levers are measured: a free road, a slower leader 35 m ahead with a free lane
@@ -129,7 +130,7 @@ def test_no_weight_in_the_levels_makes_a_colliding_candidate_win():
     exists the choice is collision-free, and the collision margin itself is the same."""
     ctx = road_ctx(agents=[(40.0, 0.0, 15.0), (5.0, -4.0, 20.0)], ego_speed=20.0)
     pts = spread(ctx)
-    hard = S.collision_check(pts, ctx).c_coll
+    hard = C.collision_check(pts, ctx).c_coll
     assert hard.min() == 0.0 and hard.max() == 1.0  # the scene has both kinds
     extremes = [[W.Adjustment(name, level, factor)] for name in W.WEIGHT_NAMES
                 for level, factor in (("I", 3.0), ("III", 0.1)) if not (name in W.NEVER_LOWERED and level == "III")]
@@ -154,7 +155,7 @@ def test_graded_risk_falls_with_the_gap_and_the_closing_speed():
     ctx = road_ctx(agents=[(30.0, 0.0, 20.0)], ego_speed=20.0)
     t = S.DT_S * np.arange(1, 7)
     plans = np.stack([np.stack([v * t, np.zeros(6)], -1) for v in (22.0, 20.0, 18.0, 15.0)])
-    _, unit, speed = S._ego_poses(*S._segments(plans), S.DT_S)
+    _, unit, speed = C._ego_poses(*C._segments(plans), S.DT_S)
     risk = sc.c_risk(plans, unit, speed, ctx.agents_future, ctx.agents_length, ctx.ego_length_m, 3.0)
     assert np.all(np.diff(risk) < 0) and risk[0] > 0.1
     far = road_ctx(agents=[(150.0, 0.0, 20.0)], ego_speed=20.0)

@@ -154,7 +154,7 @@ def c_risk(points: np.ndarray, unit: np.ndarray, speed: np.ndarray, agents_futur
 
     Squared, so the headway a weight buys grows with the weight (the marginal gain shrinks towards τ).
     ``unit`` (N, T, 2) and ``speed`` (N, T): the ego's heading and speed at each waypoint (the
-    scorer's ``_ego_poses``)."""
+    ``collision._ego_poses``)."""
     n, t = points.shape[:2]
     if not agents_future.shape[0]:
         return np.zeros(n)
