@@ -3,7 +3,7 @@ import pytest
 
 from services.planner import fts
 from services.planner.tracker import TrackerConfig, track
-from tests.test_scorer import road_ctx
+from tests.conftest import road_ctx
 
 
 def test_fts_has_eight_candidates_of_six_waypoints_in_ego_frame():
