@@ -32,7 +32,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from services.eval.closed_loop import PLANNERS, evaluate, worker_pool
-    from services.eval.report import table, write_reports
+    from services.common.table import table
+    from services.eval.report import EVAL_COLUMNS, write_reports
     from services.sim.scenarios import SCENARIOS, ScenarioError, get_scenario
 
     if args.open_loop:
@@ -89,7 +90,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
-    print(table(reports))
+    print(table(reports, EVAL_COLUMNS))
     if args.out:
         print(f"wrote {write_reports(reports, args.out)}")
     return 0
@@ -151,7 +152,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         raise SystemExit(f"comdrive collect: {exc}") from None
     for bar in bars.values():
         bar.close()
-    from services.eval.report import table
+    from services.common.table import table
 
     rows = [{"split": k, **v} for k, v in meta["splits"].items()]
     print(table(rows, [("split", "split", "s"), ("episodes", "episodes", "d"), ("samples", "samples", "d")]))
@@ -237,8 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.set_defaults(func=run)
 
     _add_group(sub, "fewshot", "few-shot dataset tools", {
-        "build": ("services.style.fewshot_build", "add_arguments", "run", "render and label few-shot examples"),
-        "check": ("services.style.fewshot_build", "add_check_arguments", "run_check", "validate an example set"),
+        "build": ("services.eval.fewshot_build", "add_arguments", "run", "render and label few-shot examples"),
+        "check": ("services.eval.fewshot_build", "add_check_arguments", "run_check", "validate an example set"),
     })
     _add_group(sub, "prompts", "prompt tools", {
         "eval": ("services.style.prompt_eval", "add_arguments", "run", "score templates on a labelled set"),

@@ -16,7 +16,7 @@ from services.common.weights import LEVEL_RANGES
 from services.style.answer import Decision, parse_answer
 from services.style.facts import SceneFacts
 from services.style.fewshot import load_examples
-from services.style.fewshot_build import (
+from services.eval.fewshot_build import (
     KINDS,
     MANIFEST_NAME,
     RECIPES,

@@ -185,7 +185,7 @@ def run_planner_bench(n_iters: int = 300, threads: int = 1, verbose: bool = Fals
 
 def print_report(result: dict) -> None:
     """The figures as a table (one row per variant)."""
-    from services.eval.report import table
+    from services.common.table import table
 
     meta = result["planner_bench"]
     print(f"planner cycle bench (featurize + network + DATS + tracker): {meta['iters']} iters, "

@@ -135,7 +135,7 @@ def _p(d: dict | None, key: str, scale: float = 1.0) -> str:
 
 
 def print_report(result: dict) -> None:
-    from services.eval.report import table
+    from services.common.table import table
 
     print(f"real-time benchmark: diffusion planner, seeds {result['realtime_seeds']}, "
           f"load average at start {result['loadavg_start']}, at end {result['loadavg_end']}")

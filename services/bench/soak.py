@@ -293,7 +293,7 @@ def _percentiles(values: list[float]) -> dict:
 
 
 def print_report(report: dict) -> None:
-    from services.eval.report import table
+    from services.common.table import table
 
     rows = [{"service": name, **figures} for name, figures in report["services"].items()]
     print(f"soak, {report['mode']}: {report['wall_s']:.0f} s wall, sampled every {report['sample_s']:.0f} s "

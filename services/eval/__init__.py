@@ -1,0 +1,11 @@
+"""Offline tools that drive the simulator in-process (no bus); they may import every service.
+
+* ``closed_loop``    the in-process runner and ``comdrive eval`` (sim -> planner cycle -> tracker)
+* ``open_loop``      ``comdrive eval --open-loop``: metrics on held-out expert data
+* ``ablation``       ``comdrive ablate``: the paper's ablation tables
+* ``collect``        ``comdrive collect``: expert rollouts -> the diffusion planner's dataset
+* ``fewshot_build``  ``comdrive fewshot build|check``: render and label few-shot examples
+* ``style_hook``     the style stream run synchronously inside an episode
+* ``style_authority``  does a style decision change how the car drives?
+* ``metrics``, ``report``  episode metrics; the evaluation table's columns and its JSON file
+"""

@@ -175,7 +175,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from services.eval.report import EVAL_COLUMNS, table
+    from services.common.table import table
+    from services.eval.report import EVAL_COLUMNS
 
     try:
         variants = [Variant.parse(v) for v in args.variants]

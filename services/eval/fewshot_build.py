@@ -390,7 +390,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _table(rows: list[dict[str, Any]], columns: list[tuple[str, str, str]]) -> str:
-    from services.eval.report import table
+    from services.common.table import table
 
     return table(rows, columns)
 
@@ -467,10 +467,10 @@ def run_check(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m services.style.fewshot_build {build,check} ...`` (until the CLI is wired)."""
+    """``python -m services.eval.fewshot_build {build,check} ...`` (until the CLI is wired)."""
     import os
 
-    parser = argparse.ArgumentParser(prog="python -m services.style.fewshot_build")
+    parser = argparse.ArgumentParser(prog="python -m services.eval.fewshot_build")
     sub = parser.add_subparsers(dest="command", required=True)
     add_arguments(sub.add_parser("build", help="render and label a few-shot dataset"))
     add_check_arguments(sub.add_parser("check", help="validate a few-shot dataset"))

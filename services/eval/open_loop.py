@@ -334,7 +334,7 @@ def _describe(report: dict) -> str:
 
 def format_report(reports: dict | list[dict]) -> str:
     """One or several reports as a table: a row per scenario and one for all, per planner."""
-    from services.eval.report import table
+    from services.common.table import table
 
     reports = [reports] if isinstance(reports, dict) else list(reports)
     v = reports[0]["variant"]

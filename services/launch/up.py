@@ -317,9 +317,10 @@ def episode_report(
 
 
 def run(args: argparse.Namespace) -> int:
+    from services.common.table import table
     from services.eval import metrics as M
     from services.eval.closed_loop import aggregate, merge_style_effects
-    from services.eval.report import table
+    from services.eval.report import EVAL_COLUMNS
     from services.sim.scenarios import ScenarioError, get_scenario
 
     try:
@@ -458,7 +459,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"partial summary ({len(reports)} of {args.episodes} episodes finished): {out}", file=sys.stderr)
         return 1 if failure is not None else 130
 
-    print(table([summary]))
+    print(table([summary], EVAL_COLUMNS))
     if stack.get("style"):
         print(style_table(summary))
     for entry in lost:

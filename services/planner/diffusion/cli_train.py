@@ -163,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise _fail(f"cannot write {out}: {exc}") from None
 
-    from services.eval.report import table
+    from services.common.table import table
 
     row = {
         "epochs": metrics["epochs"],
