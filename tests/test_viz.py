@@ -11,7 +11,6 @@ import collections
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -30,9 +29,13 @@ from services.common.bus import open_session
 from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
 from services.common.weights import Adjustment, base_weights
 from services.common.wire import CameraFrame, EpisodeSummary, PlanMessage, StyleDecision
+from services.viz import blueprint as bp
+from services.viz import formatters as fmt
 from services.viz import recording as rec
 from services.viz.recording import Pose2D, Recorder, RecorderError
+from services.viz.segments import segment_files
 from services.viz.service import PoseBook
+from tests.conftest import free_endpoint, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 VEHICLE = "t"
@@ -114,22 +117,22 @@ def column(row: dict[str, Any], suffix: str) -> Any:
 # -------------------------------------------------------------------------- pure logic
 def test_candidates_to_world_rotates_then_translates() -> None:
     pose = Pose2D(10.0, 5.0, math.pi / 2)
-    world = rec.candidates_to_world([[(1.0, 0.0), (2.0, 1.0)]], pose)
+    world = fmt.candidates_to_world([[(1.0, 0.0), (2.0, 1.0)]], pose)
     assert world.shape == (1, 3, 2)
     np.testing.assert_allclose(world[0], [[10.0, 5.0], [10.0, 6.0], [9.0, 7.0]], atol=1e-9)
 
 
 def test_cost_colors_green_low_red_high() -> None:
-    colors = rec.cost_colors([3.0, 1.0, 9.0])
+    colors = fmt.cost_colors([3.0, 1.0, 9.0])
     assert colors.shape == (3, 4) and colors.dtype == np.uint8
     low, high = colors[1], colors[2]
     assert low[1] > 150 and low[0] == 0  # green
     assert high[0] == 255 and high[1] == 0  # red
-    assert (rec.cost_colors([2.0, 2.0])[:, 0] == 0).all()  # all equal: all green
+    assert (fmt.cost_colors([2.0, 2.0])[:, 0] == 0).all()  # all equal: all green
 
 
 def test_box_outlines_are_closed_and_oriented() -> None:
-    outline = rec.box_outlines(np.array([[0.0, 0.0]]), np.array([math.pi / 2]),
+    outline = fmt.box_outlines(np.array([[0.0, 0.0]]), np.array([math.pi / 2]),
                                np.array([4.0]), np.array([2.0]))
     assert outline.shape == (1, 5, 2)
     np.testing.assert_allclose(outline[0, 0], outline[0, -1])
@@ -171,7 +174,7 @@ def test_a_recording_to_a_file_is_written_in_few_large_chunks(tmp_path: Path) ->
             time.sleep(0.01)
     chunks = collections.Counter(c.entity_path for c in RrdReader(path).stream() if not c.is_static)
     assert step > 50 and len(chunks) >= 10 and max(chunks.values()) <= 2, chunks
-    assert rec.segment_files(path) == [path]  # one file: rotation is off by default
+    assert segment_files(path) == [path]  # one file: rotation is off by default
 
 
 def test_recorder_rolls_over_to_segments_of_one_recording(tmp_path: Path) -> None:
@@ -184,12 +187,12 @@ def test_recorder_rolls_over_to_segments_of_one_recording(tmp_path: Path) -> Non
             if step % 10 == 9:
                 recorder.flush()
                 recorder.maybe_rotate()
-    segments = rec.segment_files(path)
+    segments = segment_files(path)
     assert segments == recorder.segment_paths and len(segments) >= 3
     assert segments[1] == tmp_path / "rec.1.rrd"
     steps = []
     for segment in segments:  # every segment is a complete, readable .rrd
-        steps += [r["step"] for r in read_rows(segment).get(rec.SPEED, [])]
+        steps += [r["step"] for r in read_rows(segment).get(bp.SPEED, [])]
     assert sorted(steps) == list(range(60))  # nothing lost, nothing twice
     assert recorder.recorded_bytes() == sum(p.stat().st_size for p in segments)
     # 0 / None: one file however much is written
@@ -199,7 +202,7 @@ def test_recorder_rolls_over_to_segments_of_one_recording(tmp_path: Path) -> Non
             recorder.log_scene(make_scene(step, n_agents=8))
         recorder.flush()
         assert not recorder.maybe_rotate()
-    assert rec.segment_files(single) == [single]
+    assert segment_files(single) == [single]
     with pytest.raises(RecorderError, match="segment size"):
         Recorder.open(save_path=single, segment_mb=-1)
 
@@ -222,58 +225,52 @@ def test_recorder_writes_expected_entities(tmp_path: Path) -> None:
 
     assert len(RrdReader(path).blueprints()) == 1
     rows = read_rows(path)
-    expected = rec.entity_paths_for(base_weights(), COST_TERMS)
+    expected = bp.entity_paths_for(base_weights(), COST_TERMS)
     assert expected <= set(rows), sorted(expected - set(rows))
     assert len([p for p in rows if p.startswith("metrics/weights/")]) == 7
 
     # world: one row per scene; 2 agents, 2 lane centrelines, 4 lane edges per row
-    assert [len(column(r, "strips")) for r in rows[rec.AGENTS]] == [2, 2]
-    assert [len(column(r, "strips")) for r in rows[rec.LANE_CENTERLINES]] == [2, 2]
-    assert [len(column(r, "strips")) for r in rows[rec.LANE_EDGES]] == [4, 4]
-    assert [len(column(r, "strips")) for r in rows[rec.EGO]] == [1, 1]
-    assert all(len(strip) == 5 for strip in column(rows[rec.AGENTS][0], "strips"))
-    assert len(rows[rec.TARGET]) == 2 and len(rows[rec.SPEED]) == 2
+    assert [len(column(r, "strips")) for r in rows[bp.AGENTS]] == [2, 2]
+    assert [len(column(r, "strips")) for r in rows[bp.LANE_CENTERLINES]] == [2, 2]
+    assert [len(column(r, "strips")) for r in rows[bp.LANE_EDGES]] == [4, 4]
+    assert [len(column(r, "strips")) for r in rows[bp.EGO]] == [1, 1]
+    assert all(len(strip) == 5 for strip in column(rows[bp.AGENTS][0], "strips"))
+    assert len(rows[bp.TARGET]) == 2 and len(rows[bp.SPEED]) == 2
 
     # plan: the placed one only; 3 candidates of 6 waypoints + the ego's position
-    (cand_row,) = rows[rec.CANDIDATES]
+    (cand_row,) = rows[bp.CANDIDATES]
     strips = column(cand_row, "strips")
     assert len(strips) == 3 and all(len(s) == 7 for s in strips)
     assert len(column(cand_row, "colors")) == 3
-    (sel_row,) = rows[rec.SELECTED]
-    want = rec.candidates_to_world(make_plan(3).candidates, Pose2D.of_scene(scenes[0]))[1]
+    (sel_row,) = rows[bp.SELECTED]
+    want = fmt.candidates_to_world(make_plan(3).candidates, Pose2D.of_scene(scenes[0]))[1]
     np.testing.assert_allclose(np.array(column(sel_row, "strips")[0]), want, atol=1e-4)
     assert column(sel_row, "radii")[0] > column(cand_row, "radii")[0]  # wider
-    assert len(column(rows[rec.WAYPOINTS][0], "positions")) == 6
+    assert len(column(rows[bp.WAYPOINTS][0], "positions")) == 6
 
     # time series: both plans, selected candidate's costs
-    assert [column(r, "scalars")[0] for r in rows[f"{rec.COST_PREFIX}/C_total"]] == [1.0, 1.0]
-    assert [column(r, "scalars")[0] for r in rows[rec.CYCLE_LATENCY]] == [15.5, 16.5]
-    assert [column(r, "scalars")[0] for r in rows[rec.STYLE_SCALAR]] == [1.0, 1.0]
-    assert column(rows[f"{rec.WEIGHTS_PREFIX}/w_coll"][0], "scalars") == [5.0]
+    assert [column(r, "scalars")[0] for r in rows[f"{bp.COST_PREFIX}/C_total"]] == [1.0, 1.0]
+    assert [column(r, "scalars")[0] for r in rows[bp.CYCLE_LATENCY]] == [15.5, 16.5]
+    assert [column(r, "scalars")[0] for r in rows[bp.STYLE_SCALAR]] == [1.0, 1.0]
+    assert column(rows[f"{bp.WEIGHTS_PREFIX}/w_coll"][0], "scalars") == [5.0]
 
     # camera, style, episode
-    (cam_row,) = rows[rec.CAMERA]
+    (cam_row,) = rows[bp.CAMERA]
     assert bytes(column(cam_row, "blob")[0]) == jpeg
-    style_rows = rows[rec.STYLE_LOG]
+    style_rows = rows[bp.STYLE_LOG]
     assert len(style_rows) == 2
     texts = [column(r, "text")[0] for r in style_rows]
     assert "accepted: conservative" in texts[0] and "How should I drive?" in texts[0]
     assert "REJECTED: factor out of range" in texts[1]
     assert [column(r, "level")[0] for r in style_rows] == ["INFO", "WARN"]
     assert style_rows[0]["step"] == 5  # estimated from the last scene (step 4 at 0.4 s)
-    assert len(rows[rec.STYLE_CURRENT]) == 2
-    episode_texts = [column(r, "text")[0] for r in rows[rec.EPISODE_LOG]]
+    assert len(rows[bp.STYLE_CURRENT]) == 2
+    episode_texts = [column(r, "text")[0] for r in rows[bp.EPISODE_LOG]]
     assert len(episode_texts) == 2  # crash onset (step 4) + the summary
     assert episode_texts[0].startswith("crashed at step 4") and "episode end" in episode_texts[1]
 
 
 # ---------------------------------------------------------------------------- service
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 class Child:
     """The viz service as a subprocess; stderr is collected by a reader thread."""
 
@@ -318,7 +315,7 @@ def children() -> Iterator[list[Child]]:
 
 @pytest.mark.parametrize("stop_by", ["sigterm", "episode_end"])
 def test_service_records_the_bus(tmp_path: Path, children: list[Child], stop_by: str) -> None:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     path = tmp_path / "viz.rrd"
     args = ["--save", str(path), "--vehicle", VEHICLE, "--zenoh-connect", endpoint]
     if stop_by == "episode_end":
@@ -335,10 +332,7 @@ def test_service_records_the_bus(tmp_path: Path, children: list[Child], stop_by:
                                    ("sim/camera", CameraFrame), ("style/decision", StyleDecision),
                                    ("sim/episode", EpisodeSummary)]
         }
-        deadline = time.monotonic() + 5.0
-        while not all(p.matched for p in pubs.values()) and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert all(p.matched for p in pubs.values()), child.log
+        assert wait_until(lambda: all(p.matched for p in pubs.values())), child.log
         for step in range(5):
             assert pubs["sim/scene"].put(make_scene(step))
             assert pubs["planner/plan"].put(make_plan(step))
@@ -354,13 +348,13 @@ def test_service_records_the_bus(tmp_path: Path, children: list[Child], stop_by:
     assert child.wait_line("recording saved", 2.0), child.log
 
     rows = read_rows(path)
-    expected = rec.entity_paths_for(base_weights(), COST_TERMS)
+    expected = bp.entity_paths_for(base_weights(), COST_TERMS)
     assert expected <= set(rows), sorted(expected - set(rows))
-    assert len(rows[rec.EGO]) == 5 and len(rows[rec.CANDIDATES]) == 5
-    assert all(len(column(r, "strips")) == 3 for r in rows[rec.CANDIDATES])
-    assert len(rows[rec.CAMERA]) == 1 and len(rows[rec.STYLE_LOG]) == 1
+    assert len(rows[bp.EGO]) == 5 and len(rows[bp.CANDIDATES]) == 5
+    assert all(len(column(r, "strips")) == 3 for r in rows[bp.CANDIDATES])
+    assert len(rows[bp.CAMERA]) == 1 and len(rows[bp.STYLE_LOG]) == 1
     # each plan placed with its own scene's pose (the ego moves 2.5 m per step)
-    for r in rows[rec.SELECTED]:
+    for r in rows[bp.SELECTED]:
         start = column(r, "strips")[0][0]
         assert start[0] == pytest.approx(10.0 + 2.5 * r["step"], abs=1e-4)
 
@@ -396,7 +390,7 @@ class _FakeRecorder:
         self.counts: dict[str, int] = {}
 
     def log_scene(self, _scene: SceneState) -> None:
-        assert recorder.flush_every_s == rec.BATCH_FLUSH_S >= 10.0
+        pass
 
     def log_plan(self, plan: PlanMessage, pose: Pose2D | None) -> None:
         self.plans.append((plan.step, pose))

@@ -1,69 +1,36 @@
-"""What the viz records, and where: bus messages → rerun entities (pure logic, no zenoh).
+"""The recorder: bus messages → one rerun recording stream (pure logic, no zenoh).
 
 :class:`Recorder` wraps one ``rr.RecordingStream`` of its own (never rerun's global stream)
-and turns each message type into rerun archetypes. Every ``log_*`` call first sets the two
-timelines, ``sim_time`` (a duration, sim seconds) and ``step`` (a sequence, sim steps), so
-the viewer can scrub either; rerun adds ``log_time`` (wall clock) by itself.
-
-Entity paths
-------------
-Top-down world view (world frame of :mod:`services.common.messages`, metres; highway-env's
-``y`` grows downwards, as in a rerun 2-D view, so the picture matches highway-env's own)::
-
-    world/lanes/centerlines   LineStrips2D   one strip per lane centreline
-    world/lanes/edges         LineStrips2D   both edges of each lane (centreline ± width/2)
-    world/agents              LineStrips2D   one closed 4-corner outline per agent, label = id
-    world/ego                 LineStrips2D   the ego's outline (red once crashed)
-    world/target              Points2D       the navigation target
-    world/plan/candidates     LineStrips2D   every candidate, ego frame → world frame,
-                                             coloured by C_total (green low → red high,
-                                             normalised per cycle), label = "#i C_total"
-    world/plan/selected       LineStrips2D   the selected candidate, wider, drawn on top
-    world/plan/waypoints      Points2D       the selected candidate's waypoints
-
-Boxes are outlines because ``Boxes2D`` has no rotation in rerun 0.41 (only ``Boxes3D`` does).
-Each trajectory starts at the ego's position (the ego-frame origin) before its waypoints.
-
-Time series (``Scalars``), one entity per series::
-
-    metrics/weights/<w_name>    scorer weights in force for the plan (w_coll, w_dev, …)
-    metrics/cost/<term>         the selected candidate's costs (c_coll, …, C_total)
-    metrics/speed_mps           ego speed (scene)
-    metrics/cycle_latency_ms    planner cycle latency (plan)
-    metrics/style               style the planner applied: +1 aggressive, −1 conservative,
-                                0 base weights
-    metrics/vlm_latency_s       style backend request latency (decision)
-
-Other::
-
-    camera          EncodedImage   the sim's JPEG camera frame
-    style/log       TextLog        every style decision: question, answer, decision,
-                                   accepted or the rejection reason (WARN when rejected)
-    style/current   TextDocument   the latest decision as Markdown
-    episode/log     TextLog        crash / off-road onsets and the end-of-episode summary
-
-:func:`default_blueprint` lays these out: the world view large on the left; camera, weights,
-costs and the text log on the right; speed and latency under the world view.
+and turns each message type into rerun archetypes, at the entity paths listed (and laid out)
+in :mod:`services.viz.blueprint`, with the geometry and text of :mod:`services.viz.formatters`.
+Every ``log_*`` call first sets the two timelines, ``sim_time`` (a duration, sim seconds) and
+``step`` (a sequence, sim steps), so the viewer can scrub either; rerun adds ``log_time``
+(wall clock) by itself.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import datetime
 import logging
 import uuid
-from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from services.common import geometry
-from services.common.messages import EgoState, SceneState
-from services.common.weights import Adjustment
+from services.common.messages import SceneState
 from services.common.wire import CameraFrame, EpisodeSummary, PlanMessage, StyleDecision
-from services.viz.segments import segment_files, segment_path  # noqa: F401  (re-exported)
+from services.viz.blueprint import (
+    AGENTS, CAMERA, CANDIDATES, COST_PREFIX, CYCLE_LATENCY, EGO, EPISODE_LOG, LANE_CENTERLINES,
+    LANE_EDGES, SELECTED, SPEED, STYLE_CURRENT, STYLE_LOG, STYLE_SCALAR, TARGET, VLM_LATENCY,
+    WAYPOINTS, WEIGHTS_PREFIX, default_blueprint,
+)
+from services.viz.formatters import (
+    Pose2D, box_outlines, candidates_to_world, cost_colors, decision_markdown, format_decision,
+    format_episode, lane_edges, style_value,
+)
+from services.viz.segments import segment_path
 
 log = logging.getLogger(__name__)
 
@@ -93,29 +60,6 @@ LIVE_FLUSH_EVERY_S = 1.0
 #: Port of a viewer started with ``--spawn``.
 DEFAULT_VIEWER_PORT = 9876
 
-# Entity paths (documented in the module docstring).
-LANE_CENTERLINES = "world/lanes/centerlines"
-LANE_EDGES = "world/lanes/edges"
-AGENTS = "world/agents"
-EGO = "world/ego"
-TARGET = "world/target"
-CANDIDATES = "world/plan/candidates"
-SELECTED = "world/plan/selected"
-WAYPOINTS = "world/plan/waypoints"
-CAMERA = "camera"
-WEIGHTS_PREFIX = "metrics/weights"
-COST_PREFIX = "metrics/cost"
-SPEED = "metrics/speed_mps"
-CYCLE_LATENCY = "metrics/cycle_latency_ms"
-STYLE_SCALAR = "metrics/style"
-VLM_LATENCY = "metrics/vlm_latency_s"
-STYLE_LOG = "style/log"
-STYLE_CURRENT = "style/current"
-EPISODE_LOG = "episode/log"
-
-#: Value of :data:`STYLE_SCALAR` per style; anything else (base weights) is 0.
-STYLE_VALUES: dict[str, float] = {"aggressive": 1.0, "conservative": -1.0}
-
 # Line radii in scene units (metres) and draw order (higher is on top).
 _LANE_RADIUS_M = 0.05
 _EDGE_RADIUS_M = 0.08
@@ -134,182 +78,11 @@ _TARGET_COLOR = (255, 0, 255)
 _WAYPOINT_COLOR = (255, 255, 255)
 _CANDIDATE_ALPHA = 170
 
-#: Longest question / answer text copied into a text-log entry (characters).
-MAX_TEXT_CHARS = 4000
-
 
 class RecorderError(RuntimeError):
     """The recording could not be opened; the message is one line meant for the user."""
 
 
-@dataclasses.dataclass(frozen=True)
-class Pose2D:
-    """Where the ego frame of scene ``step`` sits in the world frame (metres, radians)."""
-
-    x_m: float
-    y_m: float
-    heading_rad: float
-    step: int = -1
-
-    @classmethod
-    def of_ego(cls, ego: EgoState, step: int = -1) -> Pose2D:
-        return cls(ego.x_m, ego.y_m, ego.heading_rad, step)
-
-    @classmethod
-    def of_scene(cls, scene: SceneState) -> Pose2D:
-        return cls.of_ego(scene.ego, scene.step)
-
-
-# ------------------------------------------------------------------------- pure helpers
-def candidates_to_world(
-    candidates: Sequence[Sequence[tuple[float, float]]], pose: Pose2D
-) -> np.ndarray:
-    """Candidates in the ego frame → world frame, each starting at the ego's position.
-
-    ``candidates``: (n_anchors, T, 2) ego frame of ``pose.step``, metres;
-    returns (n_anchors, T + 1, 2) world frame, metres.
-    """
-    points = np.asarray(candidates, dtype=float)  # (n_anchors, T, 2)
-    if points.ndim != 3 or points.shape[-1] != 2:
-        raise ValueError(f"candidates must have shape (n, T, 2), got {points.shape}")
-    return geometry.ego_to_world(
-        geometry.with_origin(points), np.array([pose.x_m, pose.y_m]), pose.heading_rad
-    )
-
-
-def cost_colors(c_total: Sequence[float], alpha: int = 255) -> np.ndarray:
-    """RGBA per candidate from its C_total, min-max normalised over this cycle's candidates.
-
-    Lowest cost → green, middle → yellow, highest → red; all equal → all green.
-    (n,) → (n, 4) uint8.
-    """
-    cost = np.asarray(c_total, dtype=float)
-    span = float(cost.max() - cost.min()) if cost.size else 0.0
-    t = (cost - cost.min()) / span if span > 1e-9 else np.zeros_like(cost)
-    red = np.clip(2.0 * t, 0.0, 1.0)
-    green = np.clip(2.0 * (1.0 - t), 0.0, 1.0)
-    rgba = np.stack(
-        [red * 255, green * 210, np.zeros_like(t), np.full_like(t, float(alpha))], axis=-1
-    )
-    return np.round(rgba).astype(np.uint8)
-
-
-def box_outlines(
-    centers: np.ndarray, headings_rad: np.ndarray, lengths_m: np.ndarray, widths_m: np.ndarray
-) -> np.ndarray:
-    """Closed outlines of oriented boxes: (N, 2), (N,), (N,), (N,) → (N, 5, 2) world frame."""
-    corners = geometry.box_corners(
-        np.asarray(centers, dtype=float).reshape(-1, 2),
-        np.asarray(headings_rad, dtype=float).reshape(-1),
-        np.asarray(lengths_m, dtype=float).reshape(-1),
-        np.asarray(widths_m, dtype=float).reshape(-1),
-    )  # (N, 4, 2)
-    return np.concatenate([corners, corners[:, :1]], axis=1)
-
-
-def lane_edges(
-    centerline: Sequence[tuple[float, float]], width_m: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Both edges of a lane: its centreline (M, 2) offset by ±width/2 along the normals."""
-    line = np.asarray(centerline, dtype=float)  # (M, 2)
-    tangent = np.gradient(line, axis=0)
-    norm = np.linalg.norm(tangent, axis=1, keepdims=True)
-    tangent = tangent / np.maximum(norm, 1e-9)
-    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)  # +90° side
-    half = width_m / 2.0
-    return line - half * normal, line + half * normal
-
-
-def style_value(style: str) -> float:
-    """:data:`STYLE_VALUES` of ``style`` (0 for base weights / unknown)."""
-    return STYLE_VALUES.get(style, 0.0)
-
-
-def format_adjustments(adjustments: Sequence[Adjustment]) -> str:
-    """``w_lon III×0.50, w_dis I×2.00`` (or ``none``)."""
-    if not adjustments:
-        return "none"
-    return ", ".join(f"{a.weight} {a.level}×{a.factor:.2f}" for a in adjustments)
-
-
-def _clip(text: str, limit: int = MAX_TEXT_CHARS) -> str:
-    text = text.strip()
-    return text if len(text) <= limit else text[: limit - 1] + "…"
-
-
-def format_decision(decision: StyleDecision) -> str:
-    """One text-log entry: the decision line, then the question and the raw answer."""
-    if decision.accepted:
-        head = (
-            f"#{decision.seq} accepted: {decision.style} "
-            f"({format_adjustments(decision.adjustments)})"
-        )
-    else:
-        head = f"#{decision.seq} REJECTED: {decision.rejection_reason or 'no reason given'}"
-        if decision.style:
-            head += f" (answered {decision.style})"
-    if decision.rationale:
-        head += f" — {_clip(decision.rationale, 500)}"
-    return (
-        f"{head}\n"
-        f"[{decision.backend}/{decision.model}, {decision.latency_s:.2f} s, "
-        f"prompt {decision.prompt_hash[:12]}]\n"
-        f"Q: {_clip(decision.question)}\n"
-        f"A: {_clip(decision.raw_answer)}"
-    )
-
-
-def decision_markdown(decision: StyleDecision) -> str:
-    """The latest decision as a small Markdown document (``style/current``)."""
-    status = "accepted" if decision.accepted else f"rejected: {decision.rejection_reason}"
-    return "\n".join([
-        f"## Style: {decision.style or '—'}",
-        "",
-        f"- decision #{decision.seq} at {decision.sim_time_s:.1f} s sim time: **{status}**",
-        f"- adjustments: {format_adjustments(decision.adjustments)}",
-        f"- backend: {decision.backend} / {decision.model}, {decision.latency_s:.2f} s",
-        "",
-        f"> {_clip(decision.rationale, 1000) or '(no rationale)'}",
-    ])
-
-
-def format_episode(summary: EpisodeSummary) -> str:
-    return (
-        f"episode end ({summary.reason}): {summary.scenario} seed {summary.seed}, "
-        f"{summary.steps} steps, {summary.sim_time_s:.1f} s, crashed={summary.crashed}, "
-        f"offroad={summary.offroad}, deadline misses {summary.deadline_misses}"
-    )
-
-
-# ----------------------------------------------------------------------------- blueprint
-def default_blueprint() -> rrb.Blueprint:
-    """World view large on the left, camera / weights / costs / text log on the right."""
-    world = rrb.Spatial2DView(origin="world", name="Top-down (world frame)")
-    speed = rrb.TimeSeriesView(origin=SPEED, contents="$origin", name="Ego speed (m/s)")
-    latency = rrb.TimeSeriesView(
-        origin=CYCLE_LATENCY, contents="$origin", name="Planner cycle latency (ms)"
-    )
-    style = rrb.TimeSeriesView(
-        origin="metrics", contents=[f"+ /{STYLE_SCALAR}", f"+ /{VLM_LATENCY}"],
-        name="Style (+1 aggr., −1 cons.) / VLM latency (s)",
-    )
-    right = rrb.Vertical(
-        rrb.Spatial2DView(origin=CAMERA, name="Camera"),
-        rrb.TimeSeriesView(origin=WEIGHTS_PREFIX, name="Scorer weights"),
-        rrb.TimeSeriesView(origin=COST_PREFIX, name="Selected candidate costs"),
-        rrb.Tabs(
-            rrb.TextLogView(
-                origin="/", contents=[f"+ /{STYLE_LOG}", f"+ /{EPISODE_LOG}"], name="Style log"
-            ),
-            rrb.TextDocumentView(origin=STYLE_CURRENT, name="Current style"),
-        ),
-        row_shares=[3, 2, 2, 2],
-    )
-    left = rrb.Vertical(world, rrb.Horizontal(speed, latency, style), row_shares=[3, 1])
-    return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=[3, 2]), collapse_panels=False)
-
-
-# ------------------------------------------------------------------------------ recorder
 class Recorder:
     """Logs ComDrive messages into one recording stream (not rerun's global one).
 
@@ -611,15 +384,3 @@ class Recorder:
 
     def __exit__(self, *_exc: object) -> None:
         self.close()
-
-
-def entity_paths_for(weights: Mapping[str, float], cost_terms: Sequence[str]) -> set[str]:
-    """Every entity path a full stream (scene, plan, camera, decision, episode) writes."""
-    paths = {
-        LANE_CENTERLINES, LANE_EDGES, AGENTS, EGO, TARGET, CANDIDATES, SELECTED, WAYPOINTS,
-        CAMERA, SPEED, CYCLE_LATENCY, STYLE_SCALAR, VLM_LATENCY, STYLE_LOG, STYLE_CURRENT,
-        EPISODE_LOG,
-    }
-    paths |= {f"{WEIGHTS_PREFIX}/{w}" for w in weights}
-    paths |= {f"{COST_PREFIX}/{t}" for t in cost_terms}
-    return paths
