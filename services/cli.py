@@ -182,6 +182,7 @@ SERVICE_COMMANDS: dict[str, tuple[str, str]] = {
     "ablate": ("services.eval.ablation", "ablation tables: open (and closed) loop per planner variant"),
     "bench": ("services.bench.cli", "benchmarks: bus hop, stack vs in-process, planner cycle"),
     "train": ("services.planner.diffusion.cli_train", "train the diffusion planner on collected expert data"),
+    "report": ("services.report.cli", "render docs/results/ from the result JSON files (command, commit, machine each)"),
 }
 
 

@@ -1,0 +1,136 @@
+"""Which result goes on which page of docs/results/, under what title, and how to re-make it.
+
+``reproduce`` is the command that makes the file today; it is shown only where the JSON does not
+record the command it was made with (then marked "to reproduce", next to "command: not recorded").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class Section:
+    file: str  # relative to the results directory
+    title: str
+    kind: str  # a key of render.RENDERERS
+    reproduce: str | None = None
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class Page:
+    name: str  # file name under the output directory
+    title: str
+    intro: str
+    sections: tuple[Section, ...] = field(default_factory=tuple)
+    images: tuple[str, ...] = ()  # non-JSON artefacts under results/ that the page shows
+
+
+_HW3 = "highway-4-2.0,highway-5-2.5,highway-5-3.0"
+_10EP = ("Measured with the 10-epoch checkpoint that was shipped before d1bf4f9 (same data and recipe as "
+         "the shipped 30-epoch one), before the back-off and the margin tiers.")
+
+PAGES: tuple[Page, ...] = (
+    Page("closed-loop.md", "Closed loop", (
+        "In-process closed-loop evaluation (`comdrive eval`, no bus), 30 s episodes, seeds 1000–1009. "
+        "Success = no collision in the episode; comfort exec / plans = share of the executed motion / "
+        "of the selected plans inside nuPlan's comfort bounds; comfort metric = the paper's metric of the "
+        "executed motion against the expert's on the same seed (lower is better); consistency = mean distance "
+        "between consecutive plans over their overlap; fallback / escape / back-off = share of the cycles "
+        "that took a braking fallback, a lane-change escape, the back-off; latency = one planner cycle."), (
+        Section("closed_loop_diffusion.json", "Diffusion planner (shipped checkpoint) and the expert", "eval",
+                "comdrive eval --scenario all --planner expert,diffusion --seeds 10 --out results/closed_loop_diffusion.json",
+                "DDIM-10 × 8 at noise scale 0.5, one start noise per episode, history held 5 cycles, escapes, "
+                "3 braking fallbacks, back-off. Added by commit cbdfa12, which states it was measured at 1b182f8."),
+        Section("closed_loop_fts.json", "Fixed trajectory set (FTS + DATS) and the expert", "eval",
+                "comdrive eval --scenario all --planner expert,fts --seeds 10 --out results/closed_loop_fts.json",
+                "Measured at f3e4280, before the turning-circle rule; the next table is FTS with it."),
+        Section("closed_loop_fts_turning_circle.json", "FTS with the turning-circle rule", "eval",
+                f"comdrive eval --scenario highway-5-3.0,highway-5-2.5,highway-4-2.0 --planner fts --seeds 10 "
+                f"--out results/closed_loop_fts_turning_circle.json"),
+        Section("closed_loop_diffusion_turning_circle.json", "Diffusion planner with the turning-circle rule", "eval",
+                "comdrive eval --scenario highway-5-3.0,highway-5-2.5,highway-4-2.0 --planner diffusion --seeds 10 "
+                "--noise-per cycle --history-hold 1 --out results/closed_loop_diffusion_turning_circle.json",
+                _10EP + " Fresh start noise and history every cycle, no escapes."),
+        Section("closed_loop_diffusion_nohist.json", "No-history twin of the shipped checkpoint", "eval",
+                f"comdrive eval --scenario {_HW3} --planner diffusion --seeds 10 --checkpoint NOHIST30.pt "
+                f"--out results/closed_loop_diffusion_nohist.json",
+                "`NOHIST30.pt`: `comdrive train --data data/expert --out NOHIST30.pt --channels 48,96 --epochs 30 "
+                "--no-history`. Measured at d1bf4f9."),
+        Section("ablation_closed_loop.json", "Closed-loop ablations", "ablation-closed",
+                "comdrive eval --scenario highway-5-2.5 --seeds 10 --planner diffusion [--checkpoint F.pt] "
+                "[--n-anchors N] [--sampler truncated] [--no-escapes] --out F.json",
+                "Each row's commit is in `measured_at`; rows at d1bf4f9 need checkpoints that were not re-made."),
+        Section("closed_loop_diffusion_per_cycle.json", "Start noise and history every cycle (full model)", "eval",
+                f"comdrive eval --scenario {_HW3} --planner diffusion --seeds 10 --noise-per cycle --history-hold 1 --no-escapes",
+                _10EP),
+        Section("closed_loop_diffusion_hold1.json", "One start noise per episode, history every cycle (full model)", "eval",
+                f"comdrive eval --scenario {_HW3} --planner diffusion --seeds 10 --history-hold 1 --no-escapes", _10EP),
+        Section("closed_loop_diffusion_no_escapes.json", "One start noise per episode, history held 5 cycles, no escapes",
+                "eval", "comdrive eval --scenario all --planner expert,diffusion --seeds 10 --no-escapes", _10EP),
+        Section("closed_loop_diffusion_nohist_per_cycle.json", "No-history twin, start noise every cycle", "eval",
+                f"comdrive eval --scenario {_HW3} --planner diffusion --seeds 10 --checkpoint NOHIST10.pt "
+                f"--noise-per cycle --history-hold 1 --no-escapes", _10EP),
+        Section("closed_loop_diffusion_nohist_no_escapes.json", "No-history twin, one start noise per episode", "eval",
+                f"comdrive eval --scenario {_HW3} --planner diffusion --seeds 10 --checkpoint NOHIST10.pt --no-escapes",
+                _10EP),
+        Section("closed_loop_diffusion_noise1.json", "Noise scale 1 (the trained prior)", "eval",
+                f"comdrive eval --scenario {_HW3} --planner diffusion --seeds 10 --noise-scale 1.0 "
+                f"--noise-per cycle --history-hold 1 --no-escapes", _10EP),
+        Section("closed_loop_steps.json", "Successive planner configurations (set speed, recovery, fallbacks)",
+                "closed-loop-steps", None,
+                "Variant planning cycles built in code (`services.eval.closed_loop.evaluate`); no single command "
+                "re-makes them."),
+    )),
+    Page("open-loop.md", "Open loop", (
+        "Held-out expert data (test split, seeds 900–914, every 20th step): the plan DATS selects against the "
+        "expert's next 3 s. L2 at 1/2/3 s and averaged; collisions of the plan with the agents' true futures; "
+        "the first 10 steps of every episode are reported apart as a cold start."), (
+        Section("open_loop_diffusion.json", "Diffusion planner (shipped checkpoint)", "open-loop",
+                "comdrive eval --open-loop --planner diffusion --data data/expert --stride 20 "
+                "--out results/open_loop_diffusion.json",
+                "Data: `comdrive collect --out data/expert --train 110 --val 10 --test 15 --workers 2`."),
+        Section("ablation_open_loop.json", "Open-loop ablations (same samples)", "ablation-open",
+                "comdrive ablate NAME=PLANNER[:CKPT][@ANCHORS][~NOISE][+truncated][+no-escapes] … --data data/expert "
+                "--stride 20 --out results/ablation_open_loop.json --plot results/ablation.png",
+                "Each row's commit is in `measured_at`."),
+    ), images=("ablation.png",)),
+    Page("style.md", "Style stream and style authority", (
+        "The same seeds (1000–1009) under each style regime: `base` (base weights, no style), the forced extreme "
+        "updates `aggressive` / `conservative`, or the style stream with a backend URL. THW = time headway to "
+        "the leader; lane ch./km = lane changes per km; RMS of the executed longitudinal acceleration and jerk."), (
+        Section("style_authority_diffusion_base.json", "Diffusion planner at base weights", "style-authority"),
+        Section("style_authority_diffusion.json", "Diffusion planner under the forced extremes", "style-authority"),
+        Section("style_authority_fts.json", "FTS under each regime", "style-authority"),
+        Section("style_stream_diffusion.json", "Diffusion planner with the style stream (mock, oracle)", "style-stream"),
+        Section("set_speed.json", "Does the planned speed follow the set-speed condition?", "set-speed"),
+        Section("prompts_eval_mock.json", "Prompt evaluation: mock://", "prompts-eval",
+                "comdrive prompts eval --backend mock:// --set fewshot_dataset/heldout --out results/prompts_eval_mock.json"),
+        Section("prompts_eval_oracle.json", "Prompt evaluation: oracle://", "prompts-eval",
+                "comdrive prompts eval --backend oracle:// --set fewshot_dataset/heldout --out results/prompts_eval_oracle.json"),
+    )),
+    Page("performance.md", "Performance", (
+        "Benchmarks print figures; nothing asserts a time. All on a shared 2-core CPU machine, one torch "
+        "thread per process; the load average says how busy it was."), (
+        Section("bench_planner.json", "Planner cycle", "bench", "comdrive bench planner --out results/bench_planner.json"),
+        Section("bench.json", "Bus hop, lockstep stack vs in-process, planner, style", "bench",
+                "comdrive bench all --out results/bench.json"),
+        Section("bench_bus_raw_baseline.json", "Scene hop against raw zenoh", "bench",
+                "comdrive bench bus --rounds 3 --hop-only --out results/bench_bus_raw_baseline.json"),
+        Section("bench_style.json", "Style decision end to end (mock backend)", "bench",
+                "comdrive bench style --out results/bench_style.json"),
+        Section("bench_realtime.json", "Real time against lockstep", "realtime",
+                "comdrive bench realtime --seeds 3 --out results/bench_realtime.json"),
+        Section("bench_realtime_repeat.json", "Real time against lockstep, repeated at a higher load", "realtime",
+                "comdrive bench realtime --seeds 3 --out results/bench_realtime_repeat.json"),
+        Section("soak_lockstep_10min.json", "Soak, lockstep, 10 minutes", "soak",
+                "comdrive bench soak --minutes 10 --out results/soak_lockstep_10min.json",
+                "Measured before the viz batched its recording into 10 s chunks."),
+        Section("soak_realtime_10min.json", "Soak, real time, 10 minutes (FTS)", "soak",
+                "comdrive bench soak --minutes 10 --realtime --out results/soak_realtime_10min.json"),
+        Section("soak_realtime_diffusion_10min.json", "Soak, real time, 10 minutes, diffusion planner", "soak",
+                "comdrive bench soak --minutes 10 --realtime --planner diffusion "
+                "--out results/soak_realtime_diffusion_10min.json"),
+    )),
+)
