@@ -14,6 +14,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -21,6 +22,17 @@ from services.launch.up import PROCESSES_FILE, process_start_ticks, stop_process
 
 #: (pid, start ticks) of one process.
 Proc = tuple[int, int]
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def spawn(name: str, endpoint: str, *args: str, log_path: Path) -> subprocess.Popen:
+    """``comdrive NAME ARGS`` connected to ``endpoint``, in a process group of its own (so that
+    only it is ever signalled), stdout and stderr to ``log_path``."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.cli", name, *args, "--zenoh-connect", endpoint],
+        cwd=REPO, stdout=open(log_path, "wb"), stderr=subprocess.STDOUT, start_new_session=True,
+    )
 
 
 def stop(proc: subprocess.Popen, grace_s: float = 15.0) -> int:

@@ -11,13 +11,12 @@ import math
 import os
 import random
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import msgspec
@@ -34,29 +33,10 @@ from services.common.wire import (
     CameraFrame, EpisodeSummary, PlanMessage, StyleDecision, StyleStatus, WeightsInForce,
     WeightUpdate,
 )
+from tests.conftest import free_port, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 VEHICLE = "t"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(pred: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
-
-
-@pytest.fixture
-def endpoint() -> str:
-    return f"tcp/127.0.0.1:{free_port()}"
 
 
 @pytest.fixture

@@ -25,8 +25,10 @@ from services.common import weights as W
 from services.common.messages import Control, SceneState
 from services.common.wire import EpisodeSummary, PlanMessage, StyleDecision, StyleStatus
 from services.sim.service import FALLBACK_DECEL_MPS2
-from tests.procs import clean_up, is_running, kill_group, send, services_left, wait_for_services
-from tests.test_stack import free_endpoint, spawn, stop
+from tests.conftest import free_endpoint, wait_until
+from tests.procs import (
+    clean_up, is_running, kill_group, send, services_left, spawn, stop, wait_for_services,
+)
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[1]
@@ -60,14 +62,6 @@ class Tap:
 
     def sim_time_s(self) -> float:
         return self.latest.sim_time_s if self.latest is not None else -1.0
-
-
-def wait_until(predicate, timeout_s: float, what: str, poll_s: float = 0.02) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
-        time.sleep(poll_s)
 
 
 def log_tail(path: Path, chars: int = 2000) -> str:

@@ -20,7 +20,6 @@ import json
 import logging
 import math
 import random
-import socket
 import string
 import threading
 import time
@@ -29,7 +28,6 @@ from collections.abc import Callable, Iterator
 from decimal import Decimal
 from typing import Any
 
-import cv2
 import msgspec
 import numpy as np
 import pytest
@@ -58,18 +56,10 @@ from services.style.answer import (
     Rejection,
     parse_answer,
 )
+from tests.conftest import free_endpoint, jpeg_claiming, tiny_jpeg, wait_until
 
 VEHICLE = "fuzz"
 LEVELS = tuple(W.LEVEL_RANGES)
-
-
-def wait_until(pred: Callable[[], bool], timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
 
 
 def report(title: str, counts: dict[str, int]) -> None:
@@ -529,15 +519,9 @@ def test_fuzz_style_gate(caplog: pytest.LogCaptureFixture) -> None:
 
 
 # ================================================================================== bus
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def pair() -> Iterator[tuple[Bus, Bus]]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = free_endpoint()
     a = open_session(listen=endpoint, connect=[], vehicle=VEHICLE)
     b = open_session(connect=[endpoint], vehicle=VEHICLE)
     try:
@@ -545,23 +529,6 @@ def pair() -> Iterator[tuple[Bus, Bus]]:
     finally:
         b.close()
         a.close()
-
-
-def tiny_jpeg(width: int = 16, height: int = 12) -> bytes:
-    ok, buf = cv2.imencode(".jpg", np.full((height, width, 3), 128, np.uint8))
-    assert ok
-    return buf.tobytes()
-
-
-def with_jpeg_size(jpeg: bytes, width: int, height: int) -> bytes:
-    """``jpeg`` with its frame header claiming ``width`` x ``height`` (a decompression bomb)."""
-    data = bytearray(jpeg)
-    i = 2
-    while data[i + 1] not in (0xC0, 0xC1, 0xC2):
-        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
-    data[i + 5 : i + 7] = height.to_bytes(2, "big")
-    data[i + 7 : i + 9] = width.to_bytes(2, "big")
-    return bytes(data)
 
 
 JPEG = tiny_jpeg()
@@ -735,7 +702,7 @@ def build_plan(rng: random.Random, msg_type: type, n: int, huge_mb: int) -> Plan
     if msg_type is CameraFrame:
         plan.add(enc({**base, "jpeg": JPEG + bytes(MAX_IMAGE_BYTES)}), tag, "invalid:image_too_big")
         plan.add(enc({**base, "width": 8192}), tag, "invalid:image_too_big")
-        plan.add(enc({**base, "jpeg": with_jpeg_size(JPEG, 60000, 60000)}), tag,
+        plan.add(enc({**base, "jpeg": jpeg_claiming(JPEG, 60000, 60000)}), tag,
                  "invalid:image_too_big")
     good_payloads = [enc(make(1))]
     while len(plan.items) < n:
@@ -844,7 +811,7 @@ def test_fuzz_bus_every_message_type(pair: tuple[Bus, Bus]) -> None:
             else:
                 service_subs[msg_type] = b.subscribe(key, msg_type, delivered[msg_type].append)
         probe = a.publisher(a.topic_key("planner/plan"), PlanMessage)
-        assert wait_until(lambda: probe.matched)
+        assert wait_until(lambda: probe.matched, 10.0)
         time.sleep(0.3)  # every subscriber's declaration reached the publishing session
         # Publish everything, the types interleaved, each key in its plan's order.
         queues = {t: collections.deque(p.items) for t, p in plans.items()}

@@ -15,7 +15,6 @@ import math
 import pickle
 import random
 import shutil
-import socket
 import subprocess
 import threading
 import time
@@ -26,7 +25,6 @@ from urllib.parse import urlsplit
 import cv2
 import httpx
 import msgspec
-import numpy as np
 import pytest
 import torch
 import yaml
@@ -50,6 +48,7 @@ from services.launch.stack import StackError
 from services.sim.scenarios import SCENARIOS, ScenarioError, get_scenario
 from services.style.backends import BackendError, MockBackend, OpenAIBackend, make_backend
 from services.style.prompting import DEFAULT_TEMPLATE_DIR, PromptBuilder, PromptTemplateError
+from tests.conftest import free_port, jpeg_claiming, tiny_jpeg
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
@@ -61,22 +60,6 @@ def one_line(message: str) -> str:
     assert "Traceback" not in message and ".rs:" not in message, message
     assert "Message {" not in message and "Location {" not in message, message
     return message
-
-
-def tiny_jpeg(width: int = 16, height: int = 12) -> bytes:
-    ok, buf = cv2.imencode(".jpg", np.full((height, width, 3), 100, np.uint8))
-    assert ok
-    return buf.tobytes()
-
-
-def claiming(jpeg: bytes, width: int, height: int) -> bytes:
-    """``jpeg`` whose frame header claims ``width`` x ``height`` (a decompression bomb)."""
-    data = bytearray(jpeg)
-    i = 2
-    while data[i + 1] not in (0xC0, 0xC1, 0xC2):
-        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
-    data[i + 5 : i + 9] = height.to_bytes(2, "big") + width.to_bytes(2, "big")
-    return bytes(data)
 
 
 # ------------------------------------------------------------------------ zenoh config
@@ -316,7 +299,7 @@ MESSAGES = [{"role": "system", "content": "s"}, {"role": "user", "content": "q"}
 def test_jpeg_size_reads_the_header_only() -> None:
     jpeg = tiny_jpeg(16, 12)
     assert jpeg_size(jpeg) == (16, 12)
-    assert jpeg_size(claiming(jpeg, 60000, 2)) == (60000, 2)
+    assert jpeg_size(jpeg_claiming(jpeg, 60000, 2)) == (60000, 2)
     assert jpeg_size(b"\xff\xd8" + bytes(range(256))) is None  # not a real header: unknown
     assert jpeg_size(b"PNG") is None and jpeg_size(jpeg[:20]) is None
 
@@ -328,7 +311,7 @@ def test_oversized_camera_frame_rejected_with_one_line() -> None:
         (dict(jpeg=jpeg + bytes(MAX_IMAGE_BYTES)), f"over the {limit_mib} MiB image limit"),
         (dict(width=MAX_IMAGE_SIDE_PX + 1), f"over the {MAX_IMAGE_SIDE_PX} px a side image limit"),
         (dict(height=60000), "60000 is over the 4096 px a side"),
-        (dict(jpeg=claiming(jpeg, 60000, 60000)), "60000x60000 px, over the 4096 px a side"),
+        (dict(jpeg=jpeg_claiming(jpeg, 60000, 60000)), "60000x60000 px, over the 4096 px a side"),
     ]
     base = dict(step=1, sim_time_s=0.1, jpeg=jpeg, width=16, height=12)
     for change, expected in cases:
@@ -340,7 +323,7 @@ def test_oversized_camera_frame_rejected_with_one_line() -> None:
         with pytest.raises(busmod.DecodeFailure) as failure:
             busmod.decode(CameraFrame, payload, busmod.encoding_tag(CameraFrame))
         assert failure.value.kind == "invalid" and expected in failure.value.detail
-    at_limit = claiming(jpeg, MAX_IMAGE_SIDE_PX, MAX_IMAGE_SIDE_PX)  # inclusive
+    at_limit = jpeg_claiming(jpeg, MAX_IMAGE_SIDE_PX, MAX_IMAGE_SIDE_PX)  # inclusive
     assert CameraFrame(**{**base, "jpeg": at_limit, "width": 4096, "height": 4096})
 
 
@@ -353,7 +336,7 @@ def test_oversized_backend_image_rejected_before_decoding(monkeypatch: pytest.Mo
     openai = OpenAIBackend("http://vlm.invalid/v1", "m")
     openai._client = httpx.Client(transport=httpx.MockTransport(lambda r: sent.append(r)))
     for backend in (MockBackend(), openai):
-        for image, expected in ((claiming(jpeg, 5000, 5000), "5000x5000 px, over the 4096 px"),
+        for image, expected in ((jpeg_claiming(jpeg, 5000, 5000), "5000x5000 px, over the 4096 px"),
                                 (jpeg + bytes(MAX_IMAGE_BYTES), "MiB image limit")):
             with pytest.raises(BackendError) as err:
                 backend.ask(image, MESSAGES, {}, 1.0)
@@ -757,9 +740,7 @@ def tls_mesh(tmp_path: Path) -> Iterator[Callable[[str], busmod.Bus]]:
     if shutil.which("openssl") is None:
         pytest.skip("openssl not installed")
     make_certificates(tmp_path)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     tls = "/etc/comdrive/tls/"
     router = open_session(deploy_file("zenoh-router-tls.json5", tmp_path, {
         "tls/0.0.0.0:7447": f"tls/127.0.0.1:{port}", tls: f"{tmp_path}/"}))

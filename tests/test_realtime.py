@@ -14,6 +14,7 @@ import pytest
 from services.planner import realtime as rt
 from services.planner.core import FixedTrajectorySet, PlanningCycle
 from services.planner.diffusion.bench import demo_scene
+from tests.conftest import free_endpoint, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -122,11 +123,7 @@ def test_realtime_stack_with_diffusion_reports_ages_and_degrades_when_forced(tmp
         '[[service]]\nname = "sim"\nargs = ["--camera-hz", "0"]\n'
     )
     summary = tmp_path / "summary.json"
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    endpoint = free_endpoint()
     proc = subprocess.run(
         [sys.executable, "-m", "services.cli", "up", "--stack", str(stack), "--scenario", "highway-4-2.0",
          "--duration", "6", "--mode", "realtime", "--no-reference", "--zenoh-listen", endpoint,
@@ -153,14 +150,9 @@ def test_lockstep_stack_with_diffusion_still_reproduces_the_in_process_run(tmp_p
     from services.common.wire import EpisodeSummary
     from services.eval.closed_loop import run_episode
     from services.sim.scenarios import get_scenario
-    from tests.procs import stop
+    from tests.procs import spawn, stop
 
-    import socket
-    import time
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    endpoint = free_endpoint()
     duration, seed = 4.0, 1004
     bus = busmod.open_session(listen=endpoint, connect=[])
     scenes: dict[int, SceneState] = {}
@@ -168,21 +160,13 @@ def test_lockstep_stack_with_diffusion_still_reproduces_the_in_process_run(tmp_p
     bus.subscribe(bus.topic_key("sim/scene"), SceneState, lambda sc: scenes.setdefault(sc.step, sc), maxsize=4096)
     bus.subscribe(bus.topic_key("sim/episode"), EpisodeSummary, episodes.append)
 
-    def spawn(name, *args):
-        return subprocess.Popen([sys.executable, "-m", "services.cli", name, *args, "--zenoh-connect", endpoint],
-                                cwd=REPO, stdout=open(tmp_path / f"{name}.log", "wb"), stderr=subprocess.STDOUT,
-                                start_new_session=True)
-
-    planner = spawn("planner", "--planner", "diffusion")
+    planner = spawn("planner", endpoint, "--planner", "diffusion", log_path=tmp_path / "planner.log")
     sim = None
     try:
         assert not bus.wait_alive(["planner"], 120), (tmp_path / "planner.log").read_text()
-        sim = spawn("sim", "--scenario", "highway-5-2.5", "--seed", str(seed), "--duration", str(duration),
-                    "--camera-hz", "0", "--deadline-s", "5")
-        deadline = time.monotonic() + 240
-        while not episodes and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert episodes, (tmp_path / "sim.log").read_text()[-2000:]
+        sim = spawn("sim", endpoint, "--scenario", "highway-5-2.5", "--seed", str(seed), "--duration",
+                    str(duration), "--camera-hz", "0", "--deadline-s", "5", log_path=tmp_path / "sim.log")
+        assert wait_until(lambda: episodes, 240, poll_s=0.1), (tmp_path / "sim.log").read_text()[-2000:]
         assert episodes[0].deadline_misses == 0
         assert episodes[0].plan_age_s == [0.0] * episodes[0].steps and episodes[0].stale_plans == 0
     finally:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -18,23 +17,11 @@ from services.common.messages import SceneState
 from services.common.wire import EpisodeSummary, WeightsInForce
 from services.eval.closed_loop import run_episode
 from services.sim.scenarios import get_scenario
-from tests.procs import clean_up, kill_group, send, services_left, stop, wait_for_services
+from tests.conftest import free_endpoint, wait_until
+from tests.procs import clean_up, kill_group, send, services_left, spawn, stop, wait_for_services
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[1]
-
-
-def free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
-def spawn(name: str, endpoint: str, *args: str, log_path: Path) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "services.cli", name, *args, "--zenoh-connect", endpoint],
-        cwd=REPO, stdout=open(log_path, "wb"), stderr=subprocess.STDOUT, start_new_session=True,
-    )
 
 
 def up_popen(*args: str, stdout=subprocess.PIPE, stderr=subprocess.PIPE) -> subprocess.Popen:
@@ -62,10 +49,7 @@ def test_lockstep_stack_reproduces_the_in_process_run(tmp_path):
             bus.put_raw(bus.topic_key("style/weights"), payload, "application/msgpack;WeightUpdate/v1")
         sim = spawn("sim", endpoint, "--scenario", "highway-4-2.0", "--seed", "1003",
                     "--duration", str(duration), "--camera-hz", "0", log_path=tmp_path / "sim.log")
-        deadline = time.monotonic() + 120
-        while not episodes and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert episodes, (tmp_path / "sim.log").read_text()[-2000:]
+        assert wait_until(lambda: episodes, 120, poll_s=0.1), (tmp_path / "sim.log").read_text()[-2000:]
         weights = bus.query(bus.topic_key("planner/weights"), WeightsInForce, timeout_s=5.0)
         assert weights is not None and weights.seq == -1  # no style: base weights
         assert episodes[0].deadline_misses == 0
