@@ -96,20 +96,22 @@ def straight_lanes(n: int = 3, width_m: float = 4.0, x0_m: float = 0.0, x1_m: fl
 
 def agent(id_: int, x_m: float, y_m: float = 0.0, speed_mps: float = 20.0,
           heading_rad: float = 0.0, **fields: Any) -> AgentState:
-    """A car at (x, y) driving along ``heading_rad`` at ``speed_mps`` (velocity to match)."""
+    """A car at (x, y) driving along ``heading_rad`` at ``speed_mps`` (velocity to match; along
+    +x exactly (speed, 0.0), never -0.0)."""
+    vx, vy = ((speed_mps * math.cos(heading_rad), speed_mps * math.sin(heading_rad))
+              if heading_rad else (speed_mps, 0.0))
     return AgentState(id=id_, x_m=x_m, y_m=y_m, heading_rad=heading_rad, speed_mps=speed_mps,
-                      vx_mps=speed_mps * math.cos(heading_rad),
-                      vy_mps=speed_mps * math.sin(heading_rad), **fields)
+                      vx_mps=vx, vy_mps=vy, **fields)
 
 
-def scene(ego: EgoState | None = None, agents: Sequence[AgentState] = (),
+def make_scene(ego: EgoState | None = None, agents: Sequence[AgentState] = (),
           lanes: Sequence[LaneGeometry] | None = None, step: int = 0, **fields: Any) -> SceneState:
     """A :class:`SceneState` with test defaults: highway-v0, seed 1, 10 Hz (``sim_time_s`` =
     ``step`` / 10), the ego at the origin at 20 m/s on lane 0 of one straight lane, target
     200 m ahead in its lane, speed band 20-30 m/s. ``fields`` override any other field."""
     ego = ego if ego is not None else EgoState(x_m=0.0, y_m=0.0, heading_rad=0.0, speed_mps=20.0)
     values: dict[str, Any] = dict(
-        scenario="highway-v0", seed=1, sim_time_s=0.1 * step, dt_s=0.1, ego_lane=0,
+        scenario="highway-v0", seed=1, sim_time_s=step / 10, dt_s=0.1, ego_lane=0,
         target_x_m=ego.x_m + 200.0, target_y_m=ego.y_m, speed_min_mps=20.0, speed_max_mps=30.0)
     values.update(fields)
     return SceneState(step=step, ego=ego, agents=list(agents),

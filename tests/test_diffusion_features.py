@@ -18,31 +18,21 @@ from services.planner.diffusion.features import (
     shift_plan_in_time,
     stack_features,
 )
+from tests.conftest import agent, make_scene, straight_lanes
 
 W = 4.0  # lane width
 
 
 def scene(heading: float = 0.0, lanes: bool = True, agents: list[AgentState] | None = None,
           sim_time_s: float = 10.0) -> SceneState:
-    lane_list = [
-        LaneGeometry(id=f"a>b#{i}", centerline=[(0.0, i * W), (500.0, i * W)], width_m=W,
-                     speed_limit_mps=30.0)
-        for i in range(3)
-    ] if lanes else []
+    """Three straight lanes W apart, the ego at (100, 4.3) in the middle one, three cars around."""
     if agents is None:
-        agents = [
-            AgentState(id=7, x_m=130.0, y_m=4.0, heading_rad=0.0, speed_mps=25.0, vx_mps=25.0, vy_mps=0.0),
-            AgentState(id=3, x_m=90.0, y_m=8.0, heading_rad=0.1, speed_mps=20.0,
-                       vx_mps=20 * math.cos(0.1), vy_mps=20 * math.sin(0.1), length_m=4.5, width_m=1.8),
-            AgentState(id=9, x_m=190.0, y_m=4.0, heading_rad=0.0, speed_mps=20.0, vx_mps=20.0, vy_mps=0.0),
-        ]
-    return SceneState(
-        scenario="highway-v0", seed=1, step=100, sim_time_s=sim_time_s, dt_s=0.1,
-        ego=EgoState(x_m=100.0, y_m=4.3, heading_rad=heading, speed_mps=20.0, accel_mps2=0.5,
-                     yaw_rate_radps=0.02),
-        agents=agents, lanes=lane_list, ego_lane=1, target_x_m=400.0, target_y_m=4.0,
-        speed_min_mps=20.0, speed_max_mps=30.0, lane_index=1, lane_count=3,
-    )
+        agents = [agent(7, 130.0, 4.0, 25.0), agent(3, 90.0, 8.0, 20.0, 0.1, length_m=4.5, width_m=1.8),
+                  agent(9, 190.0, 4.0, 20.0)]
+    ego = EgoState(x_m=100.0, y_m=4.3, heading_rad=heading, speed_mps=20.0, accel_mps2=0.5, yaw_rate_radps=0.02)
+    return make_scene(ego, agents, straight_lanes(3, W, prefix="a>b#") if lanes else [], step=100,
+                      sim_time_s=sim_time_s, ego_lane=1, target_x_m=400.0, target_y_m=4.0,
+                      lane_index=1, lane_count=3)
 
 
 def test_shapes_dtype_and_determinism():

@@ -19,6 +19,7 @@ from services.style.prompting import (
     PromptTemplateError,
     build_prompt,
 )
+from tests.conftest import agent, make_scene, straight_lanes
 
 FACTS = SceneFacts(
     kind="highway", speed_mps=24.5, lane_index=1, lane_count=4, n_vehicles_50m=3,
@@ -140,38 +141,21 @@ def test_missing_template(tmp_path: Path) -> None:
 
 
 # ----------------------------------------------------------------------------- scene facts
-def _straight_lanes(n: int, width: float = 4.0) -> list[LaneGeometry]:
-    return [
-        LaneGeometry(id=f"0>1#{i}", centerline=[(0.0, i * width), (500.0, i * width)],
-                     width_m=width, speed_limit_mps=30.0)
-        for i in range(n)
-    ]
-
-
-def _agent(id_: int, x: float, y: float, speed: float) -> AgentState:
-    return AgentState(id=id_, x_m=x, y_m=y, heading_rad=0.0, speed_mps=speed,
-                      vx_mps=speed, vy_mps=0.0)
-
-
 def _scene(agents: list[AgentState], lane_index: int = 1, scenario: str = "highway-v0") -> SceneState:
-    lanes = _straight_lanes(3)
-    return SceneState(
-        scenario=scenario, seed=0, step=0, sim_time_s=0.0, dt_s=0.1,
-        ego=EgoState(x_m=100.0, y_m=lane_index * 4.0, heading_rad=0.0, speed_mps=25.0),
-        agents=agents, lanes=lanes, ego_lane=lane_index, target_x_m=400.0,
-        target_y_m=lane_index * 4.0, speed_min_mps=20.0, speed_max_mps=30.0,
-        lane_index=lane_index, lane_count=3,
-    )
+    """Three straight lanes, the ego at x = 100 m, 25 m/s on lane ``lane_index``."""
+    return make_scene(EgoState(x_m=100.0, y_m=lane_index * 4.0, heading_rad=0.0, speed_mps=25.0), agents,
+                 straight_lanes(3), scenario=scenario, seed=0, ego_lane=lane_index, target_x_m=400.0,
+                 lane_index=lane_index, lane_count=3)
 
 
 def test_facts_from_scene() -> None:
     agents = [
-        _agent(1, 130.0, 4.0, 22.0),   # ahead, same lane: gap 30 - 5 = 25 m, closing 3 m/s
-        _agent(2, 160.0, 4.3, 30.0),   # farther ahead, same lane
-        _agent(3, 88.0, 4.0, 25.0),    # behind, same lane: gap 12 - 5 = 7 m
-        _agent(4, 105.0, 0.2, 25.0),   # beside, left lane (lower index): left not free
-        _agent(5, 140.0, 8.0, 25.0),   # right lane, 35 m ahead: right lane still free
-        _agent(6, 300.0, 0.0, 25.0),   # far away
+        agent(1, 130.0, 4.0, 22.0),   # ahead, same lane: gap 30 - 5 = 25 m, closing 3 m/s
+        agent(2, 160.0, 4.3, 30.0),   # farther ahead, same lane
+        agent(3, 88.0, 4.0, 25.0),    # behind, same lane: gap 12 - 5 = 7 m
+        agent(4, 105.0, 0.2, 25.0),   # beside, left lane (lower index): left not free
+        agent(5, 140.0, 8.0, 25.0),   # right lane, 35 m ahead: right lane still free
+        agent(6, 300.0, 0.0, 25.0),   # far away
     ]
     f = facts_from_scene(_scene(agents))
     assert f.kind == "highway" and f.lane_index == 1 and f.lane_count == 3
@@ -190,7 +174,7 @@ def test_facts_empty_road_and_edge_lanes() -> None:
     assert f.nearest_behind_gap_m is None
     assert f.left_lane_free is False  # there is no lane left of lane 0
     assert f.right_lane_free is True
-    right_edge = facts_from_scene(_scene([_agent(1, 100.0, 4.0, 25.0)], lane_index=2))
+    right_edge = facts_from_scene(_scene([agent(1, 100.0, 4.0, 25.0)], lane_index=2))
     assert right_edge.right_lane_free is False and right_edge.left_lane_free is False
 
 
