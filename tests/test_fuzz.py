@@ -129,7 +129,7 @@ def valid_answer(rng: random.Random) -> dict[str, Any]:
 
 
 def oracle(obj: Any) -> bool:
-    """Independent statement of the answer contract (DESIGN.md "Style stream")."""
+    """Independent statement of the answer contract (docs/design/style.md, "The answer contract")."""
     if not isinstance(obj, dict) or set(obj) != {"style", "adjustments", "rationale"}:
         return False
     if not isinstance(obj["style"], str) or obj["style"] not in W.STYLES:

@@ -1,8 +1,8 @@
 """The CPU budget of one service process: which cores it may run on and at what niceness.
 
 On the 2-core machine the stack is made for, the planner's control path and the sim come first
-and the viz and the style advisor last (``deploy/stack.toml`` gives each service its share; the
-README's "Real time" section says what each gets). Cores are named relative to the machine so one
+and the viz and the style advisor last (``deploy/stack.toml`` gives each service its share;
+docs/design/bus.md, "Clock: lockstep and real time", says what each gets). Cores are named relative to the machine so one
 stack file fits any core count:
 
 * ``all`` — every core (the default: nothing changes);

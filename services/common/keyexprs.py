@@ -1,6 +1,6 @@
 """Key expressions of ComDrive: the one place where zenoh keys are built and documented.
 
-Key space (see DESIGN.md, "Processes and data flow")::
+Key space (docs/design/bus.md, "Key space")::
 
     comdrive/@v1/<vehicle>/<service>/<topic>      data topics and queryables
     comdrive/@v1/<vehicle>/alive/<service>        liveliness token of a running service

@@ -371,7 +371,7 @@ def _init_worker() -> None:
 def worker_pool(workers: int) -> ProcessPoolExecutor:
     """``workers`` processes for :func:`evaluate`'s ``pool``, each on one torch thread. They are
     spawned, never forked: a fork copies torch's thread pools and any zenoh session of the parent
-    (DESIGN.md, pitfalls)."""
+    (docs/design/bus.md, "Pitfalls")."""
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),

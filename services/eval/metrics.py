@@ -1,4 +1,4 @@
-"""Evaluation metrics (DESIGN.md "Metrics"): comfort rate, the paper's comfort metric,
+"""Evaluation metrics (docs/design/evaluation.md, "Metrics"): comfort rate, the paper's comfort metric,
 temporal consistency, and the episode summaries.
 
 Kinematic series of executed motion come from the ego's 10 Hz states; plan kinematics from

@@ -1,4 +1,4 @@
-"""Open-loop evaluation on held-out expert data (DESIGN.md "Metrics", open loop).
+"""Open-loop evaluation on held-out expert data (docs/design/evaluation.md, "Metrics").
 
     comdrive eval --open-loop --planner diffusion --data data/expert --out results/ol.json
 
@@ -32,7 +32,7 @@ one draw per episode. The samples are independent moments, and one draw shared b
 of an episode leaves each sample's expected figures as they are but correlates their errors (a
 draw that makes one sample collide tends to make its neighbours collide too), which widens the
 spread of a collision rate made of a handful of events: over proposer seeds 0–4 the shipped model
-gave 0.09–0.14 % with one draw per episode and 0–0.09 % with one per sample (README, open loop).
+gave 0.09–0.14 % with one draw per episode and 0–0.09 % with one per sample (docs/design/evaluation.md, "Metrics").
 ``noise_per`` overrides it.
 
 Where ``DIR/test.npz`` exists, the regenerated targets are checked against it and the

@@ -5,7 +5,7 @@ highway-env's IDM vehicles reverse when their gap to the car ahead falls below t
 car after car, and the expert, an IDM vehicle too, rolls back with it. The planner's candidates
 never reverse (the scorer rules out plans that turn back on themselves, and the tracker never
 brakes the car below standstill), so the ego stood still and was hit
-(highway-5-3.0 seed 1001, README "Back-off").
+(highway-5-3.0 seed 1001, docs/design/scorer.md, "Back-off").
 
 :func:`back_off_plan` is a reflex next to the scorer's choice (``PlanningCycle``). The ego must be
 (nearly) stopped and the car ahead in its lane must come backwards, closer than

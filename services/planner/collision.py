@@ -51,7 +51,7 @@ OPENING_MPS = 0.5
 #: to leave room to brake; towards a car pulling away from the ego it is not needed, and
 #: highway-env spawns cars 10 to 15 m apart with the one ahead often faster: there no learned
 #: candidate kept the full margin, and the ego took the hardest braking member where the expert
-#: eases off (README, "Margin tiers").
+#: eases off (docs/design/scorer.md, "Margin tiers").
 MARGIN_TIERS: tuple[Margin, ...] = (Margin(MARGIN_D0_M, MARGIN_TIME_GAP_S),
                                     Margin(MARGIN_D0_M, MARGIN_TIME_GAP_S, opening=True))
 #: Off-road, as the sim counts it: the ego centre further than half a lane width from every lane

@@ -14,7 +14,7 @@ Per cycle::
       in the next lane, while an escape was taken within ``ESCAPE_GRACE_STEPS`` cycles;
     + the FTS braking members (lane keeping at -1.5, -4 and -7 m/s², ``fts.SAFETY_PROFILES``) unless
       ``safety_candidates=False``: the scorer always has a way out when every learned candidate
-      collides (DESIGN.md, scorer). They are the proposer's ``fallback_count`` last candidates, which
+      collides (docs/design/scorer.md, "Braking fallbacks"). They are the proposer's ``fallback_count`` last candidates, which
       the scorer takes only then; the selected one becomes history like any other plan (so does
       an escape).
 
@@ -30,13 +30,13 @@ into every cycle's condition (the one selected exactly 5 cycles earlier), so eac
 change of the selected plan came back 5 cycles later as a change of the condition, and the model's
 candidates moved more from one cycle to the next than those of its no-history twin (0.17 vs 0.14 m
 per candidate on highway-5-2.5; held: 0.12 m). ``featurize`` still shifts a held plan by its true
-age. README, "History and consistency"; ``history_hold_steps=1`` is the per-cycle refresh.
+age. docs/design/diffusion.md, "Sampling in the planning cycle"; ``history_hold_steps=1`` is the per-cycle refresh.
 
 Start noise, drawn once per episode (``noise_per="episode"``, the default): every cycle of an
 episode starts its 8 DDIM runs from the same 8 noise samples (common random numbers). DDIM is
 deterministic given its start, so candidate k then moves with the condition (scene, history,
 kinematics) alone instead of jumping to a fresh draw every 0.1 s, and the plan DATS takes changes
-less from cycle to cycle (README, "History and consistency"). ``noise_per="cycle"`` draws fresh
+less from cycle to cycle (docs/design/diffusion.md, "Sampling in the planning cycle"). ``noise_per="cycle"`` draws fresh
 noise every cycle (the previous behaviour, ``--noise-per cycle``).
 
 Determinism: the start noise comes from a generator seeded by (proposer seed, episode seed[,
@@ -82,7 +82,7 @@ DEFAULT_NOISE_PER = "episode"
 #: Standard deviation of the start noise (``DiffusionPlanner.predict``'s ``noise_scale``). Half the
 #: trained prior's: on the dense highways (10 seeds each) it gave success 0.9 / 0.8 instead of
 #: 0.8 / 0.8, plans half as far apart from cycle to cycle, and a selected plan 0.08 m nearer the
-#: expert's in open loop (README, "Diffusion planner").
+#: expert's in open loop (docs/design/diffusion.md, "Sampling in the planning cycle").
 DEFAULT_NOISE_SCALE = 0.5
 TRAIN_HINT = "train one with `comdrive train --data DIR --out FILE.pt` (data from `comdrive collect`)"
 

@@ -39,7 +39,7 @@ SAFETY_PROFILES: tuple[tuple[str, int, float], ...] = tuple(
 #: neighbouring lane while speeding up. The scorer takes one only when it is collision-free and
 #: MOBIL wants that lane change (``scorer.escapes_wanted``, ``mobil``): the learned planner,
 #: imitating an expert that changes lanes early, otherwise brakes to a stop behind a blocked lane
-#: and stays there with a free lane beside it (README, "Escapes").
+#: and stays there with a free lane beside it (docs/design/scorer.md, "Escapes").
 ESCAPE_PROFILES: tuple[tuple[str, int, float], ...] = (("escape_left", -1, 1.0), ("escape_right", 1, 1.0))
 #: An escape's lateral move is laid out over road distance, not time: over
 #: ``ESCAPE_CHANGE_DISTANCE_M`` or ``ESCAPE_CHANGE_S`` of travel at the current speed, whichever is

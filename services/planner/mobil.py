@@ -3,7 +3,7 @@
 The diffusion planner imitates an expert (highway-env's IDM/MOBIL) that changes lanes early,
 before a slow or stopped car ahead forces it to brake. The learned candidates seldom leave the
 lane; behind a blocked lane they brake to a stop and stay there with a free lane beside the ego
-(README, "Escapes"). The proposer therefore appends one lane change to each side
+(docs/design/scorer.md, "Escapes"). The proposer therefore appends one lane change to each side
 (``fts.ESCAPE_PROFILES``), and the scorer takes one only where this gate says the lane is worth
 it and the candidate is collision-free.
 

@@ -28,11 +28,11 @@ def predict_agents(pos: np.ndarray, vel: np.ndarray, lanes: list[np.ndarray], ti
       alone can be a crossing lane at a junction (at the roundabout, the entry a ring car is
       passing), along which a car at full speed was predicted standing still, next to the ego's
       path for all 3 s; on the test split that was 1 of the 5 roundabout samples where the scorer
-      refused every learned plan and braked (README, the scorer's "Agent prediction").
+      refused every learned plan and braked (docs/design/scorer.md, "Agent prediction").
     * It moves along the direction of that lane at its position at its speed along it. (Following
       the lane's curve instead predicts the roundabout's ring cars better, but the expert enters
       the ring in front of them, counting on them to brake; with the curve the scorer refused the
-      learned plans at 9 of the 40 roundabout samples instead of 4: README, same place.)
+      learned plans at 9 of the 40 roundabout samples instead of 4: same page.)
     * Plain constant velocity carries a lane changer's lateral speed on for the whole 3 s, across
       two or three lanes (highway-env's vehicles change lanes at up to 0.5 rad, 4 m/s sideways);
       the scorer then saw it in lanes it never reaches and flagged the expert's own

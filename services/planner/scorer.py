@@ -1,4 +1,4 @@
-"""DATS rule stream: the rule-based trajectory scorer (paper §III-C, DESIGN.md "Scorer").
+"""DATS rule stream: the rule-based trajectory scorer (paper §III-C; docs/design/scorer.md, "The cost").
 
     C_total = C_safety + C_comfort
     C_safety  = w_coll·C_coll + w_dis·C_dis + w_dev·C_dev + w_speed·C_speed
@@ -7,7 +7,7 @@
 Every term is computed for all candidates at once, on waypoints 0.5 s apart with the ego's
 current position (the ego-frame origin) prepended as the t = 0 sample.
 
-Scale (DESIGN.md): with raw units a colliding candidate could win on distance alone, so
+Scale (docs/design/scorer.md, "Scale: collision-free first"): with raw units a colliding candidate could win on distance alone, so
 (1) the non-binary terms are normalised to be O(1), each by the normaliser named below, and
 (2) selection is lexicographic like PDM-Closed: collision-free candidates first; only when
 every candidate collides does the latest first contact win (ties by C_total). A learned set's
@@ -334,7 +334,7 @@ def score(
     profile (on the test split, 8 of the 9 escapes taken had replaced a learned plan that changed
     lanes already; keeping those plans cut these samples' L2 from 3.2 m to 0.75 m on average). An
     escape once begun is finished as an escape: handing it to a slower learned lane change half-way
-    lost the free lane in one dense episode (highway-5-2.5 seed 1006, 18.7 -> 15.1 m/s; README,
+    lost the free lane in one dense episode (highway-5-2.5 seed 1006, 18.7 -> 15.1 m/s; docs/design/scorer.md,
     "Escapes").
     """
     points = np.asarray(points, dtype=float)

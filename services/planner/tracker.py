@@ -1,7 +1,7 @@
 """Tracker: the selected 3 s trajectory → acceleration and steering for highway-env.
 
 Longitudinal: the plan's own acceleration fed forward, plus a proportional correction of
-the speed error (DESIGN.md: chasing only the first segment's mean speed commands about half
+the speed error (docs/design/scorer.md, "Tracker": chasing only the first segment's mean speed commands about half
 the planned deceleration, and a 10 Hz replanner then never brakes as hard as it plans).
 Lateral: pure pursuit on the plan, for highway-env's bicycle model whose reference point is
 the vehicle centre (wheelbase = vehicle length).

@@ -1,4 +1,4 @@
-"""Scenario presets by name (the benchmark settings of DESIGN.md).
+"""Scenario presets by name (docs/design/evaluation.md, "Benchmark scenarios").
 
 A preset is a highway-env environment id plus the config overrides that make it one of our
 benchmark scenarios. Every preset runs at 10 Hz (policy) with continuous actions.

@@ -208,7 +208,7 @@ def _bounded_filter(fn: Any) -> Any:
     return wrapper
 
 
-#: What each scorer term measures (DESIGN.md, "Scorer"); keyed by weight name.
+#: What each scorer term measures (docs/design/scorer.md, "The cost"); keyed by weight name.
 WEIGHT_MEANINGS: dict[str, str] = {
     "w_coll": "collision or leaving the road",
     "w_dev": "heading deviation from the navigation target",
