@@ -24,8 +24,10 @@ SERVICES = ROOT / "services"
 SERVICE_PACKAGES = ("sim", "planner", "style", "viz")
 TOOL_PACKAGES = ("eval", "bench", "launch")
 MAX_LINES = 600
-#: modules of services/common allowed to import zenoh (the transport lives behind them)
-COMMON_ZENOH = ("bus", "endpoints", "lifecycle")
+#: the modules of services/common that know zenoh (the transport lives behind them); the
+#: codec (services/common/bus/codec.py) and the process lifecycle do not
+COMMON_ZENOH = ("services/common/bus/config.py", "services/common/bus/endpoints.py",
+                "services/common/bus/session.py")
 #: other modules allowed to import zenoh, each with its reason
 ZENOH_ALSO = {
     "services/bench/bus.py": "its baseline is a plain zenoh session, no project code on the path",
@@ -92,9 +94,8 @@ def test_common_imports_no_service() -> None:
 def test_only_service_modules_and_the_bus_know_zenoh() -> None:
     bad = []
     for path in _modules():
-        if path.name == "service.py" or (_package(path) == "common" and path.stem in COMMON_ZENOH):
-            continue
-        if str(path.relative_to(ROOT)) in ZENOH_ALSO:
+        where = path.relative_to(ROOT).as_posix()
+        if path.name == "service.py" or where in COMMON_ZENOH or where in ZENOH_ALSO:
             continue
         for line, name in _imports(path):
             if name.split(".")[0] == "zenoh":

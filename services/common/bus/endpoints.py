@@ -1,0 +1,475 @@
+"""The entities a :class:`~services.common.bus.session.Bus` declares on its zenoh session:
+typed publishers, subscribers (newest only, in order, with a callback), queryables and
+liveliness tokens and watches. Create them through the bus, which closes them.
+
+Threading
+---------
+zenoh-python runs each callback in its own Python thread fed by zenoh. Our callbacks never
+block and never call zenoh beyond reading the sample: they decode (bounded CPU work,
+proportional to the payload), then append to an in-process buffer under a lock held for
+O(1) work, and notify. Everything slower (user callbacks, queryable handlers, query
+replies) runs in a worker thread owned by this module. The zenoh ``RingChannel`` /
+``FifoChannel`` handlers are not used because their ``recv`` takes no timeout, which
+:meth:`Latest.wait` and :meth:`Queue.get` need; :class:`Latest` is the same ring of one,
+with a condition variable.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterable
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
+
+import msgspec
+import zenoh
+
+from services.common import keyexprs
+from services.common.bus.codec import (
+    MIME, Codec, DecodeFailure, DropCounter, PayloadTooLarge, encode_checked, encoding_tag,
+)
+from services.common.bus.config import _one_line
+from services.common.messages import SCHEMA_VERSION
+
+if TYPE_CHECKING:
+    from services.common.bus.session import Bus
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T", bound=msgspec.Struct)
+
+
+def _check_key(key_expr: str) -> str:
+    if not isinstance(key_expr, str) or not key_expr.startswith(keyexprs.ROOT + "/"):
+        raise ValueError(f"key {key_expr!r} is outside {keyexprs.ROOT}/ (build it with keyexprs)")
+    return key_expr
+
+
+def _check_registry(key_expr: str, msg_type: type[msgspec.Struct]) -> None:
+    topic = keyexprs.topic_for_key(key_expr)
+    if topic is not None and topic.message_type != msg_type.__name__:
+        raise TypeError(
+            f"{topic.name} carries {topic.message_type}, not {msg_type.__name__} "
+            "(see services.common.keyexprs.TOPICS)"
+        )
+
+
+# ---------------------------------------------------------------------------- publishers
+class Publisher(Generic[T]):
+    """Publishes messages of one type on one key. Create with :meth:`Bus.publisher`."""
+
+    def __init__(self, bus: Bus, key_expr: str, msg_type: type[T], block: bool) -> None:
+        self.key = key_expr
+        self.msg_type = msg_type
+        self.tag = encoding_tag(msg_type)
+        self.sent = 0
+        self.refused = 0  # messages over the payload limit, not sent
+        self._bus = bus
+        self._failed_once = False
+        self._refused_once = False
+        self._zpub = bus._session.declare_publisher(
+            key_expr,
+            encoding=zenoh.Encoding(MIME).with_schema(f"{msg_type.__name__}/v{SCHEMA_VERSION}"),
+            congestion_control=(
+                zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+            ),
+        )
+
+    @property
+    def matched(self) -> bool:
+        """Whether some subscriber currently matches this key (False once closed)."""
+        if self._bus.closed:
+            return False
+        try:
+            status = self._zpub.matching_status  # a MatchingStatus in 1.10 (the stub says bool)
+            return bool(getattr(status, "matching", status))
+        except zenoh.ZError:
+            return False
+
+    def put(self, msg: T) -> bool:
+        """Encode and publish ``msg``; False (logged) if the bus is closed or zenoh refused.
+
+        Raises TypeError if ``msg`` is not of this publisher's type (a programming error).
+        """
+        if type(msg) is not self.msg_type:
+            raise TypeError(
+                f"{self.key} publishes {self.msg_type.__name__}, got {type(msg).__name__}"
+            )
+        if self._bus.closed:
+            log.debug("not publishing on %s: bus closed", self.key)
+            return False
+        try:
+            payload = encode_checked(msg)
+        except PayloadTooLarge as err:  # a receiver would drop it: never sent
+            self.refused += 1
+            if not self._refused_once:
+                self._refused_once = True
+                log.warning("not publishing on %s: %s", self.key, err)
+            return False
+        try:
+            self._zpub.put(payload)  # encoding tag set on the publisher
+        except zenoh.ZError as err:
+            if not self._failed_once:
+                self._failed_once = True
+                log.warning("publishing on %s failed: %s", self.key, _one_line(err))
+            return False
+        self.sent += 1
+        return True
+
+
+# --------------------------------------------------------------------------- subscribers
+class Subscription(Generic[T]):
+    """Base of the typed subscribers: decodes on receipt, counts, hands off to a buffer.
+
+    ``received``: samples seen; ``accepted``: decoded and valid; :attr:`dropped`: by kind.
+    Invariant: ``received == accepted + dropped - dropped["overflow"]``.
+    """
+
+    def __init__(self, bus: Bus, key_expr: str, msg_type: type[T]) -> None:
+        self.key = key_expr
+        self.msg_type = msg_type
+        self.received = 0
+        self.accepted = 0
+        self._codec = Codec(msg_type)
+        self._drops = DropCounter(f"{key_expr} [{msg_type.__name__}]")
+        self._cond = threading.Condition(threading.Lock())
+        self._closed = False
+        self._zsub = bus._session.declare_subscriber(key_expr, self._on_sample)
+
+    # Runs on a zenoh callback thread: must not block and must not call zenoh.
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            if sample.kind != zenoh.SampleKind.PUT:
+                raise DecodeFailure("delete", "DELETE sample")
+            size = len(sample.payload)
+            if size > self._codec.max_bytes:  # before copying it out of zenoh
+                raise DecodeFailure("oversize", f"{size} bytes, over the {self._codec.max_bytes} bytes "
+                                                f"of a {self.msg_type.__name__}")
+            msg = self._codec.decode(sample.payload.to_bytes(), str(sample.encoding))
+        except DecodeFailure as failure:
+            with self._cond:
+                self.received += 1
+            self._drops.count(failure.kind, failure.detail)
+            return
+        except Exception as err:  # noqa: BLE001 - nothing may escape into zenoh
+            with self._cond:
+                self.received += 1
+            self._drops.count("error", repr(err))
+            return
+        evicted = False
+        with self._cond:
+            self.received += 1
+            self.accepted += 1
+            evicted = self._deliver(msg)
+            self._cond.notify_all()
+        if evicted:
+            self._drops.count("overflow", "queue full, oldest message evicted")
+
+    def _deliver(self, msg: T) -> bool:
+        """Store ``msg`` (called with the lock held); True if an older message was evicted."""
+        raise NotImplementedError
+
+    @property
+    def dropped(self) -> dict[str, int]:
+        """Dropped samples by kind (see :data:`DROP_KINDS`)."""
+        return self._drops.counts
+
+    def _close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+
+class Latest(Subscription[T]):
+    """Ring of one for "latest state" topics (scene, control): only the newest is kept."""
+
+    def __init__(self, bus: Bus, key_expr: str, msg_type: type[T]) -> None:
+        self._value: T | None = None
+        self._fresh = False
+        super().__init__(bus, key_expr, msg_type)
+
+    def _deliver(self, msg: T) -> bool:
+        self._value = msg
+        self._fresh = True
+        return False
+
+    def get(self) -> T | None:
+        """The newest message not yet returned by get/wait, or None (never blocks)."""
+        with self._cond:
+            if not self._fresh:
+                return None
+            self._fresh = False
+            return self._value
+
+    def wait(self, timeout_s: float | None = None) -> T | None:
+        """Like :meth:`get`, but wait up to ``timeout_s`` seconds for a new message."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._fresh or self._closed, timeout_s)
+            if not self._fresh:
+                return None
+            self._fresh = False
+            return self._value
+
+    def peek(self) -> T | None:
+        """The newest message ever received (returned or not), or None."""
+        with self._cond:
+            return self._value
+
+
+class Queue(Subscription[T]):
+    """FIFO hand-off of up to ``maxsize`` messages; when full the oldest is evicted (counted)."""
+
+    def __init__(self, bus: Bus, key_expr: str, msg_type: type[T], maxsize: int = 64) -> None:
+        if maxsize < 1:
+            raise ValueError(f"maxsize must be >= 1, got {maxsize}")
+        self.maxsize = maxsize
+        self._items: collections.deque[T] = collections.deque()
+        super().__init__(bus, key_expr, msg_type)
+
+    def _deliver(self, msg: T) -> bool:
+        evicted = len(self._items) >= self.maxsize
+        if evicted:
+            self._items.popleft()
+        self._items.append(msg)
+        return evicted
+
+    def get(self, timeout_s: float | None = 0.0) -> T | None:
+        """The oldest queued message; waits up to ``timeout_s`` s (None: until one or close)."""
+        with self._cond:
+            self._cond.wait_for(lambda: bool(self._items) or self._closed, timeout_s)
+            return self._items.popleft() if self._items else None
+
+    def drain(self) -> list[T]:
+        """Every queued message, oldest first, without waiting."""
+        with self._cond:
+            items = list(self._items)
+            self._items.clear()
+            return items
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+
+class CallbackSubscription(Queue[T]):
+    """Calls ``callback(msg)`` for each message, in order, on a worker thread of its own.
+
+    The callback may block or use the bus (it is not a zenoh thread); an exception it raises
+    is logged and counted in ``callback_errors``, and the next message is still delivered.
+    """
+
+    def __init__(
+        self, bus: Bus, key_expr: str, msg_type: type[T],
+        callback: Callable[[T], Any], maxsize: int = 64,
+    ) -> None:
+        self.callback = callback
+        self.callback_errors = 0
+        super().__init__(bus, key_expr, msg_type, maxsize)
+        self._thread = threading.Thread(
+            target=self._run, name=f"bus-cb {key_expr}", daemon=True
+        )
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: bool(self._items) or self._closed)
+                if self._closed:
+                    return
+                msg = self._items.popleft()
+            try:
+                self.callback(msg)
+            except Exception:  # noqa: BLE001 - a bad message handler must not stop delivery
+                self.callback_errors += 1
+                if self.callback_errors == 1:
+                    log.exception(
+                        "callback for %s raised; later errors are only counted", self.key
+                    )
+
+    def _join(self, timeout_s: float) -> None:
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
+
+
+# ---------------------------------------------------------------------------- queryables
+class Queryable:
+    """Answers queries on one key with ``handler()``, run on a worker thread (not zenoh's).
+
+    ``handler`` returns the ``msgspec.Struct`` to reply with, or None for "nothing yet"
+    (the querier then gets no value). An exception in it is logged and replied as an error.
+    """
+
+    def __init__(
+        self, bus: Bus, key_expr: str, handler: Callable[[], msgspec.Struct | None],
+        maxsize: int = 16,
+    ) -> None:
+        self.key = key_expr
+        self.handler = handler
+        self.answered = 0
+        self._topic = keyexprs.topic_for_key(key_expr)
+        self._drops = DropCounter(f"queryable {key_expr}")
+        self._pending: collections.deque[zenoh.Query] = collections.deque(maxlen=maxsize)
+        self._cond = threading.Condition(threading.Lock())
+        self._closed = False
+        self._zq = bus._session.declare_queryable(key_expr, self._on_query)
+        self._thread = threading.Thread(target=self._run, name=f"bus-q {key_expr}", daemon=True)
+        self._thread.start()
+
+    # Runs on a zenoh callback thread: only hands the query to the worker.
+    def _on_query(self, query: zenoh.Query) -> None:
+        with self._cond:
+            full = len(self._pending) == self._pending.maxlen
+            self._pending.append(query)  # a full deque drops the oldest query (finalised)
+            self._cond.notify_all()
+        if full:
+            self._drops.count("overflow", "too many pending queries, oldest dropped")
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: bool(self._pending) or self._closed)
+                if self._closed:
+                    self._pending.clear()
+                    return
+                query = self._pending.popleft()
+            try:
+                self._answer(query)
+            finally:
+                try:
+                    query.drop()
+                except Exception:  # noqa: BLE001 - already finalised or session closed
+                    pass
+
+    def _answer(self, query: zenoh.Query) -> None:
+        try:
+            msg = self.handler()
+        except Exception as err:  # noqa: BLE001
+            log.exception("queryable %s: handler raised", self.key)
+            self._reply_err(query, f"handler error: {err}")
+            return
+        if msg is None:
+            self._reply_err(query, "no data yet")
+            return
+        if self._topic is not None and type(msg).__name__ != self._topic.message_type:
+            log.error(
+                "queryable %s: handler returned %s, registry says %s",
+                self.key, type(msg).__name__, self._topic.message_type,
+            )
+            self._reply_err(query, "server error: wrong reply type")
+            return
+        try:
+            payload, tag = encode_checked(msg), encoding_tag(type(msg))
+        except PayloadTooLarge as err:
+            log.error("queryable %s: %s", self.key, err)
+            self._reply_err(query, "server error: reply too large")
+            return
+        try:
+            query.reply(self.key, payload, encoding=tag)
+            self.answered += 1
+        except zenoh.ZError as err:
+            log.debug("queryable %s: reply failed: %s", self.key, _one_line(err))
+
+    def _reply_err(self, query: zenoh.Query, text: str) -> None:
+        try:
+            query.reply_err(text.encode(), encoding="text/plain")
+        except zenoh.ZError as err:
+            log.debug("queryable %s: error reply failed: %s", self.key, _one_line(err))
+
+    def _close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def _join(self, timeout_s: float) -> None:
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout_s)
+
+
+# ---------------------------------------------------------------------------- liveliness
+@dataclasses.dataclass(frozen=True)
+class AliveEvent:
+    """A service's liveliness token appeared (``alive``) or went away; ``time_s`` monotonic."""
+
+    service: str
+    alive: bool
+    time_s: float
+
+
+class AliveWatch:
+    """Tracks the services of one vehicle through their liveliness tokens.
+
+    Tokens already present are reported on creation; a service whose process dies (or
+    closes its session) is reported as gone within zenoh's lease time (seconds).
+    """
+
+    def __init__(self, bus: Bus, vehicle: str, max_events: int = 1024) -> None:
+        self.vehicle = vehicle
+        self._alive: set[str] = set()
+        self._seen: set[str] = set()
+        self._events: collections.deque[AliveEvent] = collections.deque(maxlen=max_events)
+        self._cond = threading.Condition(threading.Lock())
+        self._closed = False
+        self._zsub = bus._session.liveliness().declare_subscriber(
+            keyexprs.alive_pattern(vehicle), self._on_sample, history=True
+        )
+
+    # Runs on a zenoh callback thread: O(1) bookkeeping only.
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        service = keyexprs.service_from_alive_key(str(sample.key_expr))
+        if service is None:
+            return
+        alive = sample.kind == zenoh.SampleKind.PUT
+        with self._cond:
+            if alive:
+                self._alive.add(service)
+                self._seen.add(service)
+            else:
+                self._alive.discard(service)
+            self._events.append(AliveEvent(service, alive, time.monotonic()))
+            self._cond.notify_all()
+
+    def alive(self) -> set[str]:
+        """Services whose token is present now."""
+        with self._cond:
+            return set(self._alive)
+
+    def gone(self) -> set[str]:
+        """Services that were seen alive and whose token has since gone away."""
+        with self._cond:
+            return self._seen - self._alive
+
+    def wait_for(self, services: Iterable[str], timeout_s: float) -> set[str]:
+        """Wait up to ``timeout_s`` s for all ``services`` to be alive; return the missing ones."""
+        wanted = set(services)
+        with self._cond:
+            self._cond.wait_for(lambda: wanted <= self._alive or self._closed, timeout_s)
+            return wanted - self._alive
+
+    def next_event(self, timeout_s: float | None = 0.0) -> AliveEvent | None:
+        """The oldest unread appear/disappear event, waiting up to ``timeout_s`` s."""
+        with self._cond:
+            self._cond.wait_for(lambda: bool(self._events) or self._closed, timeout_s)
+            return self._events.popleft() if self._events else None
+
+    def _close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+
+class AliveToken:
+    """This process's liveliness token for one service; gone when undeclared or the bus closes."""
+
+    def __init__(self, bus: Bus, service: str) -> None:
+        self.service = service
+        self.key = keyexprs.alive_key(bus.vehicle, service)
+        self._token = bus._session.liveliness().declare_token(self.key)
+
+    def undeclare(self) -> None:
+        try:
+            self._token.undeclare()
+        except zenoh.ZError:
+            pass
