@@ -2,7 +2,7 @@
 
 Never by name or command line across the machine (another run in the same checkout has the
 same command lines): a test signals a ``Popen`` it made through its process group while the
-leader is unreaped (:func:`services.launch.up.stop_process_group`), and a launcher's services
+leader is unreaped (:func:`services.launch.processes.stop_process_group`), and a launcher's services
 through the ``processes.json`` the launcher writes in the test's own run directory, each
 process named by pid *and* start time, signalled through a pidfd so that a reused pid is
 never hit.
@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-from services.launch.up import PROCESSES_FILE, process_start_ticks, stop_process_group
+from services.launch.processes import PROCESSES_FILE, process_start_ticks, stop_process_group
 
 #: (pid, start ticks) of one process.
 Proc = tuple[int, int]
