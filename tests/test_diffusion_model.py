@@ -274,9 +274,13 @@ def test_training_noise_matches_diffusers_add_noise():
 
 
 def test_bench_runs_and_reports_every_case():
-    from services.planner.diffusion.bench import run_planner_bench
+    from services.bench.planner import run_planner_bench
+    from services.planner.diffusion.demo import demo_scene
 
-    res = run_planner_bench(n_iters=2, warmup=1, verbose=False)
-    assert {"featurize", "ddim10x8 fast", "truncated2x8 fast", "ddim10x8 eager reference",
-            "truncated2x8 eager reference", "meta"} <= set(res)
-    assert all(r["p50_ms"] > 0 for name, r in res.items() if name != "meta")
+    res = run_planner_bench(n_iters=2, scenes=[demo_scene(step=k) for k in range(3)])
+    wall = res["planner_bench"]["wall_ms"]
+    assert set(wall) == {"ddim10", "truncated2", "eager_reference", "eager_reference_truncated", "fts_cycle",
+                         "network_ddim10", "network_truncated2", "scorer", "featurize"}
+    assert all(w["p50"] > 0 for w in wall.values())
+    assert res["network_ddim10_p50_ms"] == wall["network_ddim10"]["p50"]
+    assert res["planner_bench"]["scenes"] == "3 given scenes"

@@ -13,7 +13,7 @@ from services.planner import fts
 from services.planner import scorer as S
 from services.planner.core import PlanningCycle, make_proposer
 from services.common.messages import AgentState
-from services.planner.diffusion.bench import demo_scene
+from services.planner.diffusion.demo import demo_scene
 from services.planner.diffusion.checkpoint import CheckpointError, save_checkpoint
 from services.planner.diffusion.config import PlannerConfig
 from services.planner.diffusion.features import FeatureSpec

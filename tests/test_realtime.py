@@ -13,7 +13,7 @@ import pytest
 
 from services.planner import realtime as rt
 from services.planner.core import FixedTrajectorySet, PlanningCycle
-from services.planner.diffusion.bench import demo_scene
+from services.planner.diffusion.demo import demo_scene
 from tests.conftest import free_endpoint, wait_until
 
 REPO = Path(__file__).resolve().parents[1]

@@ -43,7 +43,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate-hz", type=float, default=200.0, help="bus: publishing rate of both")
     parser.add_argument("--hop-only", action="store_true", help="bus: skip the lockstep stack vs in-process run")
     parser.add_argument("--duration", type=float, default=30.0, help="sim seconds for stack vs in-process")
-    parser.add_argument("--iters", type=int, default=300, help="planner cycles per variant")
+    parser.add_argument("--iters", type=int, default=300, help="planner: cycles per variant")
+    parser.add_argument("--threads", type=int, default=1, help="planner: torch intra-op threads")
+    parser.add_argument("--checkpoint", default=None,
+                        help="planner: time this diffusion checkpoint (default: $COMDRIVE_CHECKPOINT or the "
+                             "shipped one, else a random model)")
     parser.add_argument("--minutes", type=float, default=10.0, help="soak: wall minutes")
     parser.add_argument("--realtime", action="store_true", help="soak: sim in real-time mode")
     parser.add_argument("--planner", default=None, help="soak: override the stack's planner (e.g. diffusion)")
@@ -76,7 +80,14 @@ def run(args: argparse.Namespace) -> int:
     if args.which in ("planner", "all"):
         from services.bench.planner import print_report as print_planner, run_planner_bench
 
-        planner = run_planner_bench(args.iters)
+        if args.iters < 1 or args.threads < 1:
+            raise SystemExit("comdrive bench planner: --iters and --threads must be >= 1")
+        from services.planner.diffusion.checkpoint import CheckpointError
+
+        try:
+            planner = run_planner_bench(args.iters, threads=args.threads, checkpoint=args.checkpoint)
+        except CheckpointError as exc:
+            raise SystemExit(f"comdrive bench planner: {exc}") from None
         print_planner(planner)
         result.update(planner)
     if args.which in ("style", "all"):

@@ -1,4 +1,5 @@
-"""``comdrive bench planner``: full planning-cycle latency on recorded real scenes.
+"""``comdrive bench planner [--iters N] [--threads N] [--checkpoint FILE]``: planner latency on
+recorded real scenes, the whole planning cycle and its parts (the one planner benchmark).
 
 One cycle = ``PlanningCycle.run``: featurize + network + DATS scoring + tracking, the same code
 the planner service runs at 10 Hz. The scenes come from a short expert rollout of
@@ -10,14 +11,24 @@ one run so that all share the machine's load (the order rotates every iteration)
 * ``truncated2``       truncated 2 steps × 8 from noised k-means anchors, fast path
 * ``eager_reference``  DDIM-10 × 8 on ``predict_eager_reference`` (same network, same cycle)
 * ``eager_reference_truncated``  the same for the truncated mode
+* ``network_ddim10``   the network alone, DDIM-10 × 8 fast path, on each scene's features (no
+  featurize, no scoring, no tracking)
+* ``network_truncated2``  the same for the truncated mode
 * ``scorer``           ``ScoringContext.from_scene`` + ``score`` of 8 recorded candidates alone
 * ``fts_cycle``        the FTS proposer in the same cycle
 * ``featurize``        ``featurize`` alone
 
-The network is the shipped checkpoint when there is one (``$COMDRIVE_CHECKPOINT`` or the
-default path), else a randomly initialised default-config model (latency does not depend on the
-weights; the report says which). Wall-clock p50/p99 and CPU-time p50 per variant; on a shared
-machine the wall clock also counts time waiting for a core (load averages are reported).
+The network is ``--checkpoint FILE`` when given, else the shipped checkpoint when there is one
+(``$COMDRIVE_CHECKPOINT`` or the default path), else a randomly initialised default-config
+model (latency does not depend on the weights; the report says which). ``--threads``: torch
+intra-op threads (default 1, as the planner service). Wall-clock p50/p99 and CPU-time p50 per
+variant; on a shared machine the wall clock also counts time waiting for a core (load averages
+are reported).
+
+The JSON (``--out``): flat ``<variant>_p50_ms`` / ``_p99_ms`` keys and the fast path's speed-ups,
+plus ``planner_bench`` with the set-up and ``wall_ms`` / ``cpu_p50_ms`` of every variant. (The
+network-alone figures were a separate benchmark, ``python -m services.planner.diffusion.bench``;
+they are the ``network_*`` variants here.)
 """
 
 from __future__ import annotations
@@ -49,13 +60,18 @@ def recorded_scenes(scenario: str = SCENARIO, seed: int = SEED, steps: int = ROL
     return scenes
 
 
-def _bench_model():
-    """(model, description): the shipped checkpoint, or a random default-config model."""
+def _bench_model(checkpoint=None):
+    """(model, description): ``checkpoint`` (a path or a loaded ``DiffusionPlanner``), else the
+    shipped checkpoint, else a random default-config model."""
     import torch
 
     from services.planner.diffusion.policy import DiffusionPlanner
     from services.planner.diffusion_proposer import default_checkpoint_path, load_planner
 
+    if isinstance(checkpoint, DiffusionPlanner):
+        return checkpoint.eval(), "the given model"
+    if checkpoint is not None:
+        return load_planner(checkpoint), f"checkpoint {checkpoint}"
     path = default_checkpoint_path()
     if path.is_file():
         return load_planner(path), f"checkpoint {path}"
@@ -74,8 +90,12 @@ def _stats_ms(seconds: list[float]) -> tuple[float, float]:
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
-def run_planner_bench(n_iters: int = 300, threads: int = 1, verbose: bool = False) -> dict:
-    """Time every variant ``n_iters`` times, interleaved; returns the figures (flat keys)."""
+def run_planner_bench(n_iters: int = 300, threads: int = 1, verbose: bool = False,
+                      checkpoint=None, scenes: list | None = None) -> dict:
+    """Time every variant ``n_iters`` times, interleaved; returns the figures (flat keys).
+
+    ``checkpoint``: a path or a loaded ``DiffusionPlanner`` (default: see :func:`_bench_model`);
+    ``scenes``: the SceneStates to replay (default: :func:`recorded_scenes`)."""
     import torch
 
     from services.planner.core import FixedTrajectorySet, PlanningCycle
@@ -85,11 +105,15 @@ def run_planner_bench(n_iters: int = 300, threads: int = 1, verbose: bool = Fals
 
     if n_iters < 1:
         raise ValueError(f"n_iters must be >= 1, got {n_iters}")
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
     prev_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        scenes = recorded_scenes()
-        model, source = _bench_model()
+        described = f"{len(scenes)} given scenes" if scenes is not None else None
+        scenes = list(scenes) if scenes is not None else recorded_scenes()
+        described = described or f"{SCENARIO} seed {SEED}, {len(scenes)} expert steps"
+        model, source = _bench_model(checkpoint)
         cfg = model.config
         n_a = cfg.n_anchors
 
@@ -104,20 +128,28 @@ def run_planner_bench(n_iters: int = 300, threads: int = 1, verbose: bool = Fals
             "eager_reference_truncated": diffusion("truncated", reference=True),
             "fts_cycle": PlanningCycle(FixedTrajectorySet()),
         }
-        # the scorer alone, on the candidates the fast DDIM cycle made for each scene
+        # the scorer alone, on the candidates the fast DDIM cycle made for each scene, and the
+        # network alone, on the features that cycle made (its history slots filled as it drove)
         recorder = diffusion("ddim")
-        candidates = [recorder.run(s).candidates for s in scenes]
         spec = cfg.feature_spec()
+        features, candidates = [], []
+        for s in scenes:
+            features.append(featurize(s, recorder.proposer.history_for(s), spec))
+            candidates.append(recorder.run(s).candidates)
         history = cycles["ddim10"].proposer.history_for  # featurize with realistic history slots
+        networks = {"network_ddim10": "ddim", "network_truncated2": "truncated"}
+        noise = torch.Generator().manual_seed(0)
 
         def make_case(name: str) -> Callable[[int], object]:
             if name in cycles:
                 return lambda i: cycles[name].run(scenes[i])
+            if name in networks:
+                return lambda i: model.predict(features[i], n_anchors=n_a, mode=networks[name], generator=noise)
             if name == "scorer":
                 return lambda i: score(candidates[i], ScoringContext.from_scene(scenes[i]))
             return lambda i: featurize(scenes[i], history(scenes[i]), spec)
 
-        names = [*cycles, "scorer", "featurize"]
+        names = [*cycles, *networks, "scorer", "featurize"]
         cases = {name: make_case(name) for name in names}
         for name, fn in cases.items():
             for i in range(WARMUP):
@@ -157,6 +189,10 @@ def run_planner_bench(n_iters: int = 300, threads: int = 1, verbose: bool = Fals
         "eager_reference_truncated_p50_ms": stats["eager_reference_truncated"][0],
         "speedup_vs_eager": stats["eager_reference"][0] / stats["ddim10"][0],
         "speedup_vs_eager_truncated": stats["eager_reference_truncated"][0] / stats["truncated2"][0],
+        "network_ddim10_p50_ms": stats["network_ddim10"][0],
+        "network_ddim10_p99_ms": stats["network_ddim10"][1],
+        "network_truncated2_p50_ms": stats["network_truncated2"][0],
+        "network_truncated2_p99_ms": stats["network_truncated2"][1],
         "scorer_p50_ms": stats["scorer"][0],
         "scorer_p99_ms": stats["scorer"][1],
         "fts_cycle_p50_ms": stats["fts_cycle"][0],
@@ -170,7 +206,7 @@ def run_planner_bench(n_iters: int = 300, threads: int = 1, verbose: bool = Fals
             "params": int(sum(p.numel() for p in model.parameters())),
             "iters": n_iters,
             "threads": threads,
-            "scenes": f"{SCENARIO} seed {SEED}, {len(scenes)} expert steps",
+            "scenes": described,
             "seconds": seconds,
             "loadavg_before": load_before[0],
             "loadavg_after": load_after[0],
@@ -198,11 +234,13 @@ def print_report(result: dict) -> None:
         "truncated2": f"truncated-{meta['truncated_steps']} x{meta['n_anchors']} cycle, fast",
         "eager_reference": f"DDIM-{meta['ddim_steps']} x{meta['n_anchors']} cycle, eager reference",
         "eager_reference_truncated": f"truncated-{meta['truncated_steps']} x{meta['n_anchors']} cycle, eager ref.",
+        "network_ddim10": f"DDIM-{meta['ddim_steps']} x{meta['n_anchors']} network alone, fast",
+        "network_truncated2": f"truncated-{meta['truncated_steps']} x{meta['n_anchors']} network alone, fast",
         "fts_cycle": "FTS cycle",
         "scorer": "DATS scorer alone (8 candidates)",
         "featurize": "featurize alone",
     }
-    rows = [{"case": labels[name], "p50": w["p50"], "p99": w["p99"], "cpu": meta["cpu_p50_ms"][name]}
+    rows = [{"case": labels.get(name, name), "p50": w["p50"], "p99": w["p99"], "cpu": meta["cpu_p50_ms"][name]}
             for name, w in meta["wall_ms"].items()]
     print(table(rows, [("case", "case", "s"), ("p50", "p50 ms", ".2f"), ("p99", "p99 ms", ".2f"),
                        ("cpu", "cpu p50 ms", ".2f")]))

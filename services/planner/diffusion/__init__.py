@@ -1,4 +1,4 @@
-"""Diffusion motion planner (paper §III-B): model code, training, checkpoints, benchmark.
+"""Diffusion motion planner (paper §III-B): model code, training, checkpoints.
 
 Modules, one idea each (import them directly; this package imports nothing, so that the
 numpy-only ``features`` stays cheap for the data collector):
@@ -14,5 +14,7 @@ numpy-only ``features`` stays cheap for the data collector):
 * ``dataset``    the on-disk .npz format (one file per split), load/save/validate/hash
 * ``train``      train(arrays, config, epochs, batch_size, val_arrays) -> (EMA model, metrics)
 * ``checkpoint`` save_checkpoint / load_checkpoint (weights_only, validated)
-* ``bench``      ``python -m services.planner.diffusion.bench``: network latency figures
+* ``demo``       demo_scene(): a synthetic highway scene for tests and examples
+
+Its latency is measured by ``comdrive bench planner`` (services/bench/planner.py).
 """
