@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install up test clean
+.PHONY: install up test test-fast clean
 
 install: $(STAMP)
 
@@ -22,6 +22,11 @@ up: install
 
 test: install
 	$(BIN)/python -m pytest -q
+
+# The loop while developing: every test but those marked slow (real service processes, TLS,
+# fuzzing, closed-loop episodes, training), about a minute. CI runs the full `make test`.
+test-fast: install
+	$(BIN)/python -m pytest -q -m "not slow"
 
 clean:
 	rm -rf $(VENV) .pytest_cache runs

@@ -35,6 +35,7 @@ def test_variant_specs_parse_and_bad_ones_are_refused():
         Variant.parse("x=expert")
 
 
+@pytest.mark.slow  # drives episodes in the sim
 def test_open_loop_pass_matches_the_eval_runner_and_splits_off_the_cold_start(tmp_path):
     meta = {"scenarios": ["merge"], "splits": {"test": {"seeds": [900, 900], "episodes": 1}}}
     (tmp_path / "meta.json").write_text(json.dumps(meta))

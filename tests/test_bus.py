@@ -478,6 +478,7 @@ def children() -> Iterator[list[subprocess.Popen[str]]]:
             proc.wait(timeout=5)
 
 
+@pytest.mark.slow  # child processes
 def test_processes_exit_promptly_and_deaths_are_seen(
     endpoint: str, children: list[subprocess.Popen[str]]
 ) -> None:

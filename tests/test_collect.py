@@ -17,6 +17,7 @@ def short_episodes(monkeypatch):
     monkeypatch.setattr(C, "collect_episode", lambda scenario, seed: full(scenario, seed, duration_s=6.0))
 
 
+@pytest.mark.slow  # drives episodes in the sim
 def test_a_zero_split_is_skipped_and_an_earlier_one_stays(tmp_path, short_episodes):
     meta = C.collect(tmp_path, ["merge"], {"train": 1, "val": 0, "test": 1})
     assert set(meta["splits"]) == {"train", "test"}

@@ -24,6 +24,7 @@ def test_core_names_resolve_relative_to_the_machine():
         cpu.resolve_cpus("fast", [0, 1])
 
 
+@pytest.mark.slow  # a child interpreter
 def test_a_budget_applies_to_every_thread_of_the_process():
     code = (
         "import os, threading, time\n"
@@ -41,6 +42,7 @@ def test_a_budget_applies_to_every_thread_of_the_process():
     assert lines[-1] == f"[{min(base + 5, 19)}] [({last},)]", out.stdout
 
 
+@pytest.mark.slow  # a service process
 def test_a_bad_budget_is_one_line():
     proc = subprocess.run([sys.executable, "-m", "services.cli", "viz", "--cpus", "99"], cwd=REPO,
                           capture_output=True, text=True, timeout=60)

@@ -273,6 +273,7 @@ def test_training_noise_matches_diffusers_add_noise():
                                model.noise_scheduler.add_noise(x0, noise, t), atol=1e-6, rtol=1e-6)
 
 
+@pytest.mark.slow  # runs the planner bench
 def test_bench_runs_and_reports_every_case():
     from services.bench.planner import run_planner_bench
     from services.planner.diffusion.demo import demo_scene

@@ -58,6 +58,8 @@ from services.style.answer import (
 )
 from tests.conftest import free_endpoint, jpeg_claiming, tiny_jpeg, wait_until
 
+pytestmark = pytest.mark.slow  # fuzzing: tens of thousands of inputs, real zenoh sessions
+
 VEHICLE = "fuzz"
 LEVELS = tuple(W.LEVEL_RANGES)
 

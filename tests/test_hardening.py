@@ -765,6 +765,7 @@ def tls_mesh(tmp_path: Path) -> Iterator[Callable[[str], busmod.Bus]]:
             bus.close()
 
 
+@pytest.mark.slow  # TLS: openssl certificates and a router mesh
 def test_tls_router_enforces_who_publishes_what(tls_mesh: Callable[[str], busmod.Bus]) -> None:
     planner, style, sim, viz = (tls_mesh(n) for n in ("planner", "style", "sim", "viz"))
     controls = sim.queue(sim.topic_key("planner/control"), Control)

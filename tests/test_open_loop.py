@@ -68,6 +68,7 @@ def _test_dir(tmp_path, scenario="merge", seed=900):
     return tmp_path
 
 
+@pytest.mark.slow  # drives an episode in the sim
 def test_runner_on_a_short_regenerated_episode(tmp_path):
     data = _test_dir(tmp_path)
     arrays = collect_episode("merge", 900, duration_s=5.0)
@@ -113,6 +114,7 @@ def test_bad_inputs_are_one_line_errors(tmp_path):
         run_open_loop("fts", tmp_path, warmup_steps=-1)
 
 
+@pytest.mark.slow  # trains a checkpoint, three open-loop passes
 def test_runner_with_the_diffusion_planner(tmp_path):
     from tests.test_diffusion_proposer import train_tiny_checkpoint
 

@@ -150,6 +150,7 @@ def sample_answer(fresh: llguidance.LLMatcher, rng: random.Random, max_tokens: i
     return bytes(out)
 
 
+@pytest.mark.slow  # fuzzing: 10,000 sampled answers
 def test_answers_sampled_from_the_grammar_all_parse(grammar_matcher) -> None:
     """10,000 answers drawn from the compiled grammar, every branch of it reached: none is
     rejected by parse_answer (for range, level, weight or any other reason)."""

@@ -314,6 +314,7 @@ def children() -> Iterator[list[Child]]:
 
 
 @pytest.mark.parametrize("stop_by", ["sigterm", "episode_end"])
+@pytest.mark.slow  # the viz service as a process
 def test_service_records_the_bus(tmp_path: Path, children: list[Child], stop_by: str) -> None:
     endpoint = free_endpoint()
     path = tmp_path / "viz.rrd"
