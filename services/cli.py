@@ -104,8 +104,11 @@ def _diffusion_cycle_factory(args: argparse.Namespace):
     from services.planner.core import diffusion_options
 
     def factory(planner: str):
-        build = cycle_builder(planner, checkpoint=args.checkpoint, n_anchors=args.n_anchors,
-                              mode=args.sampler, **diffusion_options(args))
+        try:
+            options = diffusion_options(args)
+        except ValueError as exc:  # a bad --noise-scale, --n-anchors, ...
+            raise SystemExit(f"comdrive eval: {exc}") from None
+        build = cycle_builder(planner, checkpoint=args.checkpoint, options=options)
         return functools.partial(_checked_cycle, build)
 
     return factory

@@ -17,7 +17,7 @@ from services.planner.diffusion.demo import demo_scene
 from services.planner.diffusion.checkpoint import CheckpointError, save_checkpoint
 from services.planner.diffusion.config import PlannerConfig
 from services.planner.diffusion.features import FeatureSpec
-from services.planner.diffusion.train import train
+from services.planner.diffusion.train import TrainConfig, train
 from services.planner.diffusion_proposer import DiffusionProposer
 
 TINY = PlannerConfig(down_dims=(16, 32), time_embed_dim=32, agent_embed_dim=16, attn_heads=2,
@@ -44,7 +44,7 @@ def synthetic_data(n: int, seed: int, spec: FeatureSpec = FeatureSpec()) -> dict
 def train_tiny_checkpoint(path, epochs: int = 2) -> None:
     """A tiny trained checkpoint (a couple of seconds on one thread)."""
     arrays = synthetic_data(128, 0)
-    model, metrics = train(arrays, TINY, epochs=epochs, batch_size=64, progress=False)
+    model, metrics = train(arrays, TINY, TrainConfig(epochs=epochs, batch_size=64), progress=False)
     save_checkpoint(path, model, data_hash="synthetic", metrics=metrics)
 
 
@@ -236,7 +236,7 @@ def test_reset_clears_history_and_replays_identically(checkpoint):
 
 
 def test_make_proposer_and_average(checkpoint):
-    proposer = make_proposer("diffusion-avg", checkpoint=checkpoint, n_anchors=4, mode="truncated")
+    proposer = make_proposer("diffusion-avg", dp.SamplingOptions(n_anchors=4, mode="truncated"), checkpoint=checkpoint)
     result = PlanningCycle(proposer, average_candidates=True).run(demo_scene())
     assert result.candidates.shape == (4, 6, 2)
     assert np.allclose(result.plan, result.candidates.mean(axis=0))

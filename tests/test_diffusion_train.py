@@ -19,7 +19,7 @@ from services.planner.diffusion.dataset import (
 )
 from services.planner.diffusion.ema import EMA
 from services.planner.diffusion.features import FEATURE_KEYS, FeatureSpec
-from services.planner.diffusion.train import train
+from services.planner.diffusion.train import TrainConfig, train
 
 # a small planner that learns "drive straight at the speed K says" in a few hundred steps
 CONFIG = PlannerConfig(down_dims=(16, 32), time_embed_dim=32, history_dim=16, kinematics_dim=16,
@@ -52,12 +52,25 @@ def trained():
     prev = torch.get_num_threads()
     torch.set_num_threads(1)
     train_arrays, val_arrays = straight_line_data(512, 0), straight_line_data(128, 1)
-    model, metrics = train(train_arrays, CONFIG, epochs=60, batch_size=128, val_arrays=val_arrays,
-                           progress=False, lr=2e-3)
+    model, metrics = train(train_arrays, CONFIG, TrainConfig(epochs=60, batch_size=128, lr=2e-3),
+                           val_arrays=val_arrays, progress=False)
     torch.set_num_threads(prev)
     return model, metrics, train_arrays, val_arrays
 
 
+@pytest.fixture(scope="module")
+def briefly_trained():
+    """A model after 2 short epochs (well under a second): enough for the checkpoint tests,
+    which need a real model and normaliser, not a good one."""
+    prev = torch.get_num_threads()
+    torch.set_num_threads(1)
+    train_arrays = straight_line_data(64, 0)
+    model, metrics = train(train_arrays, CONFIG, TrainConfig(epochs=2, batch_size=32), progress=False)
+    torch.set_num_threads(prev)
+    return model, metrics, train_arrays, None
+
+
+@pytest.mark.slow  # 60 epochs of training
 def test_training_reduces_loss_and_plans_follow_the_speed_condition(trained):
     model, metrics, _, val_arrays = trained
     assert len(metrics["train_loss"]) == len(metrics["val_loss"]) == 60
@@ -80,8 +93,8 @@ def test_training_reduces_loss_and_plans_follow_the_speed_condition(trained):
 
 def test_training_is_deterministic():
     arrays = straight_line_data(64, 3)
-    _, m1 = train(arrays, CONFIG, epochs=2, batch_size=32, progress=False)
-    _, m2 = train(arrays, CONFIG, epochs=2, batch_size=32, progress=False)
+    _, m1 = train(arrays, CONFIG, TrainConfig(epochs=2, batch_size=32), progress=False)
+    _, m2 = train(arrays, CONFIG, TrainConfig(epochs=2, batch_size=32), progress=False)
     assert m1["train_loss"] == m2["train_loss"]
 
 
@@ -101,8 +114,8 @@ def test_ema_schedule_and_update():
 
 
 # ----------------------------------------------------------------------------- checkpoints
-def test_checkpoint_round_trip(trained, tmp_path):
-    model, metrics, train_arrays, _ = trained
+def test_checkpoint_round_trip(briefly_trained, tmp_path):
+    model, metrics, train_arrays, _ = briefly_trained
     path = tmp_path / "planner.pt"
     save_checkpoint(path, model, model.config, model.normalizer, dataset_hash(train_arrays), metrics)
     loaded = load_checkpoint(path)
@@ -143,8 +156,8 @@ TAMPERS = {
 
 
 @pytest.mark.parametrize("problem", list(TAMPERS))
-def test_tampered_checkpoint_rejected_with_one_line(trained, tmp_path, problem):
-    model = trained[0]
+def test_tampered_checkpoint_rejected_with_one_line(briefly_trained, tmp_path, problem):
+    model = briefly_trained[0]
     path = tmp_path / "planner.pt"
     save_checkpoint(path, model, data_hash="abc", metrics={"loss": 0.1})
     _resave(path, TAMPERS[problem])
@@ -153,9 +166,9 @@ def test_tampered_checkpoint_rejected_with_one_line(trained, tmp_path, problem):
     assert problem in str(err.value) and "\n" not in str(err.value)
 
 
-def test_config_value_change_caught_by_hash(trained, tmp_path):
+def test_config_value_change_caught_by_hash(briefly_trained, tmp_path):
     path = tmp_path / "planner.pt"
-    save_checkpoint(path, trained[0])
+    save_checkpoint(path, briefly_trained[0])
     _resave(path, lambda p: _set_config(p, ddim_steps=5))  # same shapes, different behaviour
     with pytest.raises(CheckpointError, match="content hash mismatch"):
         load_checkpoint(path)
@@ -180,9 +193,9 @@ def test_unreadable_or_unsafe_files_rejected(tmp_path):
     assert "\n" not in str(err.value)
 
 
-def test_truncated_file_rejected(trained, tmp_path):
+def test_truncated_file_rejected(briefly_trained, tmp_path):
     path = tmp_path / "planner.pt"
-    save_checkpoint(path, trained[0])
+    save_checkpoint(path, briefly_trained[0])
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(CheckpointError, match="not a readable checkpoint"):

@@ -100,7 +100,7 @@ def run_planner_bench(n_iters: int = 300, threads: int = 1, verbose: bool = Fals
 
     from services.planner.core import FixedTrajectorySet, PlanningCycle
     from services.planner.diffusion.features import featurize
-    from services.planner.diffusion_proposer import DiffusionProposer
+    from services.planner.diffusion_proposer import DiffusionProposer, SamplingOptions
     from services.planner.scorer import ScoringContext, score
 
     if n_iters < 1:
@@ -118,7 +118,8 @@ def run_planner_bench(n_iters: int = 300, threads: int = 1, verbose: bool = Fals
         n_a = cfg.n_anchors
 
         def diffusion(mode: str, reference: bool = False) -> PlanningCycle:
-            proposer = DiffusionProposer(model, n_anchors=n_a, mode=mode, threads=None, reference=reference)
+            proposer = DiffusionProposer(model, SamplingOptions(n_anchors=n_a, mode=mode), threads=None,
+                                         reference=reference)
             return PlanningCycle(proposer)
 
         cycles: dict[str, PlanningCycle] = {

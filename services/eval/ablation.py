@@ -86,9 +86,11 @@ class Variant:
 
         if self.planner == "fts":
             return make_proposer("fts")
-        return make_proposer(self.planner, checkpoint=self.checkpoint, n_anchors=self.n_anchors, mode=self.mode,
-                             noise_scale=self.noise_scale, noise_per=self.noise_per or noise_per,
-                             escape_candidates=self.escapes)
+        from services.planner.diffusion_proposer import SamplingOptions
+
+        options = SamplingOptions().replace(n_anchors=self.n_anchors, mode=self.mode, noise_scale=self.noise_scale,
+                                            noise_per=self.noise_per or noise_per, escape_candidates=self.escapes)
+        return make_proposer(self.planner, options, checkpoint=self.checkpoint)
 
 
 def open_loop(variants: list[Variant], data_dir: str, stride: int, progress=None,

@@ -242,9 +242,14 @@ def run_open_loop(
     scenarios, seeds = read_test_split(data)
     if noise_scale is not None and not 0.0 < noise_scale <= 2.0:
         raise OpenLoopError(f"--noise-scale must be in (0, 2], got {noise_scale}")
-    proposer = make_proposer(planner, checkpoint=checkpoint, n_anchors=n_anchors, mode=mode,
-                             noise_scale=noise_scale, noise_per=noise_per or OPEN_LOOP_NOISE_PER,
-                             escape_candidates=escapes)
+    if planner == "fts":
+        proposer = make_proposer(planner)
+    else:
+        from services.planner.diffusion_proposer import SamplingOptions
+
+        options = SamplingOptions().replace(n_anchors=n_anchors, mode=mode, noise_scale=noise_scale,
+                                            noise_per=noise_per or OPEN_LOOP_NOISE_PER, escape_candidates=escapes)
+        proposer = make_proposer(planner, options, checkpoint=checkpoint)
     stored = _stored_targets(data)
     average = planner == "diffusion-avg"
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Mapping
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -20,6 +20,9 @@ from services.planner.backoff import back_off_plan
 from services.planner.scorer import ScoreResult, ScoringContext, score
 from services.planner.style_costs import pace_variants
 from services.planner.tracker import TrackerConfig, track
+
+if TYPE_CHECKING:  # the diffusion proposer imports torch: only when a diffusion planner is made
+    from services.planner.diffusion_proposer import SamplingOptions
 
 
 class Proposer(Protocol):
@@ -159,13 +162,17 @@ def executed_plan(scene: SceneState, candidates: np.ndarray, selected: int,
     return candidates[selected], selected, False
 
 
-def diffusion_options(args) -> dict:
-    """The diffusion proposer's sampling, history and escape options from a command line
-    (``--noise-scale``, ``--noise-per``, ``--history-hold``, ``--no-escapes``) as proposer keywords;
-    None where one was not given, which the proposer reads as its default."""
-    return {"noise_scale": getattr(args, "noise_scale", None), "noise_per": getattr(args, "noise_per", None),
-            "history_hold_steps": getattr(args, "history_hold", None),
-            "escape_candidates": not getattr(args, "no_escapes", False)}
+def diffusion_options(args) -> SamplingOptions:
+    """The diffusion proposer's :class:`~services.planner.diffusion_proposer.SamplingOptions` from a
+    command line (``--n-anchors``, ``--sampler``, ``--noise-scale``, ``--noise-per``,
+    ``--history-hold``, ``--no-escapes``); an option not given keeps its default."""
+    from services.planner.diffusion_proposer import SamplingOptions
+
+    return SamplingOptions().replace(
+        n_anchors=getattr(args, "n_anchors", None), mode=getattr(args, "sampler", None),
+        noise_scale=getattr(args, "noise_scale", None), noise_per=getattr(args, "noise_per", None),
+        history_hold_steps=getattr(args, "history_hold", None),
+        escape_candidates=not getattr(args, "no_escapes", False))
 
 
 def add_diffusion_arguments(parser) -> None:
@@ -180,14 +187,17 @@ def add_diffusion_arguments(parser) -> None:
                         help="no MOBIL-gated lane-change escapes beside the diffusion candidates")
 
 
-def make_proposer(name: str, **options) -> Proposer:
-    """Proposer by planner name; unknown names fail with the valid choices."""
+def make_proposer(name: str, options: SamplingOptions | None = None, **settings) -> Proposer:
+    """Proposer by planner name; unknown names fail with the valid choices. For the diffusion
+    planners, ``options`` says how to sample (default :class:`SamplingOptions`' defaults) and
+    ``settings`` are the proposer's other arguments (``checkpoint``, ``seed``, ``threads``)."""
     if name == "fts":
         return FixedTrajectorySet()
     if name in ("diffusion", "diffusion-avg"):
-        from services.planner.diffusion_proposer import DiffusionProposer
+        from services.planner.diffusion_proposer import DiffusionProposer, SamplingOptions
 
+        options = options or SamplingOptions()
         if name == "diffusion-avg":  # the mean of the model's candidates only
-            options.setdefault("safety_candidates", False)
-        return DiffusionProposer(**options)
+            options = options.replace(safety_candidates=False)
+        return DiffusionProposer(options=options, **settings)
     raise ValueError(f"unknown planner {name!r}; valid: fts, diffusion, diffusion-avg, expert")

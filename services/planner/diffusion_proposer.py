@@ -46,6 +46,7 @@ the same candidates for the same scenes (same torch thread count assumed).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 from collections.abc import Mapping
@@ -114,20 +115,57 @@ def cycle_seed(seed: int, episode_seed: int, step: int) -> int:
     return int(np.random.SeedSequence(entropy).generate_state(1, dtype=np.uint64)[0])
 
 
+@dataclasses.dataclass(frozen=True)
+class SamplingOptions:
+    """How the diffusion proposer samples, and what it adds to the model's candidates.
+
+    ``n_anchors``: model candidates per cycle. ``mode``: "ddim" (DDIM-10 from noise) or
+    "truncated" (2 steps from noised k-means anchors). ``noise_scale``: the start noise's standard
+    deviation (a sampling temperature: below 1 the candidates spread less). ``noise_per``:
+    "episode" (one start noise for the whole episode) or "cycle" (fresh every cycle).
+    ``history_hold_steps``: refresh the history slots every this many cycles (1: every cycle).
+    ``safety_candidates``: append the FTS braking members to the model's candidates;
+    ``escape_candidates``: the escapes too (they need ``safety_candidates``). The module docstring
+    says why each default is what it is. Frozen, so hashable: the in-process evaluation caches one
+    cycle per (planner, options) in each worker process.
+    """
+
+    n_anchors: int = 8
+    mode: str = "ddim"
+    noise_scale: float = DEFAULT_NOISE_SCALE
+    noise_per: str = DEFAULT_NOISE_PER
+    history_hold_steps: int = HISTORY_HOLD_STEPS
+    safety_candidates: bool = True
+    escape_candidates: bool = True
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"diffusion sampler must be one of {', '.join(MODES)}, got {self.mode!r}")
+        if not isinstance(self.n_anchors, int) or self.n_anchors < 1:
+            raise ValueError(f"n_anchors must be a positive integer, got {self.n_anchors!r}")
+        if not isinstance(self.noise_scale, (int, float)) or not 0.0 < self.noise_scale <= 2.0:
+            raise ValueError(f"noise scale must be in (0, 2], got {self.noise_scale!r}")
+        if self.noise_per not in NOISE_PER:
+            raise ValueError(f"noise must be drawn per {' or per '.join(NOISE_PER)}, got {self.noise_per!r}")
+        hold = self.history_hold_steps
+        if isinstance(hold, bool) or not isinstance(hold, int) or not 1 <= hold <= 50:
+            raise ValueError(f"history hold must be a whole number of cycles in [1, 50], got {hold!r}")
+
+    def replace(self, **fields) -> SamplingOptions:
+        """These options with ``fields`` changed; a field given as None keeps its value (what a
+        command line passes for an option it was not given)."""
+        return dataclasses.replace(self, **{k: v for k, v in fields.items() if v is not None})
+
+
 class DiffusionProposer:
     """Candidates from the diffusion planner (paper §III-B); ``name`` is "diffusion".
 
     ``checkpoint``: a path (default ``$COMDRIVE_CHECKPOINT``, else the shipped file) or an already
-    loaded :class:`DiffusionPlanner`. ``mode``: "ddim" (DDIM-10 from noise) or "truncated" (2 steps
-    from noised k-means anchors). ``threads``: torch intra-op threads, set once here (None: leave
+    loaded :class:`DiffusionPlanner`. ``options``: how it samples (:class:`SamplingOptions`,
+    default its defaults); any of its fields may also be given as a keyword, overriding
+    ``options`` (None: keep). ``threads``: torch intra-op threads, set once here (None: leave
     torch's setting alone). ``reference``: run the eager reference path instead of the fast one
-    (same candidates, slower; for benchmarks). ``safety_candidates``: append the FTS braking
-    members to the model's candidates (see the module docstring); ``escape_candidates``: the
-    escapes too (they need ``safety_candidates``). ``noise_scale``: the start
-    noise's standard deviation (a sampling temperature: below 1 the candidates spread less).
-    ``noise_per``: "episode" (one start noise for the whole episode) or "cycle" (fresh every
-    cycle). ``history_hold_steps``: refresh the history slots every this many cycles (1: every
-    cycle). See the module docstring for both. None for any of the three: its default.
+    (same candidates, slower; for benchmarks).
     """
 
     name = "diffusion"
@@ -135,32 +173,14 @@ class DiffusionProposer:
     def __init__(
         self,
         checkpoint: str | os.PathLike | DiffusionPlanner | None = None,
-        n_anchors: int = 8,
-        mode: str = "ddim",
+        options: SamplingOptions | None = None,
+        *,
         seed: int = 0,
         threads: int | None = 1,
         reference: bool = False,
-        safety_candidates: bool = True,
-        escape_candidates: bool = True,
-        noise_scale: float | None = DEFAULT_NOISE_SCALE,
-        noise_per: str | None = DEFAULT_NOISE_PER,
-        history_hold_steps: int | None = HISTORY_HOLD_STEPS,
+        **fields,
     ) -> None:
-        # None: the default (what a command line passes for an option it was not given)
-        noise_scale = DEFAULT_NOISE_SCALE if noise_scale is None else noise_scale
-        noise_per = DEFAULT_NOISE_PER if noise_per is None else noise_per
-        history_hold_steps = HISTORY_HOLD_STEPS if history_hold_steps is None else history_hold_steps
-        if mode not in MODES:
-            raise ValueError(f"diffusion sampler must be one of {', '.join(MODES)}, got {mode!r}")
-        if not isinstance(n_anchors, int) or n_anchors < 1:
-            raise ValueError(f"n_anchors must be a positive integer, got {n_anchors!r}")
-        if not isinstance(noise_scale, (int, float)) or not 0.0 < noise_scale <= 2.0:
-            raise ValueError(f"noise scale must be in (0, 2], got {noise_scale!r}")
-        if noise_per not in NOISE_PER:
-            raise ValueError(f"noise must be drawn per {' or per '.join(NOISE_PER)}, got {noise_per!r}")
-        if isinstance(history_hold_steps, bool) or not isinstance(history_hold_steps, int) \
-                or not 1 <= history_hold_steps <= 50:
-            raise ValueError(f"history hold must be a whole number of cycles in [1, 50], got {history_hold_steps!r}")
+        options = (options or SamplingOptions()).replace(**fields)
         if threads is not None:
             torch.set_num_threads(max(int(threads), 1))
         if isinstance(checkpoint, DiffusionPlanner):
@@ -169,20 +189,21 @@ class DiffusionProposer:
         else:
             self.model = load_planner(checkpoint)
             self.checkpoint_path = self.model.checkpoint_info["path"]
-        if mode == "truncated" and not bool(self.model.anchors_fitted):
+        if options.mode == "truncated" and not bool(self.model.anchors_fitted):
             raise CheckpointError(f"{self.checkpoint_path}: has no k-means anchors, so the "
                                   "truncated sampler cannot run; use --sampler ddim")
+        self.options = options
         self.spec = self.model.config.feature_spec()
-        self.n_anchors = n_anchors
-        self.mode = mode
-        self.noise_scale = float(noise_scale)
-        self.noise_per = noise_per
-        self.history_hold_steps = history_hold_steps
+        self.n_anchors = options.n_anchors
+        self.mode = options.mode
+        self.noise_scale = float(options.noise_scale)
+        self.noise_per = options.noise_per
+        self.history_hold_steps = options.history_hold_steps
         self.seed = int(seed)
         self.reference = reference
-        self.safety_candidates = safety_candidates
-        self.fallback_count = len(fts.SAFETY_PROFILES) if safety_candidates else 0
-        self.escape_count = len(fts.ESCAPE_PROFILES) if safety_candidates and escape_candidates else 0
+        self.safety_candidates = options.safety_candidates
+        self.fallback_count = len(fts.SAFETY_PROFILES) if options.safety_candidates else 0
+        self.escape_count = len(fts.ESCAPE_PROFILES) if options.safety_candidates and options.escape_candidates else 0
         self._plans: dict[int, HistoryPlan] = {}  # step -> the plan selected at that step
         # lane change under way: (side, from lane, step begun, step last taken)
         self._escape: tuple[int, int, int, int] | None = None

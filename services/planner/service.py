@@ -248,8 +248,7 @@ def build_cycle(args: argparse.Namespace) -> PlanningCycle:
         import torch
 
         torch.set_num_threads(max(args.threads, 1))
-        options = {"checkpoint": args.checkpoint, "n_anchors": args.n_anchors, "mode": args.sampler,
-                   "threads": args.threads, **diffusion_options(args)}
+        options = {"checkpoint": args.checkpoint, "threads": args.threads, "options": diffusion_options(args)}
     proposer = make_proposer(args.planner, **options)
     return PlanningCycle(proposer, average_candidates=args.planner == "diffusion-avg")
 

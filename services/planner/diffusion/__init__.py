@@ -12,7 +12,7 @@ numpy-only ``features`` stays cheap for the data collector):
 * ``fast``       the fast inference path (GEMM-exported trunk, tabulated FiLM, fused DDIM)
 * ``ema``        EMA of weights
 * ``dataset``    the on-disk .npz format (one file per split), load/save/validate/hash
-* ``train``      train(arrays, config, epochs, batch_size, val_arrays) -> (EMA model, metrics)
+* ``train``      TrainConfig; train(arrays, PlannerConfig, TrainConfig, val_arrays) -> (EMA model, metrics)
 * ``checkpoint`` save_checkpoint / load_checkpoint (weights_only, validated)
 * ``demo``       demo_scene(): a synthetic highway scene for tests and examples
 

@@ -109,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
     from services.planner.diffusion.checkpoint import save_checkpoint
     from services.planner.diffusion.config import ConfigError, PlannerConfig
     from services.planner.diffusion.dataset import DatasetError, dataset_hash, load_npz_dataset
-    from services.planner.diffusion.train import train
+    from services.planner.diffusion.train import TrainConfig, train
 
     torch.set_num_threads(max(args.threads, 1))
     overrides = dict(TINY_OVERRIDES) if args.tiny else {}
@@ -143,9 +143,9 @@ def run(args: argparse.Namespace) -> int:
     log.info("training on %d of %d samples (%d val), %d epochs, config %s", len(train_arrays["target"]),
              n_total, len(val_arrays["target"]), epochs,
              {k: v for k, v in dataclasses.asdict(config).items() if k in overrides})
-    model, metrics = train(train_arrays, config, epochs=epochs, batch_size=args.batch_size,
-                           val_arrays=val_arrays, progress=not args.no_progress, seed=args.seed, lr=args.lr,
+    training = TrainConfig(epochs=epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                            augment=Augment.off() if args.no_augment else history_scaled(args.history_noise))
+    model, metrics = train(train_arrays, config, training, val_arrays=val_arrays, progress=not args.no_progress)
     meta = _meta(data)
     params = sum(p.numel() for p in model.parameters())
     metrics.update(

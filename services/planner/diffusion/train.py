@@ -1,7 +1,7 @@
 """Training loop of the diffusion planner (DDPM ε-prediction; AdamW lr 5e-4, wd 0.01; EMA).
 
-    model, metrics = train(load_npz_dataset("data/train.npz"), PlannerConfig(), epochs=50,
-                           batch_size=256, val_arrays=load_npz_dataset("data/val.npz"))
+    model, metrics = train(load_npz_dataset("data/train.npz"), PlannerConfig(), TrainConfig(epochs=50),
+                           val_arrays=load_npz_dataset("data/val.npz"))
     save_checkpoint("runs/planner.pt", model, data_hash=dataset_hash(train_arrays), metrics=metrics)
 
 Deterministic for a given seed, data and thread count: one ``torch.Generator`` drives the
@@ -13,6 +13,7 @@ should ship), in eval mode. The dataset format is documented in ``dataset.py``.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -72,36 +73,52 @@ def _lr_lambda(total_steps: int, warmup_steps: int):
     return f
 
 
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """How the planner is trained (the network itself is :class:`PlannerConfig`).
+
+    LR: AdamW at ``lr`` with ``weight_decay``, a linear warm-up over ``warmup_steps`` (None: 5 %
+    of the steps, at most 500), then cosine decay; gradients clipped to norm ``grad_clip`` (0:
+    not clipped). ``seed`` drives the shuffling, the diffusion timesteps and the noise.
+    ``augment``: the corruption of H and K (``Augment.off()`` for none), applied to training and
+    validation batches alike.
+    """
+
+    epochs: int = 50
+    batch_size: int = 256
+    lr: float = 5e-4
+    weight_decay: float = 0.01
+    warmup_steps: int | None = None
+    grad_clip: float = 1.0
+    seed: int = 0
+    augment: Augment = dataclasses.field(default_factory=Augment)
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ValueError(f"epochs and batch_size must be >= 1, got {self.epochs}, {self.batch_size}")
+
+
 def train(
     dataset_arrays: dict[str, np.ndarray],
     config: PlannerConfig | None = None,
-    epochs: int = 50,
-    batch_size: int = 256,
+    training: TrainConfig | None = None,
     val_arrays: dict[str, np.ndarray] | None = None,
     progress: bool = True,
-    seed: int = 0,
-    lr: float = 5e-4,
-    weight_decay: float = 0.01,
-    warmup_steps: int | None = None,
-    grad_clip: float = 1.0,
-    augment: Augment | None = None,
 ) -> tuple[DiffusionPlanner, dict[str, Any]]:
-    """Train a planner; returns (EMA model in eval mode, metrics).
+    """Train a planner of ``config`` (default :class:`PlannerConfig`) as ``training`` says (default
+    :class:`TrainConfig`); returns (EMA model in eval mode, metrics).
 
     ``dataset_arrays`` / ``val_arrays``: dicts in the ``dataset.py`` format (only the feature keys
-    and ``target`` are used here). LR: linear warm-up (default 5 % of the steps, at most 500)
-    then cosine decay. metrics: per-epoch ``train_loss`` / ``val_loss`` lists, their final and
-    best values, ``steps``, ``epochs``, sample counts and wall ``seconds``. ``augment``: the
-    corruption of H and K (default :class:`Augment`; ``Augment.off()`` for none), applied to
-    training and validation batches alike and recorded as the ``augment_*`` metrics.
+    and ``target`` are used here). metrics: per-epoch ``train_loss`` / ``val_loss`` lists, their
+    final and best values, ``steps``, ``epochs``, sample counts and wall ``seconds``, the recipe
+    (``batch_size``, ``seed``, ``lr``, ``weight_decay``) and the ``augment_*`` settings.
     """
     config = config or PlannerConfig()
-    aug = augment if augment is not None else Augment()
+    training = training or TrainConfig()
+    epochs, batch_size, seed, aug = training.epochs, training.batch_size, training.seed, training.augment
     spec = config.feature_spec()
     arrays = validate_dataset(dataset_arrays, spec, name="train")
     val = validate_dataset(val_arrays, spec, name="val") if val_arrays is not None else None
-    if epochs < 1 or batch_size < 1:
-        raise ValueError(f"epochs and batch_size must be >= 1, got {epochs}, {batch_size}")
 
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
@@ -116,8 +133,8 @@ def train(
     n = len(data["target"])
     steps_per_epoch = math.ceil(n / batch_size)
     total_steps = epochs * steps_per_epoch
-    warmup = warmup_steps if warmup_steps is not None else min(500, max(1, total_steps // 20))
-    optimizer = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+    warmup = training.warmup_steps if training.warmup_steps is not None else min(500, max(1, total_steps // 20))
+    optimizer = torch.optim.AdamW(model.parameters(), lr=training.lr, weight_decay=training.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(total_steps, warmup))
 
     metrics: dict[str, Any] = {"train_loss": [], "val_loss": []}
@@ -133,8 +150,8 @@ def train(
             loss = model.compute_loss(batch, generator=gen)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            if grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+            if training.grad_clip:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), training.grad_clip)
             optimizer.step()
             scheduler.step()
             ema.update(model)
@@ -161,8 +178,8 @@ def train(
         val_samples=len(val_data["target"]) if val_data is not None else 0,
         seconds=time.perf_counter() - t0,
         seed=seed,
-        lr=lr,
-        weight_decay=weight_decay,
+        lr=training.lr,
+        weight_decay=training.weight_decay,
         **{f"augment_{k}": v for k, v in aug.to_dict().items()},
     )
     if metrics["val_loss"]:
