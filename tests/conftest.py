@@ -1,5 +1,6 @@
 """Shared test helpers: waiting on a condition, free loopback ports, tiny JPEGs, and scene
-builders (a straight road, cars on it, a :class:`SceneState`, a scorer context).
+builders (a straight road, cars on it, a :class:`SceneState`, a scorer context), a tiny trained
+diffusion checkpoint.
 
 Plain functions are imported (``from tests.conftest import wait_until``); fixtures are found by
 pytest. Helpers about processes (starting, signalling, cleaning up) are in ``tests/procs.py``.
@@ -157,6 +158,41 @@ def road_ctx(agents=(), lanes=(-4.0, 0.0, 4.0), target=(90.0, 0.0), ego_speed=0.
         agents_vel=np.array([(vx, 0.0) for _, _, vx in agents], dtype=float).reshape(-1, 2),
         ego_speed_mps=ego_speed,
     )
+
+
+# ------------------------------------------------------------- a tiny diffusion checkpoint
+def synthetic_data(n: int, seed: int, spec=None) -> dict[str, np.ndarray]:
+    """Dataset-format arrays (``FeatureSpec`` shapes, ``spec`` or the default): straight plans
+    at the speed in ``kinematics``."""
+    from services.planner.diffusion.features import FeatureSpec
+
+    spec = spec if spec is not None else FeatureSpec()
+    rng = np.random.default_rng(seed)
+    out = {k: rng.normal(size=(n, *s)).astype(np.float32) for k, s in spec.shapes().items()}
+    out["agents"][..., 8] = rng.random((n, spec.n_agents)) < 0.5
+    out["history_mask"][:] = 1.0
+    speed = rng.uniform(15, 30, n).astype(np.float32)
+    out["kinematics"][:, 0] = speed
+    t = 0.5 * np.arange(1, 7)
+    out["target"] = np.stack([speed[:, None] * t, rng.normal(0, 0.3, (n, 6))], -1).astype(np.float32)
+    out["agents_future"] = np.zeros((n, spec.n_agents, 6, 2), np.float32)
+    out["agents_future_mask"] = np.zeros((n, spec.n_agents, 6), bool)
+    out["seed"] = np.full(n, seed, np.int64)
+    out["step"] = np.arange(n, dtype=np.int64)
+    return out
+
+
+def train_tiny_checkpoint(path, epochs: int = 2) -> None:
+    """A tiny trained checkpoint at ``path`` (a couple of seconds on one thread)."""
+    from services.planner.diffusion.checkpoint import save_checkpoint
+    from services.planner.diffusion.config import PlannerConfig
+    from services.planner.diffusion.train import TrainConfig, train
+
+    tiny = PlannerConfig(down_dims=(16, 32), time_embed_dim=32, agent_embed_dim=16, attn_heads=2,
+                         scene_dim=32, history_dim=16, kinematics_dim=16)
+    model, metrics = train(synthetic_data(128, 0), tiny, TrainConfig(epochs=epochs, batch_size=64),
+                           progress=False)
+    save_checkpoint(path, model, data_hash="synthetic", metrics=metrics)
 
 
 # ------------------------------------------------------------------------------- fixtures

@@ -14,39 +14,9 @@ from services.planner import scorer as S
 from services.planner.core import PlanningCycle, make_proposer
 from services.common.messages import AgentState
 from services.planner.diffusion.demo import demo_scene
-from services.planner.diffusion.checkpoint import CheckpointError, save_checkpoint
-from services.planner.diffusion.config import PlannerConfig
-from services.planner.diffusion.features import FeatureSpec
-from services.planner.diffusion.train import TrainConfig, train
+from services.planner.diffusion.checkpoint import CheckpointError
 from services.planner.diffusion_proposer import DiffusionProposer
-
-TINY = PlannerConfig(down_dims=(16, 32), time_embed_dim=32, agent_embed_dim=16, attn_heads=2,
-                     scene_dim=32, history_dim=16, kinematics_dim=16)
-
-
-def synthetic_data(n: int, seed: int, spec: FeatureSpec = FeatureSpec()) -> dict[str, np.ndarray]:
-    """Dataset-format arrays: straight plans at the speed in ``kinematics``."""
-    rng = np.random.default_rng(seed)
-    out = {k: rng.normal(size=(n, *s)).astype(np.float32) for k, s in spec.shapes().items()}
-    out["agents"][..., 8] = rng.random((n, spec.n_agents)) < 0.5
-    out["history_mask"][:] = 1.0
-    speed = rng.uniform(15, 30, n).astype(np.float32)
-    out["kinematics"][:, 0] = speed
-    t = 0.5 * np.arange(1, 7)
-    out["target"] = np.stack([speed[:, None] * t, rng.normal(0, 0.3, (n, 6))], -1).astype(np.float32)
-    out["agents_future"] = np.zeros((n, spec.n_agents, 6, 2), np.float32)
-    out["agents_future_mask"] = np.zeros((n, spec.n_agents, 6), bool)
-    out["seed"] = np.full(n, seed, np.int64)
-    out["step"] = np.arange(n, dtype=np.int64)
-    return out
-
-
-def train_tiny_checkpoint(path, epochs: int = 2) -> None:
-    """A tiny trained checkpoint (a couple of seconds on one thread)."""
-    arrays = synthetic_data(128, 0)
-    model, metrics = train(arrays, TINY, TrainConfig(epochs=epochs, batch_size=64), progress=False)
-    save_checkpoint(path, model, data_hash="synthetic", metrics=metrics)
-
+from tests.conftest import train_tiny_checkpoint
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

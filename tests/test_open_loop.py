@@ -17,6 +17,7 @@ from services.eval.open_loop import (
     WARMUP_STEPS,
     run_open_loop,
 )
+from tests.conftest import train_tiny_checkpoint
 
 T = 0.5 * np.arange(1, 7)
 STRAIGHT = np.stack([20.0 * T, np.zeros(6)], axis=1)  # 20 m/s straight ahead, (6, 2)
@@ -116,8 +117,6 @@ def test_bad_inputs_are_one_line_errors(tmp_path):
 
 @pytest.mark.slow  # trains a checkpoint, three open-loop passes
 def test_runner_with_the_diffusion_planner(tmp_path):
-    from tests.test_diffusion_proposer import train_tiny_checkpoint
-
     ckpt = tmp_path / "tiny.pt"
     train_tiny_checkpoint(ckpt, epochs=1)
     (tmp_path / "data").mkdir()
