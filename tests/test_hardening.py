@@ -585,7 +585,7 @@ def test_launcher_never_uses_a_shell() -> None:
 
 
 def test_launcher_child_gets_an_argv_list(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from services.launch import up
+    from services.launch import processes, up
 
     recorded: list[tuple[object, dict]] = []
 
@@ -595,10 +595,10 @@ def test_launcher_child_gets_an_argv_list(tmp_path: Path, monkeypatch: pytest.Mo
         def __init__(self, argv, **kwargs):
             recorded.append((argv, kwargs))
 
-    monkeypatch.setattr(up.subprocess, "Popen", FakePopen)
+    monkeypatch.setattr(processes.subprocess, "Popen", FakePopen)
     argv = up._service_argv("planner", ["--planner", "fts; rm -rf /"], DEFAULT_ENDPOINT,
                             ["--vehicle", "ego"])
-    child = up.Child("planner", argv, tmp_path / "planner.log", True)
+    child = processes.Child("planner", argv, tmp_path / "planner.log", True)
     child._log.close()
     (got, kwargs), = recorded
     assert isinstance(got, list) and all(isinstance(a, str) for a in got)
