@@ -1,4 +1,4 @@
-"""Shared test helpers: waiting on a condition, free loopback ports, tiny JPEGs, and scene
+"""Shared test helpers: waiting on a condition, free loopback ports, a pair of buses, tiny JPEGs, and scene
 builders (a straight road, cars on it, a :class:`SceneState`, a scorer context), a tiny trained
 diffusion checkpoint.
 
@@ -8,11 +8,12 @@ pytest. Helpers about processes (starting, signalling, cleaning up) are in ``tes
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import socket
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +65,16 @@ def free_endpoint() -> str:
 def endpoint() -> str:
     """A free loopback zenoh endpoint for this test."""
     return free_endpoint()
+
+
+@contextlib.contextmanager
+def bus_pair(endpoint: str, vehicle: str) -> Iterator[tuple[Any, Any]]:
+    """(a bus listening on ``endpoint``, a bus connected to it), both of ``vehicle``; closed after."""
+    from services.common.bus import open_session
+
+    with open_session(listen=endpoint, connect=[], vehicle=vehicle) as a:
+        with open_session(connect=[endpoint], vehicle=vehicle) as b:
+            yield a, b
 
 
 # ---------------------------------------------------------------------------------- JPEGs

@@ -33,7 +33,7 @@ from services.common.wire import (
     CameraFrame, EpisodeSummary, PlanMessage, StyleDecision, StyleStatus, WeightsInForce,
     WeightUpdate,
 )
-from tests.conftest import free_port, wait_until
+from tests.conftest import bus_pair, free_port, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 VEHICLE = "t"
@@ -42,13 +42,8 @@ VEHICLE = "t"
 @pytest.fixture
 def pair(endpoint: str) -> Iterator[tuple[Bus, Bus]]:
     """(launcher-side bus listening on ``endpoint``, a bus connected to it)."""
-    a = open_session(listen=endpoint, connect=[], vehicle=VEHICLE)
-    b = open_session(connect=[endpoint], vehicle=VEHICLE)
-    try:
-        yield a, b
-    finally:
-        b.close()
-        a.close()
+    with bus_pair(endpoint, VEHICLE) as buses:
+        yield buses
 
 
 def wait_matched(pub: busmod.Publisher) -> None:

@@ -34,7 +34,7 @@ import pytest
 
 from services.common import bus as busmod
 from services.common import weights as W
-from services.common.bus import Bus, open_session
+from services.common.bus import Bus
 from services.common.messages import AgentState, Control, EgoState, LaneGeometry, SceneState
 from services.common.weights import Adjustment
 from services.common.wire import (
@@ -56,7 +56,7 @@ from services.style.answer import (
     Rejection,
     parse_answer,
 )
-from tests.conftest import free_endpoint, jpeg_claiming, tiny_jpeg, wait_until
+from tests.conftest import bus_pair, free_endpoint, jpeg_claiming, tiny_jpeg, wait_until
 
 pytestmark = pytest.mark.slow  # fuzzing: tens of thousands of inputs, real zenoh sessions
 
@@ -523,14 +523,8 @@ def test_fuzz_style_gate(caplog: pytest.LogCaptureFixture) -> None:
 # ================================================================================== bus
 @pytest.fixture
 def pair() -> Iterator[tuple[Bus, Bus]]:
-    endpoint = free_endpoint()
-    a = open_session(listen=endpoint, connect=[], vehicle=VEHICLE)
-    b = open_session(connect=[endpoint], vehicle=VEHICLE)
-    try:
-        yield a, b
-    finally:
-        b.close()
-        a.close()
+    with bus_pair(free_endpoint(), VEHICLE) as buses:
+        yield buses
 
 
 JPEG = tiny_jpeg()
