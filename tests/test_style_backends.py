@@ -28,6 +28,7 @@ from services.style.backends import (
     make_backend,
     redact_url,
 )
+from tests.conftest import free_port
 
 VALID_TEXT = json.dumps(
     {
@@ -297,9 +298,7 @@ def test_ollama_timeout(ollama_server: FakeServer, tiny_jpeg: bytes) -> None:
 
 
 def test_connection_refused(tiny_jpeg: bytes) -> None:
-    server = ThreadingHTTPServer(("127.0.0.1", 0), BaseHTTPRequestHandler)
-    port = server.server_address[1]
-    server.server_close()  # nobody listens there now
+    port = free_port()  # nobody listens there now
     with pytest.raises(BackendError) as info:
         make_backend(f"ollama://127.0.0.1:{port}").ask(tiny_jpeg, MESSAGES, {}, 2.0)
     assert info.value.code == "connect"
