@@ -1,6 +1,6 @@
-"""Shared test helpers: waiting on a condition, free loopback ports, a pair of buses, tiny JPEGs, and scene
-builders (a straight road, cars on it, a :class:`SceneState`, a scorer context), a tiny trained
-diffusion checkpoint.
+"""Shared test helpers: waiting on a condition, free loopback ports, a pair of buses, tiny
+JPEGs, scene builders (a straight road, cars on it, a :class:`SceneState`, a scorer context)
+and a tiny trained diffusion checkpoint.
 
 Plain functions are imported (``from tests.conftest import wait_until``); fixtures are found by
 pytest. Helpers about processes (starting, signalling, cleaning up) are in ``tests/procs.py``.
