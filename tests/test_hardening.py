@@ -553,22 +553,24 @@ def _calls(tree: ast.AST) -> Iterator[tuple[str, str, ast.Call]]:
 
 
 def test_launcher_never_uses_a_shell() -> None:
-    up = REPO / "services" / "launch" / "up.py"
-    tree = ast.parse(up.read_text(), str(up))
+    launch = REPO / "services" / "launch"
     popens = []
-    for module, name, call in _calls(tree):
-        assert (module, name) not in SHELL_CALLS, f"{up}:{call.lineno}: {module}.{name} runs a shell"
-        if module == "subprocess" and name in SUBPROCESS_CALLS:
-            popens.append(call)
-            for kw in call.keywords:
-                if kw.arg == "shell":
-                    assert isinstance(kw.value, ast.Constant) and kw.value.value is False, \
-                        f"{up}:{call.lineno}: shell={ast.unparse(kw.value)}"
-                assert kw.arg is not None, f"{up}:{call.lineno}: **kwargs could carry shell=True"
-            argv = call.args[0] if call.args else next(k.value for k in call.keywords if k.arg == "args")
-            assert not isinstance(argv, (ast.Constant, ast.JoinedStr, ast.BinOp)), \
-                f"{up}:{call.lineno}: argv is a string: {ast.unparse(argv)}"
+    for path in (launch / "up.py", launch / "processes.py"):  # the launcher and its child processes
+        for module, name, call in _calls(ast.parse(path.read_text(), str(path))):
+            assert (module, name) not in SHELL_CALLS, f"{path}:{call.lineno}: {module}.{name} runs a shell"
+            if module == "subprocess" and name in SUBPROCESS_CALLS:
+                popens.append(call)
+                for kw in call.keywords:
+                    if kw.arg == "shell":
+                        assert isinstance(kw.value, ast.Constant) and kw.value.value is False, \
+                            f"{path}:{call.lineno}: shell={ast.unparse(kw.value)}"
+                    assert kw.arg is not None, f"{path}:{call.lineno}: **kwargs could carry shell=True"
+                argv = call.args[0] if call.args else next(k.value for k in call.keywords if k.arg == "args")
+                assert not isinstance(argv, (ast.Constant, ast.JoinedStr, ast.BinOp)), \
+                    f"{path}:{call.lineno}: argv is a string: {ast.unparse(argv)}"
     assert popens, "the launcher starts its children with subprocess"
+    up = launch / "up.py"
+    tree = ast.parse(up.read_text(), str(up))
     # the argv handed to Popen is built as a list, never a string
     builders = [n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef) and n.name == "_service_argv"]
     assert builders
