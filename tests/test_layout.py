@@ -2,7 +2,7 @@
 
 * No service imports another: a module of ``services/{sim,planner,style,viz}`` imports only
   its own package, ``services.common`` and libraries — never another of the four, nor the
-  offline tools (``eval``, ``bench``), nor the launcher (``launch``), which may import them all.
+  offline tools (``eval``, ``bench``, ``report``), nor the launcher (``launch``), which may import them all.
 * ``services.common`` imports no other ``services`` package.
 * Only ``service.py`` files and the bus modules of ``common`` know zenoh (and the bus
   benchmark, whose baseline is plain zenoh with no project code on the path).
@@ -22,7 +22,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SERVICES = ROOT / "services"
 SERVICE_PACKAGES = ("sim", "planner", "style", "viz")
-TOOL_PACKAGES = ("eval", "bench", "launch")
+TOOL_PACKAGES = ("eval", "bench", "launch", "report")
 MAX_LINES = 600
 #: the modules of services/common that know zenoh (the transport lives behind them); the
 #: codec (services/common/bus/codec.py) and the process lifecycle do not
