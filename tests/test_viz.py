@@ -156,6 +156,19 @@ def test_recorder_needs_a_sink() -> None:
         Recorder.open()
 
 
+@pytest.mark.parametrize("module", ["services.viz.recording", "services.viz.blueprint"])
+def test_rerun_allocator_purges_freed_memory_at_once(module: str) -> None:
+    """mimalloc (rerun's allocator) reads its purge delay when rerun loads: whichever viz module
+    loads rerun first, the delay is already 0 (freed pages go back to the OS at once)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MIMALLOC_")}
+    env["MIMALLOC_VERBOSE"] = "1"  # mimalloc prints its options when it starts
+    code = f"import {module}, rerun; rerun.RecordingStream('t').log('x', rerun.Scalars(1.0))"
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "option 'purge_delay': 0 " in out.stderr, out.stderr[-2000:]
+
+
 # --------------------------------------------------------------------------- recorder
 def test_a_recording_to_a_file_is_written_in_few_large_chunks(tmp_path: Path) -> None:
     """rerun 0.41 keeps an index entry per chunk written for as long as the stream lives: with
