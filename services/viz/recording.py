@@ -49,11 +49,11 @@ DEFAULT_SEGMENT_MB = 0.0
 #: entry for every chunk it has written (for the .rrd footer) as long as it lives; with its
 #: default batching (a chunk per entity every 200 ms, and at every explicit flush) that index
 #: grew the viz by ~3 MB a minute. Chunks cut at most every BATCH_FLUSH_S (or BATCH_FLUSH_BYTES)
-#: keep it small (~0.25 kB for a one-component chunk; ~33 chunks a batch, ~2,000 in 10 minutes; a file sink
-#: with ``write_footer=False`` would keep none, but its .rrd has no index): a recording is then
-#: written every BATCH_FLUSH_S. The rows of a batch (~1 kB each) are freed once it is cut; that
-#: they also leave the process is the purge delay set in :mod:`services.viz`. With a live viewer
-#: the default batching stays (data shows as it comes).
+#: keep it small (~0.25 kB for a one-component chunk; ~33 chunks a batch, ~2,000 in 10
+#: minutes; a file sink with ``write_footer=False`` would keep none, but its .rrd has no
+#: index): a recording is then written every BATCH_FLUSH_S. The rows of a batch (~1 kB each)
+#: are freed once it is cut; that they also leave the process is the purge delay set in
+#: :mod:`services.viz`. With a live viewer the default batching stays (data shows as it comes).
 BATCH_FLUSH_S = 10.0
 BATCH_FLUSH_BYTES = 16 * 2**20
 #: How often the viz service flushes (and may rotate): file only, or with a live viewer.
