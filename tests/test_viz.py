@@ -157,6 +157,7 @@ def test_recorder_needs_a_sink() -> None:
 
 
 @pytest.mark.parametrize("module", ["services.viz.recording", "services.viz.blueprint"])
+@pytest.mark.slow  # a child interpreter per module
 def test_rerun_allocator_purges_freed_memory_at_once(module: str) -> None:
     """mimalloc (rerun's allocator) reads its purge delay when rerun loads: whichever viz module
     loads rerun first, the delay is already 0 (freed pages go back to the OS at once)."""
