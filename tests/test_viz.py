@@ -171,24 +171,37 @@ def test_rerun_allocator_purges_freed_memory_at_once(module: str) -> None:
 
 
 # --------------------------------------------------------------------------- recorder
-def test_a_recording_to_a_file_is_written_in_few_large_chunks(tmp_path: Path) -> None:
+def test_a_recording_to_a_file_is_written_in_few_bounded_chunks(tmp_path: Path) -> None:
     """rerun 0.41 keeps an index entry per chunk written for as long as the stream lives: with
     its default batching (a chunk per entity every 200 ms) the viz grew ~3 MB a minute. To a
-    file, chunks are cut every BATCH_FLUSH_S at most: 2 s of logging is one chunk per entity."""
+    file, chunks are cut every BATCH_FLUSH_S at most, so 2 s of logging at ~50 steps/s is one
+    chunk per entity; and a batch holds at most BATCH_FLUSH_ROWS rows of an entity (~1 kB a
+    row while it waits), however fast the steps come: a burst is cut into full chunks."""
     path = tmp_path / "rec.rrd"
     with Recorder.open(save_path=path) as recorder:
         assert recorder.flush_every_s == rec.BATCH_FLUSH_S >= 10.0
         t_end = time.monotonic() + 2.0
         step = 0
-        while time.monotonic() < t_end:
+        while time.monotonic() < t_end and step < rec.BATCH_FLUSH_ROWS - 10:
             scene = make_scene(step % 300, n_agents=8)
             recorder.log_scene(scene)
             recorder.log_plan(make_plan(step % 300), Pose2D.of_scene(scene))
             step += 1
             time.sleep(0.01)
     chunks = collections.Counter(c.entity_path for c in RrdReader(path).stream() if not c.is_static)
-    assert step > 50 and len(chunks) >= 10 and max(chunks.values()) <= 2, chunks
+    assert step > 50 and len(chunks) >= 10 and max(chunks.values()) == 1, chunks
     assert segment_files(path) == [path]  # one file: rotation is off by default
+
+    burst = tmp_path / "burst.rrd"
+    n_steps = 3 * rec.BATCH_FLUSH_ROWS + 10
+    with Recorder.open(save_path=burst) as recorder:
+        for step in range(n_steps):  # as fast as it goes: well under BATCH_FLUSH_S
+            recorder.log_scene(make_scene(step, n_agents=8))
+    rows = collections.defaultdict(list)
+    for chunk in RrdReader(burst).stream():
+        if not chunk.is_static:
+            rows[chunk.entity_path].append(chunk.num_rows)
+    assert rows["/" + bp.SPEED] == [rec.BATCH_FLUSH_ROWS] * 3 + [10], rows
 
 
 def test_recorder_rolls_over_to_segments_of_one_recording(tmp_path: Path) -> None:

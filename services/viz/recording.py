@@ -48,13 +48,16 @@ DEFAULT_SEGMENT_MB = 0.0
 #: Chunk batching of a recording written to a file only. rerun 0.41's stream keeps an index
 #: entry for every chunk it has written (for the .rrd footer) as long as it lives; with its
 #: default batching (a chunk per entity every 200 ms, and at every explicit flush) that index
-#: grew the viz by ~3 MB a minute. Chunks cut at most every BATCH_FLUSH_S (or BATCH_FLUSH_BYTES)
-#: keep it small (~0.25 kB for a one-component chunk; ~33 chunks a batch, ~2,000 in 10
-#: minutes; a file sink with ``write_footer=False`` would keep none, but its .rrd has no
-#: index): a recording is then written every BATCH_FLUSH_S. The rows of a batch (~1 kB each)
-#: are freed once it is cut; that they also leave the process is the purge delay set in
+#: grew the viz by ~3 MB a minute. Chunks cut at most every BATCH_FLUSH_S keep it small
+#: (~0.25 kB for a one-component chunk; ~33 chunks a batch; a file sink with
+#: ``write_footer=False`` would keep none, but its .rrd has no index): a recording is then
+#: written every BATCH_FLUSH_S. A row waiting in a batch costs ~1 kB, so a batch is also cut
+#: at BATCH_FLUSH_ROWS rows of an entity (10 s of the sim's 10 Hz): by time alone a lockstep
+#: run at 30 steps/s held 300 rows an entity, and a burst of 2,000 steps (queues drained after
+#: a stall) held 215 MB. That freed rows also leave the process is the purge delay set in
 #: :mod:`services.viz`. With a live viewer the default batching stays (data shows as it comes).
 BATCH_FLUSH_S = 10.0
+BATCH_FLUSH_ROWS = 100
 BATCH_FLUSH_BYTES = 16 * 2**20
 #: How often the viz service flushes (and may rotate): file only, or with a live viewer.
 FILE_FLUSH_EVERY_S = BATCH_FLUSH_S
@@ -165,10 +168,10 @@ class Recorder:
         """A stream of this recording (same id: the viewer joins the segments) to ``path`` and
         the viewer, if any."""
         batcher = None
-        if self._connect_url is None:  # file only: few, large chunks (see BATCH_FLUSH_S)
+        if self._connect_url is None:  # file only: few, bounded chunks (see BATCH_FLUSH_S)
             batcher = rr.ChunkBatcherConfig(
                 flush_tick=datetime.timedelta(seconds=BATCH_FLUSH_S), flush_num_bytes=BATCH_FLUSH_BYTES,
-                flush_num_rows=2**20,
+                flush_num_rows=BATCH_FLUSH_ROWS,
             )
         stream = rr.RecordingStream(APPLICATION_ID, recording_id=self._recording_id or uuid.uuid4(),
                                     batcher_config=batcher)
