@@ -28,6 +28,17 @@ def test_backs_off_from_a_reversing_car_at_its_speed():
     assert -fast[-1, 0] / 3.0 == pytest.approx(backoff.MAX_SPEED_MPS)
 
 
+def test_a_creeping_ego_stops_and_backs_off_too():
+    # the car ahead rolls back at 1 m/s, 1.7 m away, while the ego still creeps forwards at 1.5 m/s:
+    # waiting for standstill leaves no room to back off in
+    cars = [agent(1, 6.7, speed_mps=-1.0)]
+    plan = backoff.back_off_plan(scene(cars, ego_speed=1.5))
+    assert plan is not None and np.all(plan[:, 0] < 0.0)
+    control = track(plan, 1.5, reverse=True)
+    assert control.accel_mps2 < -2.0  # brakes to a stop first
+    assert backoff.back_off_plan(scene(cars, ego_speed=backoff.STOPPED_MPS + 0.5)) is None
+
+
 @pytest.mark.parametrize("case", ["moving ego", "car not reversing", "car far", "car in the next lane", "no car"])
 def test_no_back_off_without_a_car_reversing_into_the_stopped_ego(case):
     agents, ego_speed = [agent(1, 7.0, speed_mps=-1.0)], 0.0

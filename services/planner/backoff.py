@@ -8,7 +8,7 @@ brakes the car below standstill), so the ego stood still and was hit
 (highway-5-3.0 seed 1001, docs/design/scorer.md, "Back-off").
 
 :func:`back_off_plan` is a reflex next to the scorer's choice (``PlanningCycle``). The ego must be
-(nearly) stopped and the car ahead in its lane must come backwards, closer than
+slow (``STOPPED_MPS``) and the car ahead in its lane must come backwards, closer than
 ``TRIGGER_GAP_M`` bumper to bumper. The ego then backs straight off at that car's speed (faster
 when the gap is already short), up to ``MAX_SPEED_MPS``, or at a share of it (``SPEED_SHARES``):
 the fastest at which every agent behind in the ego's path, predicted to follow the ego by IDM as
@@ -25,8 +25,13 @@ from services.common import geometry as geo
 from services.common.messages import SceneState
 from services.planner import mobil
 
-#: The ego counts as stopped at or below this speed (m/s; it is negative while backing off).
-STOPPED_MPS = 0.5
+#: The reflex engages at or below this ego speed (m/s; it is negative while backing off). Not only
+#: at standstill: the scorer predicts a car reported with negative speed standing still, so an ego
+#: still creeping towards one that rolls back eases to a stop on a gentle braking member and the gap
+#: closes from both sides. At 0.5 m/s the reflex came 0.1 m before the contact (highway-5-3.0 seed
+#: 1001 with the style stream, 1.5 m/s at 1.7 m); from 2 m/s the back-off plan stops the car in under
+#: a second and rolls it back.
+STOPPED_MPS = 2.0
 #: The car ahead counts as reversing when it comes towards the ego faster than this (m/s).
 REVERSING_MPS = 0.2
 #: Back off only when the reversing car is closer than this, bumper to bumper (m): IDM's jam gap.
