@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 import pytest
 from rerun.chunk import RrdReader
+from rerun_bindings import check_for_rrd_footer
 
 from services.common import bus as busmod
 from services.common.bus import open_session
@@ -172,11 +173,11 @@ def test_rerun_allocator_purges_freed_memory_at_once(module: str) -> None:
 
 # --------------------------------------------------------------------------- recorder
 def test_a_recording_to_a_file_is_written_in_few_bounded_chunks(tmp_path: Path) -> None:
-    """rerun 0.41 keeps an index entry per chunk written for as long as the stream lives: with
-    its default batching (a chunk per entity every 200 ms) the viz grew ~3 MB a minute. To a
-    file, chunks are cut every BATCH_FLUSH_S at most, so 2 s of logging at ~50 steps/s is one
-    chunk per entity; and a batch holds at most BATCH_FLUSH_ROWS rows of an entity (~1 kB a
-    row while it waits), however fast the steps come: a burst is cut into full chunks."""
+    """To a file, chunks are cut every BATCH_FLUSH_S at most, so 2 s of logging at ~50 steps/s
+    is one chunk per entity; and a batch holds at most BATCH_FLUSH_ROWS rows of an entity (~1 kB
+    a row while it waits), however fast the steps come: a burst is cut into full chunks. The
+    file has no index (rerun 0.41 would keep ~2.2 kB a chunk in memory for it until the end),
+    and reads all the same."""
     path = tmp_path / "rec.rrd"
     with Recorder.open(save_path=path) as recorder:
         assert recorder.flush_every_s == rec.BATCH_FLUSH_S >= 10.0
@@ -191,6 +192,11 @@ def test_a_recording_to_a_file_is_written_in_few_bounded_chunks(tmp_path: Path) 
     chunks = collections.Counter(c.entity_path for c in RrdReader(path).stream() if not c.is_static)
     assert step > 50 and len(chunks) >= 10 and max(chunks.values()) == 1, chunks
     assert segment_files(path) == [path]  # one file: rotation is off by default
+    assert not check_for_rrd_footer(path)
+    indexed = tmp_path / "indexed.rrd"
+    with Recorder.open(save_path=indexed, index=True) as recorder:  # comdrive viz --index
+        recorder.log_scene(make_scene(0))
+    assert check_for_rrd_footer(indexed)
 
     burst = tmp_path / "burst.rrd"
     n_steps = 3 * rec.BATCH_FLUSH_ROWS + 10

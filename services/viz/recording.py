@@ -42,20 +42,29 @@ DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
 
 #: Default size of one recording segment file (see :meth:`Recorder.maybe_rotate`); 0: the
 #: whole run in one file (no rotation: each new stream keeps ~2-3 MB that rerun 0.41 never
-#: gives back, and with the batching below one stream no longer grows).
+#: gives back, and without the file's index (WRITE_FOOTER) one stream no longer grows).
 DEFAULT_SEGMENT_MB = 0.0
 
-#: Chunk batching of a recording written to a file only. rerun 0.41's stream keeps an index
-#: entry for every chunk it has written (for the .rrd footer) as long as it lives; with its
-#: default batching (a chunk per entity every 200 ms, and at every explicit flush) that index
-#: grew the viz by ~3 MB a minute. Chunks cut at most every BATCH_FLUSH_S keep it small
-#: (~0.25 kB for a one-component chunk; ~33 chunks a batch; a file sink with
-#: ``write_footer=False`` would keep none, but its .rrd has no index): a recording is then
-#: written every BATCH_FLUSH_S. A row waiting in a batch costs ~1 kB, so a batch is also cut
-#: at BATCH_FLUSH_ROWS rows of an entity (10 s of the sim's 10 Hz): by time alone a lockstep
-#: run at 30 steps/s held 300 rows an entity, and a burst of 2,000 steps (queues drained after
-#: a stall) held 215 MB. That freed rows also leave the process is the purge delay set in
-#: :mod:`services.viz`. With a live viewer the default batching stays (data shows as it comes).
+#: Whether a recording file ends with rerun's index of its chunks (the .rrd footer; ``comdrive
+#: viz --index`` asks for it). rerun 0.41
+#: builds that index in memory as it writes and keeps it until the file is closed: ~2.2 kB for
+#: each of the viz's chunks, 4,944 chunks (~11 MB, the viz's whole growth) in a 10-minute
+#: lockstep soak of 15,000 steps, and more the longer the run (upstream: rerun-io/rerun#12623).
+#: Without it the file is a valid .rrd that rerun reads from start to end, the way a file still
+#: being written is read; ``rerun rrd optimize FILE.rrd > OUT.rrd`` adds the index afterwards.
+#: rerun logs one warning (to stderr) for each file opened so, and its readers call such a file
+#: legacy (``RrdReader.stream()`` reads it, ``store()`` does not).
+WRITE_FOOTER = False
+
+#: Chunk batching of a recording written to a file only: chunks cut at most every
+#: BATCH_FLUSH_S, or once an entity has BATCH_FLUSH_ROWS rows waiting (10 s of the sim's 10
+#: Hz). Few large chunks make a smaller file that reads faster than rerun's default batching (a
+#: chunk per entity every 200 ms, and at every explicit flush); a recording is then written
+#: every BATCH_FLUSH_S. A row waiting in a batch costs ~1 kB, hence the row cap: by time alone
+#: a lockstep run at 30 steps/s held 300 rows an entity, and a burst of 2,000 steps (queues
+#: drained after a stall) held 215 MB, kept after the flush; capped, the same burst costs 2 MB.
+#: That freed rows also leave the process is the purge delay set in :mod:`services.viz`. With a
+#: live viewer the default batching stays (data shows as it comes).
 BATCH_FLUSH_S = 10.0
 BATCH_FLUSH_ROWS = 100
 BATCH_FLUSH_BYTES = 16 * 2**20
@@ -94,13 +103,13 @@ class Recorder:
 
     Create with :meth:`open` (sinks chosen there) or wrap a stream you configured yourself.
     Not thread-safe: call it from one thread. Call :meth:`close` at the end; it flushes and
-    finalises the file (an .rrd without its footer is still readable but slow to index).
+    ends the file (an .rrd cut short, e.g. by SIGKILL, still reads up to its last flush).
     """
 
     def __init__(self, stream: rr.RecordingStream, save_path: Path | None = None, *,
                  segment_bytes: int | None = None, connect_url: str | None = None,
                  blueprint: rrb.Blueprint | None = None, recording_name: str | None = None,
-                 recording_id: str | None = None) -> None:
+                 recording_id: str | None = None, index: bool = WRITE_FOOTER) -> None:
         self.stream = stream
         self.save_path = save_path
         self.segment_paths: list[Path] = [save_path] if save_path is not None else []
@@ -109,6 +118,7 @@ class Recorder:
         self._blueprint = blueprint
         self._recording_name = recording_name
         self._recording_id = recording_id
+        self._index = index
         self.counts: dict[str, int] = {
             "scene": 0, "plan": 0, "plan_unplaced": 0, "camera": 0, "decision": 0, "episode": 0,
         }
@@ -130,6 +140,7 @@ class Recorder:
         recording_name: str | None = None,
         blueprint: rrb.Blueprint | None = None,
         segment_mb: float | None = DEFAULT_SEGMENT_MB,
+        index: bool = WRITE_FOOTER,
     ) -> Recorder:
         """A recorder streaming to any of: an .rrd file, a running viewer, a spawned viewer.
 
@@ -137,6 +148,8 @@ class Recorder:
         ``spawn``: start a ``rerun`` viewer on ``viewer_port`` and stream to it.
         ``segment_mb``: once the file holds this much, the recording goes on in the next segment
         (:meth:`maybe_rotate`); ``None`` or 0: one file however long the run.
+        ``index``: end each file with rerun's chunk index (memory grows with it, see
+        :data:`WRITE_FOOTER`).
         Raises :class:`RecorderError` (one line) when no sink is given or one fails.
         """
         if save_path is None and connect_url is None and not spawn:
@@ -159,7 +172,7 @@ class Recorder:
         recorder = cls(
             None, path, segment_bytes=int(segment_mb * 1e6) if segment_mb else None,  # type: ignore[arg-type]
             connect_url=connect_url, blueprint=blueprint, recording_name=recording_name,
-            recording_id=recording_id,
+            recording_id=recording_id, index=index,
         )
         recorder.stream = recorder._new_stream(path)
         return recorder
@@ -178,7 +191,7 @@ class Recorder:
         sinks: list[object] = []
         try:
             if path is not None:
-                sinks.append(rr.FileSink(str(path)))
+                sinks.append(rr.FileSink(str(path), write_footer=self._index))
             if self._connect_url is not None:
                 sinks.append(rr.GrpcSink(self._connect_url))
             stream.set_sinks(*sinks, default_blueprint=self._blueprint or default_blueprint())
@@ -193,8 +206,9 @@ class Recorder:
     def maybe_rotate(self) -> bool:
         """Go on in a new segment file once the current one holds ``segment_bytes``.
 
-        For file size only: memory is held flat by the chunk batching (BATCH_FLUSH_S), and each
-        new stream costs ~2-3 MB that rerun 0.41 keeps. Segments are ``recording.rrd``, ``recording.1.rrd``, … with one recording id,
+        For file size only: memory is held flat by the batching (BATCH_FLUSH_ROWS) and the file
+        without an index (WRITE_FOOTER), and each new stream costs ~2-3 MB that rerun 0.41
+        keeps. Segments are ``recording.rrd``, ``recording.1.rrd``, … with one recording id,
         so ``rerun runs/<dir>/recording*.rrd`` shows them as one recording.
         """
         if not self.segment_bytes or not self.segment_paths or self._closed:
@@ -378,7 +392,7 @@ class Recorder:
             log.warning("flushing the recording: %s", " ".join(str(err).split()))
 
     def close(self) -> None:
-        """Flush and close every sink (finalises the .rrd file). Idempotent."""
+        """Flush and close every sink (ends the .rrd file). Idempotent."""
         if self._closed:
             return
         self._closed = True

@@ -202,6 +202,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="go on in FILE.1.rrd, FILE.2.rrd, … once a file holds this much "
                             "(one recording id: `rerun FILE*.rrd` shows one recording; "
                             "0: a single file; default %(default)s)")
+    group.add_argument("--index", action="store_true",
+                       help="end the file with rerun's chunk index (opens faster; the viz's "
+                            "memory then grows ~2.2 kB a chunk, ~1 MB a minute in lockstep, "
+                            "for the whole run; default: no index, `rerun rrd optimize` adds one)")
     group.add_argument("--exit-on-episode-end", action="store_true",
                        help="stop after the sim's end-of-episode summary")
     cpu.add_arguments(parser)
@@ -221,7 +225,7 @@ def open_recorder(args: argparse.Namespace) -> Recorder:
         return Recorder.open(
             save_path=save_path, connect_url=args.connect, spawn=args.spawn,
             recording_name=f"comdrive {args.vehicle} {time.strftime('%Y-%m-%d %H:%M:%S')}",
-            segment_mb=args.segment_mb,
+            segment_mb=args.segment_mb, index=args.index,
         )
     except RecorderError as err:
         raise SystemExit(f"comdrive viz: {err}") from None
