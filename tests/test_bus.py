@@ -445,8 +445,10 @@ CHILD = textwrap.dedent("""
     print("ready", flush=True)
     if mode in ("stdin", "noclose"):
         sys.stdin.read()
-    else:
-        stop.wait(30)
+    else:  # polled, as the services' main loops wait (0.05-0.1 s at a time)
+        for _ in range(150):
+            if stop.wait(0.2):
+                break
     if mode != "noclose":  # noclose: the atexit safety net must close it
         bus.close()
     print("closed", flush=True)
