@@ -159,6 +159,9 @@ class CollisionCheck:
     edge_hit: np.ndarray  # (N, T) waypoint centre within EDGE_MARGIN_M of the outer road edge
     reverse: np.ndarray  # (N, T) the plan has turned back on itself by this waypoint (see below)
     tight_turn: np.ndarray  # (N, T) a waypoint inside the turning circle has been reached (see below)
+    #: The ego's heading (N, T), unit heading (N, T, 2) and speed (N, T) at each waypoint (:func:`_ego_poses`),
+    #: for the scorer's other terms.
+    poses: tuple[np.ndarray, np.ndarray, np.ndarray]
 
     @property
     def violations(self) -> np.ndarray:
@@ -251,8 +254,8 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S,
     contact = np.zeros((n, t), dtype=bool)
     offroad = np.zeros((n, t), dtype=bool)
     edge_hit = np.zeros((n, t), dtype=bool)
+    poses = _ego_poses(*segments, dt_s)
     if ctx.agents_future.shape[0]:
-        poses = _ego_poses(*segments, dt_s)
         lane_heading = None
         if ctx.lanes:
             lane_heading = lane_headings(points, ctx.reference,
@@ -271,4 +274,5 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S,
         near_shared_edge = (dist <= EDGE_MARGIN_M).sum(axis=0) >= 2
         edge_hit = ~offroad & ~deep_inside & ~near_shared_edge
     return CollisionCheck(margin_hit=margin_hit, contact=contact, offroad=offroad, edge_hit=edge_hit,
-                          reverse=_reversing(*segments), tight_turn=inside_turning_circle(points))
+                          reverse=_reversing(*segments), tight_turn=inside_turning_circle(points),
+                          poses=poses)

@@ -48,9 +48,7 @@ from services.planner.collision import (
     DT_S,
     MARGIN_TIERS,
     CollisionCheck,
-    _ego_poses,
     _margin_hits,
-    _segments,
     collision_check,
     lane_headings,
 )
@@ -364,7 +362,7 @@ def score(
     }
     v_target = 0.0
     if style is not None:
-        styled, v_target = style_terms(points, ctx, style, coll, dt_s)
+        styled, v_target = style_terms(points, ctx, style, coll, dt_s, check.poses)
         costs.update(styled)
     total = sum(w[WEIGHT_OF[name]] * value for name, value in costs.items())
     free = coll == 0
@@ -392,16 +390,18 @@ def score(
 
 
 def style_terms(points: np.ndarray, ctx: ScoringContext, style: str, hard: np.ndarray,
-                dt_s: float = DT_S) -> tuple[dict[str, np.ndarray], float]:
+                dt_s: float, poses: tuple[np.ndarray, np.ndarray, np.ndarray]
+                ) -> tuple[dict[str, np.ndarray], float]:
     """The terms a style in force replaces (``style_costs``), and its target speed (m/s): C_speed
     and C_dis against that target, C_lon from the measured state, and C_coll = the hard rule
-    ``hard`` (N,) ∈ {0, 1} or, for a collision-free candidate, ``RISK_SHARE`` × its graded risk."""
+    ``hard`` (N,) ∈ {0, 1} or, for a collision-free candidate, ``RISK_SHARE`` × its graded risk.
+    ``poses``: the ego's poses along the candidates (``CollisionCheck.poses``)."""
     if style not in ("aggressive", "conservative"):
         raise ValueError(f"unknown style {style!r} (valid: aggressive, conservative, None)")
     lead = sc.leader_speed(ctx.agents_pos, ctx.agents_vel)
     v_target = sc.target_speed(style, ctx.speed_min_mps, ctx.speed_max_mps, lead)
     horizon_s = dt_s * points.shape[1]
-    _, unit, speed = _ego_poses(*_segments(points), dt_s)
+    _, unit, speed = poses
     risk = sc.c_risk(points, unit, speed, ctx.agents_future, ctx.agents_length, ctx.ego_length_m,
                      sc.RISK_TIME_GAP_S[style], dt_s)
     return {
@@ -427,7 +427,7 @@ def _narrower_margin(points: np.ndarray, ctx: ScoringContext, dt_s: float, sl: t
         return selected, 0  # no agents: every margin gives the same verdict
     index = np.flatnonzero(own)
     pts = points[own]
-    poses = _ego_poses(*_segments(pts), dt_s)
+    poses = tuple(p[own] for p in check.poses)
     lane_heading = lane_headings(pts, ctx.reference, sl[0][own][:, 1:]) if ctx.lanes else None
     other = (check.contact | check.offroad | check.edge_hit | check.reverse | check.tight_turn)[own]  # (O, T)
     for tier, margin in enumerate(MARGIN_TIERS[1:], start=1):
