@@ -101,7 +101,7 @@ def jpeg_claiming(jpeg: bytes, width: int, height: int) -> bytes:
 def straight_lanes(n: int = 3, width_m: float = 4.0, x0_m: float = 0.0, x1_m: float = 500.0,
                    prefix: str = "0>1#", speed_limit_mps: float = 30.0) -> list[LaneGeometry]:
     """``n`` straight lanes along +x, lane ``i`` centred at y = i * ``width_m``, ids ``prefix + i``."""
-    return [LaneGeometry(id=f"{prefix}{i}", centerline=[(x0_m, i * width_m), (x1_m, i * width_m)],
+    return [LaneGeometry.from_points(id=f"{prefix}{i}", points=[(x0_m, i * width_m), (x1_m, i * width_m)],
                          width_m=width_m, speed_limit_mps=speed_limit_mps)
             for i in range(n)]
 

@@ -3,6 +3,7 @@ that the hop's decode relies on."""
 
 import math
 
+import msgspec
 import pytest
 
 from services.bench.bus import hop_latency
@@ -15,13 +16,26 @@ def test_a_non_finite_lane_point_is_rejected_wherever_it_is(bad, where):
     points = [(float(i), 0.5 * i) for i in range(41)]
     points[where] = (points[where][0], bad)
     with pytest.raises(ValueError, match="must be finite"):
-        LaneGeometry(id="a>b#0", centerline=points, width_m=4.0, speed_limit_mps=30.0)
+        LaneGeometry.from_points(id="a>b#0", points=points, width_m=4.0, speed_limit_mps=30.0)
 
 
 def test_finite_lane_points_whose_sum_overflows_are_still_accepted():
-    lane = LaneGeometry(id="a>b#0", centerline=[(1e308, 1e308), (1e308, 1e308)], width_m=4.0,
-                        speed_limit_mps=30.0)
-    assert lane.centerline[1] == (1e308, 1e308)
+    lane = LaneGeometry.from_points(id="a>b#0", points=[(1e308, 1e308), (1e308, 1e308)], width_m=4.0,
+                                    speed_limit_mps=30.0)
+    assert lane.centerline[1].tolist() == [1e308, 1e308]
+
+
+def test_a_packed_centreline_survives_the_wire_bit_for_bit_and_bad_packing_is_rejected():
+    points = [(0.1 * i, -3.7 + 1e-9 * i) for i in range(42)]
+    lane = LaneGeometry.from_points(id="a>b#0", points=points, width_m=4.0, speed_limit_mps=30.0)
+    back = msgspec.msgpack.decode(msgspec.msgpack.encode(lane), type=LaneGeometry)
+    assert back.centerline.tolist() == [list(p) for p in points]
+    assert not back.centerline.flags.writeable
+    for packed, why in [(lane.centerline_xy[:-8], "whole number"), (lane.centerline_xy[:16], ">= 2 points")]:
+        with pytest.raises(msgspec.ValidationError, match=why):
+            msgspec.msgpack.decode(msgspec.msgpack.encode(["a", packed, 4.0, 30.0]), type=LaneGeometry)
+    with pytest.raises(ValueError, match=r"\(M, 2\)"):
+        LaneGeometry.from_points(id="a", points=[0.0, 1.0, 2.0], width_m=4.0, speed_limit_mps=30.0)
 
 
 @pytest.mark.slow

@@ -57,7 +57,7 @@ def scene(step: int = 3) -> SceneState:
         ego=EgoState(x_m=1.0, y_m=4.0, heading_rad=0.01, speed_mps=25.0),
         agents=[AgentState(id=2, x_m=30.0, y_m=4.0, heading_rad=0.0, speed_mps=22.0,
                            vx_mps=22.0, vy_mps=0.0)],
-        lanes=[LaneGeometry(id="0>1#1", centerline=[(0.0, 4.0), (100.0, 4.0)],
+        lanes=[LaneGeometry.from_points(id="0>1#1", points=[(0.0, 4.0), (100.0, 4.0)],
                             width_m=4.0, speed_limit_mps=30.0)],
         ego_lane=0, target_x_m=200.0, target_y_m=4.0, speed_min_mps=20.0, speed_max_mps=30.0,
     )
@@ -270,9 +270,12 @@ def test_malformed_payloads_dropped_and_counted(pair: tuple[Bus, Bus]) -> None:
         (control_payload, tag, "invalid"),          # another type's payload under our tag
         (nan_scene, tag, "invalid"),                # NaN
         (msgspec.msgpack.encode([1, 2, 3]), tag, "invalid"),
+        (b"", tag, "malformed"),                    # an empty PUT is not taken for a DELETE
     ]
     for payload, enc, _ in bad:
         a.put_raw(key, payload, enc)
+    a._session.delete(key)
+    bad.append((b"", "", "delete"))
     pub.put(scene(step=11))
     assert sub.get(timeout_s=5.0) == scene(step=11)  # valid messages still arrive
     expected: dict[str, int] = {}
@@ -319,7 +322,7 @@ def test_fuzz_never_raises_and_counts_everything(pair: tuple[Bus, Bus]) -> None:
     rng = random.Random(1234)
     tag = busmod.encoding_tag(SceneState)
     seeds = [msgspec.msgpack.encode(scene(step=s)) for s in range(5)]
-    tags = [tag, tag, tag, "application/msgpack;SceneState/v2", "application/msgpack;Control/v1",
+    tags = [tag, tag, tag, "application/msgpack;SceneState/v99", "application/msgpack;Control/v0",
             "text/plain", "", "application/msgpack;", "zenoh/bytes"]
 
     def mutate(data: bytes) -> bytes:

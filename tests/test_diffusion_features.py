@@ -89,7 +89,7 @@ def test_lane_context_and_target():
 
 def test_centerline_extrapolates_past_the_polyline_end():
     s = scene()
-    short = [LaneGeometry(id=l.id, centerline=[(0.0, l.centerline[0][1]), (120.0, l.centerline[0][1])],
+    short = [LaneGeometry.from_points(id=l.id, points=[(0.0, l.centerline[0][1]), (120.0, l.centerline[0][1])],
                           width_m=W, speed_limit_mps=30.0) for l in s.lanes]
     f = featurize(SceneState(**{**{k: getattr(s, k) for k in s.__struct_fields__}, "lanes": short}))
     np.testing.assert_allclose(f["lane_centerline"][:, 0], FeatureSpec().lane_lookahead_m, atol=1e-4)

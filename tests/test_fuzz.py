@@ -35,7 +35,7 @@ import pytest
 from services.common import bus as busmod
 from services.common import weights as W
 from services.common.bus import Bus
-from services.common.messages import AgentState, Control, EgoState, LaneGeometry, SceneState
+from services.common.messages import SCHEMA_VERSION, AgentState, Control, EgoState, LaneGeometry, SceneState
 from services.common.weights import Adjustment
 from services.common.wire import (
     MAX_IMAGE_BYTES,
@@ -539,7 +539,7 @@ def scene(mark: int) -> SceneState:
                      yaw_rate_radps=0.01, steering_rad=0.02),
         agents=[AgentState(id=2, x_m=30.0, y_m=4.0, heading_rad=0.0, speed_mps=22.0,
                            vx_mps=22.0, vy_mps=0.5)],
-        lanes=[LaneGeometry(id="0>1#1", centerline=[(0.0, 4.0), (100.0, 4.0)],
+        lanes=[LaneGeometry.from_points(id="0>1#1", points=[(0.0, 4.0), (100.0, 4.0)],
                             width_m=4.0, speed_limit_mps=30.0)],
         ego_lane=0, target_x_m=200.0, target_y_m=4.0, speed_min_mps=20.0, speed_max_mps=30.0,
         lane_index=1, lane_count=3,
@@ -731,7 +731,8 @@ def build_plan(rng: random.Random, msg_type: type, n: int, huge_mb: int) -> Plan
             elif which == 1:
                 plan.add(payload, other_tag, "tag:type")
             else:
-                plan.add(payload, tag.replace("/v1", rng.choice(["/v0", "/v2", "/v99"])), "tag:version")
+                other = rng.choice([v for v in (0, 1, SCHEMA_VERSION + 1, 99) if v != SCHEMA_VERSION])
+                plan.add(payload, tag.replace(f"/v{SCHEMA_VERSION}", f"/v{other}"), "tag:version")
         elif pick == 4 and required:  # a required field missing
             raw = dict(base)
             del raw[rng.choice(required)]

@@ -358,7 +358,7 @@ def test_context_from_a_scene_predicts_agents_in_the_ego_frame_with_lanes():
     def world(x, y):  # ego-frame point -> world (ego at (100, 50))
         return 100.0 + c * x - s_ * y, 50.0 + s_ * x + c * y
 
-    lanes = [LaneGeometry(id=f"a>b#{i}", centerline=[world(-50.0, y), world(200.0, y)], width_m=4.0,
+    lanes = [LaneGeometry.from_points(id=f"a>b#{i}", points=[world(-50.0, y), world(200.0, y)], width_m=4.0,
                           speed_limit_mps=30.0) for i, y in enumerate((4.0, 0.0, -4.0))]
     ax, ay = world(20.0, 3.0)
     vx, vy = 20.0 * c - (-4.0) * s_, 20.0 * s_ + (-4.0) * c  # (20, -4) in the ego frame

@@ -14,7 +14,7 @@ import pytest
 
 from services.common import bus as busmod
 from services.common.messages import SceneState
-from services.common.wire import EpisodeSummary, WeightsInForce
+from services.common.wire import EpisodeSummary, WeightsInForce, WeightUpdate
 from services.eval.closed_loop import run_episode
 from services.sim.scenarios import get_scenario
 from tests.conftest import free_endpoint, wait_until
@@ -45,8 +45,8 @@ def test_lockstep_stack_reproduces_the_in_process_run(tmp_path):
         assert not bus.wait_alive(["planner"], 60), (tmp_path / "planner.log").read_text()
         # junk on the scene and weights topics while the run goes on: dropped and counted
         for payload in (b"\x00junk", b"\xc1", b""):
-            bus.put_raw(bus.topic_key("sim/scene"), payload, "application/msgpack;SceneState/v1")
-            bus.put_raw(bus.topic_key("style/weights"), payload, "application/msgpack;WeightUpdate/v1")
+            bus.put_raw(bus.topic_key("sim/scene"), payload, busmod.encoding_tag(SceneState))
+            bus.put_raw(bus.topic_key("style/weights"), payload, busmod.encoding_tag(WeightUpdate))
         sim = spawn("sim", endpoint, "--scenario", "highway-4-2.0", "--seed", "1003",
                     "--duration", str(duration), "--camera-hz", "0", log_path=tmp_path / "sim.log")
         assert wait_until(lambda: episodes, 120, poll_s=0.1), (tmp_path / "sim.log").read_text()[-2000:]

@@ -221,7 +221,7 @@ def test_styles_change_how_eager_the_escapes_are():
 # ----------------------------------------------------------------------------- the planning cycle
 def _scene(step: int = 0) -> SceneState:
     xs = np.linspace(-50.0, 250.0, 31)
-    lanes = [LaneGeometry(id=f"l{i}", centerline=np.stack([xs, np.full_like(xs, 4.0 * i)], -1).tolist(),
+    lanes = [LaneGeometry.from_points(id=f"l{i}", points=np.stack([xs, np.full_like(xs, 4.0 * i)], -1).tolist(),
                           width_m=4.0, speed_limit_mps=30.0) for i in range(3)]
     return SceneState(
         step=step, sim_time_s=0.1 * step, dt_s=0.1, seed=1, scenario="highway-4-2.0",

@@ -181,7 +181,7 @@ def test_facts_empty_road_and_edge_lanes() -> None:
 def test_facts_on_a_rotated_road() -> None:
     """Same scene turned by 90°: the facts do not depend on the world orientation."""
     heading = math.pi / 2
-    lanes = [LaneGeometry(id=f"a>b#{i}", centerline=[(-4.0 * i, 0.0), (-4.0 * i, 500.0)],
+    lanes = [LaneGeometry.from_points(id=f"a>b#{i}", points=[(-4.0 * i, 0.0), (-4.0 * i, 500.0)],
                           width_m=4.0, speed_limit_mps=30.0) for i in range(2)]
     scene = SceneState(
         scenario="roundabout-v0", seed=0, step=0, sim_time_s=0.0, dt_s=0.1,

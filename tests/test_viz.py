@@ -55,7 +55,7 @@ def make_scene(step: int, n_agents: int = 2) -> SceneState:
             for i in range(n_agents)
         ],
         lanes=[
-            LaneGeometry(id=f"0>1#{k}", centerline=[(0.0, 4.0 * k), (200.0, 4.0 * k)],
+            LaneGeometry.from_points(id=f"0>1#{k}", points=[(0.0, 4.0 * k), (200.0, 4.0 * k)],
                          width_m=4.0, speed_limit_mps=30.0)
             for k in range(2)
         ],

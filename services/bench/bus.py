@@ -3,14 +3,19 @@
 1. Hop latency: real SceneState messages (recorded from the sim) published by this process
    and received by a separate subscriber process over loopback zenoh; one-way latency from
    CLOCK_MONOTONIC (system-wide on Linux, so comparable across processes on one machine),
-   carried in the message's ``sim_time_s``. The receiver takes them the way the services do: a
+   carried in the message's ``sim_time_s``. The hop starts at ``Publisher.put``: each message
+   is stamped just before it, and the time the bench takes to build the stamped copy (a
+   ``msgspec.structs.replace`` of the recorded scene, ~40 us on a cold core) is measured per
+   message and taken off. The receiver takes them the way the services do: a
    typed :class:`~services.common.bus.Queue` read by the main thread (the sim's control path;
    the planner's ``Latest`` works the same way).
-   Its baseline, in the same run: raw zenoh between two processes (no project code: a plain
-   session with the same transport config, a publisher putting bytes of the same size at the same
-   rate, a subscriber callback reading the send time from the first 8 bytes). The rounds of the
-   two alternate (raw, bus, raw, bus, …) so that a drift of the machine's speed hits both; the
-   figures are over all rounds of each, and the ratio is bus / raw.
+   Its baseline, in the same run and the same two processes: raw zenoh (no project code: a
+   plain session with the same transport config, bytes of the same size at the same rate, a
+   subscriber callback reading the send time from the first 8 bytes). Each round starts one
+   receiver process; the publisher alternates a scene and a raw payload half a period apart, so
+   where the scheduler puts the processes (one core or two, which changes a hop by up to 2x from
+   round to round on a 2-core machine) and any drift of the machine's speed hit both paths
+   alike. The figures are over all rounds of each, and the ratio is bus / raw.
 2. Stack vs in-process: the same seed and duration run through `comdrive up` (sim + FTS
    planner in lockstep, no style, no viz, no camera) and through the in-process runner; steps
    per second of each and the stack's time ratio.
@@ -45,26 +50,6 @@ RAW_KEY = "comdrive/@v1/bench/raw/scene"
 READY_TIMEOUT_S = 60.0
 
 
-def _receiver(endpoint: str, count: int, out: str, vehicle: str) -> int:
-    """Child process: receive ``count`` scenes on the project's bus (a typed queue read by the
-    main thread, as the services read theirs), write one-way latencies (ms) to ``out``."""
-    from services.common import bus as busmod
-    from services.common.messages import SceneState
-
-    bus = busmod.open_session(connect=[endpoint], vehicle=vehicle)
-    latencies: list[float] = []
-    queue = bus.queue(bus.topic_key("sim/scene"), SceneState, maxsize=count + 100)
-    bus.declare_alive("planner")
-    deadline = time.monotonic() + 120
-    while len(latencies) < count and time.monotonic() < deadline:
-        scene = queue.get(timeout_s=1.0)
-        if scene is not None:
-            latencies.append((time.monotonic() - scene.sim_time_s) * 1000.0)
-    Path(out).write_text(json.dumps({"latencies_ms": latencies, "dropped": queue.dropped}))
-    bus.close()
-    return 0
-
-
 def _raw_config(listen: str | None, connect: list[str]):
     """The same zenoh transport config as the project's sessions (peer, no multicast scouting,
     these endpoints), as a plain ``zenoh.Config``."""
@@ -73,30 +58,46 @@ def _raw_config(listen: str | None, connect: list[str]):
     return BusConfig.resolve(listen=listen, connect=connect).to_zenoh()
 
 
-def _raw_receiver(endpoint: str, count: int, out: str) -> int:
-    """Child process, the baseline: a plain zenoh subscriber whose callback reads the send time
-    from the payload's first 8 bytes; no project code on the path."""
+def _receiver(bus_endpoint: str, raw_endpoint: str, count: int, out: str, vehicle: str) -> int:
+    """Child process of one round: receive ``count`` scenes on the project's bus (a typed queue
+    read by the main thread, as the services read theirs) and ``count`` raw payloads on a plain
+    zenoh session (a callback reading the send time from the first 8 bytes, no project code);
+    write both paths' one-way latencies (ms) and the scenes' steps to ``out``."""
     import zenoh
 
-    latencies: list[float] = []
-    done = threading.Event()
+    from services.common import bus as busmod
+    from services.common.messages import SceneState
 
-    def on_sample(sample) -> None:
+    raw_latencies: list[float] = []
+    raw_done = threading.Event()
+
+    def on_raw(sample) -> None:
         sent = struct.unpack_from("<d", sample.payload.to_bytes())[0]
-        latencies.append((time.monotonic() - sent) * 1000.0)
-        if len(latencies) >= count:
-            done.set()
+        raw_latencies.append((time.monotonic() - sent) * 1000.0)
+        if len(raw_latencies) >= count:
+            raw_done.set()
 
-    session = zenoh.open(_raw_config(None, [endpoint]))
+    raw = zenoh.open(_raw_config(None, [raw_endpoint]))
+    bus = busmod.open_session(connect=[bus_endpoint], vehicle=vehicle)
     try:
-        sub = session.declare_subscriber(RAW_KEY, on_sample)
-        token = session.liveliness().declare_token(RAW_KEY + "/ready")
-        done.wait(120)
-        sub.undeclare()
-        token.undeclare()
-        Path(out).write_text(json.dumps({"latencies_ms": latencies[:count], "dropped": {}}))
+        raw_sub = raw.declare_subscriber(RAW_KEY, on_raw)
+        queue = bus.queue(bus.topic_key("sim/scene"), SceneState, maxsize=count + 100)
+        bus.declare_alive("planner")
+        latencies: list[float] = []
+        steps: list[int] = []
+        deadline = time.monotonic() + 120
+        while len(latencies) < count and time.monotonic() < deadline:
+            scene = queue.get(timeout_s=1.0)
+            if scene is not None:
+                latencies.append((time.monotonic() - scene.sim_time_s) * 1000.0)
+                steps.append(scene.step)
+        raw_done.wait(max(deadline - time.monotonic(), 0.0))
+        raw_sub.undeclare()
+        Path(out).write_text(json.dumps({"latencies_ms": latencies, "steps": steps,
+                                         "raw_latencies_ms": raw_latencies[:count], "dropped": queue.dropped}))
     finally:
-        session.close()
+        bus.close()
+        raw.close()
     return 0
 
 
@@ -112,8 +113,48 @@ def _paced(n: int, rate_hz: float, put) -> None:
             time.sleep(delay)
 
 
-def _run_child(args: list[str], out: Path, publish) -> list[float]:
-    child = subprocess.Popen([sys.executable, "-m", "services.bench.bus", *args], cwd=REPO)
+def _round(scenes: list, raw_payload: bytes, n: int, rate_hz: float, tmp: Path) -> tuple[list[float], list[float]]:
+    """One round: this process publishes typed scenes on the bus and raw bytes of the same size on
+    a plain zenoh session, alternating, each at ``rate_hz``; one child process receives both.
+    Returns (bus latencies, raw latencies), ms."""
+    import zenoh
+
+    from services.common import bus as busmod
+
+    bus_endpoint, raw_endpoint = _free_endpoint(), _free_endpoint()
+    out = tmp / "round.json"
+    bus = busmod.open_session(listen=bus_endpoint, connect=[], vehicle="bench")
+    raw = zenoh.open(_raw_config(raw_endpoint, []))
+    buf = bytearray(raw_payload)
+    stamping_ms: dict[int, float] = {}
+
+    def publish() -> None:
+        if bus.wait_alive(["planner"], READY_TIMEOUT_S):
+            raise RuntimeError("bench receiver did not come up")
+        pub = bus.publisher(bus.topic_key("sim/scene"), type(scenes[0]), block=True)
+        raw_pub = raw.declare_publisher(RAW_KEY, congestion_control=zenoh.CongestionControl.BLOCK)
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while not (pub.matched and raw_pub.matching_status.matching):
+            if time.monotonic() > deadline:
+                raise RuntimeError("bench receiver did not subscribe")
+            time.sleep(0.01)
+        time.sleep(0.5)
+        half = 0.5 / rate_hz
+
+        def put(i: int) -> None:
+            sent = time.monotonic()
+            msg = msgspec.structs.replace(scenes[i % len(scenes)], sim_time_s=sent, step=i)
+            stamping_ms[i] = (time.monotonic() - sent) * 1000.0  # the bench's, not the bus's
+            pub.put(msg)
+            time.sleep(half)  # the raw message half a period later: neither waits on the other
+            struct.pack_into("<d", buf, 0, time.monotonic())
+            raw_pub.put(bytes(buf))
+
+        _paced(n + 50, rate_hz, put)  # a few extra in case the first ones race the subscription
+        raw_pub.undeclare()
+
+    child = subprocess.Popen([sys.executable, "-m", "services.bench.bus", "--receiver", bus_endpoint,
+                              raw_endpoint, str(n), str(out), "bench"], cwd=REPO)
     try:
         publish()
         child.wait(120)
@@ -121,64 +162,11 @@ def _run_child(args: list[str], out: Path, publish) -> list[float]:
         if child.poll() is None:
             child.kill()
             child.wait()
-    return json.loads(out.read_text())["latencies_ms"]
-
-
-def _bus_round(scenes: list, n: int, rate_hz: float, tmp: Path) -> list[float]:
-    """One round of the project's hop: this process publishes typed scenes, a child receives."""
-    from services.common import bus as busmod
-
-    endpoint = _free_endpoint()
-    out = tmp / "bus.json"
-    bus = busmod.open_session(listen=endpoint, connect=[], vehicle="bench")
-
-    def publish() -> None:
-        if bus.wait_alive(["planner"], READY_TIMEOUT_S):
-            raise RuntimeError("bench receiver did not come up")
-        pub = bus.publisher(bus.topic_key("sim/scene"), type(scenes[0]), block=True)
-        time.sleep(0.5)
-        _paced(n + 50, rate_hz,  # a few extra in case the first ones race the subscription
-               lambda i: pub.put(msgspec.structs.replace(scenes[i % len(scenes)], sim_time_s=time.monotonic())))
-
-    try:
-        return _run_child(["--receiver", endpoint, str(n), str(out), "bench"], out, publish)[:n]
-    finally:
         bus.close()
-
-
-def _raw_round(payload: bytes, n: int, rate_hz: float, tmp: Path) -> list[float]:
-    """One round of the baseline: plain zenoh, bytes of ``len(payload)``, the same rate."""
-    import zenoh
-
-    endpoint = _free_endpoint()
-    out = tmp / "raw.json"
-    session = zenoh.open(_raw_config(endpoint, []))
-    buf = bytearray(payload)
-
-    def publish() -> None:
-        ready = session.liveliness().declare_subscriber(RAW_KEY + "/ready", history=True)
-        try:
-            deadline = time.monotonic() + READY_TIMEOUT_S
-            while ready.try_recv() is None:  # until the receiver's token is seen
-                if time.monotonic() > deadline:
-                    raise RuntimeError("raw bench receiver did not come up")
-                time.sleep(0.01)
-        finally:
-            ready.undeclare()
-        pub = session.declare_publisher(RAW_KEY, congestion_control=zenoh.CongestionControl.BLOCK)
-        time.sleep(0.5)
-
-        def put(_i: int) -> None:
-            struct.pack_into("<d", buf, 0, time.monotonic())
-            pub.put(bytes(buf))
-
-        _paced(n + 50, rate_hz, put)
-        pub.undeclare()
-
-    try:
-        return _run_child(["--raw-receiver", endpoint, str(n), str(out)], out, publish)[:n]
-    finally:
-        session.close()
+        raw.close()
+    got = json.loads(out.read_text())
+    hop = [lat - stamping_ms[step] for lat, step in zip(got["latencies_ms"], got["steps"])][:n]
+    return hop, got["raw_latencies_ms"][:n]
 
 
 def _figures(lat: list[float]) -> dict:
@@ -203,8 +191,7 @@ def hop_latency(n: int = 2000, rate_hz: float = 200.0, rounds: int = 2) -> dict:
     per_round = []
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(rounds):
-            raw = _raw_round(raw_payload, n, rate_hz, Path(tmp))
-            hop = _bus_round(scenes, n, rate_hz, Path(tmp))
+            hop, raw = _round(scenes, raw_payload, n, rate_hz, Path(tmp))
             raw_lat += raw
             bus_lat += hop
             per_round.append({"raw": _figures(raw), "bus": _figures(hop)})
@@ -292,12 +279,8 @@ def print_report(result: dict) -> None:
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser()
-    parser.add_argument("--receiver", nargs=4, metavar=("ENDPOINT", "COUNT", "OUT", "VEHICLE"))
-    parser.add_argument("--raw-receiver", nargs=3, metavar=("ENDPOINT", "COUNT", "OUT"))
+    parser.add_argument("--receiver", nargs=5, metavar=("BUS_ENDPOINT", "RAW_ENDPOINT", "COUNT", "OUT", "VEHICLE"))
     ns = parser.parse_args()
     if ns.receiver:
-        endpoint, count, out, vehicle = ns.receiver
-        sys.exit(_receiver(endpoint, int(count), out, vehicle))
-    if ns.raw_receiver:
-        endpoint, count, out = ns.raw_receiver
-        sys.exit(_raw_receiver(endpoint, int(count), out))
+        bus_endpoint, raw_endpoint, count, out, vehicle = ns.receiver
+        sys.exit(_receiver(bus_endpoint, raw_endpoint, int(count), out, vehicle))

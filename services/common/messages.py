@@ -1,9 +1,12 @@
 """Message types shared by every service: the wire contract of ComDrive.
 
 All types are ``msgspec.Struct`` s. They are encoded as msgpack on the bus (see
-``services.common.bus``) and validated on decode: every float must be finite, and the
-``__post_init__`` checks below reject shapes that would otherwise surface as a traceback
-deep inside a consumer. A struct that decoded is trusted from then on.
+``services.common.bus``) and validated on decode: every float must be finite (the
+:data:`Finite` constraint, or a ``__post_init__`` check), and the ``__post_init__`` checks
+below reject shapes that would otherwise surface as a traceback deep inside a consumer. A
+struct that decoded is trusted from then on. The scene, decoded at 10 Hz by every service,
+keeps its per-agent and per-lane work in C: its agents, ego and lanes are ``array_like``
+(fields by position) with constrained floats, and lane points are packed bytes.
 
 Frames and units
 ----------------
@@ -19,11 +22,26 @@ from __future__ import annotations
 
 import itertools
 import math
+import sys
+from typing import Annotated
 
 import msgspec
+import numpy as np
 
 #: Version tag of this message contract; carried by the bus in every encoding tag.
-SCHEMA_VERSION = 1
+#: v2: lane centrelines packed as float64 bytes (``LaneGeometry.centerline_xy``); agents, the
+#: ego and lanes encoded as arrays of their fields in declaration order (``array_like``), not maps.
+SCHEMA_VERSION = 2
+
+#: Bytes of one packed (x, y) float64 point.
+_POINT_BYTES = 16
+
+
+def _packed_floats(data: bytes):
+    """The little-endian float64s packed in ``data``, as a sequence (no copy on little-endian)."""
+    if sys.byteorder == "little":
+        return memoryview(data).cast("d")
+    return np.frombuffer(data, dtype="<f8").tolist()
 
 
 def _check_finite(name: str, *values: float) -> None:
@@ -45,64 +63,80 @@ def _check_points(name: str, points: list[tuple[float, float]]) -> None:
         _check_finite(name, *point)
 
 
-class AgentState(msgspec.Struct, frozen=True):
-    """One other road user, world frame."""
+#: A finite float, checked by msgspec's decoder in C (NaN and ±inf fail the bounds); the structs
+#: decoded by the dozen in every scene use these instead of a ``__post_init__`` (a Python call
+#: per agent was a third of a scene's decode on the bus hop).
+Finite = Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
+#: A finite float > 0 (a vehicle's size).
+Positive = Annotated[float, msgspec.Meta(gt=0.0, le=sys.float_info.max)]
+
+
+class AgentState(msgspec.Struct, frozen=True, array_like=True):
+    """One other road user, world frame. Decoding checks every float finite and the size > 0."""
 
     id: int
-    x_m: float
-    y_m: float
-    heading_rad: float
-    speed_mps: float
-    vx_mps: float
-    vy_mps: float
-    length_m: float = 5.0
-    width_m: float = 2.0
-
-    def __post_init__(self) -> None:
-        _check_finite(
-            "AgentState",
-            self.x_m, self.y_m, self.heading_rad, self.speed_mps,
-            self.vx_mps, self.vy_mps, self.length_m, self.width_m,
-        )
-        if self.length_m <= 0 or self.width_m <= 0:
-            raise ValueError("AgentState size must be positive")
+    x_m: Finite
+    y_m: Finite
+    heading_rad: Finite
+    speed_mps: Finite
+    vx_mps: Finite
+    vy_mps: Finite
+    length_m: Positive = 5.0
+    width_m: Positive = 2.0
 
 
-class EgoState(msgspec.Struct, frozen=True):
-    """The controlled vehicle, world frame, with its kinematics (the planner's K condition)."""
+class EgoState(msgspec.Struct, frozen=True, array_like=True):
+    """The controlled vehicle, world frame, with its kinematics (the planner's K condition).
+    Decoding checks every float finite and the size > 0."""
 
-    x_m: float
-    y_m: float
-    heading_rad: float
-    speed_mps: float
-    accel_mps2: float = 0.0
-    yaw_rate_radps: float = 0.0
-    steering_rad: float = 0.0
-    length_m: float = 5.0
-    width_m: float = 2.0
-
-    def __post_init__(self) -> None:
-        _check_finite(
-            "EgoState",
-            self.x_m, self.y_m, self.heading_rad, self.speed_mps, self.accel_mps2,
-            self.yaw_rate_radps, self.steering_rad, self.length_m, self.width_m,
-        )
-        if self.length_m <= 0 or self.width_m <= 0:
-            raise ValueError("EgoState size must be positive")
+    x_m: Finite
+    y_m: Finite
+    heading_rad: Finite
+    speed_mps: Finite
+    accel_mps2: Finite = 0.0
+    yaw_rate_radps: Finite = 0.0
+    steering_rad: Finite = 0.0
+    length_m: Positive = 5.0
+    width_m: Positive = 2.0
 
 
-class LaneGeometry(msgspec.Struct, frozen=True):
-    """A lane near the ego as a sampled centreline polyline (world frame, metres)."""
+class LaneGeometry(msgspec.Struct, frozen=True, array_like=True):
+    """A lane near the ego as a sampled centreline polyline (world frame, metres).
+
+    ``centerline_xy`` holds the points packed as little-endian float64 ``x, y`` pairs
+    (:meth:`from_points` packs them); :attr:`centerline` is the same as a read-only (M, 2)
+    array. Packed, a scene's four lanes decode as four byte strings instead of ~170 msgpack
+    pairs, which halves a scene's decode on every hop (docs/design/bus.md, "Scene payload").
+    """
 
     id: str  # highway-env lane index "from>to#i"
-    centerline: list[tuple[float, float]]
+    centerline_xy: bytes
     width_m: float
     speed_limit_mps: float
 
+    @classmethod
+    def from_points(cls, id: str, points, width_m: float, speed_limit_mps: float) -> LaneGeometry:
+        """A lane from its centreline points ((M, 2) array or sequence of ``(x, y)``)."""
+        xy = np.asarray(points, dtype="<f8")
+        if xy.ndim != 2 or xy.shape[1] != 2:
+            raise ValueError(f"lane {id!r}: centreline must be (M, 2) points, got shape {xy.shape}")
+        return cls(id=id, centerline_xy=xy.tobytes(), width_m=width_m, speed_limit_mps=speed_limit_mps)
+
+    @property
+    def centerline(self) -> np.ndarray:
+        """The centreline points, (M, 2) float64, read-only (a view of the packed bytes)."""
+        return np.frombuffer(self.centerline_xy, dtype="<f8").reshape(-1, 2)
+
     def __post_init__(self) -> None:
-        if len(self.centerline) < 2:
+        size = len(self.centerline_xy)
+        if size % _POINT_BYTES:
+            raise ValueError(f"lane {self.id!r}: centreline of {size} bytes is not a whole number of "
+                             f"{_POINT_BYTES}-byte (x, y) float64 points")
+        if size < 2 * _POINT_BYTES:
             raise ValueError(f"lane {self.id!r}: centreline needs >= 2 points")
-        _check_points(f"lane {self.id!r} centreline", self.centerline)
+        floats = _packed_floats(self.centerline_xy)
+        if not math.isfinite(sum(floats)):  # one C-level pass; a finite sum proves all finite
+            _check_finite(f"lane {self.id!r} centreline", *floats)  # the culprit, or an overflow
         _check_finite("LaneGeometry", self.width_m, self.speed_limit_mps)
         if self.width_m <= 0:
             raise ValueError(f"lane {self.id!r}: width must be positive")

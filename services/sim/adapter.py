@@ -252,9 +252,9 @@ class HighwaySim:
                         continue
                     samples = samples[keep]
                     lanes.append(
-                        LaneGeometry(
+                        LaneGeometry.from_points(
                             id=_lane_id((from_node, to_node, i)),
-                            centerline=[(float(x), float(y)) for x, y in samples],
+                            points=samples,
                             width_m=float(lane.width_at(s0)),
                             speed_limit_mps=float(lane.speed_limit or 20.0),
                         )

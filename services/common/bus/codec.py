@@ -75,11 +75,13 @@ def payload_limit(msg_type: type) -> int:
     return IMAGE_PAYLOAD_BYTES if "jpeg" in fields else MAX_PAYLOAD_BYTES
 
 
-def encode_checked(msg: msgspec.Struct) -> bytes:
+def encode_checked(msg: msgspec.Struct, limit: int | None = None) -> bytes:
     """``msg`` encoded, refused (:class:`PayloadTooLarge`) past its type's payload limit: an
-    image is checked before encoding (it alone would be over), the payload as encoded."""
-    limit = payload_limit(type(msg))
-    jpeg = getattr(msg, "jpeg", None)
+    image is checked before encoding (it alone would be over), the payload as encoded.
+    ``limit``: ``payload_limit(type(msg))``, where the caller has it already (a publisher)."""
+    if limit is None:
+        limit = payload_limit(type(msg))
+    jpeg = getattr(msg, "jpeg", None) if limit == IMAGE_PAYLOAD_BYTES else None
     if isinstance(jpeg, (bytes, bytearray)) and len(jpeg) > limit:
         raise PayloadTooLarge(f"{type(msg).__name__}: image of {len(jpeg)} bytes, over the {limit} bytes limit")
     payload = _ENCODER.encode(msg)

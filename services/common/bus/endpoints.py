@@ -7,11 +7,10 @@ Threading
 zenoh-python runs each callback in its own Python thread fed by zenoh. Our callbacks never
 block and never call zenoh beyond reading the sample: they decode (bounded CPU work,
 proportional to the payload), then append to an in-process buffer under a lock held for
-O(1) work, and notify. Everything slower (user callbacks, queryable handlers, query
+O(1) work, and ring the subscription's doorbell (:class:`_Doorbell`). Everything slower (user callbacks, queryable handlers, query
 replies) runs in a worker thread owned by this module. The zenoh ``RingChannel`` /
 ``FifoChannel`` handlers are not used because their ``recv`` takes no timeout, which
-:meth:`Latest.wait` and :meth:`Queue.get` need; :class:`Latest` is the same ring of one,
-with a condition variable.
+:meth:`Latest.wait` and :meth:`Queue.get` need; :class:`Latest` is the same ring of one.
 """
 
 from __future__ import annotations
@@ -29,7 +28,7 @@ import zenoh
 
 from services.common import keyexprs
 from services.common.bus.codec import (
-    MIME, Codec, DecodeFailure, DropCounter, PayloadTooLarge, encode_checked, encoding_tag,
+    MIME, Codec, DecodeFailure, DropCounter, PayloadTooLarge, encode_checked, encoding_tag, payload_limit,
 )
 from services.common.bus.config import _one_line
 from services.common.messages import SCHEMA_VERSION
@@ -67,6 +66,7 @@ class Publisher(Generic[T]):
         self.tag = encoding_tag(msg_type)
         self.sent = 0
         self.refused = 0  # messages over the payload limit, not sent
+        self._limit = payload_limit(msg_type)
         self._bus = bus
         self._failed_once = False
         self._refused_once = False
@@ -102,7 +102,7 @@ class Publisher(Generic[T]):
             log.debug("not publishing on %s: bus closed", self.key)
             return False
         try:
-            payload = encode_checked(msg)
+            payload = encode_checked(msg, self._limit)
         except PayloadTooLarge as err:  # a receiver would drop it: never sent
             self.refused += 1
             if not self._refused_once:
@@ -121,6 +121,33 @@ class Publisher(Generic[T]):
 
 
 # --------------------------------------------------------------------------- subscribers
+class _Doorbell:
+    """Wakes a subscription's readers: :meth:`ring` from the zenoh thread, :meth:`wait` in a reader.
+
+    A held primitive lock is the "nothing new" state: ``ring`` releases it, ``wait`` acquires it.
+    Both are single C calls, where a ``Condition``'s notify and wait run ~20 lines of Python each
+    on every hop (a tenth of the scene hop's cost on a cold core: docs/design/bus.md, "Hop cost").
+    A ring with no reader waiting is kept until the next ``wait``, which then returns at once; the
+    readers re-check their buffer in a loop, so a stale ring costs one loop, never a lost message.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._lock.acquire()
+
+    def ring(self) -> None:
+        try:
+            self._lock.release()
+        except RuntimeError:  # already rung and not yet taken
+            pass
+
+    def wait(self, timeout_s: float | None) -> None:
+        if timeout_s is None:
+            self._lock.acquire()
+        elif timeout_s > 0:
+            self._lock.acquire(timeout=timeout_s)
+
+
 class Subscription(Generic[T]):
     """Base of the typed subscribers: decodes on receipt, counts, hands off to a buffer.
 
@@ -135,36 +162,37 @@ class Subscription(Generic[T]):
         self.accepted = 0
         self._codec = Codec(msg_type)
         self._drops = DropCounter(f"{key_expr} [{msg_type.__name__}]")
-        self._cond = threading.Condition(threading.Lock())
+        self._lock = threading.Lock()  # the buffer and the counters
+        self._bell = _Doorbell()
         self._closed = False
         self._zsub = bus._session.declare_subscriber(key_expr, self._on_sample)
 
     # Runs on a zenoh callback thread: must not block and must not call zenoh.
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            if sample.kind != zenoh.SampleKind.PUT:
-                raise DecodeFailure("delete", "DELETE sample")
             size = len(sample.payload)
+            # A DELETE carries no payload: its kind is only looked up then (it costs ~10 us a sample)
+            if not size and sample.kind != zenoh.SampleKind.PUT:
+                raise DecodeFailure("delete", "DELETE sample")
             if size > self._codec.max_bytes:  # before copying it out of zenoh
                 raise DecodeFailure("oversize", f"{size} bytes, over the {self._codec.max_bytes} bytes "
                                                 f"of a {self.msg_type.__name__}")
             msg = self._codec.decode(sample.payload.to_bytes(), str(sample.encoding))
         except DecodeFailure as failure:
-            with self._cond:
+            with self._lock:
                 self.received += 1
             self._drops.count(failure.kind, failure.detail)
             return
         except Exception as err:  # noqa: BLE001 - nothing may escape into zenoh
-            with self._cond:
+            with self._lock:
                 self.received += 1
             self._drops.count("error", repr(err))
             return
-        evicted = False
-        with self._cond:
+        with self._lock:
             self.received += 1
             self.accepted += 1
             evicted = self._deliver(msg)
-            self._cond.notify_all()
+        self._bell.ring()
         if evicted:
             self._drops.count("overflow", "queue full, oldest message evicted")
 
@@ -172,15 +200,40 @@ class Subscription(Generic[T]):
         """Store ``msg`` (called with the lock held); True if an older message was evicted."""
         raise NotImplementedError
 
+    def _take(self) -> tuple[bool, T | None]:
+        """(found, message): the next message for a reader (called with the lock held)."""
+        raise NotImplementedError
+
+    def _next(self, timeout_s: float | None) -> T | None:
+        """The next message, waiting up to ``timeout_s`` s (None: until one arrives or the
+        subscription closes); None on timeout or once closed."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            with self._lock:
+                found, msg = self._take()
+                more = found and self._has_more()
+                closed = self._closed
+            if found or closed:
+                if more or closed:
+                    self._bell.ring()  # pass it on: another reader, or this one's next call
+                return msg
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                return None
+            self._bell.wait(remaining)
+
+    def _has_more(self) -> bool:
+        return False
+
     @property
     def dropped(self) -> dict[str, int]:
         """Dropped samples by kind (see :data:`DROP_KINDS`)."""
         return self._drops.counts
 
     def _close(self) -> None:
-        with self._cond:
+        with self._lock:
             self._closed = True
-            self._cond.notify_all()
+        self._bell.ring()
 
 
 class Latest(Subscription[T]):
@@ -196,26 +249,24 @@ class Latest(Subscription[T]):
         self._fresh = True
         return False
 
+    def _take(self) -> tuple[bool, T | None]:
+        if not self._fresh:
+            return False, None
+        self._fresh = False
+        return True, self._value
+
     def get(self) -> T | None:
         """The newest message not yet returned by get/wait, or None (never blocks)."""
-        with self._cond:
-            if not self._fresh:
-                return None
-            self._fresh = False
-            return self._value
+        with self._lock:
+            return self._take()[1]
 
     def wait(self, timeout_s: float | None = None) -> T | None:
         """Like :meth:`get`, but wait up to ``timeout_s`` seconds for a new message."""
-        with self._cond:
-            self._cond.wait_for(lambda: self._fresh or self._closed, timeout_s)
-            if not self._fresh:
-                return None
-            self._fresh = False
-            return self._value
+        return self._next(timeout_s)
 
     def peek(self) -> T | None:
         """The newest message ever received (returned or not), or None."""
-        with self._cond:
+        with self._lock:
             return self._value
 
 
@@ -236,21 +287,27 @@ class Queue(Subscription[T]):
         self._items.append(msg)
         return evicted
 
+    def _take(self) -> tuple[bool, T | None]:
+        if not self._items:
+            return False, None
+        return True, self._items.popleft()
+
+    def _has_more(self) -> bool:
+        return bool(self._items)
+
     def get(self, timeout_s: float | None = 0.0) -> T | None:
         """The oldest queued message; waits up to ``timeout_s`` s (None: until one or close)."""
-        with self._cond:
-            self._cond.wait_for(lambda: bool(self._items) or self._closed, timeout_s)
-            return self._items.popleft() if self._items else None
+        return self._next(timeout_s)
 
     def drain(self) -> list[T]:
         """Every queued message, oldest first, without waiting."""
-        with self._cond:
+        with self._lock:
             items = list(self._items)
             self._items.clear()
             return items
 
     def __len__(self) -> int:
-        with self._cond:
+        with self._lock:
             return len(self._items)
 
 
@@ -275,11 +332,9 @@ class CallbackSubscription(Queue[T]):
 
     def _run(self) -> None:
         while True:
-            with self._cond:
-                self._cond.wait_for(lambda: bool(self._items) or self._closed)
-                if self._closed:
-                    return
-                msg = self._items.popleft()
+            msg = self._next(None)
+            if msg is None:  # closed
+                return
             try:
                 self.callback(msg)
             except Exception:  # noqa: BLE001 - a bad message handler must not stop delivery

@@ -13,7 +13,7 @@ def demo_scene(n_agents: int = 10, n_lanes: int = 4, step: int = 0) -> SceneStat
     width = 4.0
     rng = np.random.default_rng(step)
     lanes = [
-        LaneGeometry(id=f"0>1#{i}", centerline=[(x, i * width) for x in (0.0, 250.0, 500.0, 1000.0)],
+        LaneGeometry.from_points(id=f"0>1#{i}", points=[(x, i * width) for x in (0.0, 250.0, 500.0, 1000.0)],
                      width_m=width, speed_limit_mps=30.0)
         for i in range(n_lanes)
     ]
