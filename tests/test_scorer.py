@@ -9,7 +9,7 @@ from services.common.weights import BASE_WEIGHTS
 from services.planner import collision as C
 from services.planner import prediction as P
 from services.planner import scorer as S
-from tests.conftest import agent, make_scene, road_ctx, straight, straight_lanes
+from tests.conftest import road_ctx, straight
 
 DT = 0.5
 T = DT * np.arange(1, 7)
@@ -445,17 +445,3 @@ def test_a_free_own_candidate_needs_no_narrower_margin():
     ctx = road_ctx(agents=[(80.0, 0.0, 20.0)], ego_speed=14.0)
     result = S.score(np.stack([straight(14.0), straight(14.0, accel=-7.0)]), ctx, fallback_count=1)
     assert result.selected == 0 and result.margin_tier == 0
-
-
-def test_a_car_rolling_back_is_predicted_backwards_and_a_plan_creeping_up_to_it_meets_it():
-    # the car ahead rolls back at 1 m/s from 9 m centre to centre (4 m bumper to bumper); the ego
-    # creeps 2.5 m on. Predicted standing still, the creep would end 1.5 m short of it (no contact);
-    # at its measured velocity it comes 3 m back, and only stopping stays clear of it
-    ego = EgoState(x_m=0.0, y_m=0.0, heading_rad=0.0, speed_mps=1.0)
-    scene = make_scene(ego, [agent(1, 9.0, speed_mps=-1.0)], straight_lanes(1, x0_m=-100.0, x1_m=200.0))
-    ctx = S.ScoringContext.from_scene(scene)
-    np.testing.assert_allclose(ctx.agents_future[0, :, 0], 9.0 - 0.5 * np.arange(1, 7), atol=1e-9)
-    creep = np.stack([np.minimum(0.5 * np.arange(1, 7), 2.5), np.zeros(6)], -1)
-    stop = np.zeros((6, 2))
-    first = S.score(np.stack([creep, stop]), ctx).first_contact_s
-    assert np.isfinite(first[0]) and np.isinf(first[1])

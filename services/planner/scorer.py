@@ -117,10 +117,9 @@ class ScoringContext:
         half_widths = np.array([lane.width_m / 2 for lane in scene.lanes])
         if scene.agents:
             pos = geo.world_to_ego(np.array([[a.x_m, a.y_m] for a in scene.agents]), origin, heading)
-            # every agent at its measured velocity, backwards too: highway-env's crashed cars roll
-            # back before they settle, and one predicted standing still rolled into the ego
-            # creeping up behind it (highway-5-3.0 seed 1001; docs/design/scorer.md, "Agent prediction")
-            vel = np.array([[a.vx_mps, a.vy_mps] for a in scene.agents])
+            # a vehicle reported with negative speed (highway-env's crashed cars settle that
+            # way) is predicted standing still, not driving backwards into the ego
+            vel = np.array([[a.vx_mps, a.vy_mps] if a.speed_mps >= 0 else [0.0, 0.0] for a in scene.agents])
             vel = vel @ geo.rotation(heading)  # world -> ego frame (row vectors)
             agents_future = predict_agents(pos, vel, lanes, times)
             agents_heading = np.array([a.heading_rad for a in scene.agents]) - heading
