@@ -39,7 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", help="write the figures as JSON")
     parser.add_argument("--messages", type=int, default=2000, help="bus hop messages per round")
     parser.add_argument("--rounds", type=int, default=2,
-                        help="bus: alternating rounds of the raw zenoh baseline and the project's hop")
+                        help="bus: rounds, each with a receiver process of its own taking the project's hop and "
+                             "the raw zenoh baseline alternately")
     parser.add_argument("--rate-hz", type=float, default=200.0, help="bus: publishing rate of both")
     parser.add_argument("--hop-only", action="store_true", help="bus: skip the lockstep stack vs in-process run")
     parser.add_argument("--duration", type=float, default=30.0, help="sim seconds for stack vs in-process")
