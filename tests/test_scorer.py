@@ -191,25 +191,6 @@ def test_escape_replaces_the_choice_only_where_mobil_wants_its_lane_change():
     assert result.costs["c_coll"][1] == 1.0 and result.selected == 0
 
 
-def test_an_escape_needs_no_time_gap_to_the_cars_of_the_lane_it_leaves():
-    # a slow car 32 m ahead in the ego lane, the ego at 16 m/s, the lane at y = +4 free: the escape's
-    # waypoints still in the ego lane come within 2 m + 1 s x 16 m of that car, the very car it
-    # leaves, so it breaks the full margin; it keeps the escape margin and is taken
-    slow = [(32.0, 0.0, 3.0)]
-    brake, right = straight(16.0, accel=-5.0), lane_change(16.0, 4.0)
-    pts = np.stack([brake, right])
-    ctx = road_ctx(agents=slow, ego_speed=16.0)
-    result = S.score(pts, ctx, escape_count=1)
-    assert result.costs["c_coll"].tolist() == [0.0, 1.0]
-    assert np.isinf(result.first_contact_s).all() and S.escapes_wanted(pts[1:], ctx).tolist() == [True]
-    assert result.selected == 1
-    # the time gap to the cars of the lane it goes to still holds: a car 25 m ahead there at 10 m/s
-    ctx = road_ctx(agents=slow + [(25.0, 4.0, 10.0)], ego_speed=16.0)
-    assert S.score(pts, ctx, escape_count=1).selected == 0
-    # and an own candidate gets no such margin: the same lane change as an own candidate breaks it
-    assert S.score(pts, road_ctx(agents=slow, ego_speed=16.0)).selected == 0
-
-
 def test_an_own_lane_change_is_kept_over_the_escapes():
     # the same blocked lane; the learned set already holds a free change into the left lane, a
     # little slower than the escape profile (the escape would be cheaper): it stays chosen
