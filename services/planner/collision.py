@@ -38,14 +38,11 @@ MARGIN_LATERAL_M = 0.2
 class Margin(NamedTuple):
     """The collision margin ahead of the ego box: ``d0_m + time_gap_s · v`` (v: the ego's speed at
     the waypoint). ``opening``: without the time gap towards an agent pulling away, i.e. faster
-    along the ego's heading than the ego by more than ``OPENING_MPS``. ``leaving``: without the time
-    gap towards an agent in the ego's own lane (within half a lane width of its centre), for a plan
-    that leaves that lane (:data:`ESCAPE_MARGIN`)."""
+    along the ego's heading than the ego by more than ``OPENING_MPS``."""
 
     d0_m: float
     time_gap_s: float
     opening: bool = False
-    leaving: bool = False
 
 
 OPENING_MPS = 0.5
@@ -57,13 +54,6 @@ OPENING_MPS = 0.5
 #: eases off (docs/design/scorer.md, "Margin tiers").
 MARGIN_TIERS: tuple[Margin, ...] = (Margin(MARGIN_D0_M, MARGIN_TIME_GAP_S),
                                     Margin(MARGIN_D0_M, MARGIN_TIME_GAP_S, opening=True))
-#: The margin an escape (a fixed lane change, ``score``) keeps where it breaks the full one. The time gap
-#: leaves room to brake for the car ahead; towards the cars of the lane it leaves the escape is itself
-#: the way out, and with the full margin its waypoints still in that lane (0.2–2.2 m out at 0.5–1.5 s)
-#: met the slow cars it was leaving: highway-5-2.5 seed 1009 stopped behind a pile-up, the lane beside
-#: it free and MOBIL asking for it (docs/design/scorer.md, "Escapes"). Bare contact, the d0 gap and the
-#: full margin towards every other car still hold.
-ESCAPE_MARGIN = Margin(MARGIN_D0_M, MARGIN_TIME_GAP_S, leaving=True)
 #: Off-road, as the sim counts it: the ego centre further than half a lane width from every lane
 #: centreline (highway-env's ``on_road``). Edge margin: a waypoint whose centre lies within this of
 #: the road's OUTER edge violates the margin (C_coll = 1), as the inflated box does for agents. An
@@ -242,10 +232,6 @@ def _margin_hits(points: np.ndarray, ctx: ScoringContext, poses: tuple[np.ndarra
     if margin.opening:  # no time gap to an agent faster along the ego's heading than the ego
         along = np.einsum("nitk,atk->nat", unit, np.gradient(ctx.agents_future, dt_s, axis=1))
         speed = np.where(along > speed + OPENING_MPS, 0.0, speed)  # (N, A, T)
-    if margin.leaving:  # no time gap to an agent in the ego's own lane, which the plan leaves
-        _, lateral = geo.project_to_polyline(ctx.agents_pos, ctx.reference)
-        in_lane = np.abs(lateral) < 0.5 * ctx.lane_width_m  # (A,)
-        speed = np.where(in_lane[None, :, None], 0.0, speed)  # (N, A, T)
     inflated = _margin_box_params(points[:, None], (heading, unit, speed), ctx.ego_length_m, ctx.ego_width_m,
                                   None if lane_heading is None else lane_heading[:, None], margin)
     return geo.oriented_boxes_overlap(*inflated, *_agent_boxes(ctx))

@@ -46,7 +46,6 @@ from services.planner import mobil
 from services.planner import style_costs as sc
 from services.planner.collision import (
     DT_S,
-    ESCAPE_MARGIN,
     MARGIN_TIERS,
     CollisionCheck,
     _margin_hits,
@@ -325,9 +324,7 @@ def score(
     and fallback candidates: the cheapest collision-free own one, else the cheapest own one free at
     the widest narrower margin (``MARGIN_TIERS``; the result's ``margin_tier``), else the cheapest
     collision-free fallback, else the tie-break over all of them (latest bare contact, then most
-    violation-free waypoints, then the cheapest). An escape counts as collision-free at the full
-    margin or at ``ESCAPE_MARGIN`` (no time gap towards the cars of the lane it leaves). A
-    collision-free escape whose lane change MOBIL wants
+    violation-free waypoints, then the cheapest). A collision-free escape whose lane change MOBIL wants
     (:func:`escapes_wanted`; ``escape_side``: the side of one under way) then replaces that choice
     (the cheapest such escape), unless the choice already ends in another lane and no escape is
     under way: the escapes are there for a learned set that stays behind a blocked lane, and where
@@ -375,8 +372,6 @@ def score(
     selected, tier = _select(free, total, first, check.clear_waypoints(), own, ~escape), 0
     if not (free & own).any():
         selected, tier = _narrower_margin(points, ctx, dt_s, sl, check, own, total, selected)
-    if escape_count:
-        free = free | _free_leaving(points, ctx, dt_s, sl, check, escape & ~free)
     if escape_count and (escape & free).any() and (escape_side or not _changes_lane(sl[1][selected], ctx)):
         gate = sc.MOBIL_BY_STYLE.get(style, sc.MOBIL_BY_STYLE[None])
         esc_sl = (sl[0][escape], sl[1][escape])
@@ -421,22 +416,6 @@ def _changes_lane(lateral: np.ndarray, ctx: ScoringContext) -> bool:
     """Whether a plan with Frenet offsets ``lateral`` (T+1,) on the ego lane ends in another lane
     (more than half a lane width off the ego lane's centre)."""
     return bool(abs(lateral[-1]) > 0.5 * ctx.lane_width_m)
-
-
-def _free_leaving(points: np.ndarray, ctx: ScoringContext, dt_s: float, sl: tuple[np.ndarray, np.ndarray],
-                  check: CollisionCheck, which: np.ndarray) -> np.ndarray:
-    """(N,) the candidates ``which`` that keep :data:`~services.planner.collision.ESCAPE_MARGIN`
-    (no time gap towards the cars of the lane they leave). As in :func:`_narrower_margin`, only the
-    agent margin is checked again; every other violation in ``check`` stands."""
-    out = np.zeros(len(points), dtype=bool)
-    if not which.any() or not ctx.agents_future.shape[0]:
-        return out
-    poses = tuple(p[which] for p in check.poses)
-    lane_heading = lane_headings(points[which], ctx.reference, sl[0][which][:, 1:]) if ctx.lanes else None
-    other = (check.contact | check.offroad | check.edge_hit | check.reverse | check.tight_turn)[which]
-    hits = _margin_hits(points[which], ctx, poses, lane_heading, ESCAPE_MARGIN, dt_s).any(axis=1)
-    out[which] = ~(hits | other).any(axis=1)
-    return out
 
 
 def _narrower_margin(points: np.ndarray, ctx: ScoringContext, dt_s: float, sl: tuple[np.ndarray, np.ndarray],
