@@ -94,7 +94,8 @@ def _receiver(bus_endpoint: str, raw_endpoint: str, count: int, out: str, vehicl
         raw_done.wait(max(deadline - time.monotonic(), 0.0))
         raw_sub.undeclare()
         Path(out).write_text(json.dumps({"latencies_ms": latencies, "steps": steps,
-                                         "raw_latencies_ms": raw_latencies[:count], "dropped": queue.dropped}))
+                                         "raw_latencies_ms": raw_latencies[:count],
+                                         "dropped": queue.dropped}))
     finally:
         bus.close()
         raw.close()
@@ -113,7 +114,8 @@ def _paced(n: int, rate_hz: float, put) -> None:
             time.sleep(delay)
 
 
-def _round(scenes: list, raw_payload: bytes, n: int, rate_hz: float, tmp: Path) -> tuple[list[float], list[float]]:
+def _round(scenes: list, raw_payload: bytes, n: int, rate_hz: float,
+           tmp: Path) -> tuple[list[float], list[float]]:
     """One round: this process publishes typed scenes on the bus and raw bytes of the same size on
     a plain zenoh session, alternating, each at ``rate_hz``; one child process receives both.
     Returns (bus latencies, raw latencies), ms."""

@@ -7,10 +7,11 @@ Threading
 zenoh-python runs each callback in its own Python thread fed by zenoh. Our callbacks never
 block and never call zenoh beyond reading the sample: they decode (bounded CPU work,
 proportional to the payload), then append to an in-process buffer under a lock held for
-O(1) work, and ring the subscription's doorbell (:class:`_Doorbell`). Everything slower (user callbacks, queryable handlers, query
-replies) runs in a worker thread owned by this module. The zenoh ``RingChannel`` /
-``FifoChannel`` handlers are not used because their ``recv`` takes no timeout, which
-:meth:`Latest.wait` and :meth:`Queue.get` need; :class:`Latest` is the same ring of one.
+O(1) work, and ring the subscription's doorbell (:class:`_Doorbell`). Everything slower
+(user callbacks, queryable handlers, query replies) runs in a worker thread owned by this
+module. The zenoh ``RingChannel`` / ``FifoChannel`` handlers are not used because their
+``recv`` takes no timeout, which :meth:`Latest.wait` and :meth:`Queue.get` need;
+:class:`Latest` is the same ring of one.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ import zenoh
 
 from services.common import keyexprs
 from services.common.bus.codec import (
-    MIME, Codec, DecodeFailure, DropCounter, PayloadTooLarge, encode_checked, encoding_tag, payload_limit,
+    MIME, Codec, DecodeFailure, DropCounter, PayloadTooLarge, encode_checked, encoding_tag,
+    payload_limit,
 )
 from services.common.bus.config import _one_line
 from services.common.messages import SCHEMA_VERSION
@@ -126,7 +128,7 @@ class _Doorbell:
 
     A held primitive lock is the "nothing new" state: ``ring`` releases it, ``wait`` acquires it.
     Both are single C calls, where a ``Condition``'s notify and wait run ~20 lines of Python each
-    on every hop (a tenth of the scene hop's cost on a cold core: docs/design/bus.md, "Hop cost").
+    on every hop (docs/design/bus.md, "Threading inside a process").
     A ring with no reader waiting is kept until the next ``wait``, which then returns at once; the
     readers re-check their buffer in a loop, so a stale ring costs one loop, never a lost message.
     """
