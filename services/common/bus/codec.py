@@ -81,6 +81,7 @@ def encode_checked(msg: msgspec.Struct, limit: int | None = None) -> bytes:
     ``limit``: ``payload_limit(type(msg))``, where the caller has it already (a publisher)."""
     if limit is None:
         limit = payload_limit(type(msg))
+    # only a type with a ``jpeg`` field has the image limit (payload_limit): no other has an image to check
     jpeg = getattr(msg, "jpeg", None) if limit == IMAGE_PAYLOAD_BYTES else None
     if isinstance(jpeg, (bytes, bytearray)) and len(jpeg) > limit:
         raise PayloadTooLarge(f"{type(msg).__name__}: image of {len(jpeg)} bytes, over the {limit} bytes limit")
