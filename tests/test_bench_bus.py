@@ -2,12 +2,14 @@
 that the hop's decode relies on."""
 
 import math
+import struct
 
 import msgspec
 import pytest
 
 from services.bench.bus import hop_latency
-from services.common.messages import LaneGeometry
+from services.common.messages import LaneGeometry, SceneState
+from tests.conftest import make_scene
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
@@ -28,14 +30,21 @@ def test_finite_lane_points_whose_sum_overflows_are_still_accepted():
 def test_a_packed_centreline_survives_the_wire_bit_for_bit_and_bad_packing_is_rejected():
     points = [(0.1 * i, -3.7 + 1e-9 * i) for i in range(42)]
     lane = LaneGeometry.from_points(id="a>b#0", points=points, width_m=4.0, speed_limit_mps=30.0)
-    back = msgspec.msgpack.decode(msgspec.msgpack.encode(lane), type=LaneGeometry)
+    scene = make_scene(lanes=[lane, lane])
+    back = msgspec.msgpack.decode(msgspec.msgpack.encode(scene), type=SceneState).lanes[1]
     assert back.centerline.tolist() == [list(p) for p in points]
     assert not back.centerline.flags.writeable
-    for packed, why in [(lane.centerline_xy[:-8], "whole number"), (lane.centerline_xy[:16], ">= 2 points")]:
+    good = msgspec.to_builtins(scene, builtin_types=(bytes,))
+    nan = lane.centerline_xy[:-8] + struct.pack("<d", math.nan)
+    for packed, why in [(lane.centerline_xy[:-8], "whole number"), (lane.centerline_xy[:16], "length >= 32"),
+                        (nan, "centreline must be finite")]:
+        bad = dict(good, lanes=[good["lanes"][0], [*good["lanes"][1][:1], packed, *good["lanes"][1][2:]]])
         with pytest.raises(msgspec.ValidationError, match=why):
-            msgspec.msgpack.decode(msgspec.msgpack.encode(["a", packed, 4.0, 30.0]), type=LaneGeometry)
+            msgspec.msgpack.decode(msgspec.msgpack.encode(bad), type=SceneState)
     with pytest.raises(ValueError, match=r"\(M, 2\)"):
         LaneGeometry.from_points(id="a", points=[0.0, 1.0, 2.0], width_m=4.0, speed_limit_mps=30.0)
+    with pytest.raises(ValueError, match=">= 2 points"):
+        LaneGeometry.from_points(id="a", points=[(0.0, 1.0)], width_m=4.0, speed_limit_mps=30.0)
 
 
 @pytest.mark.slow

@@ -69,6 +69,30 @@ def _check_points(name: str, points: list[tuple[float, float]]) -> None:
 Finite = Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
 #: A finite float > 0 (a vehicle's size).
 Positive = Annotated[float, msgspec.Meta(gt=0.0, le=sys.float_info.max)]
+#: An index or count >= 0.
+NonNegative = Annotated[int, msgspec.Meta(ge=0)]
+#: A lane centreline: at least two packed (x, y) float64 points. That they are whole points and
+#: finite is checked by the scene that carries the lanes (:func:`_check_centrelines`), in one pass.
+PackedPoints = Annotated[bytes, msgspec.Meta(min_length=2 * _POINT_BYTES)]
+
+
+def _check_centrelines(lanes: list[LaneGeometry]) -> None:
+    """Raise ValueError unless every lane's centreline is whole (x, y) float64 points, all finite.
+
+    One loop over the scene's lanes and one sum per lane, where a ``__post_init__`` per lane was
+    half of a scene's decode on the bus hop (docs/design/bus.md, "Scene payload").
+    """
+    total = 0.0
+    for lane in lanes:
+        size = len(lane.centerline_xy)
+        if size % _POINT_BYTES:
+            raise ValueError(f"lane {lane.id!r}: centreline of {size} bytes is not a whole number of "
+                             f"{_POINT_BYTES}-byte (x, y) float64 points")
+        total += sum(_packed_floats(lane.centerline_xy))
+    if math.isfinite(total):  # a NaN or an infinity makes the sum non-finite
+        return
+    for lane in lanes:  # the culprit, or finite points whose sum overflowed
+        _check_finite(f"lane {lane.id!r} centreline", *_packed_floats(lane.centerline_xy))
 
 
 class AgentState(msgspec.Struct, frozen=True, array_like=True):
@@ -107,12 +131,16 @@ class LaneGeometry(msgspec.Struct, frozen=True, array_like=True):
     (:meth:`from_points` packs them); :attr:`centerline` is the same as a read-only (M, 2)
     array. Packed, a scene's four lanes decode as four byte strings instead of ~170 msgpack
     pairs, which halves a scene's decode on every hop (docs/design/bus.md, "Scene payload").
+
+    Decoding checks the width > 0, the speed limit finite and at least two points; that the
+    points are whole and finite is checked by the :class:`SceneState` that carries the lane (a
+    lane travels only inside a scene), and by :meth:`from_points` as it packs them.
     """
 
     id: str  # highway-env lane index "from>to#i"
-    centerline_xy: bytes
-    width_m: float
-    speed_limit_mps: float
+    centerline_xy: PackedPoints
+    width_m: Positive
+    speed_limit_mps: Finite
 
     @classmethod
     def from_points(cls, id: str, points, width_m: float, speed_limit_mps: float) -> LaneGeometry:
@@ -120,26 +148,19 @@ class LaneGeometry(msgspec.Struct, frozen=True, array_like=True):
         xy = np.asarray(points, dtype="<f8")
         if xy.ndim != 2 or xy.shape[1] != 2:
             raise ValueError(f"lane {id!r}: centreline must be (M, 2) points, got shape {xy.shape}")
-        return cls(id=id, centerline_xy=xy.tobytes(), width_m=width_m, speed_limit_mps=speed_limit_mps)
+        if xy.shape[0] < 2:
+            raise ValueError(f"lane {id!r}: centreline needs >= 2 points, got {xy.shape[0]}")
+        _check_finite(f"lane {id!r}", width_m, speed_limit_mps)
+        if width_m <= 0:
+            raise ValueError(f"lane {id!r}: width must be positive, got {width_m}")
+        lane = cls(id=id, centerline_xy=xy.tobytes(), width_m=width_m, speed_limit_mps=speed_limit_mps)
+        _check_centrelines([lane])
+        return lane
 
     @property
     def centerline(self) -> np.ndarray:
         """The centreline points, (M, 2) float64, read-only (a view of the packed bytes)."""
         return np.frombuffer(self.centerline_xy, dtype="<f8").reshape(-1, 2)
-
-    def __post_init__(self) -> None:
-        size = len(self.centerline_xy)
-        if size % _POINT_BYTES:
-            raise ValueError(f"lane {self.id!r}: centreline of {size} bytes is not a whole number of "
-                             f"{_POINT_BYTES}-byte (x, y) float64 points")
-        if size < 2 * _POINT_BYTES:
-            raise ValueError(f"lane {self.id!r}: centreline needs >= 2 points")
-        floats = _packed_floats(self.centerline_xy)
-        if not math.isfinite(sum(floats)):  # one C-level pass; a finite sum proves all finite
-            _check_finite(f"lane {self.id!r} centreline", *floats)  # the culprit, or an overflow
-        _check_finite("LaneGeometry", self.width_m, self.speed_limit_mps)
-        if self.width_m <= 0:
-            raise ValueError(f"lane {self.id!r}: width must be positive")
 
 
 class SceneState(msgspec.Struct, frozen=True):
@@ -154,38 +175,36 @@ class SceneState(msgspec.Struct, frozen=True):
     scenario: str
     seed: int
     step: int
-    sim_time_s: float
-    dt_s: float
+    sim_time_s: Finite
+    dt_s: Positive
     ego: EgoState
     agents: list[AgentState]
     lanes: list[LaneGeometry]
-    ego_lane: int
-    target_x_m: float
-    target_y_m: float
-    speed_min_mps: float
-    speed_max_mps: float
-    lane_index: int = 0  # index of the ego's lane among its side lanes (0 = first)
-    lane_count: int = 1
+    ego_lane: NonNegative
+    target_x_m: Finite
+    target_y_m: Finite
+    speed_min_mps: Positive
+    speed_max_mps: Finite
+    lane_index: NonNegative = 0  # index of the ego's lane among its side lanes (0 = first)
+    lane_count: Annotated[int, msgspec.Meta(ge=1)] = 1
     crashed: bool = False
     on_road: bool = True
     vehicle: str = "ego"
 
+    # The single-field rules are constraints, checked by the decoder in C; only the rules across
+    # fields and the lanes' points are left to this one call.
     def __post_init__(self) -> None:
-        _check_finite(
-            "SceneState", self.sim_time_s, self.dt_s, self.target_x_m, self.target_y_m,
-            self.speed_min_mps, self.speed_max_mps,
-        )
-        if self.dt_s <= 0:
-            raise ValueError(f"SceneState.dt_s must be positive, got {self.dt_s}")
-        if self.lanes and not 0 <= self.ego_lane < len(self.lanes):
-            raise ValueError(f"SceneState.ego_lane {self.ego_lane} out of range")
-        if not 0 < self.speed_min_mps <= self.speed_max_mps:
+        if self.speed_max_mps < self.speed_min_mps:
             raise ValueError("SceneState speed band must satisfy 0 < min <= max")
-        if self.lane_count < 1 or not 0 <= self.lane_index < self.lane_count:
+        if self.lane_index >= self.lane_count:
             raise ValueError(
                 f"SceneState lane_index {self.lane_index} / lane_count {self.lane_count} "
                 "must satisfy 0 <= index < count"
             )
+        if self.lanes:
+            if self.ego_lane >= len(self.lanes):
+                raise ValueError(f"SceneState.ego_lane {self.ego_lane} out of range")
+            _check_centrelines(self.lanes)
 
 
 class Trajectory(msgspec.Struct, frozen=True):

@@ -116,6 +116,11 @@ class Codec(Generic[T]):
                     "type", f"type {name or schema!r}, expected {self.msg_type.__name__}"
                 )
             raise DecodeFailure("version", f"schema {schema!r}, expected v{SCHEMA_VERSION}")
+        return self.decode_tagged(payload)
+
+    def decode_tagged(self, payload: bytes) -> T:
+        """Decode a payload whose tag and size the caller has checked (a subscription, which
+        compares zenoh's encoding object, not its text); raises :class:`DecodeFailure`."""
         try:
             return self._decoder.decode(payload)
         except msgspec.ValidationError as err:

@@ -58,6 +58,11 @@ def _check_registry(key_expr: str, msg_type: type[msgspec.Struct]) -> None:
         )
 
 
+def _zenoh_encoding(msg_type: type[msgspec.Struct]) -> zenoh.Encoding:
+    """:func:`~services.common.bus.codec.encoding_tag` of ``msg_type`` as zenoh's object."""
+    return zenoh.Encoding(MIME).with_schema(f"{msg_type.__name__}/v{SCHEMA_VERSION}")
+
+
 # ---------------------------------------------------------------------------- publishers
 class Publisher(Generic[T]):
     """Publishes messages of one type on one key. Create with :meth:`Bus.publisher`."""
@@ -74,7 +79,7 @@ class Publisher(Generic[T]):
         self._refused_once = False
         self._zpub = bus._session.declare_publisher(
             key_expr,
-            encoding=zenoh.Encoding(MIME).with_schema(f"{msg_type.__name__}/v{SCHEMA_VERSION}"),
+            encoding=_zenoh_encoding(msg_type),
             congestion_control=(
                 zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
             ),
@@ -163,6 +168,7 @@ class Subscription(Generic[T]):
         self.received = 0
         self.accepted = 0
         self._codec = Codec(msg_type)
+        self._encoding = _zenoh_encoding(msg_type)
         self._drops = DropCounter(f"{key_expr} [{msg_type.__name__}]")
         self._lock = threading.Lock()  # the buffer and the counters
         self._bell = _Doorbell()
@@ -171,15 +177,23 @@ class Subscription(Generic[T]):
 
     # Runs on a zenoh callback thread: must not block and must not call zenoh.
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        # Each attribute read of a sample builds a Python object in zenoh's binding (a few us on a
+        # cold core): the payload is read once, and the encoding compared as zenoh's own object;
+        # only a sample that fails that comparison has its encoding turned into text.
         try:
-            size = len(sample.payload)
+            payload = sample.payload
+            size = len(payload)
             # A DELETE carries no payload: its kind is only looked up then (it costs ~10 us a sample)
             if not size and sample.kind != zenoh.SampleKind.PUT:
                 raise DecodeFailure("delete", "DELETE sample")
             if size > self._codec.max_bytes:  # before copying it out of zenoh
                 raise DecodeFailure("oversize", f"{size} bytes, over the {self._codec.max_bytes} bytes "
                                                 f"of a {self.msg_type.__name__}")
-            msg = self._codec.decode(sample.payload.to_bytes(), str(sample.encoding))
+            encoding = sample.encoding
+            if encoding == self._encoding:
+                msg = self._codec.decode_tagged(payload.to_bytes())
+            else:
+                msg = self._codec.decode(payload.to_bytes(), str(encoding))
         except DecodeFailure as failure:
             with self._lock:
                 self.received += 1
