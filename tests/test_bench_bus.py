@@ -48,11 +48,12 @@ def test_a_packed_centreline_survives_the_wire_bit_for_bit_and_bad_packing_is_re
 
 
 @pytest.mark.slow
-def test_hop_bench_reports_the_bus_and_its_raw_baseline_of_the_same_size():
+def test_hop_bench_reports_both_bus_paths_and_their_raw_baseline_of_the_same_size():
     result = hop_latency(n=60, rate_hz=200.0, rounds=2)
     assert result["hop_messages"] == result["raw_messages"] == 120
     assert len(result["hop_per_round"]) == 2
-    for key in ("hop_p50_ms", "hop_p99_ms", "raw_p50_ms", "raw_p99_ms"):
+    for key in ("hop_p50_ms", "hop_p99_ms", "queued_hop_p50_ms", "queued_hop_p99_ms", "raw_p50_ms", "raw_p99_ms"):
         assert 0.0 < result[key] < 1000.0
     assert result["hop_vs_raw_p50"] == pytest.approx(result["hop_p50_ms"] / result["raw_p50_ms"])
+    assert result["queued_hop_vs_raw_p99"] == pytest.approx(result["queued_hop_p99_ms"] / result["raw_p99_ms"])
     assert result["hop_payload_bytes"] > 1000  # a real scene, not a toy payload

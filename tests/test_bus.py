@@ -313,6 +313,35 @@ def test_queue_overflow_and_callback_variant(pair: tuple[Bus, Bus]) -> None:
     assert q.dropped == {"overflow": 7}
 
 
+def test_inline_handler_runs_on_the_callback_thread_in_order_and_survives_its_errors(
+        pair: tuple[Bus, Bus]) -> None:
+    a, b = pair
+    key = a.topic_key("sim/scene")
+    seen: list[int] = []
+    threads: set[int] = set()
+    done = threading.Event()
+
+    def on_scene(msg: SceneState) -> None:
+        threads.add(threading.get_ident())
+        if msg.step == 2:
+            raise RuntimeError("handler bug")  # logged, counted, delivery goes on
+        seen.append(msg.step)
+        if msg.step == 9:
+            done.set()
+
+    sub = b.inline(key, SceneState, on_scene)
+    pub = a.publisher(key, SceneState, block=True)
+    wait_matched(pub)
+    for step in range(10):
+        pub.put(scene(step=step))
+    b.put_raw(key, b"\xc1 not msgpack", busmod.encoding_tag(SceneState))
+    assert done.wait(5.0)
+    assert seen == [0, 1, 3, 4, 5, 6, 7, 8, 9] and sub.handler_errors == 1
+    assert threading.get_ident() not in threads and len(threads) == 1
+    assert wait_until(lambda: sub.received == 11)
+    assert sub.accepted == 10 and sub.dropped == {"malformed": 1}
+
+
 def test_fuzz_never_raises_and_counts_everything(pair: tuple[Bus, Bus]) -> None:
     a, b = pair
     key = a.topic_key("sim/scene")

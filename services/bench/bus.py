@@ -6,16 +6,20 @@
    carried in the message's ``sim_time_s``. The hop starts at ``Publisher.put``: each message
    is stamped just before it, and the time the bench takes to build the stamped copy (a
    ``msgspec.structs.replace`` of the recorded scene, ~40 us on a cold core) is measured per
-   message and taken off. The receiver takes them the way the services do: a
-   typed :class:`~services.common.bus.Queue` read by the main thread (the sim's control path;
-   the planner's ``Latest`` works the same way).
-   Its baseline, in the same run and the same two processes: raw zenoh (no project code: a
+   message and taken off. The receiver takes the scenes the two ways the services do:
+   * **hop**: through an inline subscription (``Bus.inline``), the handler called on the
+     subscription's callback thread as the scene is decoded: the real-time planner's path;
+   * **queued hop**: through a typed :class:`~services.common.bus.Queue` read by the main thread
+     (the lockstep planner's ``Latest``, the sim's controls, the style service: one more thread
+     hand-off).
+   Their baseline, in the same run and the same two processes: raw zenoh (no project code: a
    plain session with the same transport config, bytes of the same size at the same rate, a
    subscriber callback reading the send time from the first 8 bytes). Each round starts one
-   receiver process; the publisher alternates a scene and a raw payload half a period apart, so
-   where the scheduler puts the processes (one core or two, which changes a hop by up to 2x from
-   round to round on a 2-core machine) and any drift of the machine's speed hit both paths
-   alike. The figures are over all rounds of each, and the ratio is bus / raw.
+   receiver process; the publisher sends a scene for each path and a raw payload a third of a
+   period apart, so where the scheduler puts the processes (one core or two, which changes a
+   hop by up to 2x from round to round on a 2-core machine) and any drift of the machine's
+   speed hit every path alike. The figures are over all rounds of each, and the ratios are
+   bus / raw.
 2. Stack vs in-process: the same seed and duration run through `comdrive up` (sim + FTS
    planner in lockstep, no style, no viz, no camera) and through the in-process runner; steps
    per second of each and the stack's time ratio.
@@ -58,18 +62,23 @@ def _raw_config(listen: str | None, connect: list[str]):
     return BusConfig.resolve(listen=listen, connect=connect).to_zenoh()
 
 
+QUEUED_TOPIC = ("bench", "scene")  # the queued path's key: bus.key(*QUEUED_TOPIC)
+
+
 def _receiver(bus_endpoint: str, raw_endpoint: str, count: int, out: str, vehicle: str) -> int:
-    """Child process of one round: receive ``count`` scenes on the project's bus (a typed queue
-    read by the main thread, as the services read theirs) and ``count`` raw payloads on a plain
-    zenoh session (a callback reading the send time from the first 8 bytes, no project code);
-    write both paths' one-way latencies (ms) and the scenes' steps to ``out``."""
+    """Child process of one round: receive ``count`` scenes through an inline subscription and
+    ``count`` through a typed queue read by the main thread, both on the project's bus, and
+    ``count`` raw payloads on a plain zenoh session (a callback reading the send time from the
+    first 8 bytes, no project code); write the three paths' one-way latencies (ms) and the
+    scenes' steps to ``out``."""
     import zenoh
 
     from services.common import bus as busmod
     from services.common.messages import SceneState
 
     raw_latencies: list[float] = []
-    raw_done = threading.Event()
+    inline: list[tuple[float, int]] = []
+    raw_done, inline_done = threading.Event(), threading.Event()
 
     def on_raw(sample) -> None:
         sent = struct.unpack_from("<d", sample.payload.to_bytes())[0]
@@ -77,11 +86,17 @@ def _receiver(bus_endpoint: str, raw_endpoint: str, count: int, out: str, vehicl
         if len(raw_latencies) >= count:
             raw_done.set()
 
+    def on_scene(scene: SceneState) -> None:
+        inline.append(((time.monotonic() - scene.sim_time_s) * 1000.0, scene.step))
+        if len(inline) >= count:
+            inline_done.set()
+
     raw = zenoh.open(_raw_config(None, [raw_endpoint]))
     bus = busmod.open_session(connect=[bus_endpoint], vehicle=vehicle)
     try:
         raw_sub = raw.declare_subscriber(RAW_KEY, on_raw)
-        queue = bus.queue(bus.topic_key("sim/scene"), SceneState, maxsize=count + 100)
+        bus.inline(bus.topic_key("sim/scene"), SceneState, on_scene)
+        queue = bus.queue(bus.key(*QUEUED_TOPIC), SceneState, maxsize=count + 100)
         bus.declare_alive("planner")
         latencies: list[float] = []
         steps: list[int] = []
@@ -92,10 +107,12 @@ def _receiver(bus_endpoint: str, raw_endpoint: str, count: int, out: str, vehicl
                 latencies.append((time.monotonic() - scene.sim_time_s) * 1000.0)
                 steps.append(scene.step)
         raw_done.wait(max(deadline - time.monotonic(), 0.0))
+        inline_done.wait(max(deadline - time.monotonic(), 0.0))
         raw_sub.undeclare()
-        Path(out).write_text(json.dumps({"latencies_ms": latencies, "steps": steps,
-                                         "raw_latencies_ms": raw_latencies[:count],
-                                         "dropped": queue.dropped}))
+        Path(out).write_text(json.dumps({
+            "inline_ms": [lat for lat, _ in inline[:count]], "inline_steps": [st for _, st in inline[:count]],
+            "queued_ms": latencies, "queued_steps": steps, "raw_ms": raw_latencies[:count],
+            "dropped": queue.dropped}))
     finally:
         bus.close()
         raw.close()
@@ -114,11 +131,11 @@ def _paced(n: int, rate_hz: float, put) -> None:
             time.sleep(delay)
 
 
-def _round(scenes: list, raw_payload: bytes, n: int, rate_hz: float,
-           tmp: Path) -> tuple[list[float], list[float]]:
-    """One round: this process publishes typed scenes on the bus and raw bytes of the same size on
-    a plain zenoh session, alternating, each at ``rate_hz``; one child process receives both.
-    Returns (bus latencies, raw latencies), ms."""
+def _round(scenes: list, raw_payload: bytes, n: int, rate_hz: float, tmp: Path) -> dict[str, list[float]]:
+    """One round: this process publishes typed scenes on the bus for the inline and the queued
+    path and raw bytes of the same size on a plain zenoh session, a third of a period apart,
+    each at ``rate_hz``; one child process receives all three. Returns their latencies (ms) by
+    path: ``inline``, ``queued``, ``raw``."""
     import zenoh
 
     from services.common import bus as busmod
@@ -128,27 +145,30 @@ def _round(scenes: list, raw_payload: bytes, n: int, rate_hz: float,
     bus = busmod.open_session(listen=bus_endpoint, connect=[], vehicle="bench")
     raw = zenoh.open(_raw_config(raw_endpoint, []))
     buf = bytearray(raw_payload)
-    stamping_ms: dict[int, float] = {}
+    stamping_ms: dict[tuple[str, int], float] = {}
 
     def publish() -> None:
         if bus.wait_alive(["planner"], READY_TIMEOUT_S):
             raise RuntimeError("bench receiver did not come up")
-        pub = bus.publisher(bus.topic_key("sim/scene"), type(scenes[0]), block=True)
+        msg_type = type(scenes[0])
+        pubs = {"inline": bus.publisher(bus.topic_key("sim/scene"), msg_type, block=True),
+                "queued": bus.publisher(bus.key(*QUEUED_TOPIC), msg_type, block=True)}
         raw_pub = raw.declare_publisher(RAW_KEY, congestion_control=zenoh.CongestionControl.BLOCK)
         deadline = time.monotonic() + READY_TIMEOUT_S
-        while not (pub.matched and raw_pub.matching_status.matching):
+        while not (all(p.matched for p in pubs.values()) and raw_pub.matching_status.matching):
             if time.monotonic() > deadline:
                 raise RuntimeError("bench receiver did not subscribe")
             time.sleep(0.01)
         time.sleep(0.5)
-        half = 0.5 / rate_hz
+        third = 1.0 / (3.0 * rate_hz)
 
         def put(i: int) -> None:
-            sent = time.monotonic()
-            msg = msgspec.structs.replace(scenes[i % len(scenes)], sim_time_s=sent, step=i)
-            stamping_ms[i] = (time.monotonic() - sent) * 1000.0  # the bench's, not the bus's
-            pub.put(msg)
-            time.sleep(half)  # the raw message half a period later: neither waits on the other
+            for path, pub in pubs.items():  # neither path nor the raw message waits on another
+                sent = time.monotonic()
+                msg = msgspec.structs.replace(scenes[i % len(scenes)], sim_time_s=sent, step=i)
+                stamping_ms[path, i] = (time.monotonic() - sent) * 1000.0  # the bench's, not the bus's
+                pub.put(msg)
+                time.sleep(third)
             struct.pack_into("<d", buf, 0, time.monotonic())
             raw_pub.put(bytes(buf))
 
@@ -167,8 +187,9 @@ def _round(scenes: list, raw_payload: bytes, n: int, rate_hz: float,
         bus.close()
         raw.close()
     got = json.loads(out.read_text())
-    hop = [lat - stamping_ms[step] for lat, step in zip(got["latencies_ms"], got["steps"])][:n]
-    return hop, got["raw_latencies_ms"][:n]
+    hops = {path: [lat - stamping_ms[path, step] for lat, step in zip(got[f"{path}_ms"], got[f"{path}_steps"])][:n]
+            for path in ("inline", "queued")}
+    return {**hops, "raw": got["raw_ms"][:n]}
 
 
 def _figures(lat: list[float]) -> dict:
@@ -178,8 +199,8 @@ def _figures(lat: list[float]) -> dict:
 
 
 def hop_latency(n: int = 2000, rate_hz: float = 200.0, rounds: int = 2) -> dict:
-    """The project's scene hop and the raw zenoh baseline, ``rounds`` alternating rounds of
-    ``n`` messages each (module docstring)."""
+    """The project's scene hop (inline and queued) and the raw zenoh baseline, ``rounds``
+    paired rounds of ``n`` messages each (module docstring)."""
     from services.sim.adapter import HighwaySim
 
     sim = HighwaySim("highway-4-2.0", 1000, expert=True, render=False)
@@ -188,16 +209,16 @@ def hop_latency(n: int = 2000, rate_hz: float = 200.0, rounds: int = 2) -> dict:
     encoded = [msgspec.msgpack.encode(s) for s in scenes]
     payload_bytes = int(np.mean([len(e) for e in encoded]))
     raw_payload = encoded[0][:payload_bytes].ljust(payload_bytes, b"\0")
-    bus_lat: list[float] = []
-    raw_lat: list[float] = []
+    paths: dict[str, list[float]] = {"inline": [], "queued": [], "raw": []}
     per_round = []
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(rounds):
-            hop, raw = _round(scenes, raw_payload, n, rate_hz, Path(tmp))
-            raw_lat += raw
-            bus_lat += hop
-            per_round.append({"raw": _figures(raw), "bus": _figures(hop)})
-    hop, raw = _figures(bus_lat), _figures(raw_lat)
+            got = _round(scenes, raw_payload, n, rate_hz, Path(tmp))
+            for path, lat in got.items():
+                paths[path] += lat
+            per_round.append({"raw": _figures(got["raw"]), "bus": _figures(got["inline"]),
+                              "queued": _figures(got["queued"])})
+    hop, queued, raw = (_figures(paths[p]) for p in ("inline", "queued", "raw"))
     return {
         "hop_messages": hop["messages"],
         "hop_payload_bytes": payload_bytes,
@@ -206,12 +227,17 @@ def hop_latency(n: int = 2000, rate_hz: float = 200.0, rounds: int = 2) -> dict:
         "hop_p50_ms": hop["p50_ms"],
         "hop_p99_ms": hop["p99_ms"],
         "hop_max_ms": hop["max_ms"],
+        "queued_hop_p50_ms": queued["p50_ms"],
+        "queued_hop_p99_ms": queued["p99_ms"],
+        "queued_hop_max_ms": queued["max_ms"],
         "raw_messages": raw["messages"],
         "raw_p50_ms": raw["p50_ms"],
         "raw_p99_ms": raw["p99_ms"],
         "raw_max_ms": raw["max_ms"],
         "hop_vs_raw_p50": hop["p50_ms"] / raw["p50_ms"],
         "hop_vs_raw_p99": hop["p99_ms"] / raw["p99_ms"],
+        "queued_hop_vs_raw_p50": queued["p50_ms"] / raw["p50_ms"],
+        "queued_hop_vs_raw_p99": queued["p99_ms"] / raw["p99_ms"],
         "hop_per_round": per_round,
     }
 
@@ -263,15 +289,22 @@ def run_bus_bench(n: int = 2000, duration_s: float = 30.0, rounds: int = 2, rate
 
 def print_report(result: dict) -> None:
     print("bus benchmark (this machine)")
-    print(f"  scene -> planner hop ({result['hop_messages']} msgs, {result['hop_payload_bytes']} B, "
+    print(f"  scene -> planner hop, inline ({result['hop_messages']} msgs, {result['hop_payload_bytes']} B, "
           f"{result['hop_rate_hz']:.0f} Hz, {result['hop_rounds']} rounds): p50 {result['hop_p50_ms']:.3f} ms  "
           f"p99 {result['hop_p99_ms']:.3f} ms  max {result['hop_max_ms']:.3f} ms")
-    print(f"  raw zenoh, same size and rate ({result['raw_messages']} msgs, alternating rounds): "
+    if "queued_hop_p50_ms" in result:
+        print(f"  scene hop, queued to the main thread: p50 {result['queued_hop_p50_ms']:.3f} ms  "
+              f"p99 {result['queued_hop_p99_ms']:.3f} ms  max {result['queued_hop_max_ms']:.3f} ms")
+    print(f"  raw zenoh, same size and rate ({result['raw_messages']} msgs, paired rounds): "
           f"p50 {result['raw_p50_ms']:.3f} ms  p99 {result['raw_p99_ms']:.3f} ms  max {result['raw_max_ms']:.3f} ms")
     print(f"  hop / raw: p50 {result['hop_vs_raw_p50']:.2f}x  p99 {result['hop_vs_raw_p99']:.2f}x")
+    if "queued_hop_vs_raw_p50" in result:
+        print(f"  queued hop / raw: p50 {result['queued_hop_vs_raw_p50']:.2f}x  "
+              f"p99 {result['queued_hop_vs_raw_p99']:.2f}x")
     for i, r in enumerate(result["hop_per_round"]):
+        queued = f", queued p50 {r['queued']['p50_ms']:.3f}" if "queued" in r else ""
         print(f"    round {i + 1}: raw p50 {r['raw']['p50_ms']:.3f} / p99 {r['raw']['p99_ms']:.3f} ms, "
-              f"bus p50 {r['bus']['p50_ms']:.3f} / p99 {r['bus']['p99_ms']:.3f} ms")
+              f"bus p50 {r['bus']['p50_ms']:.3f} / p99 {r['bus']['p99_ms']:.3f} ms{queued}")
     if "stack_steps_per_s" not in result:
         return
     print(f"  lockstep stack: {result['stack_steps_per_s']:.1f} steps/s   in-process: "

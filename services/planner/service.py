@@ -9,8 +9,9 @@ base weights after the TTL.
 Lockstep (``--mode lockstep``, the default): every scene runs the whole planning cycle before
 its control goes out, exactly as the in-process evaluation does.
 
-Real time (``--mode realtime``): the control is decoupled from planning. The main thread answers
-every scene at once with the tracker following the latest selected plan shifted to that scene's
+Real time (``--mode realtime``): the control is decoupled from planning. Every scene is answered
+at once, on the scene subscription's own callback thread as it is decoded (no hand-off to the main
+thread; ``Bus.inline``), with the tracker following the latest selected plan shifted to that scene's
 time (``planner.realtime``), while a worker thread runs propose + score on the newest scene
 (older ones are superseded, never queued) and publishes ``planner/plan``. A plan older than
 ``--max-plan-age-s`` is a fault: the control brakes along the lane and says so
@@ -59,7 +60,6 @@ class PlannerService:
         self.stale_controls = 0
         self.gate = StyleGate(ttl_s)
         self._gate_lock = threading.Lock()
-        self.scenes = bus.latest(bus.topic_key("sim/scene"), SceneState)
         self.updates = bus.queue(bus.topic_key("style/weights"), WeightUpdate, maxsize=16)
         self.control_pub = bus.publisher(bus.topic_key("planner/control"), Control)
         self.plan_pub = bus.publisher(bus.topic_key("planner/plan"), PlanMessage)
@@ -68,6 +68,15 @@ class PlannerService:
         self._now_s = 0.0
         self._last: tuple[int, float, Control] | None = None  # (step, sim time, control)
         self.cycles = 0
+        # Lockstep: run() reads the newest scene. Real time: each scene is answered on its
+        # subscription's callback thread as it is decoded, with no hand-off to the main thread
+        # (declared last: a scene may arrive at once).
+        self.scenes: busmod.Latest[SceneState] | None = None
+        self.scene_handler: busmod.InlineSubscription[SceneState] | None = None
+        if mode == "realtime":
+            self.scene_handler = bus.inline(bus.topic_key("sim/scene"), SceneState, self.handle)
+        else:
+            self.scenes = bus.latest(bus.topic_key("sim/scene"), SceneState)
 
     def _weights_in_force(self) -> WeightsInForce:
         with self._gate_lock:
@@ -79,8 +88,8 @@ class PlannerService:
             )
 
     def _apply_updates(self, now_s: float) -> None:
-        for update in self.updates.drain():
-            with self._gate_lock:
+        with self._gate_lock:  # in real time two threads call this: updates stay in order
+            for update in self.updates.drain():
                 self.gate.apply(update, now_s)
 
     def handle(self, scene: SceneState) -> None:
@@ -202,6 +211,10 @@ class PlannerService:
             worker.start()
         try:
             while not self.stop.is_set():
+                if self.scenes is None:  # real time: the scenes are answered as they arrive
+                    self.stop.wait(0.1)
+                    self._apply_updates(self._now_s)
+                    continue
                 scene = self.scenes.wait(timeout_s=0.1)
                 if scene is None:
                     self._apply_updates(self._now_s)
@@ -213,8 +226,9 @@ class PlannerService:
                 with self._work:
                     self._work.notify_all()
                 worker.join(5.0)
-        log.info("planner stopping after %d cycles (%d stale-plan controls); dropped: %s",
-                 self.cycles, self.stale_controls, self.bus.dropped())
+        errors = self.scene_handler.handler_errors if self.scene_handler is not None else 0
+        log.info("planner stopping after %d cycles (%d stale-plan controls, %d scene handler errors); dropped: %s",
+                 self.cycles, self.stale_controls, errors, self.bus.dropped())
         return 0
 
 

@@ -9,7 +9,8 @@ block and never call zenoh beyond reading the sample: they decode (bounded CPU w
 proportional to the payload), then append to an in-process buffer under a lock held for
 O(1) work, and ring the subscription's doorbell (:class:`_Doorbell`). Everything slower
 (user callbacks, queryable handlers, query replies) runs in a worker thread owned by this
-module. The zenoh ``RingChannel`` / ``FifoChannel`` handlers are not used because their
+module. The one exception is :class:`InlineSubscription`, whose short handler runs on the
+callback thread itself, for a real-time path that should not pay a second thread hand-off. The zenoh ``RingChannel`` / ``FifoChannel`` handlers are not used because their
 ``recv`` takes no timeout, which :meth:`Latest.wait` and :meth:`Queue.get` need;
 :class:`Latest` is the same ring of one.
 """
@@ -204,6 +205,10 @@ class Subscription(Generic[T]):
                 self.received += 1
             self._drops.count("error", repr(err))
             return
+        self._accept(msg)
+
+    def _accept(self, msg: T) -> None:
+        """Hand a decoded message to the readers (on the zenoh callback thread)."""
         with self._lock:
             self.received += 1
             self.accepted += 1
@@ -363,6 +368,38 @@ class CallbackSubscription(Queue[T]):
     def _join(self, timeout_s: float) -> None:
         if self._thread is not threading.current_thread():
             self._thread.join(timeout_s)
+
+
+class InlineSubscription(Subscription[T]):
+    """Calls ``handler(msg)`` on the subscription's zenoh callback thread, as each message is
+    decoded: no hand-off to a thread of ours, for a real-time path whose handler is short
+    (the planner's real-time control answer, ~1 ms a scene at 10 Hz).
+
+    The thread is zenoh-python's Python thread for this subscription (not zenoh's network
+    thread): while the handler runs, this subscription's next samples wait in zenoh's channel,
+    in order, and nothing else is held up. So the handler must be fast next to the message
+    period, and must not wait on anything that waits on this subscription. An exception it
+    raises is logged (the first) and counted in ``handler_errors``; the next message is still
+    delivered. Counters as for every subscription; nothing is buffered, so there is no overflow.
+    """
+
+    def __init__(self, bus: Bus, key_expr: str, msg_type: type[T], handler: Callable[[T], Any]) -> None:
+        self.handler = handler
+        self.handler_errors = 0
+        super().__init__(bus, key_expr, msg_type)
+
+    def _accept(self, msg: T) -> None:
+        with self._lock:
+            self.received += 1
+            self.accepted += 1
+            if self._closed:  # a sample in flight as the bus closes
+                return
+        try:
+            self.handler(msg)
+        except Exception:  # noqa: BLE001 - nothing may escape into zenoh
+            self.handler_errors += 1
+            if self.handler_errors == 1:
+                log.exception("inline handler for %s raised; later errors are only counted", self.key)
 
 
 # ---------------------------------------------------------------------------- queryables

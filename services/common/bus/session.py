@@ -19,8 +19,8 @@ from services.common import keyexprs
 from services.common.bus.codec import Codec, DecodeFailure, DropCounter
 from services.common.bus.config import BusConfig, BusError, _one_line
 from services.common.bus.endpoints import (
-    AliveToken, AliveWatch, CallbackSubscription, Latest, Publisher, Queryable, Queue, Subscription,
-    _check_key, _check_registry,
+    AliveToken, AliveWatch, CallbackSubscription, InlineSubscription, Latest, Publisher, Queryable, Queue,
+    Subscription, _check_key, _check_registry,
 )
 
 log = logging.getLogger(__name__)
@@ -153,6 +153,15 @@ class Bus:
         return self._register(
             "_subs", CallbackSubscription(self, key_expr, msg_type, callback, maxsize)
         )
+
+    def inline(self, key_expr: str, msg_type: type[T], handler: Callable[[T], Any]) -> InlineSubscription[T]:
+        """Subscriber calling ``handler(msg)`` on zenoh's callback thread for this subscription,
+        with no hand-off: only for a short handler on a real-time path (see
+        :class:`~services.common.bus.endpoints.InlineSubscription`)."""
+        self._check_open()
+        _check_key(key_expr)
+        _check_registry(key_expr, msg_type)
+        return self._register("_subs", InlineSubscription(self, key_expr, msg_type, handler))
 
     def put_raw(self, key_expr: str, payload: bytes, encoding: str) -> None:
         """Publish bytes as they are, with any encoding string (tools and tests only)."""
