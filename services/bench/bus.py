@@ -77,8 +77,12 @@ def _receiver(bus_endpoint: str, raw_endpoint: str, count: int, out: str, vehicl
     from services.common.messages import SceneState
 
     raw_latencies: list[float] = []
-    inline: list[tuple[float, int]] = []
+    inline: list[tuple[float, int]] = []  # (latency ms, step), as for the queued path
+    queued: list[tuple[float, int]] = []
     raw_done, inline_done = threading.Event(), threading.Event()
+
+    def arrived(scene: SceneState) -> tuple[float, int]:
+        return (time.monotonic() - scene.sim_time_s) * 1000.0, scene.step
 
     def on_raw(sample) -> None:
         sent = struct.unpack_from("<d", sample.payload.to_bytes())[0]
@@ -87,7 +91,7 @@ def _receiver(bus_endpoint: str, raw_endpoint: str, count: int, out: str, vehicl
             raw_done.set()
 
     def on_scene(scene: SceneState) -> None:
-        inline.append(((time.monotonic() - scene.sim_time_s) * 1000.0, scene.step))
+        inline.append(arrived(scene))
         if len(inline) >= count:
             inline_done.set()
 
@@ -98,21 +102,18 @@ def _receiver(bus_endpoint: str, raw_endpoint: str, count: int, out: str, vehicl
         bus.inline(bus.topic_key("sim/scene"), SceneState, on_scene)
         queue = bus.queue(bus.key(*QUEUED_TOPIC), SceneState, maxsize=count + 100)
         bus.declare_alive("planner")
-        latencies: list[float] = []
-        steps: list[int] = []
         deadline = time.monotonic() + 120
-        while len(latencies) < count and time.monotonic() < deadline:
+        while len(queued) < count and time.monotonic() < deadline:
             scene = queue.get(timeout_s=1.0)
             if scene is not None:
-                latencies.append((time.monotonic() - scene.sim_time_s) * 1000.0)
-                steps.append(scene.step)
+                queued.append(arrived(scene))
         raw_done.wait(max(deadline - time.monotonic(), 0.0))
         inline_done.wait(max(deadline - time.monotonic(), 0.0))
         raw_sub.undeclare()
-        Path(out).write_text(json.dumps({
-            "inline_ms": [lat for lat, _ in inline[:count]], "inline_steps": [st for _, st in inline[:count]],
-            "queued_ms": latencies, "queued_steps": steps, "raw_ms": raw_latencies[:count],
-            "dropped": queue.dropped}))
+        got = {"raw_ms": raw_latencies[:count], "dropped": queue.dropped}
+        for path, rows in (("inline", inline[:count]), ("queued", queued)):
+            got[f"{path}_ms"], got[f"{path}_steps"] = [lat for lat, _ in rows], [step for _, step in rows]
+        Path(out).write_text(json.dumps(got))
     finally:
         bus.close()
         raw.close()

@@ -10,9 +10,10 @@ proportional to the payload), then append to an in-process buffer under a lock h
 O(1) work, and ring the subscription's doorbell (:class:`_Doorbell`). Everything slower
 (user callbacks, queryable handlers, query replies) runs in a worker thread owned by this
 module. The one exception is :class:`InlineSubscription`, whose short handler runs on the
-callback thread itself, for a real-time path that should not pay a second thread hand-off. The zenoh ``RingChannel`` / ``FifoChannel`` handlers are not used because their
-``recv`` takes no timeout, which :meth:`Latest.wait` and :meth:`Queue.get` need;
-:class:`Latest` is the same ring of one.
+callback thread itself, for a real-time path that should not pay a second thread hand-off.
+The zenoh ``RingChannel`` / ``FifoChannel`` handlers are not used because their ``recv``
+takes no timeout, which :meth:`Latest.wait` and :meth:`Queue.get` need; :class:`Latest` is
+the same ring of one.
 """
 
 from __future__ import annotations
