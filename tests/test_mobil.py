@@ -45,3 +45,21 @@ def test_a_lane_change_under_way_needs_only_the_safety_criterion():
     assert mobil.lane_changes_wanted(*args, committed_side=1).tolist() == [False, True]
     unsafe = (np.array([[70.0, 0.0], [-6.0, 4.0]]), np.array([[15.0, 0.0], [20.0, 0.0]]), *args[2:])
     assert mobil.lane_changes_wanted(*unsafe, committed_side=1).tolist() == [False, False]
+
+
+def test_no_lane_change_into_a_lane_that_slows_further_on():
+    # right behind a leader pulling away at 14 m/s, the ego at 10.6 m/s gains by IDM in the lane
+    # at +4 m beside a car at 17 m/s (highway-5-3.0 seed 1000) ...
+    own = [(11.0, 0.0, 13.9), (39.0, 0.0, 14.9)]
+    assert wanted(own + [(14.0, 4.0, 17.1)], 10.6, sides=(1,)) == [True]
+    # ... but not where that lane slows to 5 m/s 60 m on: its outlook is worse than the ego lane's
+    assert wanted(own + [(14.0, 4.0, 17.1), (61.0, 4.0, 5.1)], 10.6, sides=(1,)) == [False]
+    # a slow car beyond the outlook does not count, and one no slower than the ego lane's does not either
+    beyond = (mobil.OUTLOOK_M + 5.0, 4.0, 0.0)
+    assert wanted(own + [(14.0, 4.0, 17.1), beyond], 10.6, sides=(1,)) == [True]
+    assert wanted(own + [(14.0, 4.0, 17.1), (61.0, 4.0, 13.0)], 10.6, sides=(1,)) == [True]
+    # a lane change under way is finished into it all the same (the safety criterion only)
+    pos = np.array([[11.0, 0.0], [14.0, 4.0], [61.0, 4.0]])
+    vel = np.array([[13.9, 0.0], [17.1, 0.0], [5.1, 0.0]])
+    assert mobil.lane_changes_wanted(pos, vel, LANE, 4.0, 10.6, 30.0, np.array([1]),
+                                     committed_side=1).tolist() == [True]

@@ -445,3 +445,24 @@ def test_a_free_own_candidate_needs_no_narrower_margin():
     ctx = road_ctx(agents=[(80.0, 0.0, 20.0)], ego_speed=14.0)
     result = S.score(np.stack([straight(14.0), straight(14.0, accel=-7.0)]), ctx, fallback_count=1)
     assert result.selected == 0 and result.margin_tier == 0
+
+
+def test_an_escape_keeps_no_time_gap_to_the_lane_it_leaves_but_the_full_margin_elsewhere():
+    # a car 12 m ahead in the ego lane at 14 m/s, the ego at 16 m/s behind a pile-up further on:
+    # the lane change at +4 m breaks the full margin (2 m + 1 s x v) towards that car only
+    ahead = [(12.0, 0.0, 14.0), (50.0, 0.0, 0.0)]
+    ctx = road_ctx(agents=ahead, ego_speed=16.0)
+    ease = straight(16.0, accel=-4.0)
+    right = lane_change(16.0, 4.0)
+    full = C.collision_check(right[None], ctx)
+    assert full.c_coll[0] == 1.0 and not full.contact.any()
+    result = S.score(np.stack([ease, right]), ctx, escape_count=1)
+    assert result.costs["c_coll"][1] == 0.0 and result.selected == 1
+    # the same car in the lane the escape goes to keeps the full margin: not free
+    ctx = road_ctx(agents=[(12.0, 4.0, 14.0), (50.0, 0.0, 0.0)], ego_speed=16.0)
+    assert S.score(np.stack([ease, right]), ctx, escape_count=1).costs["c_coll"][1] == 1.0
+    # towards the lane it leaves the 2 m gap stands: a car 6 m ahead (1 m bumper to bumper) blocks it
+    ctx = road_ctx(agents=[(6.0, 0.0, 16.0), (50.0, 0.0, 0.0)], ego_speed=16.0)
+    assert S.score(np.stack([ease, right]), ctx, escape_count=1).costs["c_coll"][1] == 1.0
+    # an own candidate keeps the full margin towards the same car
+    assert S.score(np.stack([right, ease]), road_ctx(agents=ahead, ego_speed=16.0)).costs["c_coll"][0] == 1.0

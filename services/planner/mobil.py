@@ -11,7 +11,11 @@ The gate is MOBIL (Kesting, Treiber & Helbing, 2007) with politeness 0, on the i
 driver model (IDM), both as highway-env's own vehicles use them:
 
 * incentive: the ego's IDM acceleration behind the target lane's leader exceeds the one behind
-  its own leader by more than ``MIN_GAIN_MPS2``;
+  its own leader by more than ``MIN_GAIN_MPS2``, and the target lane's *outlook* (the lowest
+  speed among its cars up to the look-ahead) is no worse than the ego lane's. IDM sees the nearest
+  car only: right behind its own leader the ego gains by moving beside it even where the lane
+  beside slows to a pile-up 60 m on (highway-5-3.0 seed 1000, where such an escape stood the ego
+  still for the rest of the episode);
 * safety: neither the ego behind its new leader nor the new follower behind the ego has to
   brake harder than ``MAX_BRAKING_IMPOSED_MPS2``;
 * hysteresis: a lane change under way (the proposer's ``escape_side``) needs the safety
@@ -41,6 +45,10 @@ DELTA = 4.0
 MIN_GAIN_MPS2 = 1.0
 #: MOBIL safety criterion: the braking a lane change may impose on the ego or its new follower.
 MAX_BRAKING_IMPOSED_MPS2 = 2.0
+#: Outlook: a lane's lowest speed among its cars up to this far ahead. A lane change is wanted only
+#: into a lane whose outlook is no worse than the ego lane's by more than the tolerance.
+OUTLOOK_M = 120.0
+OUTLOOK_TOLERANCE_MPS = 1.0
 
 
 def idm_accel(speed: np.ndarray | float, desired_speed: float, gap_m: np.ndarray | float,
@@ -59,7 +67,8 @@ def lane_changes_wanted(agents_pos: np.ndarray, agents_vel: np.ndarray, referenc
                         lane_width_m: float, ego_speed_mps: float, desired_speed_mps: float,
                         sides: np.ndarray, committed_side: int = 0, mandatory: bool = False,
                         s_ego: float | None = None, min_gain_mps2: float = MIN_GAIN_MPS2,
-                        max_braking_imposed_mps2: float = MAX_BRAKING_IMPOSED_MPS2) -> np.ndarray:
+                        max_braking_imposed_mps2: float = MAX_BRAKING_IMPOSED_MPS2,
+                        outlook_m: float = OUTLOOK_M) -> np.ndarray:
     """For each side in ``sides`` (-1: the lane at −1 lane widths, +1: at +1), whether MOBIL
     wants the ego (at the origin, heading +x, ``ego_speed_mps``) to change into it. Agents
     ``agents_pos``, ``agents_vel`` (A, 2) ego frame; ``reference`` the ego lane's centreline.
@@ -67,7 +76,7 @@ def lane_changes_wanted(agents_pos: np.ndarray, agents_vel: np.ndarray, referenc
     (hysteresis: it is finished once begun, unless it became unsafe); ``mandatory``: so does
     every lane change (the ego's lane ends). ``s_ego``: the ego's arc length on ``reference``,
     when the caller has it. ``min_gain_mps2``, ``max_braking_imposed_mps2``: MOBIL's thresholds (a
-    style's eagerness)."""
+    style's eagerness). ``outlook_m``: how far ahead the outlook looks (the caller's look-ahead)."""
     sides = np.asarray(sides, dtype=int)
     if not len(agents_pos):
         s = lateral = speed = np.zeros(0)
@@ -86,8 +95,14 @@ def lane_changes_wanted(agents_pos: np.ndarray, agents_vel: np.ndarray, referenc
         i = int(np.argmin(np.where(ahead, s, np.inf)))
         return float(s[i]), float(speed[i])
 
+    def outlook(in_lane: np.ndarray) -> float:
+        """The lowest speed among the lane's cars up to ``outlook_m`` ahead (inf: none)."""
+        ahead = in_lane & (s > 0.0) & (s <= outlook_m)
+        return float(speed[ahead].min()) if ahead.any() else np.inf
+
     gap, lead_v = leader(lane == 0)
     a_now = idm_accel(ego_speed_mps, desired_speed_mps, gap, lead_v)
+    own_outlook = outlook(lane == 0)
     out = np.zeros(len(sides), dtype=bool)
     for k, side in enumerate(sides):
         in_lane = lane == side
@@ -99,6 +114,7 @@ def lane_changes_wanted(agents_pos: np.ndarray, agents_vel: np.ndarray, referenc
             j = int(np.argmax(np.where(behind, s, -np.inf)))
             a_follower = idm_accel(speed[j], desired_speed_mps, -s[j], ego_speed_mps)
         safe = min(a_new, a_follower) >= -max_braking_imposed_mps2
-        incentive = a_new - a_now > min_gain_mps2 or (side != 0 and (mandatory or side == committed_side))
+        gain = a_new - a_now > min_gain_mps2 and outlook(in_lane) >= own_outlook - OUTLOOK_TOLERANCE_MPS
+        incentive = gain or (side != 0 and (mandatory or side == committed_side))
         out[k] = bool(safe and incentive)
     return out

@@ -46,7 +46,9 @@ from services.planner import mobil
 from services.planner import style_costs as sc
 from services.planner.collision import (
     DT_S,
+    MARGIN_D0_M,
     MARGIN_TIERS,
+    Margin,
     CollisionCheck,
     _margin_hits,
     collision_check,
@@ -350,6 +352,11 @@ def score(
     sl = frenet(points, ctx.reference)  # shared by the margin boxes and C_lat
     check = collision_check(points, ctx, dt_s, sl)
     coll = check.c_coll
+    index = np.arange(n)
+    own = index < n - fallback_count - escape_count
+    escape = ~own & (index < n - fallback_count)
+    if escape_count and (coll[escape] > 0).any():
+        coll[escape] = np.where(_free_leaving_lane(points, ctx, dt_s, sl, check, escape), 0.0, coll[escape])
     first = check.first_contact_s(dt_s)
     costs = {
         "c_coll": coll,
@@ -366,9 +373,6 @@ def score(
         costs.update(styled)
     total = sum(w[WEIGHT_OF[name]] * value for name, value in costs.items())
     free = coll == 0
-    index = np.arange(n)
-    own = index < n - fallback_count - escape_count
-    escape = ~own & (index < n - fallback_count)
     selected, tier = _select(free, total, first, check.clear_waypoints(), own, ~escape), 0
     if not (free & own).any():
         selected, tier = _narrower_margin(points, ctx, dt_s, sl, check, own, total, selected)
@@ -416,6 +420,30 @@ def _changes_lane(lateral: np.ndarray, ctx: ScoringContext) -> bool:
     """Whether a plan with Frenet offsets ``lateral`` (T+1,) on the ego lane ends in another lane
     (more than half a lane width off the ego lane's centre)."""
     return bool(abs(lateral[-1]) > 0.5 * ctx.lane_width_m)
+
+
+#: An escape's margin towards the cars of the lane it leaves: no time gap (the bare contact and
+#: the 2 m gap stand). The time gap leaves room to brake behind a car the ego goes on following;
+#: an escape leaves that car's lane (docs/design/scorer.md, "Escapes").
+LEAVING_MARGIN = Margin(MARGIN_D0_M, 0.0)
+
+
+def _free_leaving_lane(points: np.ndarray, ctx: ScoringContext, dt_s: float, sl: tuple[np.ndarray, np.ndarray],
+                       check: CollisionCheck, rows: np.ndarray) -> np.ndarray:
+    """(R,) for the candidates ``rows`` (a mask): free of every violation in ``check`` when the margin
+    towards the cars now in the ego's lane is ``LEAVING_MARGIN`` (the full one towards every other car)."""
+    if not ctx.agents_future.shape[0]:
+        return check.c_coll[rows] == 0
+    _, lateral = geo.project_to_polyline(ctx.agents_pos, ctx.reference)
+    in_lane = np.abs(lateral) < 0.5 * ctx.lane_width_m  # (A,)
+    pts = points[rows]
+    poses = tuple(p[rows] for p in check.poses)
+    lane_heading = lane_headings(pts, ctx.reference, sl[0][rows][:, 1:]) if ctx.lanes else None
+    full = _margin_hits(pts, ctx, poses, lane_heading, MARGIN_TIERS[0], dt_s)  # (R, A, T)
+    leaving = _margin_hits(pts, ctx, poses, lane_heading, LEAVING_MARGIN, dt_s)
+    hits = np.where(in_lane[None, :, None], leaving, full).any(axis=1)
+    other = (check.contact | check.offroad | check.edge_hit | check.reverse | check.tight_turn)[rows]
+    return ~(hits | other).any(axis=1)
 
 
 def _narrower_margin(points: np.ndarray, ctx: ScoringContext, dt_s: float, sl: tuple[np.ndarray, np.ndarray],
