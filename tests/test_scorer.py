@@ -9,7 +9,7 @@ from services.common.weights import BASE_WEIGHTS
 from services.planner import collision as C
 from services.planner import prediction as P
 from services.planner import scorer as S
-from tests.conftest import road_ctx, straight
+from tests.conftest import agent, make_scene, road_ctx, straight, straight_lanes
 
 DT = 0.5
 T = DT * np.arange(1, 7)
@@ -466,3 +466,20 @@ def test_an_escape_keeps_no_time_gap_to_the_lane_it_leaves_but_the_full_margin_e
     assert S.score(np.stack([ease, right]), ctx, escape_count=1).costs["c_coll"][1] == 1.0
     # an own candidate keeps the full margin towards the same car
     assert S.score(np.stack([right, ease]), road_ctx(agents=ahead, ego_speed=16.0)).costs["c_coll"][0] == 1.0
+
+
+def test_a_car_rolling_back_is_predicted_moving_backwards_at_most_rollback_max():
+    lanes = straight_lanes(1)
+    ego = EgoState(x_m=0.0, y_m=0.0, heading_rad=0.0, speed_mps=3.0)
+    back, bounce = agent(1, 20.0, speed_mps=-1.0), agent(2, 60.0, speed_mps=-10.0)  # velocity (speed, 0)
+    ctx = S.ScoringContext.from_scene(make_scene(ego=ego, agents=[back, agent(3, 40.0, speed_mps=5.0), bounce],
+                                                 lanes=lanes))
+    np.testing.assert_allclose(ctx.agents_future[:, -1, 0], [20.0 - 3.0, 40.0 + 15.0, 60.0 - S.ROLLBACK_MAX_MPS * 3.0])
+    np.testing.assert_allclose(ctx.agents_vel[:, 0], [-1.0, 5.0, -S.ROLLBACK_MAX_MPS])
+    # a plan that stops short of where the rolling car is now breaks the margin of where it will be
+    stop = straight(3.0, accel=-1.0)  # 4.5 m on, at rest after 3 s
+    assert S.score(stop[None], ctx).costs["c_coll"][0] == 0.0
+    ctx_near = S.ScoringContext.from_scene(make_scene(ego=ego, agents=[agent(1, 13.0, speed_mps=-1.0)], lanes=lanes))
+    ctx_still = S.ScoringContext.from_scene(make_scene(ego=ego, agents=[agent(1, 13.0, speed_mps=0.0)], lanes=lanes))
+    assert S.score(stop[None], ctx_still).costs["c_coll"][0] == 0.0
+    assert S.score(stop[None], ctx_near).costs["c_coll"][0] == 1.0

@@ -26,11 +26,10 @@ from services.common.messages import SceneState
 from services.planner import mobil
 
 #: The reflex engages at or below this ego speed (m/s; it is negative while backing off). Not only
-#: at standstill: the scorer predicts a car reported with negative speed standing still, so an ego
-#: still creeping towards one that rolls back eases to a stop on a gentle braking member and the gap
-#: closes from both sides. At 0.5 m/s the reflex came 0.1 m before the contact (highway-5-3.0 seed
-#: 1001 with the style stream, 1.5 m/s at 1.7 m); from 2 m/s the back-off plan stops the car in under
-#: a second and rolls it back.
+#: at standstill: an ego still creeping towards a car that rolls back closes the gap from its side
+#: too. At 0.5 m/s the reflex came 0.1 m before the contact (highway-5-3.0 seed 1001 with the style
+#: stream, 1.5 m/s at 1.7 m, when the scorer still predicted such a car standing still); from 2 m/s
+#: the back-off plan stops the car in under a second and rolls it back.
 STOPPED_MPS = 2.0
 #: The car ahead counts as reversing when it comes towards the ego faster than this (m/s).
 REVERSING_MPS = 0.2

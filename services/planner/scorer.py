@@ -74,6 +74,21 @@ WEIGHT_OF: dict[str, str] = {
 }
 
 
+#: A vehicle reported with negative speed rolls back (highway-env's IDM cars reverse when stopped
+#: nearer their leader than their standstill gap; crashed cars settle back): it is predicted
+#: moving backwards at its speed, at most this fast. Predicted standing still, a car rolling back at
+#: 1 m/s was met by an ego still easing towards where it had been (highway-5-3.0 seed 1001 under
+#: the oracle's conservative style); speeds may reach -40 m/s for a moment, hence the cap.
+ROLLBACK_MAX_MPS = 2.0
+
+
+def rolling_back_share(speeds_mps: np.ndarray) -> np.ndarray:
+    """(A,) the share of each agent's reported velocity it is predicted with: 1 when moving
+    forwards, else at most ``ROLLBACK_MAX_MPS`` backwards."""
+    back = np.maximum(-np.asarray(speeds_mps, dtype=float), 0.0)
+    return np.where(back > ROLLBACK_MAX_MPS, ROLLBACK_MAX_MPS / np.maximum(back, 1e-9), 1.0)
+
+
 @dataclasses.dataclass
 class ScoringContext:
     """Everything the scorer needs about the world, in the ego frame of this cycle."""
@@ -119,9 +134,8 @@ class ScoringContext:
         half_widths = np.array([lane.width_m / 2 for lane in scene.lanes])
         if scene.agents:
             pos = geo.world_to_ego(np.array([[a.x_m, a.y_m] for a in scene.agents]), origin, heading)
-            # a vehicle reported with negative speed (highway-env's crashed cars settle that
-            # way) is predicted standing still, not driving backwards into the ego
-            vel = np.array([[a.vx_mps, a.vy_mps] if a.speed_mps >= 0 else [0.0, 0.0] for a in scene.agents])
+            vel = np.array([[a.vx_mps, a.vy_mps] for a in scene.agents])
+            vel *= rolling_back_share(np.array([a.speed_mps for a in scene.agents]))[:, None]
             vel = vel @ geo.rotation(heading)  # world -> ego frame (row vectors)
             agents_future = predict_agents(pos, vel, lanes, times)
             agents_heading = np.array([a.heading_rad for a in scene.agents]) - heading
