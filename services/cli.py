@@ -31,6 +31,7 @@ def _parse_seeds(args: argparse.Namespace) -> list[int]:
 def cmd_eval(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
+    from services.common import provenance
     from services.eval.closed_loop import PLANNERS, evaluate, worker_pool
     from services.common.table import table
     from services.eval.report import EVAL_COLUMNS, write_reports
@@ -38,6 +39,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     if args.open_loop:
         return _cmd_open_loop(args)
+    meta = provenance.record(args.argv)  # the load average before the first episode
     scenarios = list(SCENARIOS) if args.scenario == "all" else args.scenario.split(",")
     planners = args.planner.split(",")
     try:
@@ -92,7 +94,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             pool.shutdown(cancel_futures=True)
     print(table(reports, EVAL_COLUMNS))
     if args.out:
-        print(f"wrote {write_reports(reports, args.out)}")
+        print(f"wrote {write_reports(reports, args.out, meta)}")
     return 0
 
 
@@ -263,6 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # what a result's provenance records
     _setup_logging(args.verbose)
     return args.func(args)
 

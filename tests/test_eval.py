@@ -47,6 +47,9 @@ def test_fts_episode_report_has_the_documented_keys(tmp_path):
     assert set(report["planner_latency_ms"]) == {"p50", "p99"}
     assert report["progress_m"] > 50
     assert math.isfinite(report["comfort_metric"])
+    # where it comes from: the command as given, the commit, the machine
+    assert report["command"] == f"comdrive eval --planner fts --scenario merge --seeds 1 --out {out}"
+    assert report["commit"] and report["machine"]["cpu_count"] >= 1
 
 
 def test_eval_rejects_unknown_planner_and_scenario():

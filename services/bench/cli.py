@@ -7,31 +7,11 @@ this machine; nothing here asserts a time.
 from __future__ import annotations
 
 import argparse
-import platform
-import subprocess
-import sys
 from pathlib import Path
 
-from services.common import jsonio
-
-import os
+from services.common import jsonio, provenance
 
 BENCHES = ("bus", "planner", "style", "all", "soak", "realtime", "style-authority", "set-speed")  # the last four: long, not in "all"
-
-
-def machine() -> dict:
-    return {"cpu_count": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-            "load_average_at_start": list(os.getloadavg())}
-
-
-def provenance() -> dict:
-    """The command line and the commit (``git describe``; unknown outside a git checkout)."""
-    try:
-        commit = subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True,
-                                cwd=Path(__file__).resolve().parent, timeout=10).stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        commit = "unknown"
-    return {"command": " ".join(["comdrive", "bench", *sys.argv[2:]]), "commit": commit}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -68,7 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    result: dict = {"machine": machine(), **provenance()}
+    result: dict = provenance.record(getattr(args, "argv", None))
     if args.which in ("bus", "all"):
         from services.bench.bus import print_report, run_bus_bench
 

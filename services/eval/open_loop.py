@@ -367,9 +367,11 @@ def run_from_args(args: argparse.Namespace) -> int:
     is one ``comdrive eval:`` line."""
     from tqdm import tqdm
 
+    from services.common import provenance
     from services.planner.diffusion.checkpoint import CheckpointError
     from services.eval.report import write_reports
 
+    meta = provenance.record(getattr(args, "argv", None))
     if not getattr(args, "data", None):
         raise SystemExit("comdrive eval --open-loop: --data DIR is required (a `comdrive collect` output)")
     warmup = WARMUP_STEPS if getattr(args, "warmup_steps", None) is None else args.warmup_steps
@@ -397,5 +399,5 @@ def run_from_args(args: argparse.Namespace) -> int:
                 bar.close()
     print_table(reports)
     if args.out:
-        print(f"wrote {write_reports(reports, args.out)}")
+        print(f"wrote {write_reports(reports, args.out, meta)}")
     return 0

@@ -32,7 +32,10 @@ EVAL_COLUMNS: tuple[Column, ...] = (
 )
 
 
-def write_reports(reports: Sequence[dict], path: str | Path) -> Path:
-    """Write one report as itself, several as ``{"runs": [...]}``; returns the path."""
+def write_reports(reports: Sequence[dict], path: str | Path, meta: dict | None = None) -> Path:
+    """Write one report as itself, several as ``{"runs": [...]}``, with ``meta`` (where the result
+    comes from: ``provenance.record()``) at the top; returns the path."""
+    data = dict(reports[0]) if len(reports) == 1 else {"runs": list(reports)}
+    data.update(meta or {})
     # strict JSON (a missing figure is null, never a bare NaN), written atomically
-    return jsonio.write_atomic(path, reports[0] if len(reports) == 1 else {"runs": list(reports)})
+    return jsonio.write_atomic(path, data)
