@@ -285,7 +285,8 @@ def test_prompt_longer_than_the_limit_is_one_line(tmp_path: Path) -> None:
     directory = tmp_path / "prompts"
     shutil.copytree(DEFAULT_TEMPLATE_DIR, directory)
     system = directory / "system.md.j2"
-    system.write_text(system.read_text() + "{% for i in range(20000) %}0123456789{% endfor %}\n")
+    # few loop turns of a long literal: the size limit trips, not the render-time one (a slow machine)
+    system.write_text(system.read_text() + "{% for i in range(1100) %}" + "0123456789" * 10 + "{% endfor %}\n")
     with pytest.raises(PromptTemplateError) as err:
         PromptBuilder(directory).render_system()
     assert one_line(str(err.value)) == (

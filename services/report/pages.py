@@ -42,8 +42,7 @@ PAGES: tuple[Page, ...] = (
         Section("closed_loop_diffusion.json", "Diffusion planner (shipped checkpoint) and the expert", "eval",
                 "comdrive eval --scenario all --planner expert,diffusion --seeds 10 --out results/closed_loop_diffusion.json",
                 "DDIM-10 × 8 at noise scale 0.5, one start noise per episode, history held 5 cycles, escapes, "
-                "3 braking fallbacks, back-off. Expert rows measured at 1b182f8; diffusion rows at bf56a4d with the "
-                "back-off change of 957212e (highway-4-2.0 equal episode for episode at b95653e)."),
+                "3 braking fallbacks, back-off."),
         Section("closed_loop_fts.json", "Fixed trajectory set (FTS + DATS) and the expert", "eval",
                 "comdrive eval --scenario all --planner expert,fts --seeds 10 --out results/closed_loop_fts.json",
                 "Measured at f3e4280, before the turning-circle rule; the next table is FTS with it."),
