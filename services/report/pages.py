@@ -90,7 +90,8 @@ PAGES: tuple[Page, ...] = (
         Section("open_loop_diffusion.json", "Diffusion planner (shipped checkpoint)", "open-loop",
                 "comdrive eval --open-loop --planner diffusion --data data/expert --stride 20 "
                 "--out results/open_loop_diffusion.json",
-                "Data: `comdrive collect --out data/expert --train 110 --val 10 --test 15 --workers 2`."),
+                "Data: `comdrive collect --out data/expert --train 110 --val 10 --test 15 --workers 2` (only the "
+                "test split is read: `--train 0 --val 0 --test 15` makes the same one)."),
         Section("ablation_open_loop.json", "Open-loop ablations (same samples)", "ablation-open",
                 "comdrive ablate NAME=PLANNER[:CKPT][@ANCHORS][~NOISE][+truncated][+no-escapes] … --data data/expert "
                 "--stride 20 --out results/ablation_open_loop.json --plot results/ablation.png",
