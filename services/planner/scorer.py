@@ -340,7 +340,9 @@ def score(
     and fallback candidates: the cheapest collision-free own one, else the cheapest own one free at
     the widest narrower margin (``MARGIN_TIERS``; the result's ``margin_tier``), else the cheapest
     collision-free fallback, else the tie-break over all of them (latest bare contact, then most
-    violation-free waypoints, then the cheapest). A collision-free escape whose lane change MOBIL wants
+    violation-free waypoints, then the cheapest). An escape is collision-free at ``LEAVING_MARGIN``
+    towards the cars of the lane it leaves and at the full margin otherwise (:func:`_free_leaving_lane`).
+    A collision-free escape whose lane change MOBIL wants
     (:func:`escapes_wanted`; ``escape_side``: the side of one under way) then replaces that choice
     (the cheapest such escape), unless the choice already ends in another lane and no escape is
     under way: the escapes are there for a learned set that stays behind a blocked lane, and where
