@@ -38,11 +38,13 @@ MARGIN_LATERAL_M = 0.2
 class Margin(NamedTuple):
     """The collision margin ahead of the ego box: ``d0_m + time_gap_s · v`` (v: the ego's speed at
     the waypoint). ``opening``: without the time gap towards an agent pulling away, i.e. faster
-    along the ego's heading than the ego by more than ``OPENING_MPS``."""
+    along the ego's heading than the ego by more than ``OPENING_MPS``. ``leaving``: without the time
+    gap towards the agents now in the ego's lane (an escape's margin: it leaves that lane)."""
 
     d0_m: float
     time_gap_s: float
     opening: bool = False
+    leaving: bool = False
 
 
 OPENING_MPS = 0.5
@@ -54,6 +56,11 @@ OPENING_MPS = 0.5
 #: eases off (docs/design/scorer.md, "Margin tiers").
 MARGIN_TIERS: tuple[Margin, ...] = (Margin(MARGIN_D0_M, MARGIN_TIME_GAP_S),
                                     Margin(MARGIN_D0_M, MARGIN_TIME_GAP_S, opening=True))
+#: An escape's margin: no time gap towards the cars of the lane it leaves (the bare contact and
+#: the 2 m gap stand; the full margin towards every other car). The time gap leaves room to brake
+#: behind a car the ego goes on following; an escape leaves that car's lane (docs/design/scorer.md,
+#: "Escapes").
+LEAVING_MARGIN = Margin(MARGIN_D0_M, MARGIN_TIME_GAP_S, leaving=True)
 #: Off-road, as the sim counts it: the ego centre further than half a lane width from every lane
 #: centreline (highway-env's ``on_road``). Edge margin: a waypoint whose centre lies within this of
 #: the road's OUTER edge violates the margin (C_coll = 1), as the inflated box does for agents. An
@@ -232,6 +239,9 @@ def _margin_hits(points: np.ndarray, ctx: ScoringContext, poses: tuple[np.ndarra
     if margin.opening:  # no time gap to an agent faster along the ego's heading than the ego
         along = np.einsum("nitk,atk->nat", unit, np.gradient(ctx.agents_future, dt_s, axis=1))
         speed = np.where(along > speed + OPENING_MPS, 0.0, speed)  # (N, A, T)
+    if margin.leaving:  # no time gap to an agent now in the ego's lane
+        _, lateral = geo.project_to_polyline(ctx.agents_pos, ctx.reference)
+        speed = np.where((np.abs(lateral) < 0.5 * ctx.lane_width_m)[None, :, None], 0.0, speed)  # (N, A, T)
     inflated = _margin_box_params(points[:, None], (heading, unit, speed), ctx.ego_length_m, ctx.ego_width_m,
                                   None if lane_heading is None else lane_heading[:, None], margin)
     return geo.oriented_boxes_overlap(*inflated, *_agent_boxes(ctx))

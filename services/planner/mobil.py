@@ -67,8 +67,7 @@ def lane_changes_wanted(agents_pos: np.ndarray, agents_vel: np.ndarray, referenc
                         lane_width_m: float, ego_speed_mps: float, desired_speed_mps: float,
                         sides: np.ndarray, committed_side: int = 0, mandatory: bool = False,
                         s_ego: float | None = None, min_gain_mps2: float = MIN_GAIN_MPS2,
-                        max_braking_imposed_mps2: float = MAX_BRAKING_IMPOSED_MPS2,
-                        outlook_m: float = OUTLOOK_M) -> np.ndarray:
+                        max_braking_imposed_mps2: float = MAX_BRAKING_IMPOSED_MPS2) -> np.ndarray:
     """For each side in ``sides`` (-1: the lane at −1 lane widths, +1: at +1), whether MOBIL
     wants the ego (at the origin, heading +x, ``ego_speed_mps``) to change into it. Agents
     ``agents_pos``, ``agents_vel`` (A, 2) ego frame; ``reference`` the ego lane's centreline.
@@ -76,7 +75,7 @@ def lane_changes_wanted(agents_pos: np.ndarray, agents_vel: np.ndarray, referenc
     (hysteresis: it is finished once begun, unless it became unsafe); ``mandatory``: so does
     every lane change (the ego's lane ends). ``s_ego``: the ego's arc length on ``reference``,
     when the caller has it. ``min_gain_mps2``, ``max_braking_imposed_mps2``: MOBIL's thresholds (a
-    style's eagerness). ``outlook_m``: how far ahead the outlook looks (the caller's look-ahead)."""
+    style's eagerness)."""
     sides = np.asarray(sides, dtype=int)
     if not len(agents_pos):
         s = lateral = speed = np.zeros(0)
@@ -96,8 +95,8 @@ def lane_changes_wanted(agents_pos: np.ndarray, agents_vel: np.ndarray, referenc
         return float(s[i]), float(speed[i])
 
     def outlook(in_lane: np.ndarray) -> float:
-        """The lowest speed among the lane's cars up to ``outlook_m`` ahead (inf: none)."""
-        ahead = in_lane & (s > 0.0) & (s <= outlook_m)
+        """The lowest speed among the lane's cars up to ``OUTLOOK_M`` ahead (inf: none)."""
+        ahead = in_lane & (s > 0.0) & (s <= OUTLOOK_M)
         return float(speed[ahead].min()) if ahead.any() else np.inf
 
     gap, lead_v = leader(lane == 0)

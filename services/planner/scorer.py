@@ -46,10 +46,10 @@ from services.planner import mobil
 from services.planner import style_costs as sc
 from services.planner.collision import (
     DT_S,
-    MARGIN_D0_M,
+    LEAVING_MARGIN,
     MARGIN_TIERS,
-    Margin,
     CollisionCheck,
+    Margin,
     _margin_hits,
     collision_check,
     lane_headings,
@@ -134,8 +134,8 @@ class ScoringContext:
         half_widths = np.array([lane.width_m / 2 for lane in scene.lanes])
         if scene.agents:
             pos = geo.world_to_ego(np.array([[a.x_m, a.y_m] for a in scene.agents]), origin, heading)
-            vel = np.array([[a.vx_mps, a.vy_mps] for a in scene.agents])
-            vel *= rolling_back_share(np.array([a.speed_mps for a in scene.agents]))[:, None]
+            motion = np.array([(a.vx_mps, a.vy_mps, a.speed_mps) for a in scene.agents])
+            vel = motion[:, :2] * rolling_back_share(motion[:, 2])[:, None]
             vel = vel @ geo.rotation(heading)  # world -> ego frame (row vectors)
             agents_future = predict_agents(pos, vel, lanes, times)
             agents_heading = np.array([a.heading_rad for a in scene.agents]) - heading
@@ -341,7 +341,7 @@ def score(
     the widest narrower margin (``MARGIN_TIERS``; the result's ``margin_tier``), else the cheapest
     collision-free fallback, else the tie-break over all of them (latest bare contact, then most
     violation-free waypoints, then the cheapest). An escape is collision-free at ``LEAVING_MARGIN``
-    towards the cars of the lane it leaves and at the full margin otherwise (:func:`_free_leaving_lane`).
+    (no time gap towards the cars of the lane it leaves).
     A collision-free escape whose lane change MOBIL wants
     (:func:`escapes_wanted`; ``escape_side``: the side of one under way) then replaces that choice
     (the cheapest such escape), unless the choice already ends in another lane and no escape is
@@ -371,8 +371,8 @@ def score(
     index = np.arange(n)
     own = index < n - fallback_count - escape_count
     escape = ~own & (index < n - fallback_count)
-    if escape_count and (coll[escape] > 0).any():
-        coll[escape] = np.where(_free_leaving_lane(points, ctx, dt_s, sl, check, escape), 0.0, coll[escape])
+    if escape_count and ctx.agents_future.shape[0] and (coll[escape] > 0).any():
+        coll[escape] = np.where(_free_at(points, ctx, dt_s, sl, check, escape, LEAVING_MARGIN), 0.0, coll[escape])
     first = check.first_contact_s(dt_s)
     costs = {
         "c_coll": coll,
@@ -438,44 +438,27 @@ def _changes_lane(lateral: np.ndarray, ctx: ScoringContext) -> bool:
     return bool(abs(lateral[-1]) > 0.5 * ctx.lane_width_m)
 
 
-#: An escape's margin towards the cars of the lane it leaves: no time gap (the bare contact and
-#: the 2 m gap stand). The time gap leaves room to brake behind a car the ego goes on following;
-#: an escape leaves that car's lane (docs/design/scorer.md, "Escapes").
-LEAVING_MARGIN = Margin(MARGIN_D0_M, 0.0)
-
-
-def _free_leaving_lane(points: np.ndarray, ctx: ScoringContext, dt_s: float, sl: tuple[np.ndarray, np.ndarray],
-                       check: CollisionCheck, rows: np.ndarray) -> np.ndarray:
-    """(R,) for the candidates ``rows`` (a mask): free of every violation in ``check`` when the margin
-    towards the cars now in the ego's lane is ``LEAVING_MARGIN`` (the full one towards every other car)."""
-    if not ctx.agents_future.shape[0]:
-        return check.c_coll[rows] == 0
-    _, lateral = geo.project_to_polyline(ctx.agents_pos, ctx.reference)
-    in_lane = np.abs(lateral) < 0.5 * ctx.lane_width_m  # (A,)
+def _free_at(points: np.ndarray, ctx: ScoringContext, dt_s: float, sl: tuple[np.ndarray, np.ndarray],
+             check: CollisionCheck, rows: np.ndarray, margin: Margin) -> np.ndarray:
+    """(R,) whether each candidate of ``rows`` (a mask) is free at ``margin`` towards the agents.
+    Only the agent margin is checked again: every other violation in ``check`` (bare contact,
+    off-road, edge, reversing, turning circle) stands."""
     pts = points[rows]
     poses = tuple(p[rows] for p in check.poses)
     lane_heading = lane_headings(pts, ctx.reference, sl[0][rows][:, 1:]) if ctx.lanes else None
-    full = _margin_hits(pts, ctx, poses, lane_heading, MARGIN_TIERS[0], dt_s)  # (R, A, T)
-    leaving = _margin_hits(pts, ctx, poses, lane_heading, LEAVING_MARGIN, dt_s)
-    hits = np.where(in_lane[None, :, None], leaving, full).any(axis=1)
-    other = (check.contact | check.offroad | check.edge_hit | check.reverse | check.tight_turn)[rows]
-    return ~(hits | other).any(axis=1)
+    other = (check.contact | check.offroad | check.edge_hit | check.reverse | check.tight_turn)[rows]  # (R, T)
+    return ~(_margin_hits(pts, ctx, poses, lane_heading, margin, dt_s).any(axis=1) | other).any(axis=1)
 
 
 def _narrower_margin(points: np.ndarray, ctx: ScoringContext, dt_s: float, sl: tuple[np.ndarray, np.ndarray],
                      check: CollisionCheck, own: np.ndarray, total: np.ndarray, selected: int) -> tuple[int, int]:
     """(candidate, tier): the cheapest ``own`` candidate free at the widest of the narrower
-    ``MARGIN_TIERS``, else (``selected``, 0). Only the agent margin is checked again: every other
-    violation in ``check`` (bare contact, off-road, edge, reversing, turning circle) stands."""
+    ``MARGIN_TIERS`` (:func:`_free_at`), else (``selected``, 0)."""
     if not ctx.agents_future.shape[0]:
         return selected, 0  # no agents: every margin gives the same verdict
     index = np.flatnonzero(own)
-    pts = points[own]
-    poses = tuple(p[own] for p in check.poses)
-    lane_heading = lane_headings(pts, ctx.reference, sl[0][own][:, 1:]) if ctx.lanes else None
-    other = (check.contact | check.offroad | check.edge_hit | check.reverse | check.tight_turn)[own]  # (O, T)
     for tier, margin in enumerate(MARGIN_TIERS[1:], start=1):
-        free = ~(_margin_hits(pts, ctx, poses, lane_heading, margin, dt_s).any(axis=1) | other).any(axis=1)
+        free = _free_at(points, ctx, dt_s, sl, check, own, margin)
         if free.any():
             return int(index[np.argmin(np.where(free, total[own], np.inf))]), tier
     return selected, 0
