@@ -246,6 +246,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_group(sub, "fewshot", "few-shot dataset tools", {
         "build": ("services.eval.fewshot_build", "add_arguments", "run", "render and label few-shot examples"),
         "check": ("services.eval.fewshot_build", "add_check_arguments", "run_check", "validate an example set"),
+        "relabel": ("services.eval.fewshot_build", "add_relabel_arguments", "run_relabel",
+                    "rewrite built examples' answers after a labelling-rule change"),
     })
     _add_group(sub, "prompts", "prompt tools", {
         "eval": ("services.style.prompt_eval", "add_arguments", "run", "score templates on a labelled set"),

@@ -21,9 +21,12 @@ from services.eval.fewshot_build import (
     MANIFEST_NAME,
     RECIPES,
     add_arguments,
+    add_relabel_arguments,
     read_manifest,
+    relabel,
     run,
     run_check,
+    run_relabel,
 )
 from services.style.labelling import label, risk_terms
 
@@ -84,6 +87,32 @@ def test_closing_fast_is_conservative_even_on_an_empty_road() -> None:
     assert risk_terms(facts(n_vehicles_50m=1, nearest_ahead_gap_m=30.0,
                             nearest_ahead_rel_speed_mps=-10.0)).closing == 1.0
     assert answer["style"] == "conservative"
+
+
+def test_a_crowd_beside_counts_only_as_much_as_the_leader_is_near() -> None:
+    crowd = {"n_vehicles_50m": 9, "speed_mps": 16.0, "nearest_ahead_rel_speed_mps": 3.0,
+             "left_lane_free": False, "right_lane_free": True}
+    open_ahead = risk_terms(facts(**crowd, nearest_ahead_gap_m=60.0))  # 3.75 s, pulling away
+    assert open_ahead.crowding == 0.0
+    assert label(facts(**crowd, nearest_ahead_gap_m=60.0))["style"] == "aggressive"
+    assert label(facts(**crowd, nearest_ahead_gap_m=None))["style"] == "aggressive"
+    halfway = risk_terms(facts(**crowd, nearest_ahead_gap_m=36.0))  # 2.25 s: half counts
+    assert halfway.crowding == pytest.approx(0.5) and halfway.headway == 0.0
+    close = facts(**crowd, nearest_ahead_gap_m=24.0)  # 1.5 s: the crowd counts in full
+    assert risk_terms(close).crowding == 1.0 and label(close)["style"] == "conservative"
+    # closing in under 10 s to collision: in full whatever the time gap
+    closing = risk_terms(facts(**{**crowd, "nearest_ahead_rel_speed_mps": -7.0},
+                               nearest_ahead_gap_m=60.0))
+    assert closing.crowding == 1.0
+
+
+def test_a_queue_at_walking_pace_counts_its_metres() -> None:
+    """2 m behind a car at a standstill is a 0.4 s gap (speed taken at 5 m/s), not 2 s."""
+    queue = risk_terms(facts(speed_mps=0.1, nearest_ahead_gap_m=2.0,
+                             nearest_ahead_rel_speed_mps=0.0))
+    assert queue.time_gap_s == pytest.approx(0.4) and queue.headway == 1.0
+    assert risk_terms(facts(speed_mps=0.0, nearest_ahead_gap_m=12.0,
+                            nearest_ahead_rel_speed_mps=0.0)).headway == 0.0
 
 
 def test_roundabout_always_conservative_and_merge_raises_risk() -> None:
@@ -195,3 +224,62 @@ def test_check_command(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     assert run_check(argparse.Namespace(directory=str(tmp_path))) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "bad.json" in err[0]
+
+
+# ----------------------------------------------------------------------------- relabel
+def _stale_copy(tmp_path: Path, ids: list[str]) -> Path:
+    """A set of committed examples whose answers are the opposite extreme of the rule's."""
+    out = tmp_path / "set"
+    out.mkdir()
+    rows = read_manifest(CURATED)
+    with (out / MANIFEST_NAME).open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(next(iter(rows.values()))), lineterminator="\n")
+        writer.writeheader()
+        for example_id in ids:
+            writer.writerow(rows[example_id])
+    for example_id in ids + ["hand-made"]:
+        source = CURATED / f"{(ids[0] if example_id == 'hand-made' else example_id)}.json"
+        record = json.loads(source.read_text())
+        record["id"] = example_id
+        stale = "conservative" if record["answer"]["style"] == "aggressive" else "aggressive"
+        record["answer"] = label(facts(n_vehicles_50m=12, nearest_ahead_gap_m=5.0,
+                                       left_lane_free=False, right_lane_free=False)) \
+            if stale == "conservative" else label(facts())
+        record.pop("image", None)
+        (out / f"{example_id}.json").write_text(json.dumps(record, indent=2) + "\n")
+    return out
+
+
+def test_relabel_rewrites_built_answers_and_keeps_hand_made_ones(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    ids = sorted(read_manifest(CURATED))[:3]
+    out = _stale_copy(tmp_path, ids)
+    hand_made = (out / "hand-made.json").read_bytes()
+    parser = argparse.ArgumentParser()
+    add_relabel_arguments(parser)
+    assert run_relabel(parser.parse_args([str(out)])) == 0
+    printed = capsys.readouterr().out
+    assert "3 of 4 examples relabelled" in printed and "style changed" in printed
+    for example in load_examples(out):
+        if example.id == "hand-made":
+            continue
+        assert example.answer == label(example.facts)
+        # facts untouched: the committed example's answer is the rule's
+        committed = json.loads((CURATED / f"{example.id}.json").read_text())
+        assert example.facts.to_dict() == committed["facts"]
+    assert (out / "hand-made.json").read_bytes() == hand_made
+    assert relabel(out) == []  # nothing left to rewrite
+    changed = relabel(out, include_hand_made=True)
+    assert [c[0] for c in changed] == ["hand-made"]
+
+
+def test_relabel_refuses_a_set_with_an_invalid_file_and_writes_nothing(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = _stale_copy(tmp_path, sorted(read_manifest(CURATED))[:2])
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    (out / "broken.json").write_text('{"id": "broken"}\n')
+    parser = argparse.ArgumentParser()
+    add_relabel_arguments(parser)
+    assert run_relabel(parser.parse_args([str(out)])) == 2
+    assert capsys.readouterr().err.startswith("comdrive fewshot relabel: ")
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.name != "broken.json"} == before

@@ -66,7 +66,9 @@ def test_mock_eval_writes_the_documented_keys(small_set: Path, tmp_path: Path,
     assert "prompts" in table and "variant" in table and "style_accuracy" in table
     report = json.loads(out.read_text())
     assert report["n_examples"] == 4 and report["shots"] == 3
-    assert report["examples"] == str(CURATED)
+    assert Path(report["examples"]).resolve() == CURATED.resolve()  # relative below the cwd
+    assert report["command"].startswith("comdrive ") and report["commit"]
+    assert report["machine"]["cpu_count"] >= 1
     assert list(report["templates"]) == ["prompts", "variant"]
     for figures in report["templates"].values():
         for key in ("valid_rate", "style_accuracy", "level_agreement", "latency_ms", "rejections"):

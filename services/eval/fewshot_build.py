@@ -39,7 +39,7 @@ from services.common.geometry import project_to_polyline, world_to_ego
 from services.common.messages import SceneState
 from services.style.facts import SceneFacts, facts_from_scene
 from services.style.fewshot import FewShotError, load_examples
-from services.style.labelling import label
+from services.style.labelling import LABEL_RULE_VERSION, label
 
 log = logging.getLogger(__name__)
 
@@ -466,6 +466,68 @@ def run_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_relabel_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``comdrive fewshot relabel``."""
+    parser.add_argument("directory", help="dataset directory to relabel in place")
+    parser.add_argument("--all", action="store_true",
+                        help="relabel hand-made examples too (default: only the built ones, "
+                             "those in manifest.csv)")
+
+
+def relabel(directory: Path | str, include_hand_made: bool = False) -> list[tuple[str, str, str]]:
+    """Rewrite each built example's answer as :func:`label` gives it now (after a rule change);
+    return (id, old style, new style) for every example rewritten.
+
+    The whole set is loaded and validated first, so an invalid file stops it before anything is
+    written; each file is then replaced atomically, facts and image untouched. Examples missing
+    from ``manifest.csv`` (hand-made) keep their answers unless ``include_hand_made``."""
+    from services.common import jsonio
+
+    directory = Path(directory)
+    examples = load_examples(directory)
+    built = read_manifest(directory)
+    changed = []
+    for example in examples:
+        if example.id not in built and not include_hand_made:
+            continue
+        answer = label(example.facts)
+        if answer == example.answer:
+            continue
+        path = directory / f"{example.id}.json"
+        record = json.loads(path.read_text())
+        record["answer"] = answer
+        jsonio.write_atomic(path, record)
+        changed.append((example.id, example.answer["style"], answer["style"]))
+    load_examples(directory)  # what we wrote must load
+    return changed
+
+
+def run_relabel(args: argparse.Namespace) -> int:
+    """``comdrive fewshot relabel``: relabel a set in place and list what changed by kind."""
+    directory = Path(args.directory)
+    try:
+        total = len(load_examples(directory))
+        changed = relabel(directory, include_hand_made=args.all)
+    except FewShotError as exc:
+        print(f"comdrive fewshot relabel: {exc}", file=sys.stderr)
+        return 2
+    manifest = read_manifest(directory)
+    by_kind: dict[str, dict[str, Any]] = {}
+    for example_id, old, new in changed:
+        kind = manifest.get(example_id, {}).get("kind") or "(hand-made)"
+        row = by_kind.setdefault(kind, {"kind": kind, "relabelled": 0, "styles": 0})
+        row["relabelled"] += 1
+        row["styles"] += old != new
+    rows = [by_kind[k] for k in sorted(by_kind)]
+    rows.append({"kind": "total", "relabelled": len(changed),
+                 "styles": sum(r["styles"] for r in rows)})
+    print(_table(rows, [("kind", "kind", "s"), ("relabelled", "answers rewritten", "d"),
+                        ("styles", "style changed", "d")]))
+    print(f"{directory}: {len(changed)} of {total} examples relabelled "
+          f"(labelling rule version {LABEL_RULE_VERSION})")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m services.eval.fewshot_build {build,check} ...`` (until the CLI is wired)."""
     import os
@@ -474,11 +536,12 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
     add_arguments(sub.add_parser("build", help="render and label a few-shot dataset"))
     add_check_arguments(sub.add_parser("check", help="validate a few-shot dataset"))
+    add_relabel_arguments(sub.add_parser("relabel", help="relabel a dataset after a rule change"))
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     os.environ.setdefault("XDG_RUNTIME_DIR", f"/tmp/comdrive-xdg-{os.getuid()}")
     Path(os.environ["XDG_RUNTIME_DIR"]).mkdir(mode=0o700, exist_ok=True)
-    return run(args) if args.command == "build" else run_check(args)
+    return {"build": run, "check": run_check, "relabel": run_relabel}[args.command](args)
 
 
 if __name__ == "__main__":

@@ -7,10 +7,14 @@ Labelling rule (:func:`label`, written out in ``fewshot_dataset/README.md``)
 -----------------------------------------------------------------------------
 risk = min(1, max(crowding, headway, closing) + boxed_in + kind_bonus) with
 
-* crowding = clip((n_vehicles_50m - 2) / 6, 0, 1)
-* headway  = clip((2.0 s - gap / max(speed, 1 m/s)) / 1.5 s, 0, 1); no leader -> 0
+* time_gap = gap / max(speed, 5 m/s) (a queue at walking pace counts its metres, not its seconds)
+* headway  = clip((2.0 s - time_gap) / 1.5 s, 0, 1); no leader -> 0
 * closing  = clip((10 s - gap / closing_speed) / 6 s, 0, 1) when the leader closes in
   (relative speed < -0.5 m/s), else 0
+* crowding = clip((n_vehicles_50m - 2) / 6, 0, 1) * near: the cars around count as much as the
+  leader is near, near = 1 while closing in under 10 s to collision, else
+  clip((3.0 s - time_gap) / 1.5 s, 0, 1); no leader -> 0. A crowd on the lanes beside, with the
+  own lane open 3 s and more ahead, is traffic to drive in, not a risk to drive for.
 * boxed_in = 0.2 when neither neighbour lane is free, else 0
 * kind_bonus = 0.5 roundabout (always conservative), 0.3 merge, 0 highway
 
@@ -34,7 +38,7 @@ from services.common import weights
 from services.style.facts import GAP_HORIZON_M, SceneFacts
 
 #: Version of :func:`label`; bump it when the rule changes (recorded in the README).
-LABEL_RULE_VERSION = 1
+LABEL_RULE_VERSION = 2
 
 
 def clip01(value: float) -> float:
@@ -56,7 +60,7 @@ class Risk:
     closing: float
     boxed_in: float
     kind_bonus: float
-    time_gap_s: float | None  # gap / speed
+    time_gap_s: float | None  # gap / max(speed, TIME_GAP_MIN_SPEED_MPS)
     ttc_s: float | None  # gap / closing speed, only while closing in
 
     @property
@@ -68,23 +72,30 @@ class Risk:
 #: Risk added per scenario kind: merges and roundabouts bring conflicts the facts do not show.
 KIND_BONUS: dict[str, float] = {"highway": 0.0, "merge": 0.3, "roundabout": 0.5}
 CONSERVATIVE_AT = 0.5
+#: The time gap is taken at no less than this speed: 2 m behind a car at a standstill is close.
+TIME_GAP_MIN_SPEED_MPS = 5.0
+#: Time gaps at which the crowd around stops and starts counting in full (see ``risk_terms``).
+CROWD_NEAR_S = (3.0, 1.5)
 
 
 def risk_terms(facts: SceneFacts) -> Risk:
     """The labelling rule's risk terms (see module docstring)."""
-    crowding = clip01((facts.n_vehicles_50m - 2) / 6.0)
     gap = facts.nearest_ahead_gap_m
     rel = facts.nearest_ahead_rel_speed_mps
     time_gap = ttc = None
-    headway = closing = 0.0
+    headway = closing = near = 0.0
     if gap is not None:
-        time_gap = gap / max(facts.speed_mps, 1.0)
+        time_gap = gap / max(facts.speed_mps, TIME_GAP_MIN_SPEED_MPS)
         headway = clip01((2.0 - time_gap) / 1.5)
+        far_s, full_s = CROWD_NEAR_S
+        near = clip01((far_s - time_gap) / (far_s - full_s))
         if rel is not None and rel < -0.5:
             ttc = gap / -rel
             closing = clip01((10.0 - ttc) / 6.0)
+            if ttc < 10.0:
+                near = 1.0
     return Risk(
-        crowding=crowding,
+        crowding=clip01((facts.n_vehicles_50m - 2) / 6.0) * near,
         headway=headway,
         closing=closing,
         boxed_in=0.0 if facts.left_lane_free or facts.right_lane_free else 0.2,

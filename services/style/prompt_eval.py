@@ -19,7 +19,7 @@ counts as a miss, so ``style_accuracy <= valid_rate``):
 * ``rejections`` — count per :data:`services.style.answer.REJECTION_CODES` code, and
   ``backend_<code>`` for requests that failed (:class:`BackendError` codes).
 
-The JSON report: ``{"backend", "set", "examples", "shots", "n_examples", "templates":
+The JSON report: ``{"machine", "command", "commit", "backend", "set", "examples", "shots", "n_examples", "templates":
 {<name>: {"template_dir", "system_hash", "valid_rate", "style_accuracy", "level_agreement",
 "latency_ms", "rejections"}}}``; template names are the directory names (made unique).
 """
@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from services.common.weights import WEIGHT_NAMES
-from services.common import jsonio
+from services.common import jsonio, provenance
 from services.style.answer import Decision, answer_schema, parse_answer
 from services.style.backends import Backend, BackendError, make_backend, redact_url
 from services.style.fewshot import Example, FewShotError, load_examples, select_examples
@@ -104,7 +104,7 @@ class _Tally:
         agreement["mean"] = sum(agreement.values()) / len(WEIGHT_NAMES)
         lat = np.asarray(self.latencies_ms, dtype=float)
         return {
-            "template_dir": str(self.template_dir),
+            "template_dir": _shown(self.template_dir),
             "system_hash": self.system_hash,
             "n": self.n,
             "valid_rate": self.valid / n,
@@ -280,6 +280,15 @@ def side_by_side(reports: dict[str, dict[str, Any]]) -> str:
     return "\n".join([line(header), line(["-" * w for w in widths]), *map(line, body)])
 
 
+def _shown(path: Path) -> str:
+    """``path`` relative to the working directory when it lies below it (a report does not
+    carry the checkout's absolute location)."""
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def run(args: argparse.Namespace) -> int:
     """``comdrive prompts eval``: evaluate, show a bar, print the table, write the JSON."""
     from tqdm import tqdm
@@ -312,9 +321,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"comdrive prompts eval: {exc}", file=sys.stderr)
         return 2
     report = {
+        **provenance.record(getattr(args, "argv", None)),
         "backend": redact_url(args.backend),
         "set": str(set_dir),
-        "examples": str(examples_dir) if args.shots > 0 else None,
+        "examples": _shown(examples_dir) if args.shots > 0 else None,
         "shots": args.shots,
         "n_examples": len(evaluated),
         "templates": reports,

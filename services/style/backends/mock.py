@@ -16,6 +16,7 @@ from services.style import judges
 from services.style.backends.base import BackendAnswer, BackendError, _check_request
 from services.style.backends.frames import analyse_frame, mock_decision
 from services.style.facts import SceneFacts
+from services.style.labelling import LABEL_RULE_VERSION
 
 log = logging.getLogger(__name__)
 
@@ -140,7 +141,7 @@ class OracleBackend:
 
     name = "oracle"
     reads_facts = True
-    model = "labelling-rule-v1"
+    model = f"labelling-rule-v{LABEL_RULE_VERSION}"
 
     def close(self) -> None:
         """Nothing to release."""
