@@ -1,11 +1,19 @@
 """`comdrive eval --workers N`: the same report as the serial run, but for the latencies."""
 
 import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
 from services.cli import main
 from services.eval.closed_loop import cycle_builder, evaluate, worker_pool
+from tests.conftest import wait_until
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _without_latencies(report: dict) -> str:
@@ -41,3 +49,49 @@ def test_workers_must_be_positive():
         main(["eval", "--planner", "fts", "--seeds", "1", "--workers", "0"])
     with pytest.raises(ValueError, match="workers"):
         worker_pool(0)
+
+
+_ORPHANING_PARENT = """
+import os, sys, time
+from services.eval.closed_loop import worker_pool
+pool = worker_pool(2)
+pids = {pool.submit(os.getpid).result() for _ in range(6)}
+for _ in range(4):
+    pool.submit(time.sleep, 120)  # episodes queued to the workers
+print(" ".join(map(str, sorted(pids))), flush=True)
+time.sleep(120)
+"""
+
+
+def _alive(pid: int) -> bool:
+    """Running (a zombie waiting for a reaper that is not its parent counts as gone)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
+
+
+def test_pool_workers_end_when_their_parent_is_killed():
+    """``kill -9`` of a run (or the OOM killer) must not leave its workers running queued episodes."""
+    proc = subprocess.Popen([sys.executable, "-c", _ORPHANING_PARENT], stdout=subprocess.PIPE,
+                            text=True, cwd=REPO)
+    pids: list[int] = []
+    try:
+        pids = [int(p) for p in proc.stdout.readline().split()]
+        assert pids and all(_alive(p) for p in pids)
+        proc.kill()
+        proc.wait(10)
+        wait_until(lambda: not any(_alive(p) for p in pids), timeout_s=10.0,
+                   what="the workers of a killed parent to exit")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        proc.stdout.close()
+        for pid in pids:  # the workers this test started, should they have outlived it
+            if _alive(pid):
+                os.kill(pid, signal.SIGKILL)

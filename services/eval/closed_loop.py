@@ -18,6 +18,7 @@ from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 import numpy as np
 
 from services.common.messages import SceneState
+from services.common.workers import exit_with_parent
 from services.eval import metrics as M
 from services.planner.core import PlanningCycle, make_proposer
 from services.sim.adapter import ExpertParams, HighwaySim
@@ -360,7 +361,9 @@ def cycle_builder(planner: str, **options) -> Callable[[], PlanningCycle]:
 
 
 def _init_worker() -> None:
-    """A worker process of :func:`worker_pool`: one torch thread (several workers share the cores)."""
+    """A worker process of :func:`worker_pool`: one torch thread (several workers share the cores),
+    gone with the parent (``services.common.workers``)."""
+    exit_with_parent()
     os.environ["OMP_NUM_THREADS"] = "1"
     import torch
 

@@ -39,6 +39,7 @@ import numpy as np
 
 from services.common.geometry import world_to_ego, wrap_angle
 from services.common.messages import SceneState
+from services.common.workers import exit_with_parent
 # History = the expert's futures from HISTORY_OFFSETS_STEPS steps ago (0.5 s and 1.0 s).
 from services.planner.diffusion.features import (
     HISTORY_OFFSETS_STEPS,
@@ -250,7 +251,7 @@ def collect(
         jobs = [(sc, seed) for seed in seeds for sc in scenarios]
         chunks: list[dict[str, np.ndarray]] = []
         if workers > 1:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
+            with ProcessPoolExecutor(max_workers=workers, initializer=exit_with_parent) as pool:
                 for scenario, seed, data in pool.map(_job, jobs, chunksize=2):
                     if data is not None:
                         chunks.append(data)
