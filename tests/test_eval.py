@@ -47,6 +47,12 @@ def test_fts_episode_report_has_the_documented_keys(tmp_path):
     assert set(report["planner_latency_ms"]) == {"p50", "p99"}
     assert report["progress_m"] > 50
     assert math.isfinite(report["comfort_metric"])
+    # where the executed motion leaves the comfort bounds, counted so that episodes add up
+    outside = report["per_episode"][0]["comfort_outside"]
+    assert report["comfort_outside"] == outside
+    assert outside["samples"] == report["per_episode"][0]["steps"] + 1
+    assert outside["outside"] == outside["in_spawn"] + outside["after_spawn"] >= outside["braking"]
+    assert report["comfort_rate_executed"] == 1.0 - outside["outside"] / outside["samples"]
     # where it comes from: the command as given, the commit, the machine
     assert report["command"] == f"comdrive eval --planner fts --scenario merge --seeds 1 --out {out}"
     assert report["commit"] and report["machine"]["cpu_count"] >= 1
@@ -59,3 +65,17 @@ def test_eval_rejects_unknown_planner_and_scenario():
         main(["eval", "--scenario", "moon", "--seeds", "1"])
     with pytest.raises(ValueError):
         evaluate("merge", "nope", [1000])
+
+
+def test_comfort_outside_counts_the_spawn_and_the_hard_braking_apart():
+    dt = 0.1
+    speed = np.concatenate([25.0 - 6.0 * dt * np.arange(15), np.full(30, 16.6)])  # braking at 6 m/s² for 1.5 s
+    heading = np.zeros_like(speed)
+    k = M.kinematics_from_states(speed, heading, dt)
+    counts = M.comfort_outside(k)
+    ok = M.within_comfort_bounds(k)
+    assert counts["samples"] == len(speed) and counts["outside"] == int((~ok).sum()) > 0
+    assert counts["in_spawn"] == counts["outside"] and counts["after_spawn"] == 0
+    assert counts["braking"] >= 10  # the braking samples themselves, not only the jerk at its ends
+    late = M.comfort_outside(k, spawn_s=0.0)
+    assert late["in_spawn"] == 0 and late["after_spawn"] == counts["outside"]

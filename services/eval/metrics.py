@@ -100,6 +100,22 @@ def within_comfort_bounds(k: Kinematics) -> np.ndarray:
     )
 
 
+#: What :func:`comfort_outside` counts as the start of an episode (s): highway-env spawns the ego at
+#: 25 m/s among the traffic, often close behind a braking car.
+SPAWN_S = 2.0
+
+
+def comfort_outside(k: Kinematics, spawn_s: float = SPAWN_S) -> dict[str, int]:
+    """Where an executed series leaves the comfort bounds: ``samples`` in all, ``outside`` them,
+    and of those the ones in the first ``spawn_s`` (``after_spawn`` are the rest) and the ones
+    braking harder than the bound (``braking``). Counts, so that episodes add up."""
+    outside = ~within_comfort_bounds(k)
+    early = np.arange(outside.shape[-1]) * k.dt_s < spawn_s
+    return {"samples": int(outside.size), "outside": int(outside.sum()),
+            "in_spawn": int((outside & early).sum()), "after_spawn": int((outside & ~early).sum()),
+            "braking": int((outside & (k.a_t < LON_ACCEL_RANGE_MPS2[0])).sum())}
+
+
 def plan_is_comfortable(points: np.ndarray, dt_s: float = 0.5) -> bool:
     return bool(within_comfort_bounds(kinematics_from_waypoints(points, dt_s)).all())
 
