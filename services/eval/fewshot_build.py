@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from services.common import jsonio
 from services.common.geometry import project_to_polyline, world_to_ego
 from services.common.messages import SceneState
 from services.style.facts import SceneFacts, facts_from_scene
@@ -481,8 +482,6 @@ def relabel(directory: Path | str, include_hand_made: bool = False) -> list[tupl
     The whole set is loaded and validated first, so an invalid file stops it before anything is
     written; each file is then replaced atomically, facts and image untouched. Examples missing
     from ``manifest.csv`` (hand-made) keep their answers unless ``include_hand_made``."""
-    from services.common import jsonio
-
     directory = Path(directory)
     examples = load_examples(directory)
     built = read_manifest(directory)
@@ -529,7 +528,7 @@ def run_relabel(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m services.eval.fewshot_build {build,check} ...`` (until the CLI is wired)."""
+    """``python -m services.eval.fewshot_build {build,check,relabel} ...`` (as ``comdrive fewshot``)."""
     import os
 
     parser = argparse.ArgumentParser(prog="python -m services.eval.fewshot_build")

@@ -293,6 +293,7 @@ def run(args: argparse.Namespace) -> int:
     """``comdrive prompts eval``: evaluate, show a bar, print the table, write the JSON."""
     from tqdm import tqdm
 
+    meta = provenance.record(getattr(args, "argv", None))  # the load average before the first ask
     set_dir = Path(args.set_dir)
     examples_dir = Path(args.examples) if args.examples else DEFAULT_EXAMPLES
     template_dirs = [Path(t) for t in args.templates] if args.templates else [DEFAULT_TEMPLATE_DIR]
@@ -321,7 +322,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"comdrive prompts eval: {exc}", file=sys.stderr)
         return 2
     report = {
-        **provenance.record(getattr(args, "argv", None)),
+        **meta,
         "backend": redact_url(args.backend),
         "set": str(set_dir),
         "examples": _shown(examples_dir) if args.shots > 0 else None,
