@@ -58,11 +58,27 @@ def test_fallback_members_brake_along_the_lane(checkpoint):
     plans = DiffusionProposer(checkpoint).propose(scene, None)
     v = scene.ego.speed_mps
     assert len(plans) == 8 + 2 + 3
-    for plan, decel in zip(plans[-3:], (1.5, 4.0, 7.0), strict=True):  # fts.SAFETY_PROFILES
+    for plan, decel in zip(plans[-3:], (1.5, 4.0, 8.0), strict=True):  # fts.SAFETY_PROFILES
         steps = np.linalg.norm(np.diff(np.vstack([[0.0, 0.0], plan]), axis=0), axis=1)
         t = 0.5 * np.arange(1, 7)
         v_mid = np.clip(v - decel * (t - 0.25), 0.0, None)  # mean speed over each 0.5 s
         assert steps == pytest.approx(v_mid * 0.5, abs=0.6)
+
+
+def test_a_start_member_joins_the_own_candidates_near_standstill(checkpoint):
+    """Nearly stopped with its lane open, the set gets a start member after the model's candidates
+    (an own one); the escapes and fallbacks follow it, and an escape taken there is tracked as one."""
+    scene = demo_scene(n_agents=0)
+    stopped = msgspec.structs.replace(scene, ego=msgspec.structs.replace(scene.ego, speed_mps=0.4))
+    p = DiffusionProposer(checkpoint)
+    plans = p.propose(stopped, None)
+    assert len(plans) == 8 + 1 + 2 + 3
+    ctx = S.ScoringContext.from_scene(stopped)
+    assert np.array_equal(plans[8], fts.start_members(ctx, 0.4, lane_width_m=4.0)[0])
+    assert np.array_equal(plans[9:11], fts.propose_escapes(ctx, 0.4, lane_width_m=4.0))
+    p.observe_selected(stopped, plans[9], index=9)
+    assert p.escape_side == fts.ESCAPE_PROFILES[0][1]
+    assert len(DiffusionProposer(checkpoint).propose(scene, None)) == 8 + 2 + 3  # at 25 m/s: none
 
 
 @pytest.mark.parametrize("speed", [0.0, 4.0, 15.0])
@@ -70,10 +86,10 @@ def test_escape_members_change_lane_to_either_side_within_the_cars_reach(checkpo
     scene = demo_scene()
     scene = msgspec.structs.replace(scene, ego=msgspec.structs.replace(scene.ego, speed_mps=speed))
     plans = DiffusionProposer(checkpoint).propose(scene, None)
-    left, right = plans[8], plans[9]  # fts.ESCAPE_PROFILES, before the braking members
+    left, right = plans[-5], plans[-4]  # fts.ESCAPE_PROFILES, before the braking members
     assert left[-1, 1] < -0.5 and right[-1, 1] > 0.5  # moving towards the lane on each side
     assert np.all(np.diff(left[:, 0]) > 0) and np.all(np.diff(right[:, 0]) > 0)  # and forwards
-    assert not C.inside_turning_circle(plans[8:10]).any()  # no sideways slide at low speed
+    assert not C.inside_turning_circle(plans[-5:-3]).any()  # no sideways slide at low speed
     assert [fts.escape_change_distance_m(v) for v in (0.0, 5.0, 20.0)] == [15.0, 15.0, 60.0]
 
 

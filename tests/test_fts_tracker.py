@@ -25,6 +25,32 @@ def test_fts_brake_stops_without_reversing():
     assert np.all(np.diff(np.concatenate([[0.0], brake[:, 0]])) >= -1e-9)
 
 
+def test_start_member_only_near_standstill_with_the_own_lane_open():
+    queue_beside = road_ctx(agents=[(8.0, 4.0, 0.0), (18.0, 4.0, 0.0)])  # stopped, in the next lane
+    (start,) = fts.start_members(queue_beside, 0.4)
+    t = 0.5 * np.arange(1, 7)
+    assert start[:, 0] == pytest.approx(0.4 * t + 0.5 * fts.START_ACCEL_MAX_MPS2 * t**2, abs=0.05)
+    assert np.abs(start[:, 1]).max() < 1e-6  # keeps its lane
+    assert len(fts.start_members(queue_beside, fts.START_BELOW_MPS)) == 0  # moving: none
+    blocked = road_ctx(agents=[(9.0, 0.0, 0.0)])  # a car stopped right ahead in the ego's lane
+    assert len(fts.start_members(blocked, 0.4)) == 0
+    pulling_away = road_ctx(agents=[(14.0, 0.0, 2.0)])  # IDM drives off gently behind it
+    (gentle,) = fts.start_members(pulling_away, 0.4)
+    assert 0.4 * 3.0 < gentle[-1, 0] < start[-1, 0]
+
+
+def test_a_stopped_ego_takes_the_start_member_over_plans_that_creep():
+    """What the learned set plans from a standstill (0.2-0.9 m/s whatever the road ahead) costs
+    more than the start member at base weights, so the base scorer drives off."""
+    from services.planner import scorer as S
+    from tests.conftest import straight
+
+    ctx = road_ctx(agents=[(8.0, 4.0, 0.0), (18.0, 4.0, 0.0)], ego_speed=0.4)
+    creeping = np.stack([straight(0.2 + 0.1 * k) for k in range(8)])
+    candidates = np.concatenate([creeping, fts.start_members(ctx, 0.4)])
+    assert S.score(candidates, ctx).selected == 8
+
+
 def test_quintic_lateral_meets_end_conditions():
     t = np.linspace(0, 4, 41)
     l = fts.quintic_lateral(0.5, 0.2, 4.0, 4.0, t)

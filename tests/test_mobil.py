@@ -24,6 +24,15 @@ def test_idm_acceleration_free_road_jam_distance_and_closing():
     assert closing < -2.0 < 0.0 < following
 
 
+def test_own_lane_acceleration_reads_the_leader_of_the_ego_lane_only():
+    pos = np.array([[12.0, 0.0], [6.0, 4.0]])  # a stopped car in the ego's lane, one beside
+    vel = np.zeros((2, 2))
+    assert mobil.own_lane_accel(pos, vel, LANE, 4.0, 0.5, 30.0) == pytest.approx(
+        mobil.idm_accel(0.5, 30.0, 12.0, 0.0))
+    assert mobil.own_lane_accel(pos[1:], vel[1:], LANE, 4.0, 0.5, 30.0) == pytest.approx(
+        mobil.idm_accel(0.5, 30.0, np.inf, 0.0))
+
+
 def test_lane_change_wanted_for_a_blocked_lane_with_a_free_neighbour():
     assert wanted([(40.0, 0.0, 0.0)], 15.0) == [True, True]
     assert wanted([(40.0, 0.0, 0.0), (45.0, -4.0, 0.0)], 15.0) == [False, True]  # left blocked too

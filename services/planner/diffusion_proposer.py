@@ -7,12 +7,15 @@ Per cycle::
     features = featurize(scene, history, checkpoint's FeatureSpec)
     plans    = model.predict(features, n_anchors, mode, generator(seed, scene.seed, scene.step))
              -> (n_anchors, 6, 2) float64, ego frame, metres
+    + the start member where the ego stands nearly still and IDM would drive off in its lane
+      (``fts.start_members``), an own candidate like the model's: a learned set that has come to
+      a stop plans no start by itself (docs/design/scorer.md, "Starting from a standstill");
     + the escapes: a lane change to each side (``fts.ESCAPE_PROFILES``, ``fts.propose_escapes``)
       unless ``escape_candidates=False``, the ``escape_count`` candidates after the model's; the
       scorer takes one only where MOBIL wants that lane change (``scorer.escapes_wanted``,
       ``mobil``). A lane change begun this way is under way (``escape_side``) until the ego is
       in the next lane, while an escape was taken within ``ESCAPE_GRACE_STEPS`` cycles;
-    + the FTS braking members (lane keeping at -1.5, -4 and -7 m/s², ``fts.SAFETY_PROFILES``) unless
+    + the FTS braking members (lane keeping at -1.5, -4 and -8 m/s², ``fts.SAFETY_PROFILES``) unless
       ``safety_candidates=False``: the scorer always has a way out when every learned candidate
       collides (docs/design/scorer.md, "Braking fallbacks"). They are the proposer's ``fallback_count`` last candidates, which
       the scorer takes only then; the selected one becomes history like any other plan (so does
@@ -207,6 +210,7 @@ class DiffusionProposer:
         self._plans: dict[int, HistoryPlan] = {}  # step -> the plan selected at that step
         # lane change under way: (side, from lane, step begun, step last taken)
         self._escape: tuple[int, int, int, int] | None = None
+        self._n_own = self.n_anchors  # own candidates (the model's + a start member) of the last set
 
     # ------------------------------------------------------------------ Proposer protocol
     def reset(self) -> None:
@@ -220,8 +224,8 @@ class DiffusionProposer:
         return self._escape[0] if self._escape is not None else 0
 
     def propose(self, scene: SceneState, ctx: ScoringContext | None = None) -> np.ndarray:
-        """Candidates (n_anchors [+ the escapes + the fallbacks], 6, 2) float64, ego frame of
-        ``scene``, metres."""
+        """Candidates (n_anchors [+ a start member + the escapes + the fallbacks], 6, 2) float64,
+        ego frame of ``scene``, metres."""
         if self._plans and max(self._plans) > scene.step:
             self.reset()  # plans from later steps: a new episode nobody told us about
         if self._escape is not None:
@@ -249,7 +253,7 @@ class DiffusionProposer:
         One not selected for a cycle or two (its margin touched a car for a moment) is still under
         way: it ends after ``ESCAPE_GRACE_STEPS`` cycles without it, on arrival or after
         ``ESCAPE_MAX_STEPS`` (:meth:`propose`)."""
-        k = -1 if index is None else index - self.n_anchors  # escape k follows the model's candidates
+        k = -1 if index is None else index - self._n_own  # escape k follows the own candidates
         if not 0 <= k < self.escape_count:
             return
         side = fts.ESCAPE_PROFILES[k][1]
@@ -287,11 +291,14 @@ class DiffusionProposer:
         plans = predict(features, n_anchors=self.n_anchors, mode=self.mode, generator=self.generator(scene),
                         noise_scale=self.noise_scale)
         plans = plans[0].numpy().astype(np.float64)  # (n_anchors, 6, 2)
+        self._n_own = len(plans)
         if not self.safety_candidates:
             return plans
         ctx = ctx if ctx is not None else ScoringContext.from_scene(scene)
         speed, width = scene.ego.speed_mps, fts.ego_lane_width(scene)
-        added = [fts.propose(ctx, speed, lane_width_m=width, profiles=fts.SAFETY_PROFILES)]
+        start = fts.start_members(ctx, speed, lane_width_m=width)
+        self._n_own += len(start)
+        added = [start, fts.propose(ctx, speed, lane_width_m=width, profiles=fts.SAFETY_PROFILES)]
         if self.escape_count:
-            added.insert(0, fts.propose_escapes(ctx, speed, lane_width_m=width))
+            added.insert(1, fts.propose_escapes(ctx, speed, lane_width_m=width))
         return np.concatenate([plans, *added], axis=0)

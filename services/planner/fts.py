@@ -11,7 +11,9 @@ from __future__ import annotations
 import numpy as np
 
 from services.common import geometry as geo
+from services.planner import mobil
 from services.planner.scorer import DT_S, ScoringContext
+from services.planner.tracker import ACCEL_RANGE_MPS2
 
 HORIZON = 6  # waypoints at 0.5 s … 3 s
 
@@ -30,10 +32,26 @@ NAMES: tuple[str, ...] = tuple(p[0] for p in PROFILES)
 #: The braking members, appended to every learned candidate set (DESIGN: keep an emergency-braking
 #: candidate in every set) so that the scorer always has a way out when the model proposes none:
 #: graded, so that the cheapest one that is free is taken (easing off at -1.5 m/s² where that is
-#: enough, rather than a -4 m/s² stop whose jerk breaks the comfort bounds).
-SAFETY_PROFILES: tuple[tuple[str, int, float], ...] = tuple(
-    p for p in PROFILES if p[0] in ("keep_ease", "keep_brake", "emergency")
+#: enough, rather than a -4 m/s² stop whose jerk breaks the comfort bounds). The last one brakes
+#: as hard as the sim lets a car (``tracker.ACCEL_RANGE_MPS2``, -8 m/s²): spawned 2 m behind a car
+#: braking at 6 m/s², the ego stops clear at -8 and hits it at FTS's -7 (highway-5-2.5 seed 1007;
+#: docs/design/scorer.md, "Braking fallbacks"). FTS's own set keeps its -7 member.
+SAFETY_PROFILES: tuple[tuple[str, int, float], ...] = (
+    ("keep_ease", 0, -1.5),
+    ("keep_brake", 0, -4.0),
+    ("emergency", 0, ACCEL_RANGE_MPS2[0]),
 )
+
+#: The start member, added to a learned set's own candidates while the ego is below
+#: ``START_BELOW_MPS`` and IDM (``mobil``), behind the leader of the ego's lane, would drive off at
+#: ``START_MIN_ACCEL_MPS2`` or more: lane keeping at IDM's acceleration, at most
+#: ``START_ACCEL_MAX_MPS2``. The learned planner, trained on an expert that seldom stops, plans
+#: 0.2–0.9 m/s from a standstill even with its lane free; nothing else in the base scorer offers a
+#: start (highway-5-3.0 seed 1000 stood for 16 s at under 1 m/s with no car ahead in its lane).
+#: It is an own candidate: the hard rule and the costs decide whether it is taken.
+START_BELOW_MPS = 5.0
+START_MIN_ACCEL_MPS2 = 0.5
+START_ACCEL_MAX_MPS2 = 1.5
 
 #: The escape members, appended to a learned set before the braking ones: a change to either
 #: neighbouring lane while speeding up. The scorer takes one only when it is collision-free and
@@ -137,3 +155,17 @@ def propose_escapes(
     lateral = np.stack([quintic_lateral(l0, dl_ds, p[1] * lane_width_m, distance, s[k] - s0)
                         for k, p in enumerate(profiles)])
     return geo.frenet_to_xy(ctx.reference, s, lateral)
+
+
+def start_members(ctx: ScoringContext, speed_mps: float, lane_width_m: float = 4.0,
+                  dt_s: float = DT_S) -> np.ndarray:
+    """The start member (1, HORIZON, 2) ego frame, m, where the ego may drive off (``START_*``),
+    else none (0, HORIZON, 2)."""
+    if speed_mps >= START_BELOW_MPS:
+        return np.zeros((0, HORIZON, 2))
+    accel = mobil.own_lane_accel(ctx.agents_pos, ctx.agents_vel, ctx.reference, ctx.lane_width_m, speed_mps,
+                                 ctx.speed_max_mps)
+    if accel < START_MIN_ACCEL_MPS2:
+        return np.zeros((0, HORIZON, 2))
+    return propose(ctx, speed_mps, lane_width_m, dt_s=dt_s,
+                   profiles=(("start", 0, min(accel, START_ACCEL_MAX_MPS2)),))

@@ -63,6 +63,39 @@ def idm_accel(speed: np.ndarray | float, desired_speed: float, gap_m: np.ndarray
     return free - A_MAX_MPS2 * (wanted / gap) ** 2
 
 
+def _along_lanes(agents_pos: np.ndarray, agents_vel: np.ndarray, reference: np.ndarray, lane_width_m: float,
+                 s_ego: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(s, lane, speed) (A,) of each agent: arc length ahead of the ego on ``reference``, lane
+    (0: the ego's, -1 / +1 beside it, by the nearest lane centre) and speed along the lane."""
+    if not len(agents_pos):
+        s = lateral = speed = np.zeros(0)
+    else:
+        s, lateral, tangent = geo.project_to_polyline_with_tangent(np.asarray(agents_pos, float), reference)
+        speed = np.einsum("ak,ak->a", np.asarray(agents_vel, float), tangent)
+    if s_ego is None:
+        (s_ego,), _ = geo.project_to_polyline(np.zeros((1, 2)), reference)
+    lane = np.rint(lateral / lane_width_m).astype(int) if len(lateral) else np.zeros(0, int)
+    return s - s_ego, lane, speed
+
+
+def _leader(s: np.ndarray, speed: np.ndarray, in_lane: np.ndarray) -> tuple[float, float]:
+    """(gap, speed) of the nearest car ahead among ``in_lane``; (inf, 0) for a free lane."""
+    ahead = in_lane & (s > 0.0)
+    if not ahead.any():
+        return np.inf, 0.0
+    i = int(np.argmin(np.where(ahead, s, np.inf)))
+    return float(s[i]), float(speed[i])
+
+
+def own_lane_accel(agents_pos: np.ndarray, agents_vel: np.ndarray, reference: np.ndarray, lane_width_m: float,
+                   ego_speed_mps: float, desired_speed_mps: float, s_ego: float | None = None) -> float:
+    """The ego's IDM acceleration (m/s²) behind the leader of its own lane (arguments as for
+    :func:`lane_changes_wanted`)."""
+    s, lane, speed = _along_lanes(agents_pos, agents_vel, reference, lane_width_m, s_ego)
+    gap, lead_v = _leader(s, speed, lane == 0)
+    return float(idm_accel(ego_speed_mps, desired_speed_mps, gap, lead_v))
+
+
 def lane_changes_wanted(agents_pos: np.ndarray, agents_vel: np.ndarray, reference: np.ndarray,
                         lane_width_m: float, ego_speed_mps: float, desired_speed_mps: float,
                         sides: np.ndarray, committed_side: int = 0, mandatory: bool = False,
@@ -77,35 +110,20 @@ def lane_changes_wanted(agents_pos: np.ndarray, agents_vel: np.ndarray, referenc
     when the caller has it. ``min_gain_mps2``, ``max_braking_imposed_mps2``: MOBIL's thresholds (a
     style's eagerness)."""
     sides = np.asarray(sides, dtype=int)
-    if not len(agents_pos):
-        s = lateral = speed = np.zeros(0)
-    else:
-        s, lateral, tangent = geo.project_to_polyline_with_tangent(np.asarray(agents_pos, float), reference)
-        speed = np.einsum("ak,ak->a", np.asarray(agents_vel, float), tangent)
-    if s_ego is None:
-        (s_ego,), _ = geo.project_to_polyline(np.zeros((1, 2)), reference)
-    s = s - s_ego
-    lane = np.rint(lateral / lane_width_m).astype(int) if len(lateral) else np.zeros(0, int)
-
-    def leader(in_lane: np.ndarray) -> tuple[float, float]:
-        ahead = in_lane & (s > 0.0)
-        if not ahead.any():
-            return np.inf, 0.0
-        i = int(np.argmin(np.where(ahead, s, np.inf)))
-        return float(s[i]), float(speed[i])
+    s, lane, speed = _along_lanes(agents_pos, agents_vel, reference, lane_width_m, s_ego)
 
     def outlook(in_lane: np.ndarray) -> float:
         """The lowest speed among the lane's cars up to ``OUTLOOK_M`` ahead (inf: none)."""
         ahead = in_lane & (s > 0.0) & (s <= OUTLOOK_M)
         return float(speed[ahead].min()) if ahead.any() else np.inf
 
-    gap, lead_v = leader(lane == 0)
+    gap, lead_v = _leader(s, speed, lane == 0)
     a_now = idm_accel(ego_speed_mps, desired_speed_mps, gap, lead_v)
     own_outlook = outlook(lane == 0)
     out = np.zeros(len(sides), dtype=bool)
     for k, side in enumerate(sides):
         in_lane = lane == side
-        gap, lead_v = leader(in_lane)
+        gap, lead_v = _leader(s, speed, in_lane)
         a_new = idm_accel(ego_speed_mps, desired_speed_mps, gap, lead_v)
         behind = in_lane & (s <= 0.0)
         a_follower = np.inf
