@@ -397,3 +397,24 @@ def test_the_plan_message_carries_the_style_target_speed():
     assert msgspec.msgpack.decode(msgspec.msgpack.encode(msg), type=PlanMessage).target_speed_mps == 16.0
     with pytest.raises(ValueError, match="target_speed_mps"):
         PlanMessage(**{**{f: getattr(msg, f) for f in msg.__struct_fields__}, "target_speed_mps": -1.0})
+
+
+@pytest.mark.parametrize("regime", sorted(FORCED))
+def test_below_the_full_margin_a_style_has_no_say(regime):
+    """2 m behind a slower car at 25 m/s no plan keeps the full margin: the choice among the
+    braking plans is the base DATS's, whatever the style's weights and pace variants. Priced with
+    the style's terms, a variant braking 0.75 m/s² less than its plan won."""
+    from services.planner import scorer as S
+    from services.planner.style_costs import pace_variants
+    from tests.conftest import road_ctx, straight
+
+    ctx = road_ctx(agents=[(7.0, 0.0, 22.0)], ego_speed=25.0)
+    own = np.stack([straight(25.0, a) for a in (-7.0, -6.0, -5.0, -3.0)])
+    variants = pace_variants(own, 30.0)
+    candidates = np.concatenate([own, variants])
+    adjustments, style = FORCED[regime]
+    weights = W.apply(W.BASE_WEIGHTS, adjustments)
+    base = S.score(own, ctx)
+    assert (base.costs["c_coll"] == 1).all()
+    assert S.score(candidates, ctx, weights, style, variant_count=len(variants)).selected == base.selected
+    assert S.score(candidates, ctx, weights, style).selected >= len(own)  # were they the style's own

@@ -106,7 +106,8 @@ class PlanningCycle:
         candidates, n_variants = with_pace_variants(proposed, ctx, style, self.proposer.escape_count,
                                                     self.proposer.fallback_count)
         result = score(candidates, ctx, weights, style, fallback_count=self.proposer.fallback_count,
-                       escape_count=self.proposer.escape_count, escape_side=self.proposer.escape_side)
+                       escape_count=self.proposer.escape_count, escape_side=self.proposer.escape_side,
+                       variant_count=n_variants)
         plan, index, backwards = executed_plan(scene, candidates, result.selected, self.average_candidates)
         control = track(plan, scene.ego.speed_mps, step=scene.step, config=self.tracker,
                         accel_now_mps2=scene.ego.accel_mps2, yaw_rate_now_radps=scene.ego.yaw_rate_radps,

@@ -332,6 +332,7 @@ def score(
     fallback_count: int = 0,
     escape_count: int = 0,
     escape_side: int = 0,
+    variant_count: int = 0,
 ) -> ScoreResult:
     """Score candidates ``points`` (N, T, 2) (ego frame, metres, ``dt_s`` apart).
 
@@ -352,6 +353,14 @@ def score(
     escape once begun is finished as an escape: handing it to a slower learned lane change half-way
     lost the free lane in one dense episode (highway-5-2.5 seed 1006, 18.7 -> 15.1 m/s; docs/design/scorer.md,
     "Escapes").
+
+    ``variant_count``: how many of the own candidates, the last ones, are a style's pace variants
+    (``core.with_pace_variants``). A style chooses among the own candidates that keep the full
+    margin. Where none does, it has no say: the narrower margins, the fallbacks and the tie-break
+    choose among the proposer's own candidates and the fallbacks at base weights and base terms,
+    exactly as without a style (docs/design/scorer.md, "Braking fallbacks"). Priced with the style's
+    terms there, a pace variant braking 0.75 m/s² less than its learned plan won on cost, and the ego
+    hit the car it was braking for (highway-5-2.5 seed 1007, under either forced style).
     """
     points = np.asarray(points, dtype=float)
     if points.ndim != 3 or points.shape[-1] != 2 or points.shape[0] == 0:
@@ -365,6 +374,8 @@ def score(
         raise ValueError(f"fallback_count must be in [0, {n}), got {fallback_count}")
     if not 0 <= escape_count < n - fallback_count:
         raise ValueError(f"escape_count must be in [0, {n - fallback_count}), got {escape_count}")
+    if not 0 <= variant_count < n - fallback_count - escape_count:
+        raise ValueError(f"variant_count must be in [0, {n - fallback_count - escape_count}), got {variant_count}")
     sl = frenet(points, ctx.reference)  # shared by the margin boxes and C_lat
     check = collision_check(points, ctx, dt_s, sl)
     coll = check.c_coll
@@ -384,14 +395,19 @@ def score(
         "c_cent": c_cent(points, dt_s),
     }
     v_target = 0.0
+    base_total = sum(BASE_WEIGHTS[WEIGHT_OF[name]] * value for name, value in costs.items())
     if style is not None:
         styled, v_target = style_terms(points, ctx, style, coll, dt_s, check.poses)
         costs.update(styled)
     total = sum(w[WEIGHT_OF[name]] * value for name, value in costs.items())
     free = coll == 0
-    selected, tier = _select(free, total, first, check.clear_waypoints(), own, ~escape), 0
-    if not (free & own).any():
-        selected, tier = _narrower_margin(points, ctx, dt_s, sl, check, own, total, selected)
+    clear = check.clear_waypoints()
+    if (free & own).any():
+        selected, tier = _select(free, total, first, clear, own, ~escape), 0
+    else:  # no own candidate keeps the full margin: the base DATS's choice, the style has no say
+        proposed = own & (index < n - fallback_count - escape_count - variant_count)
+        selected = _select(free, base_total, first, clear, proposed, ~escape & (proposed | ~own))
+        selected, tier = _narrower_margin(points, ctx, dt_s, sl, check, proposed, base_total, selected)
     if escape_count and (escape & free).any() and (escape_side or not _changes_lane(sl[1][selected], ctx)):
         gate = sc.MOBIL_BY_STYLE.get(style, sc.MOBIL_BY_STYLE[None])
         esc_sl = (sl[0][escape], sl[1][escape])
