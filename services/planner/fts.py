@@ -23,7 +23,7 @@ PROFILES: tuple[tuple[str, int, float], ...] = (
     ("keep_accel", 0, 1.5),
     ("keep_ease", 0, -1.5),
     ("keep_brake", 0, -4.0),
-    ("emergency", 0, -7.0),
+    ("emergency", 0, ACCEL_RANGE_MPS2[0]),
     ("left", -1, 0.0),
     ("left_accel", -1, 1.0),
     ("right", 1, 0.0),
@@ -32,14 +32,12 @@ NAMES: tuple[str, ...] = tuple(p[0] for p in PROFILES)
 #: The braking members, appended to every learned candidate set (DESIGN: keep an emergency-braking
 #: candidate in every set) so that the scorer always has a way out when the model proposes none:
 #: graded, so that the cheapest one that is free is taken (easing off at -1.5 m/s² where that is
-#: enough, rather than a -4 m/s² stop whose jerk breaks the comfort bounds). The last one brakes
-#: as hard as the sim lets a car (``tracker.ACCEL_RANGE_MPS2``, -8 m/s²): spawned 2 m behind a car
-#: braking at 6 m/s², the ego stops clear at -8 and hits it at FTS's -7 (highway-5-2.5 seed 1007;
-#: docs/design/scorer.md, "Braking fallbacks"). FTS's own set keeps its -7 member.
-SAFETY_PROFILES: tuple[tuple[str, int, float], ...] = (
-    ("keep_ease", 0, -1.5),
-    ("keep_brake", 0, -4.0),
-    ("emergency", 0, ACCEL_RANGE_MPS2[0]),
+#: enough, rather than a -4 m/s² stop whose jerk breaks the comfort bounds). The emergency member
+#: brakes as hard as the sim lets a car (``tracker.ACCEL_RANGE_MPS2``, -8 m/s²): spawned 2 m behind
+#: a car braking at 6 m/s², the ego stops clear at -8 and hits it at -7 (highway-5-2.5 seed 1007;
+#: docs/design/scorer.md, "Braking fallbacks").
+SAFETY_PROFILES: tuple[tuple[str, int, float], ...] = tuple(
+    p for p in PROFILES if p[0] in ("keep_ease", "keep_brake", "emergency")
 )
 
 #: The start member, added to a learned set's own candidates while the ego is below
