@@ -41,8 +41,10 @@ def test_fts_episode_report_has_the_documented_keys(tmp_path):
         "scenario", "planner", "episodes", "success_rate", "collision_rate", "offroad_rate",
         "mean_speed_mps", "progress_m", "comfort_rate_executed", "comfort_rate_plans",
         "comfort_metric", "temporal_consistency_m", "planner_latency_ms", "per_episode",
+        "fallback_rate", "escape_rate", "start_rate", "back_off_rate",
     ):
         assert key in report
+    assert report["start_rate"] == 0.0  # FTS has no start member
     assert report["episodes"] == 1 and report["per_episode"][0]["seed"] == 1000
     assert set(report["planner_latency_ms"]) == {"p50", "p99"}
     assert report["progress_m"] > 50

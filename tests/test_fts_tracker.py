@@ -51,6 +51,35 @@ def test_a_stopped_ego_takes_the_start_member_over_plans_that_creep():
     assert S.score(candidates, ctx).selected == 8
 
 
+def test_the_cycle_reports_when_it_takes_the_start_member():
+    from services.common.messages import EgoState
+    from services.planner.core import PlanningCycle
+    from tests.conftest import make_scene, straight, straight_lanes
+
+    class Creeping:
+        """Three plans that creep, then the start member (as a learned set near standstill)."""
+
+        name, fallback_count, escape_count, escape_side, start_count = "creeping", 0, 0, 0, 1
+        taken = None
+
+        def reset(self):
+            pass
+
+        def propose(self, scene, ctx):
+            creeping = np.stack([straight(0.2 + 0.1 * k) for k in range(3)])
+            return np.concatenate([creeping, fts.start_members(ctx, scene.ego.speed_mps)])
+
+        def observe_selected(self, scene, plan, index=None):
+            self.taken = index
+
+    scene = make_scene(ego=EgoState(x_m=0.0, y_m=0.0, heading_rad=0.0, speed_mps=0.4), lanes=straight_lanes(2))
+    proposer = Creeping()
+    out = PlanningCycle(proposer).run(scene)
+    assert out.start and out.result.selected == 3 and proposer.taken == 3
+    proposer.start_count = 0  # the same plan, not a start member
+    assert not PlanningCycle(proposer).run(scene).start
+
+
 def test_quintic_lateral_meets_end_conditions():
     t = np.linspace(0, 4, 41)
     l = fts.quintic_lateral(0.5, 0.2, 4.0, 4.0, t)

@@ -52,6 +52,7 @@ class EpisodeRecord:
     latencies_ms: list[float] = dataclasses.field(default_factory=list)
     fallbacks: int = 0  # cycles whose selected plan was a fallback (braking member)
     escapes: int = 0  # cycles whose selected plan was an escape (MOBIL-gated lane change)
+    starts: int = 0  # cycles whose selected plan was the start member (``fts.start_members``)
     back_offs: int = 0  # cycles that backed off from a car reversing into the ego (``planner.backoff``)
     crashed: bool = False
     offroad: bool = False
@@ -188,6 +189,7 @@ def run_episode(
                 record.latencies_ms.append(result.latency_ms)
                 record.fallbacks += result.fallback
                 record.escapes += result.escape
+                record.starts += result.start
                 record.back_offs += result.back_off
                 scene = sim.step(result.control)
             record.steps += 1
@@ -230,6 +232,7 @@ def summarise_episode(record: EpisodeRecord, reference: EpisodeRecord | None) ->
         "temporal_consistency_m": tc,
         "fallback_rate": record.fallbacks / len(record.plans) if record.plans else float("nan"),
         "escape_rate": record.escapes / len(record.plans) if record.plans else float("nan"),
+        "start_rate": record.starts / len(record.plans) if record.plans else float("nan"),
         "back_off_rate": record.back_offs / len(record.plans) if record.plans else float("nan"),
         "planner_latency_ms": lat,
         **driving_style_figures(record),
@@ -261,6 +264,7 @@ def aggregate(scenario: str, planner: str, episodes: list[dict], latencies: list
         "temporal_consistency_m": _nanmean([e["temporal_consistency_m"] for e in episodes]),
         "fallback_rate": _nanmean([e.get("fallback_rate", float("nan")) for e in episodes]),
         "escape_rate": _nanmean([e.get("escape_rate", float("nan")) for e in episodes]),
+        "start_rate": _nanmean([e.get("start_rate", float("nan")) for e in episodes]),
         "back_off_rate": _nanmean([e.get("back_off_rate", float("nan")) for e in episodes]),
         **{key: _nanmean([e.get(key, math.nan) for e in episodes]) for key in STYLE_FIGURES},
         "planner_latency_ms": M.percentiles(latencies),

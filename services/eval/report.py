@@ -26,6 +26,7 @@ EVAL_COLUMNS: tuple[Column, ...] = (
     ("temporal_consistency_m", "consistency m", ".3f"),
     ("fallback_rate", "fallback", ".3f"),
     ("escape_rate", "escape", ".3f"),
+    ("start_rate", "start", ".3f"),
     ("back_off_rate", "back-off", ".3f"),
     ("planner_latency_ms.p50", "lat p50 ms", ".2f"),
     ("planner_latency_ms.p99", "lat p99 ms", ".2f"),

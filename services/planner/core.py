@@ -37,6 +37,9 @@ class Proposer(Protocol):
     escape_count: int
     #: The side (-1 / +1) of an escape lane change under way, 0 if none: MOBIL lets it finish.
     escape_side: int
+    #: The last ``start_count`` own candidates of the set last proposed are start members
+    #: (``fts.start_members``, a learned set near standstill); 0 for the others.
+    start_count: int
 
     def reset(self) -> None: ...
 
@@ -54,6 +57,7 @@ class FixedTrajectorySet:
     fallback_count = 0
     escape_count = 0
     escape_side = 0
+    start_count = 0
 
     def reset(self) -> None:
         pass
@@ -76,6 +80,7 @@ class CycleResult:
     escape: bool = False  # the selected candidate is one of the proposer's escapes
     back_off: bool = False  # the plan is a back-off (``backoff.back_off_plan``), not the selected candidate
     pace_variant: bool = False  # the selected candidate is a pace variant of an own one (a style in force)
+    start: bool = False  # the selected candidate is the proposer's start member (``fts.start_members``)
 
 
 class PlanningCycle:
@@ -112,15 +117,17 @@ class PlanningCycle:
         control = track(plan, scene.ego.speed_mps, step=scene.step, config=self.tracker,
                         accel_now_mps2=scene.ego.accel_mps2, yaw_rate_now_radps=scene.ego.yaw_rate_radps,
                         reverse=backwards)
-        self.proposer.observe_selected(scene, plan, proposed_index(index, len(proposed), n_variants,
-                                                                   self.proposer.escape_count,
-                                                                   self.proposer.fallback_count))
+        own_index = proposed_index(index, len(proposed), n_variants, self.proposer.escape_count,
+                                   self.proposer.fallback_count)
+        n_own = len(proposed) - self.proposer.escape_count - self.proposer.fallback_count
+        starting = own_index is not None and n_own - self.proposer.start_count <= own_index < n_own
+        self.proposer.observe_selected(scene, plan, own_index)
         latency_ms = (time.perf_counter() - start) * 1000.0
         kind = None if index is None else candidate_kind(
             index, len(candidates), self.proposer.escape_count, self.proposer.fallback_count)
         return CycleResult(candidates, result, plan, control, latency_ms, fallback=kind == "fallback",
                            escape=kind == "escape", back_off=backwards, pace_variant=kind == "own"
-                           and index >= len(proposed) - self.proposer.escape_count - self.proposer.fallback_count)
+                           and index >= n_own, start=starting)
 
 
 def with_pace_variants(proposed: np.ndarray, ctx: ScoringContext, style: str | None, escape_count: int,

@@ -219,6 +219,11 @@ class DiffusionProposer:
         self._escape = None
 
     @property
+    def start_count(self) -> int:
+        """Start members (0 or 1) among the own candidates of the set last proposed."""
+        return self._n_own - self.n_anchors if self.safety_candidates else 0
+
+    @property
     def escape_side(self) -> int:
         """Side (-1 / +1, ``fts.ESCAPE_PROFILES``) of the escape lane change under way, 0 if none."""
         return self._escape[0] if self._escape is not None else 0

@@ -37,8 +37,9 @@ PAGES: tuple[Page, ...] = (
         "Success = no collision in the episode; comfort exec / plans = share of the executed motion / "
         "of the selected plans inside nuPlan's comfort bounds; comfort metric = the paper's metric of the "
         "executed motion against the expert's on the same seed (lower is better); consistency = mean distance "
-        "between consecutive plans over their overlap; fallback / escape / back-off = share of the cycles "
-        "that took a braking fallback, a lane-change escape, the back-off; latency = one planner cycle."), (
+        "between consecutive plans over their overlap; fallback / escape / start / back-off = share of the "
+        "cycles that took a braking fallback, a lane-change escape, the start member, the back-off; latency = one "
+        "planner cycle."), (
         Section("closed_loop_diffusion.json", "Diffusion planner (shipped checkpoint) and the expert", "eval",
                 "comdrive eval --scenario all --planner expert,diffusion --seeds 10 --out results/closed_loop_diffusion.json",
                 "DDIM-10 × 8 at noise scale 0.5, one start noise per episode, history held 5 cycles, escapes, "
