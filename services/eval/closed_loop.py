@@ -32,6 +32,10 @@ PLANNERS = ("expert", "fts", "diffusion", "diffusion-avg")
 STYLE_FIGURES = ("time_headway_s_mean", "time_headway_s_p10", "headway_under_1s_share", "lane_changes_per_km",
                  "rms_accel_mps2", "rms_jerk_mps3")
 
+#: What the planning cycle took, as (report key prefix, :class:`EpisodeRecord` counter): each is
+#: reported as ``<prefix>_rate``, the share of the episode's cycles.
+CYCLE_KINDS = (("fallback", "fallbacks"), ("escape", "escapes"), ("start", "starts"), ("back_off", "back_offs"))
+
 #: Called every step before planning; returns (weights, style) in force, or None to keep them.
 StyleHook = Callable[[SceneState, HighwaySim], "tuple[dict[str, float], str | None] | None"]
 
@@ -230,10 +234,8 @@ def summarise_episode(record: EpisodeRecord, reference: EpisodeRecord | None) ->
         "comfort_rate_plans": comfort_plans,
         "comfort_metric": comfort,
         "temporal_consistency_m": tc,
-        "fallback_rate": record.fallbacks / len(record.plans) if record.plans else float("nan"),
-        "escape_rate": record.escapes / len(record.plans) if record.plans else float("nan"),
-        "start_rate": record.starts / len(record.plans) if record.plans else float("nan"),
-        "back_off_rate": record.back_offs / len(record.plans) if record.plans else float("nan"),
+        **{f"{kind}_rate": getattr(record, count) / len(record.plans) if record.plans else float("nan")
+           for kind, count in CYCLE_KINDS},
         "planner_latency_ms": lat,
         **driving_style_figures(record),
         **({"style_effect": style_effect(record)} if any(record.styles) else {}),
@@ -262,10 +264,7 @@ def aggregate(scenario: str, planner: str, episodes: list[dict], latencies: list
         "comfort_rate_plans": _nanmean([e["comfort_rate_plans"] for e in episodes]),
         "comfort_metric": _nanmean([e["comfort_metric"] for e in episodes]),
         "temporal_consistency_m": _nanmean([e["temporal_consistency_m"] for e in episodes]),
-        "fallback_rate": _nanmean([e.get("fallback_rate", float("nan")) for e in episodes]),
-        "escape_rate": _nanmean([e.get("escape_rate", float("nan")) for e in episodes]),
-        "start_rate": _nanmean([e.get("start_rate", float("nan")) for e in episodes]),
-        "back_off_rate": _nanmean([e.get("back_off_rate", float("nan")) for e in episodes]),
+        **{f"{kind}_rate": _nanmean([e.get(f"{kind}_rate", math.nan) for e in episodes]) for kind, _ in CYCLE_KINDS},
         **{key: _nanmean([e.get(key, math.nan) for e in episodes]) for key in STYLE_FIGURES},
         "planner_latency_ms": M.percentiles(latencies),
         "per_episode": episodes,

@@ -221,7 +221,7 @@ class DiffusionProposer:
     @property
     def start_count(self) -> int:
         """Start members (0 or 1) among the own candidates of the set last proposed."""
-        return self._n_own - self.n_anchors if self.safety_candidates else 0
+        return self._n_own - self.n_anchors
 
     @property
     def escape_side(self) -> int:

@@ -395,7 +395,7 @@ def score(
         "c_cent": c_cent(points, dt_s),
     }
     v_target = 0.0
-    base_total = sum(BASE_WEIGHTS[WEIGHT_OF[name]] * value for name, value in costs.items())
+    base_costs = costs if style is None else dict(costs)  # the base terms, kept for the hard rule's choice
     if style is not None:
         styled, v_target = style_terms(points, ctx, style, coll, dt_s, check.poses)
         costs.update(styled)
@@ -406,6 +406,7 @@ def score(
         selected, tier = _select(free, total, first, clear, own, ~escape), 0
     else:  # no own candidate keeps the full margin: the base DATS's choice, the style has no say
         proposed = own & (index < n - fallback_count - escape_count - variant_count)
+        base_total = sum(BASE_WEIGHTS[WEIGHT_OF[name]] * value for name, value in base_costs.items())
         selected = _select(free, base_total, first, clear, proposed, ~escape & (proposed | ~own))
         selected, tier = _narrower_margin(points, ctx, dt_s, sl, check, proposed, base_total, selected)
     if escape_count and (escape & free).any() and (escape_side or not _changes_lane(sl[1][selected], ctx)):
