@@ -107,6 +107,8 @@ class AgentState(msgspec.Struct, frozen=True, array_like=True):
     vy_mps: Finite
     length_m: Positive = 5.0
     width_m: Positive = 2.0
+    #: How fast its heading turns (rad/s, + to the left), as measured over the last step.
+    yaw_rate_radps: Finite = 0.0
 
 
 class EgoState(msgspec.Struct, frozen=True, array_like=True):

@@ -249,7 +249,7 @@ def _margin_hits(points: np.ndarray, ctx: ScoringContext, poses: tuple[np.ndarra
 
 def _agent_boxes(ctx: ScoringContext) -> Box:
     """The agents' predicted boxes, shaped (1, A, T) to broadcast against the ego's (N, 1, T)."""
-    return (ctx.agents_future[None], ctx.agents_heading[None, :, None],
+    return (ctx.agents_future[None], ctx.agents_headings()[None],
             ctx.agents_length[None, :, None], ctx.agents_width[None, :, None])
 
 

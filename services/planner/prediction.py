@@ -18,8 +18,8 @@ PARALLEL_LANE_COS = 0.9
 LANE_KEEP_LAT_MPS = 0.3
 
 
-def predict_agents(pos: np.ndarray, vel: np.ndarray, lanes: list[np.ndarray], times: np.ndarray
-                   ) -> np.ndarray:
+def predict_agents(pos: np.ndarray, vel: np.ndarray, lanes: list[np.ndarray], times: np.ndarray,
+                   turning: np.ndarray | None = None) -> np.ndarray:
     """Agent centres (A, T, 2) at ``times`` (T,): constant velocity along the agent's lane, with a
     lane change ending in the next lane (ego frame throughout; ``pos``, ``vel`` (A, 2); ``lanes``
     centrelines).
@@ -40,6 +40,11 @@ def predict_agents(pos: np.ndarray, vel: np.ndarray, lanes: list[np.ndarray], ti
       sideways at its lateral speed only until it reaches the centreline of the next parallel
       lane in that direction (its own, if it is heading back to it); with no such lane it keeps
       its lateral place.
+    * An agent that turns in place (``turning`` (A,) bool: slow and turning, see the scorer's
+      ``TURNING_MAX_MPS``) keeps its lateral place too. Its reported velocity runs along its heading,
+      and a car reversing with its wheels turned does not go that way: at highway-5-2.5 seed 1007
+      one rolling back at 1.1 m/s moved 0.7 m towards the ego lane in 1.6 s while its velocity
+      pointed 0.4 m/s away from it. Its box turns instead (``ScoringContext.agents_headings``).
 
     Without lanes it is plain constant velocity.
     """
@@ -62,6 +67,8 @@ def predict_agents(pos: np.ndarray, vel: np.ndarray, lanes: list[np.ndarray], ti
     reach = np.where(ahead > 0.1, ahead, np.inf).min(axis=0)  # (A,)
     reach = np.where(np.isfinite(reach), reach, 0.0)
     reach = np.where(np.abs(v_lat) < LANE_KEEP_LAT_MPS, np.inf, reach)  # lane keeping: as measured
+    if turning is not None:
+        reach = np.where(turning, 0.0, reach)
     side = np.sign(v_lat)[:, None] * np.minimum(np.abs(v_lat)[:, None] * times[None, :], reach[:, None])
     return pos[:, None, :] + (v_lon[:, None, None] * times[None, :, None]) * u[:, None, :] \
         + side[..., None] * n[:, None, :]

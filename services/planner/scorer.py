@@ -80,6 +80,18 @@ WEIGHT_OF: dict[str, str] = {
 #: 1 m/s was met by an ego still easing towards where it had been (highway-5-3.0 seed 1001 under
 #: the oracle's conservative style); speeds may reach -40 m/s for a moment, hence the cap.
 ROLLBACK_MAX_MPS = 2.0
+#: An agent slower than this (m/s, either way) whose heading turns faster than ``TURNING_MIN_RADPS``
+#: turns in place: its box is predicted turning at its measured yaw rate, by at most
+#: ``TURN_MAX_RAD`` over the horizon, where it goes along its lane without drifting sideways
+#: (:func:`predict_agents`). A faster one keeps its heading (its lane change is in
+#: :func:`predict_agents`; turning on at a lane changer's yaw rate would swing it across the next
+#: lanes). highway-env's IDM cars that roll back steer out of their lane as they go (its lane-keeping
+#: steering is unstable in reverse): at highway-5-2.5 seed 1007 one swung into the ego lane at
+#: 0.3 rad/s for 2 s; predicted with its heading held, the hard rule saw it there only when it was
+#: 22 m ahead, and the ego braked at 8 m/s² (docs/design/scorer.md, "Agent prediction").
+TURNING_MAX_MPS = 3.0
+TURNING_MIN_RADPS = 0.05
+TURN_MAX_RAD = 0.8
 
 
 def rolling_back_share(speeds_mps: np.ndarray) -> np.ndarray:
@@ -113,6 +125,17 @@ class ScoringContext:
     lane_width_m: float = 4.0
     #: The ego's measured longitudinal acceleration (m/s²): where a style's C_lon starts from.
     ego_accel_mps2: float = 0.0
+    #: (A,) the yaw rate each agent's box turns at (rad/s; 0 unless it turns in place,
+    #: ``TURNING_MAX_MPS``). Empty: none turns.
+    agents_yaw_rate: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+
+    def agents_headings(self, dt_s: float = DT_S) -> np.ndarray:
+        """(A, T) each agent's predicted heading at the waypoint times (ego frame, rad)."""
+        t = dt_s * np.arange(1, self.agents_future.shape[1] + 1)
+        if not self.agents_yaw_rate.size:
+            return np.broadcast_to(self.agents_heading[:, None], (len(self.agents_heading), len(t)))
+        turn = np.clip(self.agents_yaw_rate[:, None] * t[None, :], -TURN_MAX_RAD, TURN_MAX_RAD)
+        return self.agents_heading[:, None] + turn
 
     @classmethod
     def from_scene(cls, scene: SceneState, horizon: int = 6, dt_s: float = DT_S) -> ScoringContext:
@@ -137,13 +160,16 @@ class ScoringContext:
             motion = np.array([(a.vx_mps, a.vy_mps, a.speed_mps) for a in scene.agents])
             vel = motion[:, :2] * rolling_back_share(motion[:, 2])[:, None]
             vel = vel @ geo.rotation(heading)  # world -> ego frame (row vectors)
-            agents_future = predict_agents(pos, vel, lanes, times)
+            yaw_rate = np.array([a.yaw_rate_radps for a in scene.agents])
+            turning = (np.abs(motion[:, 2]) < TURNING_MAX_MPS) & (np.abs(yaw_rate) > TURNING_MIN_RADPS)
+            agents_yaw_rate = np.where(turning, yaw_rate, 0.0)
+            agents_future = predict_agents(pos, vel, lanes, times, turning)
             agents_heading = np.array([a.heading_rad for a in scene.agents]) - heading
             agents_length = np.array([a.length_m for a in scene.agents])
             agents_width = np.array([a.width_m for a in scene.agents])
         else:
             agents_future = np.zeros((0, horizon, 2))
-            agents_heading = agents_length = agents_width = np.zeros(0)
+            agents_heading = agents_length = agents_width = agents_yaw_rate = np.zeros(0)
             pos = vel = np.zeros((0, 2))
         return cls(
             target=target,
@@ -163,6 +189,7 @@ class ScoringContext:
             ego_speed_mps=ego.speed_mps,
             lane_width_m=scene.lanes[scene.ego_lane].width_m if scene.lanes else 4.0,
             ego_accel_mps2=ego.accel_mps2,
+            agents_yaw_rate=agents_yaw_rate,
         )
 
 

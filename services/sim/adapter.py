@@ -107,6 +107,7 @@ class HighwaySim:
         self._prev_heading = 0.0
         self._accel = 0.0
         self._yaw_rate = 0.0
+        self._agent_yaw_rates: dict[int, float] = {}
         self._last_control = Control(step=0, accel_mps2=0.0, steering_rad=0.0)
 
     # ------------------------------------------------------------------ lifecycle
@@ -128,6 +129,7 @@ class HighwaySim:
         self._prev_heading = float(ego.heading)
         self._accel = 0.0
         self._yaw_rate = 0.0
+        self._agent_yaw_rates = {}
         return self.scene()
 
     def close(self) -> None:
@@ -194,7 +196,12 @@ class HighwaySim:
         if control is not None:
             self._last_control = control
         action = self.control_to_action(self._last_control)
+        headings = {id(v): float(v.heading) for v in self.unwrapped.road.vehicles}
         _, _, terminated, truncated, _ = self.env.step(action)
+        self._agent_yaw_rates = {
+            id(v): math.remainder(float(v.heading) - headings[id(v)], 2 * math.pi) / self.dt_s
+            for v in self.unwrapped.road.vehicles if id(v) in headings
+        }
         self.step_index += 1
         self.terminated = bool(terminated)
         self.truncated = bool(truncated) or self.sim_time_s >= self.duration_s - 1e-9
@@ -323,6 +330,7 @@ class HighwaySim:
                         vy_mps=float(vel[1]),
                         length_m=float(vehicle.LENGTH),
                         width_m=float(vehicle.WIDTH),
+                        yaw_rate_radps=self._agent_yaw_rates.get(id(vehicle), 0.0),
                     ),
                 )
             )
