@@ -375,6 +375,36 @@ def test_context_from_a_scene_predicts_agents_in_the_ego_frame_with_lanes():
     assert ctx.agents_heading[0] == pytest.approx(-0.2)
 
 
+def _swinging_car_scene(speed_mps: float, yaw_rate_radps: float) -> SceneState:
+    """Ego at 14 m/s in lane 0 (y = 0); 40 m ahead in lane 1 (y = 4) a car at y = 3.4 turned 0.3 rad
+    towards the ego lane, moving at ``speed_mps`` along its heading (negative: rolling back), its
+    heading turning at ``yaw_rate_radps``."""
+    car = agent(1, 40.0, 3.4, speed_mps, heading_rad=-0.3, yaw_rate_radps=yaw_rate_radps)
+    return SceneState(
+        scenario="highway-v0", seed=1, step=10, sim_time_s=1.0, dt_s=0.1,
+        ego=EgoState(x_m=0.0, y_m=0.0, heading_rad=0.0, speed_mps=14.0), agents=[car],
+        lanes=straight_lanes(2, x0_m=-50.0), ego_lane=0, target_x_m=300.0, target_y_m=0.0,
+        speed_min_mps=20.0, speed_max_mps=30.0, lane_index=0, lane_count=2)
+
+
+def test_a_slow_car_that_turns_is_predicted_turning_in_place():
+    # a car rolling back at 1 m/s that swings towards the ego lane at 0.3 rad/s: its box turns
+    # (by at most TURN_MAX_RAD) where it stands sideways, and the ego's plan at its speed meets
+    # it within 3 s; held at its heading, it stays out of the ego lane
+    keep = straight(14.0)[None]
+    ctx = S.ScoringContext.from_scene(_swinging_car_scene(-1.0, -0.3))
+    np.testing.assert_allclose(ctx.agents_headings()[0], -0.3 + np.maximum(-0.3 * T, -S.TURN_MAX_RAD))
+    np.testing.assert_allclose(ctx.agents_future[0, :, 1], 3.4)  # no sideways drift
+    assert C.collision_check(keep, ctx).c_coll[0] == 1.0
+    held = S.ScoringContext.from_scene(_swinging_car_scene(-1.0, 0.0))
+    np.testing.assert_allclose(held.agents_headings()[0], -0.3)
+    assert C.collision_check(keep, held).c_coll[0] == 0.0
+    # a car at speed keeps its heading, whatever its yaw rate (a lane changer straightens up)
+    fast = S.ScoringContext.from_scene(_swinging_car_scene(10.0, -0.3))
+    np.testing.assert_allclose(fast.agents_headings()[0], -0.3)
+    assert not fast.agents_yaw_rate.any()
+
+
 def test_colliding_candidate_never_beats_collision_free_one():
     ctx = road_ctx(agents=[(40.0, 0.0, 0.0)], target=(90.0, 0.0))
     fast = straight(30.0)  # reaches the target exactly but hits the stopped car

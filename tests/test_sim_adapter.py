@@ -51,6 +51,22 @@ def test_control_is_applied_through_continuous_action():
     sim.close()
 
 
+def test_each_agent_reports_its_yaw_rate_over_the_last_step():
+    sim = HighwaySim("merge", seed=1000, render=False)
+    scene = sim.reset()
+    assert all(a.yaw_rate_radps == 0.0 for a in scene.agents)  # nothing measured yet
+    turned = 0
+    for _ in range(40):
+        before = {a.id: a.heading_rad for a in scene.agents}
+        scene = sim.step(Control(step=scene.step, accel_mps2=0.0, steering_rad=0.0))
+        for a in scene.agents:
+            if a.id in before:
+                assert a.yaw_rate_radps == pytest.approx((a.heading_rad - before[a.id]) / scene.dt_s, abs=1e-9)
+                turned += abs(a.yaw_rate_radps) > 1e-3
+    assert turned, "some car turned (the merge lane's cars join the road)"
+    sim.close()
+
+
 def test_expert_mode_drives_itself():
     sim = HighwaySim("highway-4-2.0", seed=1000, expert=True, render=False)
     scene = sim.reset()
