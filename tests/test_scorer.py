@@ -387,7 +387,7 @@ def _swinging_car_scene(speed_mps: float, yaw_rate_radps: float) -> SceneState:
         speed_min_mps=20.0, speed_max_mps=30.0, lane_index=0, lane_count=2)
 
 
-def test_a_slow_car_that_turns_is_predicted_turning_in_place():
+def test_a_car_rolling_back_that_turns_is_predicted_turning_in_place():
     # a car rolling back at 1 m/s that swings towards the ego lane at 0.3 rad/s: its box turns
     # (by at most TURN_MAX_RAD) where it stands sideways, and the ego's plan at its speed meets
     # it within 3 s; held at its heading, it stays out of the ego lane
@@ -399,10 +399,11 @@ def test_a_slow_car_that_turns_is_predicted_turning_in_place():
     held = S.ScoringContext.from_scene(_swinging_car_scene(-1.0, 0.0))
     np.testing.assert_allclose(held.agents_headings()[0], -0.3)
     assert C.collision_check(keep, held).c_coll[0] == 0.0
-    # a car at speed keeps its heading, whatever its yaw rate (a lane changer straightens up)
-    fast = S.ScoringContext.from_scene(_swinging_car_scene(10.0, -0.3))
-    np.testing.assert_allclose(fast.agents_headings()[0], -0.3)
-    assert not fast.agents_yaw_rate.any()
+    # a car going forwards keeps its heading, whatever its yaw rate (a lane changer straightens up)
+    for speed in (2.0, 10.0):
+        forwards = S.ScoringContext.from_scene(_swinging_car_scene(speed, -0.3))
+        np.testing.assert_allclose(forwards.agents_headings()[0], -0.3)
+        assert not forwards.agents_yaw_rate.any()
 
 
 def test_colliding_candidate_never_beats_collision_free_one():

@@ -80,16 +80,15 @@ WEIGHT_OF: dict[str, str] = {
 #: 1 m/s was met by an ego still easing towards where it had been (highway-5-3.0 seed 1001 under
 #: the oracle's conservative style); speeds may reach -40 m/s for a moment, hence the cap.
 ROLLBACK_MAX_MPS = 2.0
-#: An agent slower than this (m/s, either way) whose heading turns faster than ``TURNING_MIN_RADPS``
-#: turns in place: its box is predicted turning at its measured yaw rate, by at most
-#: ``TURN_MAX_RAD`` over the horizon, where it goes along its lane without drifting sideways
-#: (:func:`predict_agents`). A faster one keeps its heading (its lane change is in
-#: :func:`predict_agents`; turning on at a lane changer's yaw rate would swing it across the next
-#: lanes). highway-env's IDM cars that roll back steer out of their lane as they go (its lane-keeping
-#: steering is unstable in reverse): at highway-5-2.5 seed 1007 one swung into the ego lane at
-#: 0.3 rad/s for 2 s; predicted with its heading held, the hard rule saw it there only when it was
-#: 22 m ahead, and the ego braked at 8 m/s² (docs/design/scorer.md, "Agent prediction").
-TURNING_MAX_MPS = 3.0
+#: A car rolling back whose heading turns faster than this (rad/s) turns in place: its box is
+#: predicted turning at its measured yaw rate, by at most ``TURN_MAX_RAD`` over the horizon, where it
+#: goes along its lane without drifting sideways (:func:`predict_agents`). highway-env's IDM cars
+#: that roll back steer out of their lane as they go (its lane-keeping steering is unstable in
+#: reverse): at highway-5-2.5 seed 1007 one swung into the ego lane at 0.3 rad/s for 1.6 s; predicted
+#: with its heading held, the hard rule saw it there only when it was 22 m ahead, and the ego braked at
+#: 8 m/s². A car going forwards keeps its heading (a lane change is in :func:`predict_agents`; turned
+#: on at a lane changer's yaw rate, a car cutting in at 2.4 m/s swung across the ego lane and its
+#: escape lane: docs/design/scorer.md, "Agent prediction").
 TURNING_MIN_RADPS = 0.05
 TURN_MAX_RAD = 0.8
 
@@ -126,7 +125,7 @@ class ScoringContext:
     #: The ego's measured longitudinal acceleration (m/s²): where a style's C_lon starts from.
     ego_accel_mps2: float = 0.0
     #: (A,) the yaw rate each agent's box turns at (rad/s; 0 unless it turns in place,
-    #: ``TURNING_MAX_MPS``). Empty: none turns.
+    #: ``TURNING_MIN_RADPS``). Empty: none turns.
     agents_yaw_rate: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
 
     def agents_headings(self, dt_s: float = DT_S) -> np.ndarray:
@@ -161,7 +160,7 @@ class ScoringContext:
             vel = motion[:, :2] * rolling_back_share(motion[:, 2])[:, None]
             vel = vel @ geo.rotation(heading)  # world -> ego frame (row vectors)
             yaw_rate = np.array([a.yaw_rate_radps for a in scene.agents])
-            turning = (np.abs(motion[:, 2]) < TURNING_MAX_MPS) & (np.abs(yaw_rate) > TURNING_MIN_RADPS)
+            turning = (motion[:, 2] < 0.0) & (np.abs(yaw_rate) > TURNING_MIN_RADPS)
             agents_yaw_rate = np.where(turning, yaw_rate, 0.0)
             agents_future = predict_agents(pos, vel, lanes, times, turning)
             agents_heading = np.array([a.heading_rad for a in scene.agents]) - heading
