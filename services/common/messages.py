@@ -31,7 +31,9 @@ import numpy as np
 #: Version tag of this message contract; carried by the bus in every encoding tag.
 #: v2: lane centrelines packed as float64 bytes (``LaneGeometry.centerline_xy``); agents, the
 #: ego and lanes encoded as arrays of their fields in declaration order (``array_like``), not maps.
-SCHEMA_VERSION = 2
+#: v3: every agent carries its yaw rate (``AgentState.yaw_rate_radps``). A v2 peer would drop the
+#: field without a word (array_like ignores trailing fields); the tag makes it refuse the sample.
+SCHEMA_VERSION = 3
 
 #: Bytes of one packed (x, y) float64 point.
 _POINT_BYTES = 16
