@@ -131,7 +131,7 @@ class ScoringContext:
     def agents_headings(self, dt_s: float = DT_S) -> np.ndarray:
         """(A, T) each agent's predicted heading at the waypoint times (ego frame, rad)."""
         t = dt_s * np.arange(1, self.agents_future.shape[1] + 1)
-        if not self.agents_yaw_rate.size:
+        if not self.agents_yaw_rate.any():  # none turns (the common case): no new array
             return np.broadcast_to(self.agents_heading[:, None], (len(self.agents_heading), len(t)))
         turn = np.clip(self.agents_yaw_rate[:, None] * t[None, :], -TURN_MAX_RAD, TURN_MAX_RAD)
         return self.agents_heading[:, None] + turn

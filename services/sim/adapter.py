@@ -104,10 +104,9 @@ class HighwaySim:
         self.truncated = False
         self._agent_ids: dict[int, int] = {}
         self._prev_speed = 0.0
-        self._prev_heading = 0.0
         self._accel = 0.0
-        self._yaw_rate = 0.0
-        self._agent_yaw_rates: dict[int, float] = {}
+        #: Every vehicle's yaw rate (rad/s) over the last step, the ego's too, by ``id(vehicle)``.
+        self._yaw_rates: dict[int, float] = {}
         self._last_control = Control(step=0, accel_mps2=0.0, steering_rad=0.0)
 
     # ------------------------------------------------------------------ lifecycle
@@ -126,10 +125,8 @@ class HighwaySim:
         # the few-shot images rely on finding it by colour)
         ego.color = VehicleGraphics.EGO_COLOR
         self._prev_speed = float(ego.speed)
-        self._prev_heading = float(ego.heading)
         self._accel = 0.0
-        self._yaw_rate = 0.0
-        self._agent_yaw_rates = {}
+        self._yaw_rates = {}
         return self.scene()
 
     def close(self) -> None:
@@ -198,7 +195,7 @@ class HighwaySim:
         action = self.control_to_action(self._last_control)
         headings = {id(v): float(v.heading) for v in self.unwrapped.road.vehicles}
         _, _, terminated, truncated, _ = self.env.step(action)
-        self._agent_yaw_rates = {
+        self._yaw_rates = {
             id(v): math.remainder(float(v.heading) - headings[id(v)], 2 * math.pi) / self.dt_s
             for v in self.unwrapped.road.vehicles if id(v) in headings
         }
@@ -207,10 +204,7 @@ class HighwaySim:
         self.truncated = bool(truncated) or self.sim_time_s >= self.duration_s - 1e-9
         ego = self.ego_vehicle
         self._accel = (float(ego.speed) - self._prev_speed) / self.dt_s
-        dheading = math.remainder(float(ego.heading) - self._prev_heading, 2 * math.pi)
-        self._yaw_rate = dheading / self.dt_s
         self._prev_speed = float(ego.speed)
-        self._prev_heading = float(ego.heading)
         return self.scene()
 
     def control_to_action(self, control: Control) -> np.ndarray:
@@ -330,7 +324,7 @@ class HighwaySim:
                         vy_mps=float(vel[1]),
                         length_m=float(vehicle.LENGTH),
                         width_m=float(vehicle.WIDTH),
-                        yaw_rate_radps=self._agent_yaw_rates.get(id(vehicle), 0.0),
+                        yaw_rate_radps=self._yaw_rates.get(id(vehicle), 0.0),
                     ),
                 )
             )
@@ -352,7 +346,7 @@ class HighwaySim:
                 heading_rad=float(ego.heading),
                 speed_mps=float(ego.speed),
                 accel_mps2=float(self._accel),
-                yaw_rate_radps=float(self._yaw_rate),
+                yaw_rate_radps=self._yaw_rates.get(id(ego), 0.0),
                 steering_rad=float(ego.action.get("steering", 0.0)),
                 length_m=float(ego.LENGTH),
                 width_m=float(ego.WIDTH),
