@@ -71,3 +71,12 @@ def test_interval_text() -> None:
     assert S.wilson(9, 10).text() == "0.90 [0.60, 0.98]"
     assert S.NAN.text() == "-"
     assert S.Interval(0.1, -0.2, 0.3, 10).text("+.2f") == "+0.10 [-0.20, +0.30]"
+
+
+def test_interval_survives_json() -> None:
+    from services.common import jsonio
+    import json
+
+    for interval in (S.wilson(9, 10), S.NAN, S.bootstrap_mean([2.0])):
+        back = S.Interval.from_dict(json.loads(jsonio.dumps(interval.as_dict())))
+        assert back.text() == interval.text() and back.n == interval.n

@@ -20,6 +20,7 @@ import numpy as np
 from services.common.messages import SceneState
 from services.common.workers import exit_with_parent
 from services.eval import metrics as M
+from services.eval.report import intervals as report_intervals
 from services.planner.core import PlanningCycle, make_proposer
 from services.sim.adapter import ExpertParams, HighwaySim
 from services.sim.scenarios import Scenario, get_scenario
@@ -248,7 +249,8 @@ def _nanmean(values: list[float]) -> float:
 
 
 def aggregate(scenario: str, planner: str, episodes: list[dict], latencies: list[float]) -> dict:
-    """The eval JSON: aggregate figures over episodes plus ``per_episode``."""
+    """The eval JSON: aggregate figures over episodes, their 95 % ``intervals``
+    (``services.eval.report.intervals``) and ``per_episode``."""
     n = len(episodes)
     return {
         "scenario": scenario,
@@ -267,6 +269,7 @@ def aggregate(scenario: str, planner: str, episodes: list[dict], latencies: list
         **{f"{kind}_rate": _nanmean([e.get(f"{kind}_rate", math.nan) for e in episodes]) for kind, _ in CYCLE_KINDS},
         **{key: _nanmean([e.get(key, math.nan) for e in episodes]) for key in STYLE_FIGURES},
         "planner_latency_ms": M.percentiles(latencies),
+        "intervals": report_intervals(episodes),
         "per_episode": episodes,
     }
 

@@ -41,6 +41,12 @@ class Interval:
     def as_dict(self) -> dict:
         return asdict(self)
 
+    @classmethod
+    def from_dict(cls, d: dict) -> Interval:
+        """The inverse of :meth:`as_dict` on a dict read back from JSON (NaN written as null)."""
+        nan = lambda v: math.nan if v is None else float(v)  # noqa: E731
+        return cls(nan(d.get("value")), nan(d.get("lo")), nan(d.get("hi")), int(d.get("n") or 0))
+
     @property
     def excludes_zero(self) -> bool:
         """Whether the interval lies wholly above or below zero: a difference measured."""
