@@ -34,7 +34,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from services.common import provenance
     from services.eval.closed_loop import PLANNERS, evaluate, worker_pool
     from services.common.table import table
-    from services.eval.report import EVAL_COLUMNS, write_reports
+    from services.eval.report import COMPARISON_COLUMNS, EVAL_COLUMNS, comparisons, interval_rows, write_reports
     from services.sim.scenarios import SCENARIOS, ScenarioError, get_scenario
 
     if args.open_loop:
@@ -92,9 +92,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
-    print(table(reports, EVAL_COLUMNS))
+    print(table(*interval_rows(reports, EVAL_COLUMNS)))
+    compared = comparisons(reports)  # each planner against the scenario's first, on the same seeds
+    if compared:
+        print("\nPaired differences on the same seeds (planner − vs), 95 % bootstrap intervals:")
+        print(table(*interval_rows(compared, COMPARISON_COLUMNS)))
     if args.out:
-        print(f"wrote {write_reports(reports, args.out, meta)}")
+        print(f"wrote {write_reports(reports, args.out, {**meta, 'comparisons': compared} if compared else meta)}")
     return 0
 
 
