@@ -32,7 +32,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from services.common import provenance
-    from services.eval.closed_loop import PLANNERS, evaluate, worker_pool
+    from services.common.executors import ExecutorError
+    from services.eval.closed_loop import PLANNERS, episode_executor, evaluate
     from services.common.table import table
     from services.eval.report import COMPARISON_COLUMNS, EVAL_COLUMNS, comparisons, interval_rows, write_reports
     from services.sim.scenarios import SCENARIOS, ScenarioError, get_scenario
@@ -70,7 +71,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if planner.startswith("diffusion"):
             cycle_factory(planner)()  # fail on a bad checkpoint before any episode runs
     reports = []
-    pool = worker_pool(args.workers) if args.workers > 1 else None
+    try:
+        pool = episode_executor(args.workers, args.executor, args.ray_address)
+    except ExecutorError as exc:
+        raise SystemExit(f"comdrive eval: {exc}") from None
     try:
         for scenario in scenarios:
             for planner in planners:
@@ -208,6 +212,7 @@ def _add_group(sub, name: str, help_text: str, commands: dict[str, tuple[str, st
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from services.common.executors import add_executor_arguments
     from services.planner.core import add_diffusion_arguments
 
     parser = argparse.ArgumentParser(prog="comdrive", description=__doc__)
@@ -223,6 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1,
                    help="episodes spread over this many spawned processes, one torch thread each "
                         "(the report equals the serial one but for the latencies)")
+    add_executor_arguments(p)
     p.add_argument("--style", metavar="BACKEND_URL", default=None,
                    help="run the style stream in-process with this backend (e.g. mock://)")
     p.add_argument("--checkpoint", default=None, help="diffusion checkpoint (default: the shipped one)")

@@ -17,6 +17,7 @@ from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 
 import numpy as np
 
+from services.common.executors import open_executor
 from services.common.messages import SceneState
 from services.common.workers import exit_with_parent
 from services.eval import metrics as M
@@ -387,6 +388,13 @@ def worker_pool(workers: int) -> ProcessPoolExecutor:
         raise ValueError(f"workers must be >= 1, got {workers}")
     return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
                                initializer=_init_worker)
+
+
+def episode_executor(workers: int, executor: str = "local", ray_address: str | None = None) -> Executor | None:
+    """:func:`evaluate`'s ``pool`` for ``--executor`` and ``--workers``: None (serial) for one local
+    worker, :func:`worker_pool` for several, or Ray tasks whose worker processes are set up as
+    :func:`worker_pool`'s (``services.common.executors``). Raises ``ExecutorError`` (one line)."""
+    return open_executor(executor, workers, ray_address, worker_pool, _init_worker)
 
 
 def _sum_counts(dicts) -> dict[str, int]:

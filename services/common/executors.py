@@ -1,0 +1,133 @@
+"""Where a command's independent jobs (episodes, labelled samples) run: ``--executor local`` (this
+process, or a process pool with ``--workers``) or ``--executor ray`` (Ray tasks).
+
+:class:`RayExecutor` is a :class:`concurrent.futures.Executor`: ``submit`` starts a Ray task and
+returns its future (``ObjectRef.future()``), so a caller written for a process pool (``submit`` and
+``as_completed``, or ``map``) runs unchanged on a Ray cluster, and assembles its report in the
+same order. Ray is an optional extra (``pip install -e '.[cluster]'``); nothing imports it until a
+command asks for ``--executor ray``. How to start a cluster and how the checkpoint and prompts
+reach its workers: docs/design/evaluation.md, "Harness".
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+from collections.abc import Callable
+from concurrent.futures import Executor, Future
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+EXECUTORS = ("local", "ray")
+RAY_MISSING = "--executor ray needs Ray, an optional extra: pip install -e '.[cluster]'"
+#: The checkout a driver ships to a remote cluster's workers (its code, checkpoint and prompts),
+#: when it is one (an installed package is not: its workers must have the project installed).
+CHECKOUT = Path(__file__).resolve().parents[2]
+
+
+class ExecutorError(ValueError):
+    """Ray missing, or its cluster not reachable; one line."""
+
+
+def add_executor_arguments(parser: argparse.ArgumentParser, prefix: str = "") -> None:
+    """``--executor {local,ray}`` and ``--ray-address ADDR``; ``prefix`` starts their help (e.g.
+    ``"style-authority: "`` on a parser shared by several commands)."""
+    parser.add_argument("--executor", choices=EXECUTORS, default="local",
+                        help=f"{prefix}where the jobs run: local (this process, or --workers processes) or "
+                             "ray (Ray tasks; a local Ray of --workers CPUs, every core when --workers is 1, "
+                             "unless --ray-address)")
+    parser.add_argument("--ray-address", metavar="ADDR", default=None,
+                        help=f"{prefix}with --executor ray: join this Ray cluster ('auto': the one `ray start` "
+                             "began on this machine) instead of starting a local one")
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise ExecutorError(RAY_MISSING) from None
+    return ray
+
+
+#: Per worker process: whether the initializer of :func:`_call` has run.
+_INITIALISED: set[Callable[[], None]] = set()
+
+
+def _call(initializer: Callable[[], None] | None, fn: Callable, args: tuple, kwargs: dict):
+    """The body of every Ray task: ``initializer`` once per worker process (as a process pool's
+    initializer runs), then ``fn(*args, **kwargs)``."""
+    if initializer is not None and initializer not in _INITIALISED:
+        initializer()
+        _INITIALISED.add(initializer)
+    return fn(*args, **kwargs)
+
+
+class RayExecutor(Executor):
+    """Each ``submit`` one Ray task of one CPU; ``initializer`` runs once in each worker process
+    before its first task (e.g. one torch thread, as in a process pool's workers).
+
+    ``address`` None: a local Ray of ``num_cpus`` CPUs (every core if None), no dashboard, started
+    here and stopped by :meth:`shutdown`. An address joins that cluster; a remote one gets this
+    checkout as its ``working_dir``, so its workers run this code on this checkpoint and these
+    prompts. A Ray this process has already joined is used as it is and left running."""
+
+    def __init__(self, address: str | None = None, num_cpus: int | None = None,
+                 initializer: Callable[[], None] | None = None) -> None:
+        ray = _import_ray()
+        self._ray = ray
+        self._initializer = initializer
+        self._owned = not ray.is_initialized()
+        self._pending: set = set()
+        if self._owned:
+            try:
+                if address is None:
+                    # "local": a Ray of its own, never one that another command started on this machine
+                    ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), include_dashboard=False,
+                             logging_level=logging.WARNING)
+                else:
+                    ray.init(address=address, runtime_env=self._runtime_env(address),
+                             logging_level=logging.WARNING)
+            except (ConnectionError, ValueError, RuntimeError) as exc:
+                raise ExecutorError(f"--ray-address {address}: {exc}".splitlines()[0]) from None
+        self._task = ray.remote(num_cpus=1)(_call)
+        log.info("ray: %s CPUs", ray.cluster_resources().get("CPU", 0))
+
+    @staticmethod
+    def _runtime_env(address: str) -> dict | None:
+        """This checkout as the workers' ``working_dir`` when the cluster may be on other machines
+        (Ray leaves out what .gitignore names: .venv, data/, runs/)."""
+        if address in ("auto", "local") or not (CHECKOUT / "pyproject.toml").is_file():
+            return None  # `ray start` on this machine: its workers see this checkout
+        return {"working_dir": str(CHECKOUT)}
+
+    def submit(self, fn: Callable, /, *args, **kwargs) -> Future:
+        ref = self._task.remote(self._initializer, fn, args, kwargs)
+        self._pending.add(ref)
+        future = ref.future()
+        future.add_done_callback(lambda _f, r=ref: self._pending.discard(r))
+        return future
+
+    def shutdown(self, wait: bool = True, *, cancel_futures: bool = False) -> None:
+        """Cancel the tasks not done when ``cancel_futures``; stop (or leave) the Ray this
+        executor started (or joined)."""
+        if cancel_futures:
+            for ref in list(self._pending):
+                self._ray.cancel(ref)
+        if self._owned and self._ray.is_initialized():
+            self._ray.shutdown()
+
+
+def open_executor(executor: str, workers: int, ray_address: str | None,
+                  local: Callable[[int], Executor], initializer: Callable[[], None] | None = None
+                  ) -> Executor | None:
+    """The executor of ``--executor``: ``local(workers)`` for local when ``workers`` > 1 (None: run
+    in this process), else a :class:`RayExecutor` (a local Ray of ``workers`` CPUs when it is > 1)."""
+    if executor not in EXECUTORS:
+        raise ExecutorError(f"--executor must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if ray_address is not None and executor != "ray":
+        raise ExecutorError("--ray-address needs --executor ray")
+    if executor == "local":
+        return local(workers) if workers > 1 else None
+    return RayExecutor(ray_address, workers if workers > 1 else None, initializer)
