@@ -22,6 +22,7 @@ import argparse
 import collections
 import logging
 import math
+import os
 import sys
 import threading
 import time
@@ -30,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from services.common import bus as busmod
+from services.common.bus import trust
 from services.common import jsonio
 from services.common import weights as W
 from services.common.runs import new_run_dir
@@ -235,19 +237,22 @@ def run(args: argparse.Namespace) -> int:
         stack = stack.without("viz")
     if args.no_style:
         stack = stack.without("style")
-    if args.run_dir:
-        run_dir = Path(args.run_dir)
-        run_dir.mkdir(parents=True, exist_ok=True)
-    else:
-        run_dir = new_run_dir(Path("runs"))  # runs/<time>[-N]/, never shared with another run
+    os.umask(0o077)  # every file of the run (logs, summary, recording, keys) is the user's only
+    run_dir = _claim_run_dir(args)
     endpoint = args.zenoh_listen or stack.listen
     recording = run_dir / "recording.rrd" if stack.get("viz") else None
 
     stop = threading.Event()
     busmod.install_signal_handlers(stop)
+    secure = not (args.zenoh_config or os.environ.get(busmod.ENV_CONFIG) or args.plain_bus)
+    configs: dict[str, Path] = {}
     try:
-        bus = busmod.open_session(args.zenoh_config, listen=endpoint, connect=[], vehicle=args.vehicle)
-    except busmod.BusError as exc:
+        if secure:  # per-run identities, TLS with mutual authentication, each service its own keys
+            endpoint, configs = secure_bus(run_dir / "bus", args.vehicle, [s.name for s in stack.services], endpoint)
+            bus = busmod.open_session(str(configs["launcher"]), vehicle=args.vehicle)
+        else:
+            bus = busmod.open_session(args.zenoh_config, listen=endpoint, connect=[], vehicle=args.vehicle)
+    except (busmod.BusError, ValueError) as exc:
         raise SystemExit(f"comdrive up: {exc}") from None
     extra_bus = ["--vehicle", args.vehicle]
     if args.zenoh_config:
@@ -264,7 +269,8 @@ def run(args: argparse.Namespace) -> int:
         for spec in stack.services:
             if spec.name == "sim":
                 continue
-            argv = _service_argv(spec.name, _service_args(spec.name, list(spec.args), args, recording), endpoint, extra_bus)
+            argv = _service_argv(spec.name, _service_args(spec.name, list(spec.args), args, recording), endpoint,
+                                 extra_bus + _own_config(configs, spec.name))
             log.info("starting %s: %s", spec.name, " ".join(_shown_argv(argv[3:])))
             children.append(Child(spec.name, argv, run_dir / f"{spec.name}.log", spec.required))
             write_processes(run_dir, children)
@@ -279,7 +285,8 @@ def run(args: argparse.Namespace) -> int:
         if missing:
             raise ServiceFailed(sorted(missing)[0], f"service(s) {sorted(missing)} not alive after {stack.ready_timeout_s:.0f} s")
         sim_spec = stack.get("sim")
-        argv = _service_argv("sim", _service_args("sim", list(sim_spec.args), args, recording), endpoint, extra_bus)
+        argv = _service_argv("sim", _service_args("sim", list(sim_spec.args), args, recording), endpoint,
+                             extra_bus + _own_config(configs, "sim"))
         log.info("all services alive; starting sim: %s", " ".join(_shown_argv(argv[3:])))
         children.append(Child("sim", argv, run_dir / "sim.log", True))
         write_processes(run_dir, children)
@@ -375,6 +382,45 @@ def run(args: argparse.Namespace) -> int:
         else:
             print(f"recording: {recording}  (open with: rerun {recording})")
     return 0
+
+
+def _claim_run_dir(args: argparse.Namespace) -> Path:
+    """The run's directory, 0700: ``--run-dir`` (refused when it holds an earlier run, unless
+    ``--overwrite``) or a fresh ``runs/<time>[-N]/``."""
+    if not args.run_dir:
+        run_dir = new_run_dir(Path("runs"))  # runs/<time>[-N]/, never shared with another run
+    else:
+        run_dir = Path(args.run_dir)
+        if run_dir.is_dir() and any(run_dir.iterdir()) and not args.overwrite:
+            raise SystemExit(f"comdrive up: --run-dir {run_dir} is not empty (an earlier run?); "
+                             "pass --overwrite to reuse it")
+        try:
+            run_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise SystemExit(f"comdrive up: cannot create --run-dir {run_dir}: {exc.strerror}") from None
+    os.chmod(run_dir, 0o700)
+    return run_dir
+
+
+def secure_bus(directory: Path, vehicle: str, services: list[str], endpoint: str) -> tuple[str, dict[str, Path]]:
+    """Identities and zenoh configs of one run (:mod:`services.common.bus.trust`): the TLS
+    endpoint the launcher listens on, and a config file per role (the services, ``launcher``,
+    and ``monitor`` for read-only tools), each under ``directory`` (0700, files 0600)."""
+    endpoint = trust.tls_endpoint(endpoint)
+    roles = [*services, "launcher", "monitor"]
+    identities = trust.make_identities(directory, vehicle, roles)
+    configs = {}
+    for role, identity in identities.items():
+        if role == "launcher":
+            configs[role] = identity.write_config(directory / f"{role}.json5", listen=[endpoint])
+        else:  # a service listens on a port of its own (peers link directly), a monitor only connects
+            listen = ["tls/127.0.0.1:0"] if role in services else []
+            configs[role] = identity.write_config(directory / f"{role}.json5", listen=listen, connect=[endpoint])
+    return endpoint, configs
+
+
+def _own_config(configs: dict[str, Path], name: str) -> list[str]:
+    return ["--zenoh-config", str(configs[name])] if name in configs else []
 
 
 def _collect_episodes(collector: Collector, done: int, args: argparse.Namespace, reports: list[dict],
@@ -513,7 +559,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planner", default=None, help="override the stack's planner")
     parser.add_argument("--backend", default=None, help="style backend URL (default: the stack's, mock://)")
     parser.add_argument("--summary", default=None, help="summary JSON (default: RUN_DIR/summary.json)")
-    parser.add_argument("--run-dir", default=None, help="default: runs/<time>/")
+    parser.add_argument("--run-dir", default=None, help="default: runs/<time>/ (a new one)")
+    parser.add_argument("--overwrite", action="store_true", help="reuse a --run-dir that is not empty")
     parser.add_argument("--no-viz", action="store_true", help="leave the viz service out")
     parser.add_argument("--no-style", action="store_true", help="leave the style service out")
     parser.add_argument("--no-reference", action="store_true",
@@ -521,3 +568,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vehicle", default="ego")
     parser.add_argument("--zenoh-config", default=None, help="zenoh JSON5 config for every service")
     parser.add_argument("--zenoh-listen", default=None, help="launcher endpoint (default: the stack's)")
+    parser.add_argument("--plain-bus", action="store_true",
+                        help="plain TCP, no identities or access rules (default: mutual TLS with per-run "
+                             "certificates and each service allowed only its own keys)")

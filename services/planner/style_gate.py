@@ -5,10 +5,16 @@ applies them (cf. Autoware's planning_validator). Every update is validated agai
 receipt through :func:`services.common.weights.apply` — the whole update or nothing — and
 the weights fall back to base when no update arrived for ``ttl_s`` (sim time).
 
-While an update is in force, only a newer one (higher ``seq``) replaces it: a replayed or
-out-of-order update is rejected (``stale_seq``) and does not renew the TTL. Once the weights
-are back to base (TTL, new episode) any ``seq`` is accepted again, as a restarted style
-service counts from 1. Rejections are counted by code (:data:`REJECTION_CODES`, a fixed set)
+Only the next few updates in sequence are taken: ``seq`` must lie in (last accepted,
+last accepted + :data:`MAX_SEQ_STEP`]. A replayed or out-of-order update is rejected
+(``stale_seq``) and does not renew the TTL; a jump further ahead is rejected (``seq_jump``),
+so one forged update with a huge ``seq`` cannot lock the real stream out. The last accepted
+``seq`` outlives a reset to base weights (TTL, new episode); while the weights are at base, a
+small ``seq`` (a restarted style service counts from 1) and two updates in a row after a
+refused one (a stream that lost more than the step, or a planner joining a running one) are
+taken too. The bus lets only the style service publish ``style/weights``
+(:mod:`services.common.bus.trust`); this check is the gate's own, behind it. Content is checked
+before order. Rejections are counted by code (:data:`REJECTION_CODES`, a fixed set)
 and logged the first time per code, then at most once every :data:`LOG_EVERY_S` seconds with
 the number held back.
 """
@@ -27,7 +33,9 @@ log = logging.getLogger(__name__)
 DEFAULT_TTL_S = 15.0  # three 5 s style periods
 
 #: Why the gate refused an update: the weights contract's codes plus its own.
-REJECTION_CODES: tuple[str, ...] = ("stale_seq", "unknown_style", *W.UPDATE_ERROR_CODES)
+REJECTION_CODES: tuple[str, ...] = ("stale_seq", "seq_jump", "unknown_style", *W.UPDATE_ERROR_CODES)
+#: How far past the last accepted ``seq`` an update may be (updates the planner never got).
+MAX_SEQ_STEP = 64
 #: A rejection code already logged is logged again at most this often (wall clock, seconds).
 LOG_EVERY_S = 10.0
 
@@ -40,6 +48,8 @@ class StyleGate:
         self.weights: dict[str, float] = W.base_weights()
         self.style: str | None = None
         self.seq = -1
+        self.last_seq = -1  # the last accepted seq; survives reset()
+        self._refused_seq: int | None = None  # the seq of the last update refused for its order
         self.updated_at_s: float | None = None
         self.accepted = 0
         self.rejected: collections.Counter[str] = collections.Counter()  # by REJECTION_CODES
@@ -61,8 +71,6 @@ class StyleGate:
             seq = update.seq
             if isinstance(seq, bool) or not isinstance(seq, int):
                 reason = f"seq {seq!r} is not an integer"
-            elif self.updated_at_s is not None and seq <= self.seq:
-                code, reason = "stale_seq", f"seq {seq} not after {self.seq}, the update in force (replayed or out of order)"
             elif not isinstance(update.style, str) or update.style not in W.STYLES:
                 code, reason = "unknown_style", f"unknown style {update.style!r}"
             else:
@@ -71,10 +79,15 @@ class StyleGate:
                 except W.WeightUpdateError as err:
                     code, reason = err.code, err.reason
                 else:
-                    self.weights, self.style, self.seq = new, update.style, seq
-                    self.updated_at_s = now_s
-                    self.accepted += 1
-                    return None
+                    order = self._order(seq)
+                    if order is None:
+                        self.weights, self.style, self.seq = new, update.style, seq
+                        self.last_seq, self._refused_seq = seq, None
+                        self.updated_at_s = now_s
+                        self.accepted += 1
+                        return None
+                    code, reason = order
+                    self._refused_seq = seq
         except Exception as err:  # noqa: BLE001 - a malformed update is rejected, never raised
             reason = f"malformed update ({type(err).__name__}: {err})"
         if code not in REJECTION_CODES:
@@ -82,6 +95,18 @@ class StyleGate:
         self.rejected[code] += 1
         self._log_rejection(code, getattr(update, "seq", None), reason)
         return reason
+
+    def _order(self, seq: int) -> tuple[str, str] | None:
+        """None when ``seq`` may follow the last accepted one, else (code, reason)."""
+        last = self.last_seq
+        if last < seq <= last + MAX_SEQ_STEP:
+            return None
+        if self.updated_at_s is None:  # on base weights: a restarted or a re-found stream
+            if 0 < seq <= MAX_SEQ_STEP or (self._refused_seq is not None and seq == self._refused_seq + 1):
+                return None
+        if seq <= last:
+            return "stale_seq", f"seq {seq} not after {last}, the last accepted (replayed or out of order)"
+        return "seq_jump", f"seq {seq} more than {MAX_SEQ_STEP} after {last}, the last accepted"
 
     def _log_rejection(self, code: str, seq: object, reason: str) -> None:
         now = time.monotonic()
