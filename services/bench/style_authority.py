@@ -2,8 +2,9 @@
 
 Regimes (``services.eval.style_authority``): ``base`` (base weights, no style), ``aggressive`` /
 ``conservative`` (the extreme updates forced for whole episodes) and backend URLs (the style stream
-on). Prints one table row per planner × scenario × regime and, where both forced regimes ran, the
-ratios the style's authority is judged by.
+on). Prints one table row per planner × scenario × regime (each figure with its 95 % interval),
+each regime against base as paired differences on the same seeds, and, where both forced regimes
+ran, the ratios the style's authority is judged by.
 """
 
 from __future__ import annotations
@@ -12,14 +13,16 @@ import sys
 import time
 
 from services.eval import style_authority as SA
-from services.eval.closed_loop import PLANNERS, cycle_builder, evaluate, worker_pool
+from services.common.executors import ExecutorError
+from services.eval.closed_loop import PLANNERS, cycle_builder, episode_executor, evaluate
 from services.sim.scenarios import SCENARIOS
 
 SEED_START = 1000
 
 
 def run_style_authority(planners: list[str], scenarios: list[str], regimes: list[str], seeds: int,
-                        workers: int = 1, seed_start: int = SEED_START) -> dict:
+                        workers: int = 1, seed_start: int = SEED_START, executor: str = "local",
+                        ray_address: str | None = None) -> dict:
     """Every planner × scenario × regime on seeds ``seed_start …``; rows, ratios and the reports."""
     for planner in planners:
         if planner not in PLANNERS or planner == "expert":
@@ -37,7 +40,10 @@ def run_style_authority(planners: list[str], scenarios: list[str], regimes: list
         raise SystemExit(f"comdrive bench style-authority: {err}") from None
     seed_list = list(range(seed_start, seed_start + seeds))
     rows, reports = [], []
-    pool = worker_pool(workers) if workers > 1 else None
+    try:
+        pool = episode_executor(workers, executor, ray_address)
+    except ExecutorError as err:
+        raise SystemExit(f"comdrive bench style-authority: {err}") from None
     t0 = time.monotonic()
     try:
         for planner in planners:
@@ -57,11 +63,15 @@ def run_style_authority(planners: list[str], scenarios: list[str], regimes: list
     finally:
         if pool is not None:
             pool.shutdown()
-    return {"seeds": seed_list, "rows": rows, "ratios": SA.ratios(rows), "reports": reports}
+    return {"seeds": seed_list, "rows": rows, "paired": SA.against_base(reports), "ratios": SA.ratios(rows),
+            "reports": reports}
 
 
 def print_report(result: dict) -> None:
     print(SA.format_table(result["rows"]))
+    if result.get("paired"):
+        print("\nEach regime − base on the same seeds, 95 % bootstrap intervals:")
+        print(SA.format_paired(result["paired"]))
     for r in result["ratios"]:
         line = (f"{r['planner']} {r['scenario']}: aggressive/conservative speed "
                 f"{r['speed_ratio_aggressive_over_conservative']:.3f}x, conservative headway "

@@ -11,7 +11,9 @@ Each regime runs the same planner on the same seeds, in-process (no bus):
 
 The report gives per regime: success, collisions, mean speed, time headway to the leader (mean and
 p10), the share of time under 1 s of headway, lane changes per km, the RMS of the executed
-longitudinal acceleration and jerk, and the executed comfort rate.
+longitudinal acceleration and jerk, and the executed comfort rate, each rate and mean with its 95 %
+interval; and each regime against base on the same seeds as paired differences
+(:func:`against_base`), which is what tells a style's effect from the seeds' spread.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from collections.abc import Callable
 
 from services.common import weights as W
 from services.common.messages import SceneState
+from services.eval import report as R
+from services.eval.stats import Interval
 from services.style.judges import EXTREME_ANSWERS
 
 #: The two extreme updates (``judges.EXTREME_ANSWERS``, the answers of ``mock://?style=``) as
@@ -78,27 +82,71 @@ COLUMNS: tuple[tuple[str, str, str], ...] = (
 )
 
 
+#: The figures a regime is compared with base by, on the same seeds (``report.paired``).
+PAIRED_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("collision_rate", "Δ coll", "+.2f"), ("mean_speed_mps", "Δ speed m/s", "+.2f"),
+    ("time_headway_s_mean", "Δ THW mean s", "+.2f"), ("comfort_rate_executed", "Δ comfort exec", "+.3f"),
+    ("rms_accel_mps2", "Δ RMS acc", "+.2f"), ("rms_jerk_mps3", "Δ RMS jerk", "+.2f"),
+)
+
+
 def row(planner: str, scenario: str, regime: str, report: dict) -> dict:
-    """One line of the authority table from an ``evaluate`` report."""
+    """One line of the authority table from an ``evaluate`` report, with the 95 % intervals of
+    its figures (``intervals``, from ``per_episode``)."""
     out = {"planner": planner, "scenario": scenario, "regime": regime,
            "episodes": report["episodes"],
            "collisions": sum(bool(e["collision"]) for e in report["per_episode"])}
     for _, key, _ in COLUMNS:
         if key not in out:
             out[key] = report.get(key, math.nan)
+    every = R.intervals(report["per_episode"])
+    out["intervals"] = {key: every[key] for _, key, _ in COLUMNS if key in every}
     return out
 
 
+def regime(report: dict) -> str:
+    """The style regime an ``evaluate`` report ran under: its ``regime``, the style backend of a
+    `comdrive eval --style` run, else base."""
+    return report.get("regime") or report.get("style_backend") or "base"
+
+
+def against_base(reports: list[dict], bases: list[dict] = ()) -> list[dict]:
+    """Each regime's report against the base report of its planner and scenario: the paired
+    differences regime − base over the seeds both ran (``report.paired``). ``bases``: more
+    reports to find base in, from a run on the same commit (a results file of base weights)."""
+    base = {(r["planner"], r["scenario"]): r for r in [*bases, *reports] if regime(r) == "base"}
+    out = []
+    for report in reports:
+        b = base.get((report["planner"], report["scenario"]))
+        if regime(report) != "base" and b is not None:
+            out.append({"planner": report["planner"], "scenario": report["scenario"], "regime": regime(report),
+                        "baseline": "base", **R.paired(b, report, PAIRED_COLUMNS)})
+    return out
+
+
+def format_paired(items: list[dict]) -> str:
+    """The regime − base table (markdown), each difference with its 95 % bootstrap interval."""
+    from services.common.table import table
+
+    columns = [("planner", "planner", "s"), ("scenario", "scenario", "s"), ("regime", "regime", "s"),
+               ("baseline", "vs", "s"), ("seeds", "seeds", "d"), *PAIRED_COLUMNS]
+    return table(*R.interval_rows(items, columns), markdown=True)
+
+
 def format_table(rows: list[dict]) -> str:
-    """The authority table (markdown)."""
+    """The authority table (markdown); a row's figures with ``intervals`` as ``value [lo, hi]``."""
     head = ["planner", "scenario", "regime", *(c[0] for c in COLUMNS)]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [r["planner"], r["scenario"], r["regime"]]
         for _, key, fmt in COLUMNS:
             value = r[key]
+            interval = r.get("intervals", {}).get(key)
             if key == "collisions":
                 cells.append(f"{value}/{r['episodes']}")
+            elif interval is not None:
+                text = Interval.from_dict(interval).text(fmt[2:-1])  # "{:.2f}" -> ".2f"
+                cells.append("—" if text == "-" else text)
             elif isinstance(value, float) and not math.isfinite(value):
                 cells.append("—")
             else:
