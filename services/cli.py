@@ -160,6 +160,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
             {"train": args.train, "val": args.val, "test": args.test},
             workers=args.workers,
             progress=progress,
+            executor=args.executor,
+            ray_address=args.ray_address,
         )
     except ValueError as exc:
         raise SystemExit(f"comdrive collect: {exc}") from None
@@ -270,6 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val", type=int, default=10, help="val episodes per scenario (seeds 800-899; 0 skips)")
     p.add_argument("--test", type=int, default=10, help="test episodes per scenario (seeds 900-999; 0 skips)")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
+    add_executor_arguments(p)
     p.set_defaults(func=cmd_collect)
     return parser
 

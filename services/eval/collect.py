@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.common.executors import open_executor
 from services.common.geometry import world_to_ego, wrap_angle
 from services.common.messages import SceneState
 from services.common.workers import exit_with_parent
@@ -191,6 +192,11 @@ def _job(args: tuple[str, int]) -> tuple[str, int, dict[str, np.ndarray] | None]
     return scenario, seed, collect_episode(scenario, seed)
 
 
+def _process_pool(workers: int) -> ProcessPoolExecutor:
+    """``workers`` processes for the episodes, each gone with its parent."""
+    return ProcessPoolExecutor(max_workers=workers, initializer=exit_with_parent)
+
+
 def _concat(chunks: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
 
@@ -228,8 +234,12 @@ def collect(
     episodes_per_split: dict[str, int],
     workers: int = 1,
     progress: Callable[[str, int, int], None] | None = None,
+    executor: str = "local",
+    ray_address: str | None = None,
 ) -> dict:
-    """Collect every split; returns the meta dict (also written to ``out_dir/meta.json``)."""
+    """Collect every split; returns the meta dict (also written to ``out_dir/meta.json``).
+    The episodes run in this process, in ``workers`` processes, or as Ray tasks (``executor``,
+    ``services.common.executors``); the arrays are the same."""
     scenarios = list(scenarios)
     for name in scenarios:
         if name not in SCENARIOS:
@@ -244,38 +254,35 @@ def collect(
     out_dir.mkdir(parents=True, exist_ok=True)
     meta: dict = {"scenarios": scenarios, "history_offsets_steps": list(HISTORY_OFFSETS_STEPS), "splits": {}}
     meta["splits"] = _kept_splits(out_dir, meta, {s for s, n in episodes_per_split.items() if n == 0})
-    for split, n_eps in episodes_per_split.items():
-        if n_eps == 0:
-            continue  # not asked for: an earlier collection of it (same recipe) stays listed
-        seeds = list(SPLITS[split])[:n_eps]
-        jobs = [(sc, seed) for seed in seeds for sc in scenarios]
-        chunks: list[dict[str, np.ndarray]] = []
-        if workers > 1:
-            with ProcessPoolExecutor(max_workers=workers, initializer=exit_with_parent) as pool:
-                for scenario, seed, data in pool.map(_job, jobs, chunksize=2):
-                    if data is not None:
-                        chunks.append(data)
-                    if progress:
-                        progress(split, len(chunks), len(jobs))
-        else:
-            for job in jobs:
-                _, _, data = _job(job)
+    pool = open_executor(executor, workers, ray_address, _process_pool, exit_with_parent)
+    try:
+        for split, n_eps in episodes_per_split.items():
+            if n_eps == 0:
+                continue  # not asked for: an earlier collection of it (same recipe) stays listed
+            seeds = list(SPLITS[split])[:n_eps]
+            jobs = [(sc, seed) for seed in seeds for sc in scenarios]
+            chunks: list[dict[str, np.ndarray]] = []
+            # in job order whatever order the workers finished in: the same arrays as the serial run
+            for _, _, data in (map(_job, jobs) if pool is None else pool.map(_job, jobs, chunksize=2)):
                 if data is not None:
                     chunks.append(data)
                 if progress:
                     progress(split, len(chunks), len(jobs))
-        if not chunks:
-            raise RuntimeError(f"split {split}: no samples collected")
-        arrays = _concat(chunks)
-        tmp = out_dir / f".{split}.tmp.npz"
-        np.savez_compressed(tmp, **arrays)
-        tmp.replace(out_dir / f"{split}.npz")  # never leave a half-written split behind
-        meta["splits"][split] = {
-            "seeds": [seeds[0], seeds[-1]],
-            "episodes": len(jobs),
-            "samples": int(arrays["target"].shape[0]),
-            "sha256": array_hash(arrays),
-        }
-        log.info("%s: %d samples", split, arrays["target"].shape[0])
+            if not chunks:
+                raise RuntimeError(f"split {split}: no samples collected")
+            arrays = _concat(chunks)
+            tmp = out_dir / f".{split}.tmp.npz"
+            np.savez_compressed(tmp, **arrays)
+            tmp.replace(out_dir / f"{split}.npz")  # never leave a half-written split behind
+            meta["splits"][split] = {
+                "seeds": [seeds[0], seeds[-1]],
+                "episodes": len(jobs),
+                "samples": int(arrays["target"].shape[0]),
+                "sha256": array_hash(arrays),
+            }
+            log.info("%s: %d samples", split, arrays["target"].shape[0])
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     (out_dir / "meta.json").write_text(json.dumps(meta, indent=2))
     return meta
