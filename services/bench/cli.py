@@ -10,6 +10,7 @@ import argparse
 from pathlib import Path
 
 from services.common import jsonio, provenance
+from services.common.executors import add_executor_arguments
 
 BENCHES = ("bus", "planner", "style", "all", "soak", "realtime", "style-authority", "set-speed")  # the last four: long, not in "all"
 
@@ -43,6 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="style-authority: base, aggressive, conservative (forced extremes) or backend URLs "
                              "(the style stream on, e.g. mock://,oracle://)")
     parser.add_argument("--workers", type=int, default=1, help="style-authority: parallel episode processes")
+    add_executor_arguments(parser, prefix="style-authority: ")
     parser.add_argument("--seed-start", type=int, default=None,
                         help="style-authority: the first seed (default 1000); set-speed: (default 2000)")
 
@@ -98,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
 
         result["style_authority"] = run_style_authority(
             args.planners.split(","), args.scenarios.split(","), args.regimes.split(","),
-            10 if args.seeds is None else args.seeds, args.workers, 1000 if args.seed_start is None else args.seed_start)
+            10 if args.seeds is None else args.seeds, args.workers, 1000 if args.seed_start is None else args.seed_start,
+            args.executor, args.ray_address)
         print_sa(result["style_authority"])
     if args.which == "set-speed":
         from services.bench.set_speed import print_report as print_ss, run_set_speed_bench
