@@ -74,3 +74,28 @@ def test_each_regime_is_paired_with_base_of_its_planner_and_scenario() -> None:
     assert "| fts | highway-4-2.0 | conservative | base | 10 |" in text and "-3.00 [-3.00, -3.00]" in text
     row = SA.row("fts", "highway-4-2.0", "conservative", slow)
     assert "| conservative | 1.00 [0.72, 1.00] | 0/10 |" in SA.format_table([row])
+
+
+def test_results_pages_show_intervals_and_paired_differences_of_results_without_them(tmp_path: Path, monkeypatch) -> None:
+    from services.report import cli as report
+    from services.report.pages import Page, Section
+
+    strip = lambda r: {k: v for k, v in r.items() if k != "intervals"}  # noqa: E731  as written before intervals
+    seeds = range(1000, 1010)
+    expert = strip(_report("expert", [_episode(s) for s in seeds]))
+    fts = strip(_report("fts", [_episode(s, mean_speed_mps=_episode(s)["mean_speed_mps"] + 1.0) for s in seeds]))
+    forced = strip(_report("fts", [_episode(s, time_headway_s_mean=3.0) for s in seeds], regime="conservative"))
+    results, out = tmp_path / "results", tmp_path / "out"
+    results.mkdir()
+    (results / "eval.json").write_text(json.dumps({"runs": [expert, fts]}))
+    (results / "forced.json").write_text(json.dumps({"style_authority": {
+        "rows": [SA.row("fts", "highway-4-2.0", "conservative", forced)], "reports": [forced]}}))
+    monkeypatch.setattr(report, "PAGES", (Page("p.md", "P", "intro", (
+        Section("eval.json", "Eval", "eval"),
+        Section("forced.json", "Forced", "style-authority", baseline="eval.json"))),))
+    page = report.render(results, out)["p.md"]
+    assert "| highway-4-2.0 | fts | 10 | 1.00 [0.72, 1.00] |" in page
+    assert "| highway-4-2.0 | fts | expert | 10 | +0.00 [+0.00, +0.00] |" in page  # fts − expert, success
+    assert "+1.00 [+1.00, +1.00]" in page  # its speed
+    assert "Against base weights in `results/eval.json`." in page
+    assert "| fts | highway-4-2.0 | conservative | base | 10 |" in page and "+1.00 [+1.00, +1.00]" in page

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from services.report import provenance
 from services.report.pages import PAGES, Page, Section
-from services.report.render import RENDERERS
+from services.report.render import RENDERERS, regimes_against_base
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +42,10 @@ def _section(results_dir: Path, section: Section) -> str:
     data = _load(results_dir, section.file)
     try:
         body = RENDERERS[section.kind](data)
+        if section.baseline:  # the regimes against base-weight runs of another file, same commit and seeds
+            paired = regimes_against_base(data, _load(results_dir, section.baseline))
+            if paired:
+                body += f"\n\nAgainst base weights in `results/{section.baseline}`. {paired}"
     except (KeyError, TypeError, IndexError) as exc:
         raise ReportError(f"{results_dir / section.file}: not a {section.kind!r} result ({exc!r})") from None
     rows = data.get("open_loop") or list(data.get("variants", {}).values())

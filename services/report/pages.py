@@ -16,6 +16,9 @@ class Section:
     kind: str  # a key of render.RENDERERS
     reproduce: str | None = None
     note: str = ""
+    #: A results file of base-weight runs on the same commit and seeds: each style regime of this
+    #: one is shown against it as paired differences (``render.regimes_against_base``).
+    baseline: str | None = None
 
 
 @dataclass(frozen=True)
@@ -103,9 +106,11 @@ PAGES: tuple[Page, ...] = (
         "updates `aggressive` / `conservative`, or the style stream with a backend URL. THW = time headway to "
         "the leader; lane ch./km = lane changes per km; RMS of the executed longitudinal acceleration and jerk."), (
         Section("style_authority_diffusion_base.json", "Diffusion planner at base weights", "style-authority"),
-        Section("style_authority_diffusion.json", "Diffusion planner under the forced extremes", "style-authority"),
+        Section("style_authority_diffusion.json", "Diffusion planner under the forced extremes", "style-authority",
+                baseline="style_authority_diffusion_base.json"),
         Section("style_authority_fts.json", "FTS under each regime", "style-authority"),
-        Section("style_stream_diffusion.json", "Diffusion planner with the style stream (mock, oracle)", "style-stream"),
+        Section("style_stream_diffusion.json", "Diffusion planner with the style stream (mock, oracle)", "style-stream",
+                baseline="closed_loop_diffusion.json"),
         Section("set_speed.json", "Does the planned speed follow the set-speed condition?", "set-speed"),
         Section("prompts_eval_mock.json", "Prompt evaluation: mock://", "prompts-eval",
                 "comdrive prompts eval --backend mock:// --set fewshot_dataset/heldout --out results/prompts_eval_mock.json"),

@@ -2,6 +2,9 @@
 
 Every table goes through the project's table formatter (markdown mode); a renderer only picks
 the rows and the columns. The figures are printed as the JSON holds them, rounded for reading.
+Their 95 % intervals and the paired differences on the same seeds are computed here from
+``per_episode`` (``services.eval.report``), so a result written before it recorded intervals
+shows them too (docs/design/evaluation.md, "Intervals").
 """
 
 from __future__ import annotations
@@ -9,6 +12,8 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from services.common.table import table
+from services.eval import report as R
+from services.eval import style_authority as SA
 from services.eval.report import EVAL_COLUMNS
 
 Columns = list[tuple[str, str, str]]
@@ -44,6 +49,44 @@ def present(rows: list[dict], columns: Columns, keep: tuple[str, ...] = ()) -> C
 
 def md(rows: list[dict], columns: Columns) -> str:
     return table(rows, columns, markdown=True)
+
+
+def md_intervals(rows: list[dict], columns: Columns) -> str:
+    """:func:`md` with each figure that has an interval as ``value [lo, hi]``; the intervals of a
+    row with ``per_episode`` are computed from it (``report.intervals``)."""
+    rows = [{**r, "intervals": R.intervals(r["per_episode"])} if r.get("per_episode") else r for r in rows]
+    return md(*R.interval_rows(rows, columns))
+
+
+PAIRED_HEAD = "Paired differences on the same seeds ({what}), 95 % bootstrap intervals:\n\n"
+
+
+def comparisons(data: dict) -> str:
+    """Each planner against the first one of its scenario, as paired differences ('' if none)."""
+    rows = data["runs"] if "runs" in data else [data]
+    compared = R.comparisons([r for r in rows if r.get("per_episode")])
+    if not compared:
+        return ""
+    return PAIRED_HEAD.format(what="planner − vs") + md(*R.interval_rows(compared, present(compared, list(R.COMPARISON_COLUMNS))))
+
+
+def eval_reports(data: dict) -> list[dict]:
+    """Every `comdrive eval` report in a result: its runs, a style-authority block's reports, or
+    those of several style-authority runs."""
+    if "style_authority" in data:
+        return list(data["style_authority"].get("reports", []))
+    if "runs" in data:
+        return [r for run in data["runs"] for r in eval_reports(run)]
+    return [data] if "per_episode" in data else []
+
+
+def regimes_against_base(data: dict, baseline: dict | None = None) -> str:
+    """Each style regime against base on the same seeds ('' if no base ran); ``baseline``: a
+    result on the same commit whose reports are base."""
+    paired = SA.against_base(eval_reports(data), eval_reports(baseline) if baseline else [])
+    return PAIRED_HEAD.format(what="regime − base") + md(*R.interval_rows(paired, present(paired, [
+        ("planner", "planner", "s"), ("scenario", "scenario", "s"), ("regime", "regime", "s"),
+        ("baseline", "vs", "s"), ("seeds", "seeds", "d"), *SA.PAIRED_COLUMNS]))) if paired else ""
 
 
 def _scalar_rows(data: dict, prefix: str = "", skip: tuple[str, ...] = ()) -> list[dict]:
@@ -82,7 +125,8 @@ def repo_path(path: str) -> str:
 def eval_runs(data: dict) -> str:
     """A `comdrive eval` report (one run, or ``{"runs": [...]}``)."""
     rows = data["runs"] if "runs" in data else [data]
-    return md(rows, present(rows, list(EVAL_COLUMNS), keep=("scenario", "planner")))
+    table_ = md_intervals(rows, present(rows, list(EVAL_COLUMNS), keep=("scenario", "planner")))
+    return "\n\n".join(part for part in (table_, comparisons(data)) if part)
 
 
 def ablation_closed(data: dict) -> str:
@@ -91,7 +135,7 @@ def ablation_closed(data: dict) -> str:
     columns = [("variant", "variant", "s")] + [c for c in EVAL_COLUMNS if c[0] not in ("scenario", "episodes")]
     columns = present(rows, columns) + [("measured_at", "commit", "s")]
     head = f"{data.get('scenario', '?')}, seeds {data.get('seeds', '?')}; {data.get('sampling', '')}".rstrip("; ")
-    return head + "\n\n" + md(rows, columns)
+    return head + "\n\n" + md_intervals(rows, columns)
 
 
 def open_loop(data: dict) -> str:
@@ -112,10 +156,21 @@ def ablation_open(data: dict) -> str:
     return md(rows, [("name", "variant", "s"), *OPEN_LOOP_COLUMNS, ("measured_at", "commit", "s")])
 
 
+def _style_rows(block: dict) -> list[dict]:
+    """A style-authority block's rows, each with the ``per_episode`` of its report."""
+    reports = {(r["planner"], r["scenario"], r.get("regime")): r for r in block.get("reports", [])}
+    return [{**row, "per_episode": reports.get((row["planner"], row["scenario"], row["regime"]), {}).get("per_episode")}
+            for row in block["rows"]]
+
+
 def style_authority(data: dict) -> str:
-    """`comdrive bench style-authority`: one row per planner × scenario × regime (and the ratios)."""
+    """`comdrive bench style-authority`: one row per planner × scenario × regime, each regime against
+    base where base ran (and the ratios)."""
     block = data["style_authority"]
-    out = md(block["rows"], STYLE_COLUMNS)
+    out = md_intervals(_style_rows(block), STYLE_COLUMNS)
+    paired = regimes_against_base(data)
+    if paired:
+        out += "\n\n" + paired
     if block.get("ratios"):
         out += "\n\n" + md(block["ratios"], [
             ("planner", "planner", "s"), ("scenario", "scenario", "s"),
@@ -129,12 +184,12 @@ def style_stream(data: dict) -> str:
     """Several style-authority runs of the style stream: their rows in one table, each run's origin."""
     rows, origins = [], []
     for i, run in enumerate(data["runs"], 1):
-        rows += run["style_authority"]["rows"]
+        rows += _style_rows(run["style_authority"])
         from services.report.provenance import lines
 
         origins.append(f"Run {i}:\n" + "\n".join("  " + line for line in lines(run)))
     head = f"Off (base weights, no style): {data['off']}.\n\n" if data.get("off") else ""
-    return head + md(rows, STYLE_COLUMNS) + "\n\n" + "\n".join(origins)
+    return head + md_intervals(rows, STYLE_COLUMNS) + "\n\n" + "\n".join(origins)
 
 
 def prompts_eval(data: dict) -> str:
