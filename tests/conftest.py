@@ -48,6 +48,12 @@ def wait_until(pred: Callable[[], Any], timeout_s: float = 5.0, what: str | None
     return False
 
 
+#: The control deadline of a lockstep run that must equal the in-process one (``comdrive sim
+#: --deadline-s``, wall s): no machine's speed reaches it, so a slow cycle on a loaded machine waits
+#: instead of the sim holding the last control (which would change the trajectory).
+LOCKSTEP_DEADLINE_S = 30.0
+
+
 # -------------------------------------------------------------------------- loopback ports
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that nobody listened on a moment ago."""

@@ -11,10 +11,12 @@ import msgspec
 import numpy as np
 import pytest
 
+from services.common.messages import EgoState
+from services.planner import fts
 from services.planner import realtime as rt
 from services.planner.core import FixedTrajectorySet, PlanningCycle
 from services.planner.diffusion.demo import demo_scene
-from tests.conftest import free_endpoint, wait_until
+from tests.conftest import free_endpoint, make_scene, straight_lanes, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -52,6 +54,16 @@ def test_shift_moves_the_plan_along_its_own_time_and_into_the_new_frame():
     np.testing.assert_allclose(shifted, plan, atol=1e-9)
 
 
+#: The stale-plan fallback's deceleration (``fts`` "keep_brake", ``realtime.STALE_PROFILE``), m/s².
+STALE_DECEL_MPS2 = -4.0
+#: The no-plan-yet fallback's (``fts`` "keep_ease", ``realtime.WAIT_PROFILE``), m/s².
+WAIT_DECEL_MPS2 = -1.5
+
+
+def _profile_accel(name: str) -> float:
+    return {profile: accel for profile, _, accel in fts.SAFETY_PROFILES}[name]
+
+
 def test_no_plan_yet_eases_off_and_a_stale_plan_brakes_both_flagged():
     scene = demo_scene(step=0)
     missing = rt.realtime_control(scene, None)
@@ -63,9 +75,42 @@ def test_no_plan_yet_eases_off_and_a_stale_plan_brakes_both_flagged():
     assert fresh.control.plan_age_s == pytest.approx(0.3) and not fresh.control.stale_plan
     stale = rt.realtime_control(_later(scene, 0.8, 20.0), held, max_age_s=0.5)
     assert stale.stale and not stale.missing and stale.control.stale_plan
-    assert stale.control.accel_mps2 < fresh.control.accel_mps2  # brakes along the lane
     other_episode = msgspec.structs.replace(_later(scene, 0.1, 2.5), seed=scene.seed + 1)
     assert rt.realtime_control(other_episode, held).missing  # a plan of another episode is none
+
+
+def _lane_scene(speed_mps: float, accel_mps2: float, step: int = 0):
+    """The ego on the centre of lane 0 of three straight lanes, heading along it."""
+    ego = EgoState(x_m=0.0, y_m=0.0, heading_rad=0.0, speed_mps=speed_mps, accel_mps2=accel_mps2)
+    return make_scene(ego=ego, lanes=straight_lanes(3, x0_m=-100.0, x1_m=600.0), step=step)
+
+
+@pytest.mark.parametrize("speed_mps, accel_now_mps2", [(25.0, 0.2), (20.0, 0.0), (12.0, 1.0), (30.0, -1.0)])
+def test_a_stale_plan_brakes_at_the_stale_profiles_deceleration_along_the_lane(speed_mps, accel_now_mps2):
+    """Absolutely: the stale profile is a brake, and the control commands its deceleration at once
+    (the jerk limit does not hold a fault back, whatever the ego's acceleration was), wheels straight."""
+    assert _profile_accel(rt.STALE_PROFILE) == STALE_DECEL_MPS2
+    scene = _lane_scene(speed_mps, accel_now_mps2)
+    t = 0.5 * np.arange(1, 7)
+    held = rt.HeldPlan.from_cycle(scene, np.stack([speed_mps * t, np.zeros(6)], axis=1))
+    stale = rt.realtime_control(_later(scene, 0.8, 0.8 * speed_mps), held, max_age_s=0.5)
+    assert stale.stale and not stale.missing and stale.control.stale_plan
+    assert stale.control.accel_mps2 == pytest.approx(STALE_DECEL_MPS2, abs=0.05)
+    assert abs(stale.control.steering_rad) < 1e-3
+    assert stale.control.plan_age_s == pytest.approx(0.8)
+
+
+@pytest.mark.parametrize("speed_mps, accel_now_mps2", [(25.0, 0.2), (20.0, -1.5), (8.0, 0.0)])
+def test_no_plan_yet_eases_off_along_the_lane_never_harder_than_the_wait_profile(speed_mps, accel_now_mps2):
+    """Before the first plan the car eases off (accel < 0) from where it is, at most at the wait
+    profile's deceleration (within the jerk limit: no plan yet is not a fault), wheels straight."""
+    assert _profile_accel(rt.WAIT_PROFILE) == WAIT_DECEL_MPS2
+    waiting = rt.realtime_control(_lane_scene(speed_mps, accel_now_mps2), None)
+    assert waiting.missing and waiting.control.stale_plan
+    assert WAIT_DECEL_MPS2 - 0.05 <= waiting.control.accel_mps2 < 0.0
+    if accel_now_mps2 <= WAIT_DECEL_MPS2:  # already easing off that hard: holds it
+        assert waiting.control.accel_mps2 == pytest.approx(WAIT_DECEL_MPS2, abs=0.05)
+    assert abs(waiting.control.steering_rad) < 1e-3
 
 
 class _Clock:

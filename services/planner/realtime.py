@@ -9,8 +9,9 @@ newest scene (``service.py``). This module holds the pieces of that split that n
 * :func:`shift_plan` — that plan moved to a later scene: sampled ``age`` seconds further along
   its own time axis and expressed in the later ego frame;
 * :func:`realtime_control` — the control for a scene: the held plan shifted and tracked, or,
-  with no plan of this episode yet or one older than ``max_age_s`` (a fault), a braking fallback
-  along the lane (``fts.SAFETY_PROFILES``);
+  with no plan of this episode yet, easing off along the lane, and with one older than
+  ``max_age_s`` (a fault), braking along the lane at the stale profile's deceleration at once
+  (``fts.SAFETY_PROFILES``; the tracker's jerk limit does not hold a fault's braking back);
 * :class:`Degrader` — which sampler setting the worker runs: DDIM-10 × 8 while its cycles fit the
   budget, truncated-2 × 8 and then × 4 when they do not, and back up once the faster level's
   measured cost says the slower one would fit again.
@@ -117,7 +118,10 @@ def realtime_control(scene: SceneState, held: HeldPlan | None, max_age_s: float 
         missing = not usable
         plan = fallback_plan(scene, WAIT_PROFILE if missing else STALE_PROFILE)
         stale = True
-    control = track(plan, scene.ego.speed_mps, step=scene.step, config=cfg, accel_now_mps2=scene.ego.accel_mps2,
+    # a stale plan is a fault: its braking member is not held back by the jerk limit (the profile
+    # sits at the tracker's hard-brake bound, where rounding alone decided whether it was)
+    accel_now = None if stale and not missing else scene.ego.accel_mps2
+    control = track(plan, scene.ego.speed_mps, step=scene.step, config=cfg, accel_now_mps2=accel_now,
                     yaw_rate_now_radps=scene.ego.yaw_rate_radps, reverse=reverse)
     if stale or age > 0.0:
         control = Control(step=control.step, accel_mps2=control.accel_mps2, steering_rad=control.steering_rad,
