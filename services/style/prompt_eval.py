@@ -29,11 +29,13 @@ from __future__ import annotations
 import argparse
 import collections
 import dataclasses
+import functools
 import logging
 import math
 import sys
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Executor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +43,7 @@ import numpy as np
 
 from services.common.weights import WEIGHT_NAMES
 from services.common import jsonio, provenance
+from services.common.executors import add_executor_arguments, open_executor
 from services.style.answer import Decision, answer_schema, parse_answer
 from services.style.backends import Backend, BackendError, make_backend, redact_url
 from services.style.fewshot import Example, FewShotError, load_examples, select_examples
@@ -194,42 +197,93 @@ def evaluate(
     shots: int,
     timeout_s: float = DEFAULT_TIMEOUT_S,
     progress: Callable[[str, Example], None] | None = None,
+    executor: Executor | None = None,
+    backend_url: str | None = None,
 ) -> dict[str, dict[str, Any]]:
-    """Run every example through every template; the per-template report (see module doc)."""
+    """Run every example through every template; the per-template report (see module doc).
+
+    ``executor`` (``services.common.executors``, e.g. Ray tasks): each request runs there, on a
+    backend built from ``backend_url`` once per worker process; prompts are built and answers
+    parsed here, and tallied in the serial order, so the report equals the serial one but for
+    the latencies when the backend answers each request on its own (a real VLM, ``mock://`` and
+    ``oracle://`` without injected faults, whose draws follow the order of the requests)."""
     schema = answer_schema()
     images = {e.id: (set_dir / e.image).read_bytes() for e in evaluated if e.image}
-    reports: dict[str, dict[str, Any]] = {}
+    # a backend that judges from the facts (mock, oracle) gets them as data, as in the stream
+    reads_facts = getattr(backend, "reads_facts", False)
+    asks: list[tuple[str, Example, list[dict]]] = []  # (template, example, messages) in serial order
     for name, builder in builders:
-        tally = _Tally(name, builder.template_dir, builder.build(evaluated[0].facts).system_hash)
         for example in evaluated:
             try:
                 prompt = builder.build(example.facts, select_examples(pool, example.facts, shots))
             except PromptTemplateError as exc:
                 raise EvalError(f"template {exc}") from None
-            t0 = time.perf_counter()
-            try:
-                # a backend that judges from the facts (mock, oracle) gets them as data, as in the stream
-                extra = {"facts": example.facts} if getattr(backend, "reads_facts", False) else {}
-                text = backend.ask(images[example.id], prompt.messages, schema, timeout_s, **extra).text
-            except ValueError as exc:  # the request itself is invalid (e.g. not a JPEG)
-                raise EvalError(f"{set_dir}: example {example.id!r}: {exc}") from None
-            except BackendError as exc:
-                latency_ms = (time.perf_counter() - t0) * 1000.0
-                log.debug("%s / %s: backend %s", name, example.id, exc)
-                tally.add(example, None, latency_ms, f"backend_{exc.code}")
-            else:
-                latency_ms = (time.perf_counter() - t0) * 1000.0
-                parsed = parse_answer(text)
-                if isinstance(parsed, Decision):
-                    tally.add(example, parsed, latency_ms, None)
-                else:
-                    log.debug("%s / %s: rejected %s: %s", name, example.id, parsed.code,
-                              parsed.reason)
-                    tally.add(example, None, latency_ms, parsed.code)
+            asks.append((name, example, prompt.messages))
+
+    def job(example: Example, messages: list[dict]) -> tuple:
+        return (images[example.id], messages, schema, timeout_s, {"facts": example.facts} if reads_facts else {})
+
+    outcomes: list[tuple[str, Any, float] | None] = [None] * len(asks)
+    if executor is None:
+        for i, (name, example, messages) in enumerate(asks):
+            outcomes[i] = _ask(backend, *job(example, messages))
+            if outcomes[i][0] == "invalid":
+                break  # reported below, before any figure
             if progress is not None:
                 progress(name, example)
-        reports[name] = tally.report()
-    return reports
+    else:
+        if backend_url is None:
+            raise ValueError("evaluate: an executor needs backend_url (its workers build their own backend)")
+        futures = {executor.submit(_ask_in_worker, backend_url, *job(example, messages)): i
+                   for i, (_, example, messages) in enumerate(asks)}
+        for future in as_completed(futures):
+            i = futures[future]
+            outcomes[i] = future.result()
+            if progress is not None:
+                progress(asks[i][0], asks[i][1])
+    tallies = {name: _Tally(name, builder.template_dir, builder.build(evaluated[0].facts).system_hash)
+               for name, builder in builders}
+    for (name, example, _), outcome in zip(asks, outcomes):
+        if outcome is None:  # not asked: an earlier request was invalid
+            break
+        kind, value, latency_ms = outcome
+        if kind == "invalid":  # the request itself is invalid (e.g. not a JPEG)
+            raise EvalError(f"{set_dir}: example {example.id!r}: {value}")
+        if kind == "backend":
+            log.debug("%s / %s: backend %s", name, example.id, value)
+            tallies[name].add(example, None, latency_ms, f"backend_{value.split(':', 1)[0]}")
+            continue
+        parsed = parse_answer(value)
+        if isinstance(parsed, Decision):
+            tallies[name].add(example, parsed, latency_ms, None)
+        else:
+            log.debug("%s / %s: rejected %s: %s", name, example.id, parsed.code, parsed.reason)
+            tallies[name].add(example, None, latency_ms, parsed.code)
+    return {name: tally.report() for name, tally in tallies.items()}
+
+
+def _ask(backend: Backend, image: bytes, messages: list[dict], schema: dict, timeout_s: float,
+         extra: dict) -> tuple[str, Any, float]:
+    """One request: ``("text", answer text, ms)``, ``("backend", "<code>: <reason>", ms)`` for a
+    failed request, or ``("invalid", reason, 0)`` for a request the backend refuses to send."""
+    t0 = time.perf_counter()
+    try:
+        text = backend.ask(image, messages, schema, timeout_s, **extra).text
+    except ValueError as exc:
+        return "invalid", str(exc), 0.0
+    except BackendError as exc:
+        return "backend", str(exc), (time.perf_counter() - t0) * 1000.0
+    return "text", text, (time.perf_counter() - t0) * 1000.0
+
+
+@functools.cache
+def _worker_backend(url: str) -> Backend:
+    return make_backend(url)
+
+
+def _ask_in_worker(url: str, *request) -> tuple[str, Any, float]:
+    """:func:`_ask` in an executor's worker process, on its own backend of ``url``."""
+    return _ask(_worker_backend(url), *request)
 
 
 # ============================================================================ CLI
@@ -249,6 +303,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout-s", type=float, default=DEFAULT_TIMEOUT_S,
                         help=f"per-request timeout (default {DEFAULT_TIMEOUT_S:g} s)")
     parser.add_argument("--out", required=True, help="write the JSON report here")
+    add_executor_arguments(parser)
 
 
 def side_by_side(reports: dict[str, dict[str, Any]]) -> str:
@@ -303,7 +358,9 @@ def run(args: argparse.Namespace) -> int:
         evaluated, pool, builders = load_inputs(set_dir, examples_dir, template_dirs, args.shots)
         try:
             backend = make_backend(args.backend)
-        except ValueError as exc:
+            # local: every request from this process, one after the other
+            executor = open_executor(args.executor, 1, args.ray_address, local=lambda _n: None)
+        except ValueError as exc:  # ExecutorError is one too
             raise EvalError(str(exc)) from None
         bar = tqdm(total=len(builders) * len(evaluated), desc="prompts eval", unit="ask",
                    file=sys.stderr)
@@ -314,10 +371,12 @@ def run(args: argparse.Namespace) -> int:
 
         try:
             reports = evaluate(backend, set_dir, evaluated, pool, builders, args.shots,
-                               args.timeout_s, progress)
+                               args.timeout_s, progress, executor=executor, backend_url=args.backend)
         finally:
             bar.close()
             backend.close()
+            if executor is not None:
+                executor.shutdown(cancel_futures=True)
     except EvalError as exc:
         print(f"comdrive prompts eval: {exc}", file=sys.stderr)
         return 2
