@@ -71,6 +71,7 @@ def test_interval_text() -> None:
     assert S.wilson(9, 10).text() == "0.90 [0.60, 0.98]"
     assert S.NAN.text() == "-"
     assert S.Interval(0.1, -0.2, 0.3, 10).text("+.2f") == "+0.10 [-0.20, +0.30]"
+    assert S.Interval(-1e-12, -0.001, 0.0, 10).text("+.2f") == "+0.00 [+0.00, +0.00]"  # no "-0.00"
 
 
 def test_interval_survives_json() -> None:

@@ -57,8 +57,14 @@ class Interval:
         if not math.isfinite(self.value):
             return "-"
         if not (math.isfinite(self.lo) and math.isfinite(self.hi)):
-            return format(self.value, fmt)
-        return f"{self.value:{fmt}} [{self.lo:{fmt}}, {self.hi:{fmt}}]"
+            return _format(self.value, fmt)
+        return f"{_format(self.value, fmt)} [{_format(self.lo, fmt)}, {_format(self.hi, fmt)}]"
+
+
+def _format(value: float, fmt: str) -> str:
+    """``format(value, fmt)``, with a value that rounds to zero written as zero (never "-0.00")."""
+    text = format(value, fmt)
+    return format(0.0, fmt) if float(text) == 0 else text
 
 
 NAN = Interval(math.nan, math.nan, math.nan, 0)

@@ -67,7 +67,8 @@ def comparisons(data: dict) -> str:
     compared = R.comparisons([r for r in rows if r.get("per_episode")])
     if not compared:
         return ""
-    return PAIRED_HEAD.format(what="planner − vs") + md(*R.interval_rows(compared, present(compared, list(R.COMPARISON_COLUMNS))))
+    columns = present(compared, list(R.COMPARISON_COLUMNS))
+    return PAIRED_HEAD.format(what="planner − vs") + md(*R.interval_rows(compared, columns))
 
 
 def eval_reports(data: dict) -> list[dict]:
@@ -84,9 +85,11 @@ def regimes_against_base(data: dict, baseline: dict | None = None) -> str:
     """Each style regime against base on the same seeds ('' if no base ran); ``baseline``: a
     result on the same commit whose reports are base."""
     paired = SA.against_base(eval_reports(data), eval_reports(baseline) if baseline else [])
-    return PAIRED_HEAD.format(what="regime − base") + md(*R.interval_rows(paired, present(paired, [
-        ("planner", "planner", "s"), ("scenario", "scenario", "s"), ("regime", "regime", "s"),
-        ("baseline", "vs", "s"), ("seeds", "seeds", "d"), *SA.PAIRED_COLUMNS]))) if paired else ""
+    if not paired:
+        return ""
+    columns: Columns = [("planner", "planner", "s"), ("scenario", "scenario", "s"), ("regime", "regime", "s"),
+                        ("baseline", "vs", "s"), ("seeds", "seeds", "d"), *SA.PAIRED_COLUMNS]
+    return PAIRED_HEAD.format(what="regime − base") + md(*R.interval_rows(paired, present(paired, columns)))
 
 
 def _scalar_rows(data: dict, prefix: str = "", skip: tuple[str, ...] = ()) -> list[dict]:
