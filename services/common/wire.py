@@ -130,6 +130,9 @@ class EpisodeSummary(msgspec.Struct, frozen=True):
     fallback for want of a fresh plan (``Control.stale_plan``). ``sim_overruns``: real time, steps
     whose scene the sim itself published too late to leave the planner ``--answer-grace-s`` before
     the tick (its own step, scene and camera took most of a period); it then waits that long.
+    ``refused``: what the sim turned away this episode, by reason: ``control_ahead`` (a control
+    for a step not yet published: no planner sends one), ``control_stale`` (an answer to an
+    earlier step, e.g. to a re-sent scene: normal), ``control_<drop kind>`` (failed to decode).
     """
 
     scenario: str
@@ -144,6 +147,7 @@ class EpisodeSummary(msgspec.Struct, frozen=True):
     plan_age_s: list[float] = msgspec.field(default_factory=list)
     stale_plans: int = 0
     sim_overruns: int = 0
+    refused: dict[str, int] = msgspec.field(default_factory=dict)
 
     def __post_init__(self) -> None:
         _check_finite("EpisodeSummary.sim_time_s", self.sim_time_s, *self.control_age_ms, *self.plan_age_s)
@@ -192,6 +196,9 @@ class PlanMessage(msgspec.Struct, frozen=True):
     degraded: bool = False
     #: the target speed of the style in force (m/s, ``planner.style_costs.target_speed``); 0: no style
     target_speed_mps: float = 0.0
+    #: what the planner turned away since it started, by reason: weight updates by the style gate's
+    #: codes (``stale_seq``, ``seq_jump``, …) and samples that failed to decode (``<topic> <drop kind>``)
+    refused: dict[str, int] = msgspec.field(default_factory=dict)
 
     @property
     def fallback(self) -> bool:

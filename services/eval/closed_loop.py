@@ -226,7 +226,7 @@ def summarise_episode(record: EpisodeRecord, reference: EpisodeRecord | None) ->
     return {
         "seed": record.seed,
         "steps": record.steps,
-        "success": not record.crashed,
+        "success": not record.crashed and not record.offroad,  # on the road throughout, too
         "collision": record.crashed,
         "offroad": record.offroad,
         "mean_speed_mps": float(np.mean(record.speeds)),

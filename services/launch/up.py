@@ -63,6 +63,7 @@ class Collector:
         self.latest_target_speed = 0.0  # the style's target speed in force (m/s), 0 without a style
         self.latest_sampler = ""  # the planner's sampler setting, "*" appended while degraded
         self.plan_times: collections.deque[float] = collections.deque(maxlen=50)
+        self.planner_refused: dict[str, int] = {}  # the newest plan's count (the planner's, since it started)
         self._subs = [
             bus.subscribe(bus.topic_key("sim/scene"), SceneState, self._on_scene, maxsize=4096),
             bus.subscribe(bus.topic_key("planner/plan"), PlanMessage, self._on_plan, maxsize=4096),
@@ -120,6 +121,7 @@ class Collector:
             self.latest_style = plan.style
             self.latest_target_speed = plan.target_speed_mps
             self.latest_sampler = plan.sampler + ("*" if plan.degraded else "")
+            self.planner_refused = dict(plan.refused)
             self._note_base_weights(plan)
 
     def _on_decision(self, decision: StyleDecision) -> None:
@@ -218,7 +220,25 @@ def episode_report(
     out["sim_overruns"] = summary.sim_overruns
     out["samplers"] = dict(collections.Counter(p.sampler for p in plans if p.sampler))
     out["degraded_plans"] = sum(p.degraded for p in plans)
+    out["refused"] = dict(summary.refused)
     return out
+
+
+#: What a sim may turn away in a run nobody tampered with: an answer to an earlier step (a
+#: re-sent scene answered twice).
+BENIGN_REFUSALS = frozenset({"control_stale"})
+
+
+def refusals(reports: list[dict], planner: dict[str, int], launcher: dict[str, dict[str, int]]) -> dict:
+    """What each part of the stack turned away over the run, and whether any of it says that
+    someone tampered with the run (anything but :data:`BENIGN_REFUSALS`)."""
+    sim = sum((collections.Counter(r.get("refused", {})) for r in reports), collections.Counter())
+    seen = {f"{key} {kind}": n for key, kinds in launcher.items() for kind, n in kinds.items() if kind != "overflow"}
+    suspicious = {f"sim {k}": n for k, n in sim.items() if k not in BENIGN_REFUSALS and n}
+    suspicious.update({f"planner {k}": n for k, n in planner.items() if n})
+    suspicious.update({f"launcher {k}": n for k, n in seen.items() if n})
+    return {"refused": {"sim": dict(sim), "planner": dict(planner), "launcher": seen},
+            "tampered": bool(suspicious), "tamper_evidence": suspicious}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -328,6 +348,8 @@ def run(args: argparse.Namespace) -> int:
         decisions = list(collector.decisions)
         style_status = collector.style_status
         dropped = collector.dropped()
+        dropped_by_key = bus.dropped()
+        planner_refused = dict(collector.planner_refused)
         lost = [dict(entry) for entry in collector.lost.values()]
         bus.close()
 
@@ -337,6 +359,10 @@ def run(args: argparse.Namespace) -> int:
         end_reason = "interrupted"
     else:
         end_reason = "completed"
+    trust_report = refusals(reports, planner_refused, dropped_by_key)
+    if trust_report["tampered"]:  # a run somebody tampered with never reports a success
+        for report in reports:
+            report["success"] = False
     summary = aggregate(args.scenario, _planner_name(stack, args), reports, latencies)
     summary["complete"] = failure is None and not interrupted and len(reports) >= args.episodes
     summary["end_reason"] = end_reason
@@ -353,6 +379,8 @@ def run(args: argparse.Namespace) -> int:
     summary["recording_segments"] = [str(p) for p in segments]
     summary["run_dir"] = str(run_dir)
     summary["bus_messages_dropped"] = dropped
+    summary["bus"] = _bus_report(secure, args.vehicle, configs)
+    summary.update(trust_report)
     summary.update(style_summary(decisions))
     summary["style_effect"] = merge_style_effects(reports)
     if style_status is not None:
@@ -370,6 +398,7 @@ def run(args: argparse.Namespace) -> int:
         return 1 if failure is not None else 130
 
     print(table([summary], EVAL_COLUMNS))
+    print(_trust_line(summary))
     if stack.get("style"):
         print(style_table(summary))
     for entry in lost:
@@ -417,6 +446,23 @@ def secure_bus(directory: Path, vehicle: str, services: list[str], endpoint: str
             listen = ["tls/127.0.0.1:0"] if role in services else []
             configs[role] = identity.write_config(directory / f"{role}.json5", listen=listen, connect=[endpoint])
     return endpoint, configs
+
+
+def _bus_report(secure: bool, vehicle: str, configs: dict[str, Path]) -> dict:
+    if not secure:
+        return {"authenticated": False, "transport": "as configured" if configs else "plain tcp"}
+    return {"authenticated": True, "transport": "tls, mutual (per-run CA)", "access_control": "deny by default",
+            "identities": {role: trust.common_name(role, vehicle) for role in configs}}
+
+
+def _trust_line(summary: dict) -> str:
+    bus = summary["bus"]
+    line = ("bus: mutual TLS, per-run identities, each service its own keys" if bus["authenticated"]
+            else "bus: NOT authenticated (plain or user-configured zenoh)")
+    if summary["tampered"]:
+        evidence = ", ".join(f"{k} {n}" for k, n in sorted(summary["tamper_evidence"].items()))
+        return f"{line}\nTAMPERED: messages refused ({evidence}); no episode counts as a success"
+    return f"{line}; nothing refused"
 
 
 def _own_config(configs: dict[str, Path], name: str) -> list[str]:

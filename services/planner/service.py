@@ -141,8 +141,20 @@ class PlannerService:
                 sampler=rt.level_name(mode, proposer.n_anchors) if mode else "",
                 degraded=self.degrader is not None and self.degrader.degraded,
                 target_speed_mps=result.result.target_speed_mps,
+                refused=self.refused(),
             )
         )
+
+    def refused(self) -> dict[str, int]:
+        """What this planner turned away so far: weight updates by the gate's code, and samples
+        that failed to decode by topic and kind (an evicted sample is no refusal)."""
+        with self._gate_lock:
+            out = dict(self.gate.rejected)
+        for topic, sub in (("style/weights", self.updates), ("sim/scene", self.scenes or self.scene_handler)):
+            for kind, n in (sub.dropped if sub is not None else {}).items():
+                if kind != "overflow":
+                    out[f"{topic} {kind}"] = n
+        return out
 
     # ------------------------------------------------------------------ real time
     def _answer_now(self, scene: SceneState) -> None:

@@ -17,6 +17,7 @@ Publishes ``sim/scene`` every step, ``sim/camera`` at ``--camera-hz`` (sim time)
 from __future__ import annotations
 
 import argparse
+import collections
 import logging
 import math
 import threading
@@ -64,6 +65,7 @@ class SimService:
         self._frame_lock = threading.Lock()
         self.camera_q = bus.queryable(bus.topic_key("sim/camera_latest"), self._camera_latest)
         self.stop = threading.Event()
+        self.refused: collections.Counter[str] = collections.Counter()  # this episode's, by reason
 
     def _camera_latest(self) -> CameraFrame | None:
         with self._frame_lock:
@@ -86,13 +88,22 @@ class SimService:
                 return None
             control = self.controls.get(timeout_s=min(deadline, resend_at) - now)
             if control is not None:
-                if control.step == step:
+                if self._answers(control, step):
                     return control
-                continue  # a stale answer to an earlier step
+                continue
             if time.monotonic() >= resend_at:
                 self.scene_pub.put(scene)
                 resend_at = time.monotonic() + self.args.resend_s
         return None
+
+    def _answers(self, control: Control, step: int) -> bool:
+        """Whether ``control`` answers ``step``; a control for another step is counted and
+        ignored. Only the planner may publish controls (the run's access rules,
+        :mod:`services.common.bus.trust`); this is the sim's own check behind them."""
+        if control.step == step:
+            return True
+        self.refused["control_ahead" if control.step > step else "control_stale"] += 1
+        return False
 
     def run_episode(self, seed: int) -> EpisodeSummary:
         args = self.args
@@ -101,6 +112,8 @@ class SimService:
         scene = sim.reset()
         camera_every = max(int(round(1.0 / (args.camera_hz * sim.dt_s))), 1) if args.camera_hz > 0 else 0
         misses = consecutive = stale = overruns = 0
+        self.refused = collections.Counter()
+        drops_before = collections.Counter(self.controls.dropped)
         control_age_ms: list[float] = []  # scene published -> its control received, per answered step
         plan_age_s: list[float] = []
         last = Control(step=0, accel_mps2=0.0, steering_rad=0.0)
@@ -140,7 +153,7 @@ class SimService:
                         remaining = until - time.monotonic()
                         got = self.controls.get(timeout_s=max(remaining, 0.0))
                         if got is not None:
-                            if got.step == scene.step:
+                            if self._answers(got, scene.step):
                                 if control is None:
                                     answered = time.monotonic()
                                 control = got
@@ -168,6 +181,8 @@ class SimService:
                 reason = "stopped"
         finally:
             sim.close()
+        drops = collections.Counter(self.controls.dropped) - drops_before
+        self.refused.update({f"control_{kind}": n for kind, n in drops.items() if kind != "overflow"})
         summary = EpisodeSummary(
             scenario=scenario.name,
             seed=seed,
@@ -181,6 +196,7 @@ class SimService:
             plan_age_s=plan_age_s,
             stale_plans=stale,
             sim_overruns=overruns,
+            refused=dict(self.refused),
         )
         self.episode_pub.put(summary)
         log.info("episode end: %s seed %d, %d steps, %s, %d deadline misses, %d stale-plan controls, "
