@@ -54,18 +54,34 @@ RAW_KEY = "comdrive/@v1/bench/raw/scene"
 READY_TIMEOUT_S = 60.0
 
 
-def _raw_config(listen: str | None, connect: list[str]):
+def _raw_config(listen: str | None, connect: list[str], config_path: str | None = None):
     """The same zenoh transport config as the project's sessions (peer, no multicast scouting,
-    these endpoints), as a plain ``zenoh.Config``."""
+    these endpoints; or the same file, e.g. a TLS identity with the access rules), as a plain
+    ``zenoh.Config``."""
     from services.common.bus import BusConfig
 
-    return BusConfig.resolve(listen=listen, connect=connect).to_zenoh()
+    return BusConfig.resolve(config_path, listen=listen, connect=connect).to_zenoh()
+
+
+def _tls_configs(directory: Path, endpoint: str) -> tuple[str, str]:
+    """A run's worth of identities (:mod:`services.common.bus.trust`) for the two processes of a
+    round: the publisher as the sim (listening on ``endpoint``), the receiver as the planner; the
+    rules also let the sim publish the queued path's key and the raw key. Config paths
+    (publisher, receiver)."""
+    from services.common import keyexprs
+    from services.common.bus import trust
+
+    ids = trust.make_identities(directory, "bench", ["sim", "planner"],
+                                extra_keys={"sim": [keyexprs.key("bench", *QUEUED_TOPIC), RAW_KEY]})
+    return (str(ids["sim"].write_config(directory / "sim.json5", listen=[endpoint])),
+            str(ids["planner"].write_config(directory / "planner.json5", connect=[endpoint])))
 
 
 QUEUED_TOPIC = ("bench", "scene")  # the queued path's key: bus.key(*QUEUED_TOPIC)
 
 
-def _receiver(bus_endpoint: str, raw_endpoint: str, count: int, out: str, vehicle: str) -> int:
+def _receiver(bus_endpoint: str, raw_endpoint: str, count: int, out: str, vehicle: str,
+              config_path: str | None = None) -> int:
     """Child process of one round: receive ``count`` scenes through an inline subscription and
     ``count`` through a typed queue read by the main thread, both on the project's bus, and
     ``count`` raw payloads on a plain zenoh session (a callback reading the send time from the
@@ -95,8 +111,8 @@ def _receiver(bus_endpoint: str, raw_endpoint: str, count: int, out: str, vehicl
         if len(inline) >= count:
             inline_done.set()
 
-    raw = zenoh.open(_raw_config(None, [raw_endpoint]))
-    bus = busmod.open_session(connect=[bus_endpoint], vehicle=vehicle)
+    raw = zenoh.open(_raw_config(None, [raw_endpoint], config_path))
+    bus = busmod.open_session(config_path, connect=[bus_endpoint], vehicle=vehicle)
     try:
         raw_sub = raw.declare_subscriber(RAW_KEY, on_raw)
         bus.inline(bus.topic_key("sim/scene"), SceneState, on_scene)
@@ -132,19 +148,25 @@ def _paced(n: int, rate_hz: float, put) -> None:
             time.sleep(delay)
 
 
-def _round(scenes: list, raw_payload: bytes, n: int, rate_hz: float, tmp: Path) -> dict[str, list[float]]:
+def _round(scenes: list, raw_payload: bytes, n: int, rate_hz: float, tmp: Path,
+           tls: bool = False) -> dict[str, list[float]]:
     """One round: this process publishes typed scenes on the bus for the inline and the queued
     path and raw bytes of the same size on a plain zenoh session, a third of a period apart,
     each at ``rate_hz``; one child process receives all three. Returns their latencies (ms) by
-    path: ``inline``, ``queued``, ``raw``."""
+    path: ``inline``, ``queued``, ``raw``. ``tls``: every session (the raw ones too) as on an
+    authenticated `comdrive up`: mutual TLS with per-run identities and the access rules."""
     import zenoh
 
     from services.common import bus as busmod
 
     bus_endpoint, raw_endpoint = _free_endpoint(), _free_endpoint()
     out = tmp / "round.json"
-    bus = busmod.open_session(listen=bus_endpoint, connect=[], vehicle="bench")
-    raw = zenoh.open(_raw_config(raw_endpoint, []))
+    send_config = recv_config = None
+    if tls:
+        bus_endpoint, raw_endpoint = (e.replace("tcp/", "tls/", 1) for e in (bus_endpoint, raw_endpoint))
+        send_config, recv_config = _tls_configs(tmp / "tls", bus_endpoint)
+    bus = busmod.open_session(send_config, listen=bus_endpoint, connect=[], vehicle="bench")
+    raw = zenoh.open(_raw_config(raw_endpoint, [], send_config))
     buf = bytearray(raw_payload)
     stamping_ms: dict[tuple[str, int], float] = {}
 
@@ -177,7 +199,8 @@ def _round(scenes: list, raw_payload: bytes, n: int, rate_hz: float, tmp: Path) 
         raw_pub.undeclare()
 
     child = subprocess.Popen([sys.executable, "-m", "services.bench.bus", "--receiver", bus_endpoint,
-                              raw_endpoint, str(n), str(out), "bench"], cwd=REPO)
+                              raw_endpoint, str(n), str(out), "bench",
+                              *(["--config", recv_config] if recv_config else [])], cwd=REPO)
     try:
         publish()
         child.wait(120)
@@ -210,15 +233,25 @@ def hop_latency(n: int = 2000, rate_hz: float = 200.0, rounds: int = 2) -> dict:
     encoded = [msgspec.msgpack.encode(s) for s in scenes]
     payload_bytes = int(np.mean([len(e) for e in encoded]))
     raw_payload = encoded[0][:payload_bytes].ljust(payload_bytes, b"\0")
-    paths: dict[str, list[float]] = {"inline": [], "queued": [], "raw": []}
-    per_round = []
+    by_transport = {t: {"inline": [], "queued": [], "raw": []} for t in ("plain", "tls")}
+    rounds_of: dict[str, list[dict]] = {"plain": [], "tls": []}
     with tempfile.TemporaryDirectory() as tmp:
-        for _ in range(rounds):
-            got = _round(scenes, raw_payload, n, rate_hz, Path(tmp))
-            for path, lat in got.items():
-                paths[path] += lat
-            per_round.append({"raw": _figures(got["raw"]), "bus": _figures(got["inline"]),
-                              "queued": _figures(got["queued"])})
+        for _ in range(rounds):  # a plain round, then a TLS round: machine drift hits both alike
+            for transport in ("plain", "tls"):
+                got = _round(scenes, raw_payload, n, rate_hz, Path(tmp), tls=transport == "tls")
+                for path, lat in got.items():
+                    by_transport[transport][path] += lat
+                rounds_of[transport].append({"raw": _figures(got["raw"]), "bus": _figures(got["inline"]),
+                                             "queued": _figures(got["queued"])})
+    out = _hop_figures(by_transport["plain"], rounds_of["plain"], payload_bytes, rate_hz, rounds)
+    tls = _hop_figures(by_transport["tls"], rounds_of["tls"], payload_bytes, rate_hz, rounds)
+    out.update({f"tls_{k}": v for k, v in tls.items() if k not in ("hop_payload_bytes", "hop_rate_hz", "hop_rounds")})
+    out["tls_vs_plain_hop_p50"] = tls["hop_p50_ms"] / out["hop_p50_ms"]
+    return out
+
+
+def _hop_figures(paths: dict[str, list[float]], per_round: list[dict], payload_bytes: int, rate_hz: float,
+                 rounds: int) -> dict:
     hop, queued, raw = (_figures(paths[p]) for p in ("inline", "queued", "raw"))
     return {
         "hop_messages": hop["messages"],
@@ -261,7 +294,7 @@ def stack_vs_inprocess(seed: int = 1000, duration_s: float = 30.0) -> dict:
         proc = subprocess.run(
             [sys.executable, "-m", "services.cli", "up", "--stack", str(stack), "--scenario", "highway-4-2.0",
              "--seed", str(seed), "--duration", str(duration_s), "--no-reference",
-             "--zenoh-listen", _free_endpoint(), "--run-dir", tmp, "--summary", str(summary)],
+             "--zenoh-listen", _free_endpoint(), "--run-dir", str(Path(tmp) / "run"), "--summary", str(summary)],
             cwd=REPO, capture_output=True, text=True, timeout=600,
         )
         if proc.returncode != 0:
@@ -306,6 +339,13 @@ def print_report(result: dict) -> None:
         queued = f", queued p50 {r['queued']['p50_ms']:.3f}" if "queued" in r else ""
         print(f"    round {i + 1}: raw p50 {r['raw']['p50_ms']:.3f} / p99 {r['raw']['p99_ms']:.3f} ms, "
               f"bus p50 {r['bus']['p50_ms']:.3f} / p99 {r['bus']['p99_ms']:.3f} ms{queued}")
+    if "tls_hop_p50_ms" in result:
+        print(f"  over mutual TLS with the access rules (every session, raw ones too; paired rounds): "
+              f"hop p50 {result['tls_hop_p50_ms']:.3f} ms  p99 {result['tls_hop_p99_ms']:.3f} ms; queued p50 "
+              f"{result['tls_queued_hop_p50_ms']:.3f} ms; raw p50 {result['tls_raw_p50_ms']:.3f} ms  p99 "
+              f"{result['tls_raw_p99_ms']:.3f} ms")
+        print(f"  TLS hop / TLS raw: p50 {result['tls_hop_vs_raw_p50']:.2f}x  p99 {result['tls_hop_vs_raw_p99']:.2f}x;"
+              f"  TLS hop / plain hop: p50 {result['tls_vs_plain_hop_p50']:.2f}x")
     if "stack_steps_per_s" not in result:
         return
     print(f"  lockstep stack: {result['stack_steps_per_s']:.1f} steps/s   in-process: "
@@ -316,7 +356,8 @@ def print_report(result: dict) -> None:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser()
     parser.add_argument("--receiver", nargs=5, metavar=("BUS_ENDPOINT", "RAW_ENDPOINT", "COUNT", "OUT", "VEHICLE"))
+    parser.add_argument("--config", default=None, help="the receiver's zenoh config (TLS rounds)")
     ns = parser.parse_args()
     if ns.receiver:
         bus_endpoint, raw_endpoint, count, out, vehicle = ns.receiver
-        sys.exit(_receiver(bus_endpoint, raw_endpoint, int(count), out, vehicle))
+        sys.exit(_receiver(bus_endpoint, raw_endpoint, int(count), out, vehicle, ns.config))

@@ -114,13 +114,18 @@ def sample(launcher_pid: int) -> dict[str, dict[str, int]]:
 class _EpisodeTally:
     """Sums the sim's episode summaries seen on the bus (thread-safe)."""
 
-    def __init__(self, endpoint: str, vehicle: str) -> None:
+    def __init__(self, endpoint: str, vehicle: str, monitor_config: Path | None = None) -> None:
+        """``monitor_config``: the run's read-only identity (``<run dir>/bus/monitor.json5``, written
+        by `comdrive up` on an authenticated bus); without it, a plain session on ``endpoint``."""
         from services.common import bus as busmod
         from services.common.wire import EpisodeSummary
 
         self._lock = threading.Lock()
         self.episodes: list[dict] = []
-        self.bus = busmod.open_session(connect=[endpoint], vehicle=vehicle)
+        if monitor_config is not None and monitor_config.is_file():
+            self.bus = busmod.open_session(str(monitor_config), vehicle=vehicle)
+        else:
+            self.bus = busmod.open_session(connect=[endpoint], vehicle=vehicle)
         self.bus.subscribe(self.bus.topic_key("sim/episode"), EpisodeSummary, self._on_episode)
 
     def _on_episode(self, summary) -> None:
@@ -194,7 +199,7 @@ def run_soak(
             if time.monotonic() > deadline:
                 raise RuntimeError(f"the stack did not start in 180 s; see {run_dir / 'up.log'}")
             time.sleep(0.2)
-        tally = _EpisodeTally(endpoint, vehicle)
+        tally = _EpisodeTally(endpoint, vehicle, run_dir / "run" / "bus" / "monitor.json5")
         t0 = time.monotonic()
         if progress:
             from tqdm import tqdm

@@ -59,10 +59,13 @@ def _topic_key(topic: str, vehicle: str) -> str:
     return keyexprs.key(vehicle, service, name)
 
 
-def access_control(vehicle: str, roles: Iterable[str] = tuple(PUBLISHES)) -> dict:
+def access_control(vehicle: str, roles: Iterable[str] = tuple(PUBLISHES),
+                   extra_keys: dict[str, Iterable[str]] | None = None) -> dict:
     """zenoh's ``access_control`` section for one vehicle: deny by default; each role reads
-    the vehicle's keys and publishes, answers and declares liveliness only under its own."""
+    the vehicle's keys and publishes, answers and declares liveliness only under its own
+    (:data:`PUBLISHES`, plus ``extra_keys[role]``: full keys, for benchmarks)."""
     roles = list(roles)
+    extra_keys = extra_keys or {}
     prefix = f"comdrive/@v1/{vehicle}/**"
     rules: list[dict] = [
         {"id": "read", "messages": _READ, "flows": ["ingress"], "permission": "allow",
@@ -75,7 +78,7 @@ def access_control(vehicle: str, roles: Iterable[str] = tuple(PUBLISHES)) -> dic
     policies: list[dict] = [{"id": "everyone-reads", "rules": ["read", "deliver"], "subjects": roles}]
     for role in roles:
         own: list[str] = []
-        keys = [_topic_key(t, vehicle) for t in PUBLISHES.get(role, ())]
+        keys = [_topic_key(t, vehicle) for t in PUBLISHES.get(role, ())] + list(extra_keys.get(role, ()))
         if keys:
             rules.append({"id": f"{role}-publish", "messages": ["put", "declare_queryable", "reply"],
                           "flows": ["ingress"], "permission": "allow", "key_exprs": keys})
@@ -100,6 +103,7 @@ class Identity:
     ca: Path
     cert: Path
     key: Path
+    access: dict  # the run's access_control section (the same in every session of the run)
 
     def zenoh_config(self, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> dict:
         """A peer-mode zenoh config: TLS only, mutual authentication against the run's CA,
@@ -116,7 +120,7 @@ class Identity:
             "scouting": {"multicast": {"enabled": False}},
             "transport": {"link": {"protocols": ["tls"], "tls": tls}},
             "adminspace": {"permissions": {"read": False, "write": False}},
-            "access_control": access_control(self.vehicle),
+            "access_control": self.access,
         }
 
     def write_config(self, path: Path, listen: Iterable[str] = (), connect: Iterable[str] = ()) -> Path:
@@ -145,7 +149,8 @@ def _write_private(path: Path, data: bytes) -> None:
 
 
 def make_identities(directory: Path, vehicle: str, roles: Iterable[str] = tuple(PUBLISHES),
-                    hosts: Iterable[str] = ("localhost", "127.0.0.1")) -> dict[str, Identity]:
+                    hosts: Iterable[str] = ("localhost", "127.0.0.1"),
+                    extra_keys: dict[str, Iterable[str]] | None = None) -> dict[str, Identity]:
     """A fresh CA and one certificate per role under ``directory`` (created 0700; keys 0600).
 
     EC P-256 keys; every certificate names ``hosts`` in its subjectAltName and serves both
@@ -158,6 +163,8 @@ def make_identities(directory: Path, vehicle: str, roles: Iterable[str] = tuple(
     from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
     keyexprs.check_name("vehicle", vehicle)
+    roles = list(roles)
+    access = access_control(vehicle, roles, extra_keys)
     directory = Path(directory)
     directory.mkdir(mode=0o700, parents=True, exist_ok=True)
     os.chmod(directory, 0o700)
@@ -206,5 +213,5 @@ def make_identities(directory: Path, vehicle: str, roles: Iterable[str] = tuple(
                                                    serialization.PrivateFormat.PKCS8,
                                                    serialization.NoEncryption()))
         _write_private(cert_path, cert.public_bytes(serialization.Encoding.PEM))
-        out[role] = Identity(role, vehicle, ca_path, cert_path, key_path)
+        out[role] = Identity(role, vehicle, ca_path, cert_path, key_path, access)
     return out
