@@ -69,8 +69,8 @@ class RayExecutor(Executor):
     before its first task (e.g. one torch thread, as in a process pool's workers).
 
     ``address`` None: a local Ray of ``num_cpus`` CPUs (every core if None), no dashboard, started
-    here and stopped by :meth:`shutdown`. An address joins that cluster; a remote one gets this
-    checkout as its ``working_dir``, so its workers run this code on this checkpoint and these
+    here and stopped by :meth:`shutdown`. An address joins that cluster and gives it this checkout
+    as its ``working_dir``, so every node's workers run this code on this checkpoint and these
     prompts. A Ray this process has already joined is used as it is and left running."""
 
     def __init__(self, address: str | None = None, num_cpus: int | None = None,
@@ -96,11 +96,11 @@ class RayExecutor(Executor):
 
     @staticmethod
     def _runtime_env(address: str) -> dict | None:
-        """This checkout as the workers' ``working_dir`` when the cluster may be on other machines
-        (Ray leaves out what .gitignore names: .venv, data/, runs/)."""
-        if address in ("auto", "local") or not (CHECKOUT / "pyproject.toml").is_file():
-            return None  # `ray start` on this machine: its workers see this checkout
-        return {"working_dir": str(CHECKOUT)}
+        """This checkout as the workers' ``working_dir`` on a cluster, whose nodes may hold other
+        code (Ray leaves out what .gitignore names: .venv, data/, runs/; and .git, here)."""
+        if address == "local" or not (CHECKOUT / "pyproject.toml").is_file():
+            return None  # a new Ray on this machine sees this checkout; an installed package ships nothing
+        return {"working_dir": str(CHECKOUT), "excludes": [".git"]}
 
     def submit(self, fn: Callable, /, *args, **kwargs) -> Future:
         ref = self._task.remote(self._initializer, fn, args, kwargs)
