@@ -1,7 +1,6 @@
 """`comdrive eval --workers N`: the same report as the serial run, but for the latencies."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -11,7 +10,9 @@ import pytest
 
 from services.cli import main
 from services.eval.closed_loop import cycle_builder, evaluate, worker_pool
+from services.launch.processes import process_start_ticks
 from tests.conftest import wait_until
+from tests.procs import Proc, is_running, send
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -63,35 +64,22 @@ time.sleep(120)
 """
 
 
-def _alive(pid: int) -> bool:
-    """Running (a zombie waiting for a reaper that is not its parent counts as gone)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return True
-
-
 def test_pool_workers_end_when_their_parent_is_killed():
     """``kill -9`` of a run (or the OOM killer) must not leave its workers running queued episodes."""
     proc = subprocess.Popen([sys.executable, "-c", _ORPHANING_PARENT], stdout=subprocess.PIPE,
                             text=True, cwd=REPO)
-    pids: list[int] = []
+    workers: list[Proc] = []  # each by pid and start time: a reused pid is never looked at or signalled
     try:
-        pids = [int(p) for p in proc.stdout.readline().split()]
-        assert pids and all(_alive(p) for p in pids)
-        proc.kill()
+        workers = [(pid, process_start_ticks(pid)) for pid in map(int, proc.stdout.readline().split())]
+        assert workers and all(is_running(w) for w in workers)
+        proc.kill()  # the parent alone (our own unreaped child): its workers must notice by themselves
         proc.wait(10)
-        wait_until(lambda: not any(_alive(p) for p in pids), timeout_s=10.0,
+        wait_until(lambda: not any(is_running(w) for w in workers), timeout_s=10.0,
                    what="the workers of a killed parent to exit")
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait(10)
         proc.stdout.close()
-        for pid in pids:  # the workers this test started, should they have outlived it
-            if _alive(pid):
-                os.kill(pid, signal.SIGKILL)
+        for worker in workers:  # the workers this test started, should they have outlived it
+            send(worker, signal.SIGKILL)

@@ -18,7 +18,6 @@ import pytest
 from services.common.messages import Control, EgoState, SceneState
 from services.common.wire import PlanMessage
 from services.eval.closed_loop import run_episode
-from services.planner import realtime as rt
 from services.planner.core import FixedTrajectorySet, PlanningCycle, make_proposer
 from services.planner.service import PlannerService
 from services.planner.style_gate import DEFAULT_TTL_S
