@@ -99,3 +99,23 @@ def test_results_pages_show_intervals_and_paired_differences_of_results_without_
     assert "+1.00 [+1.00, +1.00]" in page  # its speed
     assert "Against base weights in `results/eval.json`." in page
     assert "| fts | highway-4-2.0 | conservative | base | 10 |" in page and "+1.00 [+1.00, +1.00]" in page
+
+
+def test_closed_loop_ablation_pairs_each_variant_with_the_first(monkeypatch) -> None:
+    from services.eval import ablation
+    from services.eval import closed_loop
+
+    speeds = {"a": 0.0, "b": 2.0}
+    calls = []
+
+    def fake_evaluate(scenario, planner, seeds, cycle_factory=None):
+        name = "ab"[len(calls)]
+        calls.append(name)
+        return _report(planner, [_episode(s, mean_speed_mps=_episode(s)["mean_speed_mps"] + speeds[name]) for s in seeds])
+
+    monkeypatch.setattr(closed_loop, "evaluate", fake_evaluate)
+    rows = ablation.closed_loop([ablation.Variant.parse("a=fts"), ablation.Variant.parse("b=fts")],
+                                "highway-4-2.0", list(range(1000, 1010)))
+    assert "vs_first" not in rows[0] and "per_episode" not in rows[1]
+    assert rows[1]["vs_first"]["vs"] == "a" and rows[1]["vs_first"]["mean_speed_mps"]["lo"] == pytest.approx(2.0)
+    assert "intervals" in rows[0]

@@ -128,13 +128,18 @@ def closed_loop(variants: list[Variant], scenario: str, seeds: list[int], progre
     from services.eval.closed_loop import evaluate
     from services.planner.core import PlanningCycle
 
-    rows = []
+    from services.eval.report import paired
+
+    rows, first = [], None
     for v in variants:
         proposer = v.proposer()
         cycle = PlanningCycle(proposer, average_candidates=v.planner == "diffusion-avg")
         report = evaluate(scenario, v.planner, seeds, cycle_factory=lambda c=cycle: c)
+        # each variant against the first on the same seeds, before the episodes are dropped
+        first = first or {"per_episode": report["per_episode"]}
+        vs_first = {"vs": rows[0]["variant"], **paired(first, report)} if rows else None
         report.pop("per_episode", None)
-        rows.append({"variant": v.name, **report})
+        rows.append({"variant": v.name, **report, **({"vs_first": vs_first} if vs_first else {})})
         if progress:
             progress(v.name)
     return rows
@@ -178,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from services.common.table import table
-    from services.eval.report import EVAL_COLUMNS
+    from services.eval.report import EVAL_COLUMNS, PAIRED_COLUMNS, interval_rows
 
     try:
         variants = [Variant.parse(v) for v in args.variants]
@@ -206,7 +211,13 @@ def run(args: argparse.Namespace) -> int:
         seeds = list(range(1000, 1000 + args.closed_loop_seeds))
         cl = closed_loop(variants, args.scenario, seeds)
         print(f"closed loop ({args.scenario}, seeds {seeds[0]}-{seeds[-1]})")
-        print(table(cl, (("variant", "variant", "s"),) + tuple(c for c in EVAL_COLUMNS if c[0] not in ("scenario", "planner"))))
+        columns = (("variant", "variant", "s"),) + tuple(c for c in EVAL_COLUMNS if c[0] not in ("scenario", "planner"))
+        print(table(*interval_rows(cl, columns)))  # each figure with its 95 % interval
+        compared = [{"variant": r["variant"], **r["vs_first"]} for r in cl if "vs_first" in r]
+        if compared:
+            print("paired differences on the same seeds (variant − vs), 95 % bootstrap intervals")
+            print(table(*interval_rows(compared, (("variant", "variant", "s"), ("vs", "vs", "s"),
+                                                  ("seeds", "seeds", "d"), *PAIRED_COLUMNS))))
         report["closed_loop"] = cl
     report["seconds"] = time.perf_counter() - t0
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
