@@ -7,6 +7,7 @@ fork after ``zenoh.open``). Each test takes well under a few seconds.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import random
@@ -223,8 +224,12 @@ def test_wildcard_and_three_peer_mesh(endpoint: str) -> None:
         direct = p2.queue(p2.topic_key("planner/control"), Control)
         pub = p1.publisher(p1.topic_key("planner/control"), Control)
         assert wait_until(lambda: pub.matched)
-        time.sleep(0.2)  # both subscribers' declarations propagated
-        pub.put(SAMPLES["Control"])
+
+        def both_reached() -> bool:  # until both subscribers' declarations have reached p1
+            pub.put(SAMPLES["Control"])
+            return len(direct) > 0 and len(everything) > 0
+
+        wait_until(both_reached, 10.0, what="a sample to reach both subscribers", poll_s=0.05)
         assert direct.get(timeout_s=5.0) == SAMPLES["Control"]
         assert everything.get(timeout_s=5.0) == SAMPLES["Control"]
         hub.close()
@@ -390,7 +395,7 @@ def test_fuzz_never_raises_and_counts_everything(pair: tuple[Bus, Bus]) -> None:
 
 
 # ---------------------------------------------------------------------------- queries
-def test_queryable_round_trip(pair: tuple[Bus, Bus]) -> None:
+def test_queryable_round_trip(pair: tuple[Bus, Bus], caplog: pytest.LogCaptureFixture) -> None:
     a, b = pair
     key = a.topic_key("planner/weights")
     state: dict[str, WeightsInForce | None] = {"w": None}
@@ -401,7 +406,8 @@ def test_queryable_round_trip(pair: tuple[Bus, Bus]) -> None:
         return state["w"]
 
     a.queryable(key, handler)
-    time.sleep(0.2)
+    wait_until(lambda: b.query(key, WeightsInForce, timeout_s=2.0) is None and caller_threads, 10.0,
+               what="the queryable's declaration to reach the querier")
     assert b.query(key, WeightsInForce, timeout_s=2.0) is None  # handler has nothing yet
     state["w"] = SAMPLES["WeightsInForce"]
     assert b.query(key, WeightsInForce, timeout_s=2.0) == SAMPLES["WeightsInForce"]
@@ -411,16 +417,24 @@ def test_queryable_round_trip(pair: tuple[Bus, Bus]) -> None:
     assert b.query(key, Control, timeout_s=2.0) is None
     assert b.dropped() == {"<query replies>": {"type": 1}}
     start = time.monotonic()
-    assert b.query(b.key("nobody", "here"), Control, timeout_s=2.0) is None
-    assert time.monotonic() - start < 1.0
+    assert b.query(b.key("nobody", "here"), Control, timeout_s=30.0) is None
+    assert time.monotonic() - start < 15.0  # at once, not at the timeout (a generous bound: load cannot reach it)
+
+    broken_calls: list[str] = []
 
     def broken() -> CameraFrame:
+        broken_calls.append(threading.current_thread().name)
         raise RuntimeError("camera exploded")
 
     cam_key = a.topic_key("sim/camera_latest")
     a.queryable(cam_key, broken)
-    time.sleep(0.2)
-    assert b.query(cam_key, CameraFrame, timeout_s=2.0) is None
+    with caplog.at_level(logging.DEBUG, logger="services.common.bus.session"):
+        wait_until(lambda: b.query(cam_key, CameraFrame, timeout_s=2.0) is None and broken_calls, 10.0,
+                   what="the raising handler to be asked")
+    # None because the handler raised, and said so in an error reply: not because nobody answered
+    replies = [r.getMessage() for r in caplog.records if r.name == "services.common.bus.session"]
+    assert any("error reply" in m and "camera exploded" in m for m in replies), replies
+    assert broken_calls[0] == f"bus-q {cam_key}"
 
 
 # -------------------------------------------------------------------------- liveliness
