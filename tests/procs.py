@@ -122,3 +122,17 @@ def clean_up(proc: subprocess.Popen | None, run_dir: Path | None = None) -> None
         for name, process in started(run_dir).items():
             if name != "launcher" and is_running(process):
                 send(process, signal.SIGKILL)
+
+
+def monitor_bus(proc: subprocess.Popen, run_dir: Path, timeout_s: float = 60.0):
+    """A read-only session on the authenticated bus of the launcher ``proc``: the run's monitor
+    identity (``<run_dir>/bus/monitor.json5``, written before any service starts)."""
+    from services.common import bus as busmod
+
+    config = Path(run_dir) / "bus" / "monitor.json5"
+    deadline = time.monotonic() + timeout_s
+    while not config.is_file():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"no {config} (launcher exit code {proc.poll()})")
+        time.sleep(0.05)
+    return busmod.open_session(str(config))

@@ -25,7 +25,44 @@ def test_compose_services_images_and_pins():
     assert gpu["capabilities"] == ["gpu"]
     for name in ("planner", "style", "viz", "sim"):
         assert services[name]["image"] == "comdrive:0.1.0"
-        assert services[name]["environment"]["ZENOH_CONFIG"] == "/app/deploy/zenoh-client.json5"
+        assert services[name]["environment"]["ZENOH_CONFIG"] == "/app/deploy/zenoh-client-tls.json5"
+
+
+def test_compose_runs_the_tls_router_with_access_rules_and_nothing_as_root():
+    """The shipped deployment is the secure one: zenohd with deploy/zenoh-router-tls.json5 and not
+    published on the host, every ComDrive container a non-root user with its own certificate."""
+    services = compose()["services"]
+    router = services["zenohd"]
+    assert "./zenoh-router-tls.json5:/etc/zenoh/router.json5:ro" in router["volumes"]
+    assert "ports" not in router and not any(svc.get("ports") for svc in services.values())
+    for name in ("zenohd", "planner", "style", "viz", "sim"):
+        user = str(services[name].get("user", "0"))
+        assert user.split(":")[0] not in ("0", "root"), name
+    for name in ("planner", "style", "viz", "sim"):
+        assert f"./tls/{name}.pem:/etc/comdrive/tls/service.pem:ro" in services[name]["volumes"]
+        assert f"./tls/{name}-key.pem:/etc/comdrive/tls/service-key.pem:ro" in services[name]["volumes"]
+    dockerfile = (DEPLOY / "Dockerfile").read_text().splitlines()
+    assert [line for line in dockerfile if line.startswith("USER ")] == ["USER 10001:10001"]
+
+
+def test_router_access_rules_are_the_codes_each_service_its_own_keys_of_its_own_vehicle():
+    """deploy/zenoh-router-tls.json5 holds exactly what services.common.bus.trust makes for the
+    vehicle "ego" (the run's peers enforce the same rules)."""
+    import json
+
+    import zenoh
+
+    from services.common.bus import trust
+
+    router = zenoh.Config.from_file(str(DEPLOY / "zenoh-router-tls.json5"))
+    acl = json.loads(router.get_json("access_control"))
+    expected = trust.access_control("ego", ("planner", "style", "sim", "viz", "monitor"))
+    def given(items: list[dict]) -> list[dict]:  # zenoh fills in the fields a file leaves out
+        return [{k: v for k, v in item.items() if v is not None} for item in items]
+
+    assert (acl["enabled"], acl["default_permission"]) == (True, "deny")
+    for part in ("rules", "subjects", "policies"):
+        assert given(acl[part]) == given(expected[part]), part
 
 
 def test_compose_commands_parse_with_the_real_cli_and_point_at_the_router():
@@ -35,7 +72,7 @@ def test_compose_commands_parse_with_the_real_cli_and_point_at_the_router():
         command = compose()["services"][name]["command"]
         assert command[0] == name
         args = parser.parse_args(command)  # raises SystemExit on an unknown option
-        assert args.zenoh_connect == [f"tcp/zenohd:{router_port}"]
+        assert args.zenoh_connect == [f"tls/zenohd:{router_port}"]
     style = parser.parse_args(compose()["services"]["style"]["command"])
     assert style.backend.startswith("ollama://ollama:11434/")
     sim = parser.parse_args(compose()["services"]["sim"]["command"])
@@ -50,8 +87,7 @@ def test_zenoh_configs_agree():
     assert '"client"' in client.get_json("mode")
     peer = BusConfig.resolve(str(DEPLOY / "zenoh-peer.json5")).to_zenoh()
     assert "127.0.0.1" in peer.get_json("listen/endpoints")
-    ports = compose()["services"]["zenohd"]["ports"]
-    assert ports == ["127.0.0.1:7447:7447"]  # published on loopback only by default
+    assert "ports" not in compose()["services"]["zenohd"]  # reached only inside the compose network
 
 
 def test_stack_file_is_valid_and_sim_comes_last():

@@ -27,7 +27,7 @@ from services.common.wire import EpisodeSummary, PlanMessage, StyleDecision, Sty
 from services.sim.service import FALLBACK_DECEL_MPS2
 from tests.conftest import free_endpoint, wait_until
 from tests.procs import (
-    clean_up, is_running, kill_group, send, services_left, spawn, stop, wait_for_services,
+    clean_up, is_running, kill_group, monitor_bus, send, services_left, spawn, stop, wait_for_services,
 )
 
 pytestmark = pytest.mark.slow
@@ -335,11 +335,12 @@ def test_up_keeps_driving_when_the_style_service_is_killed(tmp_path):
     )
     endpoint = free_endpoint()
     run_dir = tmp_path / "run"
-    bus = busmod.open_session(connect=[endpoint])
-    tap = Tap(bus)
     proc = up_popen(up_argv(endpoint, run_dir, "--stack", str(stack), "--duration", "16"),
                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    bus = None
     try:
+        bus = monitor_bus(proc, run_dir)  # the run's bus is authenticated: its read-only identity
+        tap = Tap(bus)
         services = wait_for_services(proc, run_dir, {"planner", "style", "sim"})
 
         def style_in_force() -> bool:
@@ -351,7 +352,8 @@ def test_up_keeps_driving_when_the_style_service_is_killed(tmp_path):
         out, err = proc.communicate(timeout=240)
     finally:
         clean_up(proc, run_dir)
-        bus.close()
+        if bus is not None:
+            bus.close()
     assert proc.returncode == 0, err[-3000:]
     report = json.loads((run_dir / "summary.json").read_text())
     lost = report["services_lost"]
@@ -375,11 +377,12 @@ def test_up_keeps_every_finished_episode_when_the_sim_is_killed(tmp_path):
     partial summary holds the first episode in full."""
     endpoint = free_endpoint()
     run_dir = tmp_path / "run"
-    bus = busmod.open_session(connect=[endpoint])
-    tap = Tap(bus)
     proc = up_popen(up_argv(endpoint, run_dir, "--no-viz", "--no-style", "--episodes", "2", "--duration", "4"),
                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    bus = None
     try:
+        bus = monitor_bus(proc, run_dir)  # the run's bus is authenticated: its read-only identity
+        tap = Tap(bus)
         services = wait_for_services(proc, run_dir, {"planner", "sim"})
         wait_until(lambda: tap.episodes and tap.latest is not None and tap.latest.seed != tap.episodes[0].seed
                    or proc.poll() is not None, 180, "the second episode")
@@ -387,7 +390,8 @@ def test_up_keeps_every_finished_episode_when_the_sim_is_killed(tmp_path):
         _, err = proc.communicate(timeout=120)
     finally:
         clean_up(proc, run_dir)
-        bus.close()
+        if bus is not None:
+            bus.close()
     assert proc.returncode == 1, err[-2000:]
     assert "service 'sim' exited with code -9" in err
     report = json.loads((run_dir / "summary.json").read_text())

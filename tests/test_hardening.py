@@ -682,13 +682,13 @@ def test_tls_configs_parse_and_say_what_the_readme_says() -> None:
     for policy in acl["policies"]:
         for subject in policy["subjects"]:
             granted[subject] |= set(policy["rules"])
-    publish = {"planner-publish": "planner", "style-publish": "style", "sim-publish": "sim"}
-    for rule_id, service in publish.items():
-        assert rules[rule_id]["key_exprs"] == [f"{keyexprs.ROOT}/*/{service}/**"]
+    publish = {"ego/planner-publish": "planner", "ego/style-publish": "style", "ego/sim-publish": "sim"}
+    for rule_id, service in publish.items():  # each service its own keys of its own vehicle
+        assert all(k.startswith(f"{keyexprs.ROOT}/ego/{service}/") for k in rules[rule_id]["key_exprs"])
         assert "put" in rules[rule_id]["messages"] and rules[rule_id]["flows"] == ["ingress"]
-        assert [s for s, got in granted.items() if rule_id in got] == [service]
-    assert subjects["planner"]["cert_common_names"] == ["comdrive-planner"]
-    assert not any(r in granted["viz"] for r in publish)  # the viewer publishes nothing
+        assert [s for s, got in granted.items() if rule_id in got] == [f"ego/{service}"]
+    assert subjects["ego/planner"]["cert_common_names"] == ["comdrive-planner.ego"]
+    assert not any(r in granted["ego/viz"] for r in publish)  # the viewer publishes nothing
 
 
 def _openssl(args: list[str], cwd: Path) -> None:
@@ -718,8 +718,9 @@ def make_certificates(directory: Path) -> None:
     issue("router", "zenohd", "ca", "subjectAltName=DNS:localhost,IP:127.0.0.1\n"
                                     "extendedKeyUsage=serverAuth\n")
     for name in ("planner", "style", "sim", "viz"):
-        issue(name, f"comdrive-{name}", "ca", "extendedKeyUsage=clientAuth\n")
-    issue("rogue", "comdrive-planner", "rogue-ca", "extendedKeyUsage=clientAuth\n")
+        issue(name, f"comdrive-{name}.ego", "ca", "extendedKeyUsage=clientAuth\n")
+    issue("other-car", "comdrive-planner.car2", "ca", "extendedKeyUsage=clientAuth\n")
+    issue("rogue", "comdrive-planner.ego", "rogue-ca", "extendedKeyUsage=clientAuth\n")
 
 
 #: A client without TLS, pointed at the TLS router's port.
@@ -771,6 +772,7 @@ def tls_mesh(tmp_path: Path) -> Iterator[Callable[[str], busmod.Bus]]:
 @pytest.mark.slow  # TLS: openssl certificates and a router mesh
 def test_tls_router_enforces_who_publishes_what(tls_mesh: Callable[[str], busmod.Bus]) -> None:
     planner, style, sim, viz = (tls_mesh(n) for n in ("planner", "style", "sim", "viz"))
+    other_car = tls_mesh("other-car")  # the planner of another vehicle, certified by the same CA
     controls = sim.queue(sim.topic_key("planner/control"), Control)
     updates = planner.queue(planner.topic_key("style/weights"), WeightUpdate)
     stray = sim.queue(sim.key("viz", "anything"), Control)
@@ -786,6 +788,7 @@ def test_tls_router_enforces_who_publishes_what(tls_mesh: Callable[[str], busmod
     planner.publisher(planner.topic_key("planner/control"), Control).put(control)
     style.publisher(style.topic_key("planner/control"), Control).put(forged)  # denied
     style.put_raw(style.topic_key("planner/control"), *busmod.encode(forged))  # denied
+    other_car.publisher(other_car.topic_key("planner/control"), Control).put(forged)  # denied: not its vehicle
     style.publisher(style.topic_key("style/weights"), WeightUpdate).put(update)
     sim.publisher(sim.topic_key("style/weights"), WeightUpdate).put(
         msgspec.structs.replace(update, seq=666))  # denied

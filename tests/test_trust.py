@@ -29,6 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _rules_for(acl: dict, role: str, message: str, flow: str = "ingress") -> list[str]:
+    role = role if "/" in role else f"car7/{role}"
     rules = {r["id"]: r for r in acl["rules"]}
     keys: list[str] = []
     for policy in acl["policies"]:
@@ -44,7 +45,7 @@ def test_each_role_may_publish_only_its_own_keys_of_its_own_vehicle() -> None:
     acl = trust.access_control("car7")
     assert acl["enabled"] and acl["default_permission"] == "deny"
     subjects = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
-    assert subjects["planner"] == ["comdrive-planner.car7"]
+    assert subjects["car7/planner"] == ["comdrive-planner.car7"]
     assert _rules_for(acl, "sim", "put") == [
         "comdrive/@v1/car7/sim/scene", "comdrive/@v1/car7/sim/camera", "comdrive/@v1/car7/sim/episode",
         "comdrive/@v1/car7/sim/camera_latest"]
@@ -57,6 +58,10 @@ def test_each_role_may_publish_only_its_own_keys_of_its_own_vehicle() -> None:
     assert _rules_for(acl, "style", "liveliness_token") == ["comdrive/@v1/car7/alive/style"]
     assert _rules_for(acl, "viz", "declare_subscriber") == ["comdrive/@v1/car7/**"]
     assert not any("*" in k for r in acl["rules"] for k in r["key_exprs"] if not k.endswith("/**"))
+    both = trust.access_control(["car7", "car8"])  # a router for two vehicles: each its own keys
+    assert _rules_for(both, "car8/planner", "put") == [
+        "comdrive/@v1/car8/planner/control", "comdrive/@v1/car8/planner/plan", "comdrive/@v1/car8/planner/weights"]
+    assert _rules_for(both, "car8/planner", "declare_subscriber") == ["comdrive/@v1/car8/**"]
 
 
 def test_identities_are_private_and_the_ca_key_is_never_written(tmp_path: Path) -> None:

@@ -59,37 +59,46 @@ def _topic_key(topic: str, vehicle: str) -> str:
     return keyexprs.key(vehicle, service, name)
 
 
-def access_control(vehicle: str, roles: Iterable[str] = tuple(PUBLISHES),
+def access_control(vehicles: str | Iterable[str], roles: Iterable[str] = tuple(PUBLISHES),
                    extra_keys: dict[str, Iterable[str]] | None = None) -> dict:
-    """zenoh's ``access_control`` section for one vehicle: deny by default; each role reads
-    the vehicle's keys and publishes, answers and declares liveliness only under its own
-    (:data:`PUBLISHES`, plus ``extra_keys[role]``: full keys, for benchmarks)."""
+    """zenoh's ``access_control`` section: deny by default; each role of each vehicle (subject
+    ``<vehicle>/<role>``, certificate CN :func:`common_name`) reads that vehicle's keys and
+    publishes, answers and declares liveliness only under its own keys of that vehicle
+    (:data:`PUBLISHES`, plus ``extra_keys[role]``: full keys, for benchmarks). The same section
+    serves a run's peers and a deployment's router (deploy/zenoh-router-tls.json5)."""
+    vehicles = [vehicles] if isinstance(vehicles, str) else list(vehicles)
     roles = list(roles)
     extra_keys = extra_keys or {}
-    prefix = f"comdrive/@v1/{vehicle}/**"
-    rules: list[dict] = [
-        {"id": "read", "messages": _READ, "flows": ["ingress"], "permission": "allow",
-         "key_exprs": [prefix]},
-        # deliver to every role what it subscribed to or asked for (publications were
-        # checked on ingress at the receiving session)
-        {"id": "deliver", "messages": _EVERY_KIND, "flows": ["egress"], "permission": "allow",
-         "key_exprs": [prefix]},
-    ]
-    policies: list[dict] = [{"id": "everyone-reads", "rules": ["read", "deliver"], "subjects": roles}]
-    for role in roles:
-        own: list[str] = []
-        keys = [_topic_key(t, vehicle) for t in PUBLISHES.get(role, ())] + list(extra_keys.get(role, ()))
-        if keys:
-            rules.append({"id": f"{role}-publish", "messages": ["put", "declare_queryable", "reply"],
-                          "flows": ["ingress"], "permission": "allow", "key_exprs": keys})
-            own.append(f"{role}-publish")
-        if role in ALIVE:
-            rules.append({"id": f"{role}-alive", "messages": ["liveliness_token"], "flows": ["ingress"],
-                          "permission": "allow", "key_exprs": [keyexprs.alive_key(vehicle, role)]})
-            own.append(f"{role}-alive")
-        if own:
-            policies.append({"id": role, "rules": own, "subjects": [role]})
-    subjects = [{"id": role, "cert_common_names": [common_name(role, vehicle)]} for role in roles]
+    rules: list[dict] = []
+    subjects: list[dict] = []
+    policies: list[dict] = []
+    for vehicle in vehicles:
+        prefix = f"comdrive/@v1/{vehicle}/**"
+        ids = {role: f"{vehicle}/{role}" for role in roles}
+        rules += [
+            {"id": f"{vehicle}/read", "messages": _READ, "flows": ["ingress"], "permission": "allow",
+             "key_exprs": [prefix]},
+            # deliver what each one subscribed to or asked for (publications were checked on
+            # ingress where they entered)
+            {"id": f"{vehicle}/deliver", "messages": _EVERY_KIND, "flows": ["egress"], "permission": "allow",
+             "key_exprs": [prefix]},
+        ]
+        policies.append({"id": f"{vehicle}/everyone-reads", "rules": [f"{vehicle}/read", f"{vehicle}/deliver"],
+                         "subjects": list(ids.values())})
+        for role in roles:
+            own: list[str] = []
+            keys = [_topic_key(t, vehicle) for t in PUBLISHES.get(role, ())] + list(extra_keys.get(role, ()))
+            if keys:
+                rules.append({"id": f"{ids[role]}-publish", "messages": ["put", "declare_queryable", "reply"],
+                              "flows": ["ingress"], "permission": "allow", "key_exprs": keys})
+                own.append(f"{ids[role]}-publish")
+            if role in ALIVE:
+                rules.append({"id": f"{ids[role]}-alive", "messages": ["liveliness_token"], "flows": ["ingress"],
+                              "permission": "allow", "key_exprs": [keyexprs.alive_key(vehicle, role)]})
+                own.append(f"{ids[role]}-alive")
+            if own:
+                policies.append({"id": ids[role], "rules": own, "subjects": [ids[role]]})
+            subjects.append({"id": ids[role], "cert_common_names": [common_name(role, vehicle)]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": subjects, "policies": policies}
 
