@@ -28,7 +28,7 @@ from services.style.backends import (
     make_backend,
     redact_url,
 )
-from tests.conftest import free_port
+from tests.conftest import free_port, wait_until
 
 VALID_TEXT = json.dumps(
     {
@@ -512,7 +512,14 @@ def test_mock_latency_and_real_hang(tiny_jpeg: bytes) -> None:
         make_backend("mock://?latency_s=6").ask(tiny_jpeg, MESSAGES, {}, timeout_s=0.1)
     with pytest.raises(BackendError) as info:
         make_backend("mock://?hang=1").ask(tiny_jpeg, MESSAGES, {}, timeout_s=0.1)
-    assert info.value.code == "timeout" and 0.2 <= time.perf_counter() - t0 < 2.0
+    assert info.value.code == "timeout" and time.perf_counter() - t0 >= 0.2  # each slept its timeout
+    # what is slept, counted: the timeout, never the latency beyond it (no wall-clock bound)
+    slept: list[float] = []
+    for backend in (MockBackend(latency_s=6.0, sleep=slept.append), MockBackend(hang=1.0, sleep=slept.append)):
+        with pytest.raises(BackendError) as info:
+            backend.ask(tiny_jpeg, MESSAGES, {}, timeout_s=0.1)
+        assert info.value.code == "timeout"
+    assert slept == [0.1, 0.1]
 
 
 def test_mock_bad_image_is_a_backend_error() -> None:
@@ -591,16 +598,25 @@ class RawServer:
 
 
 def _trickle(data: bytes, every_s: float):
+    """A ``serve`` that sends ``data`` a byte every ``every_s``, then a space every ``every_s``
+    for ever; ``serve.sent`` gets the number of bytes of ``data`` sent when it stopped."""
     def serve(conn: socket.socket, stop: threading.Event) -> None:
-        for i in range(len(data)):
-            if stop.is_set():
-                return
-            conn.sendall(data[i : i + 1])
-            time.sleep(every_s)
-        while not stop.is_set():  # then keep the connection open, silently
-            conn.sendall(b" ")
-            time.sleep(every_s)
+        i = 0
+        try:
+            for i in range(len(data)):
+                if stop.is_set():
+                    return
+                conn.sendall(data[i : i + 1])
+                time.sleep(every_s)
+            i = len(data)
+            while not stop.is_set():  # then keep the connection open, silently
+                conn.sendall(b" ")
+                time.sleep(every_s)
+        finally:
+            serve.sent.append(i)
 
+    serve.sent = []
+    serve.size = len(data)
     return serve
 
 
@@ -628,7 +644,10 @@ def test_a_trickling_server_meets_one_total_deadline(serve, tiny_jpeg: bytes) ->
         backend.close()
         server.close()
     assert info.value.code == "timeout"
-    assert 0.9 <= elapsed <= 1.6, elapsed
+    assert elapsed >= 0.9, elapsed  # not before its deadline
+    # cut off while the server was still sending the response (a per-read timeout never fires on
+    # a trickle: the headers would arrive whole, ~10 s later, and the body never ends)
+    assert wait_until(lambda: serve.sent, 5.0) and serve.sent[0] < serve.size, serve.sent
 
 
 def test_a_response_body_has_a_byte_cap(tiny_jpeg: bytes) -> None:
@@ -655,7 +674,10 @@ def test_an_abandoned_request_is_cut_off_and_its_connection_closed(tiny_jpeg: by
     """The style stream abandons a request past its timeout and calls ``abort``: the blocked
     request ends at once (as a timeout) and the server sees its connection closed."""
 
+    asked = threading.Event()
+
     def silent(conn: socket.socket, stop: threading.Event) -> None:
+        asked.set()  # the request has arrived whole
         conn.settimeout(0.05)
         while not stop.is_set():
             try:
@@ -677,17 +699,13 @@ def test_an_abandoned_request_is_cut_off_and_its_connection_closed(tiny_jpeg: by
     worker = threading.Thread(target=ask, daemon=True)
     try:
         worker.start()
-        time.sleep(0.5)
-        t0 = time.monotonic()
+        assert asked.wait(10.0), "the request never reached the server"
         backend.abort()
-        worker.join(5.0)
-        ended_s = time.monotonic() - t0
-        deadline = time.monotonic() + 2.0
-        while not server.closed_by_client and time.monotonic() < deadline:
-            time.sleep(0.02)
+        worker.join(10.0)  # far below the request's own 60 s timeout: the abort ended it
+        wait_until(lambda: server.closed_by_client, 5.0)
     finally:
         backend.close()
         server.close()
-    assert not worker.is_alive() and ended_s < 1.0
+    assert not worker.is_alive()
     assert errors and errors[0].code == "timeout"
     assert server.closed_by_client, "the server never saw the connection closed"

@@ -181,9 +181,12 @@ def test_the_prompt_is_rendered_off_the_callers_loop(scene):
     becomes a 'prompt' rejection, not an exception on the service's loop."""
     from services.style.prompting import PromptBuilder, PromptTemplateError
 
+    release, rendered = threading.Event(), threading.Event()
+
     class SlowTemplates(PromptBuilder):
         def build(self, facts, examples=()):
-            time.sleep(0.5)
+            release.wait(10.0)  # rendering stays blocked until the caller has its tick back
+            rendered.set()
             return super().build(facts, examples)
 
     class BrokenTemplates(PromptBuilder):
@@ -191,9 +194,11 @@ def test_the_prompt_is_rendered_off_the_callers_loop(scene):
             raise PromptTemplateError("question.md.j2", 3, "sandbox violation: too big")
 
     stream = StyleStream(FakeBackend(), "fake://", shots=0, templates=SlowTemplates())
-    t0 = time.monotonic()
-    assert stream.tick(0.0, scene[0], scene[1])
-    assert time.monotonic() - t0 < 0.2
+    try:
+        assert stream.tick(0.0, scene[0], scene[1])
+        assert not rendered.is_set()  # tick() came back while the prompt was still being rendered
+    finally:
+        release.set()
     decision, update = wait_result(stream)
     assert decision.accepted and decision.prompt_hash and decision.question
 

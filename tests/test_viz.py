@@ -173,24 +173,21 @@ def test_rerun_allocator_purges_freed_memory_at_once(module: str) -> None:
 
 # --------------------------------------------------------------------------- recorder
 def test_a_recording_to_a_file_is_written_in_few_bounded_chunks(tmp_path: Path) -> None:
-    """To a file, chunks are cut every BATCH_FLUSH_S at most, so 2 s of logging at ~50 steps/s
-    is one chunk per entity; and a batch holds at most BATCH_FLUSH_ROWS rows of an entity (~1 kB
+    """To a file, chunks are cut every BATCH_FLUSH_S at most, so ~1 s of logging (90 steps, 10 ms
+    apart) is one chunk per entity; and a batch holds at most BATCH_FLUSH_ROWS rows of an entity (~1 kB
     a row while it waits), however fast the steps come: a burst is cut into full chunks. The
     file has no index (rerun 0.41 would keep ~2.2 kB a chunk in memory for it until the end),
     and reads all the same."""
     path = tmp_path / "rec.rrd"
     with Recorder.open(save_path=path) as recorder:
         assert recorder.flush_every_s == rec.BATCH_FLUSH_S >= 10.0
-        t_end = time.monotonic() + 2.0
-        step = 0
-        while time.monotonic() < t_end and step < rec.BATCH_FLUSH_ROWS - 10:
-            scene = make_scene(step % 300, n_agents=8)
+        for step in range(rec.BATCH_FLUSH_ROWS - 10):  # fewer rows than a batch holds: only time could cut
+            scene = make_scene(step, n_agents=8)
             recorder.log_scene(scene)
-            recorder.log_plan(make_plan(step % 300), Pose2D.of_scene(scene))
-            step += 1
-            time.sleep(0.01)
+            recorder.log_plan(make_plan(step), Pose2D.of_scene(scene))
+            time.sleep(0.01)  # spread out: a short flush tick (rerun's default) would cut many chunks
     chunks = collections.Counter(c.entity_path for c in RrdReader(path).stream() if not c.is_static)
-    assert step > 50 and len(chunks) >= 10 and max(chunks.values()) == 1, chunks
+    assert len(chunks) >= 10 and max(chunks.values()) == 1, chunks
     assert segment_files(path) == [path]  # one file: rotation is off by default
     assert not check_for_rrd_footer(path)
     indexed = tmp_path / "indexed.rrd"
