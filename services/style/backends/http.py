@@ -32,6 +32,20 @@ log = logging.getLogger(__name__)
 #: Largest response body read from a VLM server; past it the request fails (``bad_response``).
 #: An answer is a few hundred bytes of JSON inside the server's envelope.
 MAX_RESPONSE_BYTES = 1024 * 1024
+#: Longest model name taken from a server's answer (it goes into every decision); longer is cut.
+MAX_MODEL_CHARS = 128
+
+
+def _loads(text: str):
+    """``json.loads``; deep nesting (``RecursionError`` in the decoder) is invalid JSON too."""
+    try:
+        return json.loads(text)
+    except RecursionError:
+        raise ValueError("JSON nested too deeply") from None
+
+
+def _model_name(payload: dict, default: str) -> str:
+    return _short(str(payload.get("model", default)), MAX_MODEL_CHARS)
 
 
 class _TrackedNetwork(httpcore.NetworkBackend):
@@ -153,10 +167,10 @@ class _HttpBackend:
                 self._reset_pool()
         latency_s = time.perf_counter() - t0
         text = raw.decode("utf-8", errors="replace")
-        if status >= 400:
+        if not 200 <= status < 300:  # a redirect is not followed: its body is not the answer
             detail = text
             try:
-                payload = json.loads(text)
+                payload = _loads(text)
                 if isinstance(payload, dict) and "error" in payload:
                     error = payload["error"]
                     detail = error.get("message", error) if isinstance(error, dict) else error
@@ -164,9 +178,9 @@ class _HttpBackend:
                 pass
             raise BackendError("http", f"HTTP {status} from {url}: {_short(str(detail))}")
         try:
-            payload = json.loads(text)
-        except ValueError:
-            raise BackendError("bad_response", f"{url} answered non-JSON: {_short(text)!r}") from None
+            payload = _loads(text)
+        except ValueError as exc:
+            raise BackendError("bad_response", f"{url} answered non-JSON ({exc}): {_short(text)!r}") from None
         if not isinstance(payload, dict):
             raise BackendError("bad_response", f"{url} answered {type(payload).__name__}, not an object")
         return payload, latency_s
@@ -222,7 +236,7 @@ class OllamaBackend(_HttpBackend):
             latency_s=latency_s,
             prompt_tokens=_int_or_none(payload.get("prompt_eval_count")),
             completion_tokens=_int_or_none(payload.get("eval_count")),
-            model=str(payload.get("model", self.model)),
+            model=_model_name(payload, self.model),
             backend=self.name,
         )
 
@@ -247,7 +261,7 @@ class OpenAIBackend(_HttpBackend):
             return super()._post(path, body, timeout_s)
         except BackendError as exc:  # a server may echo the key back in its error text
             if self._api_key and self._api_key in exc.reason:
-                raise BackendError(exc.code, exc.reason.replace(self._api_key, "[redacted]")) from None
+                raise BackendError(exc.code, self._redact(exc.reason)) from None
             raise
 
     def request_body(self, image_jpeg: bytes, messages: list[dict], schema: dict,
@@ -283,11 +297,14 @@ class OpenAIBackend(_HttpBackend):
         if not isinstance(content, str):
             raise BackendError("bad_response", "choices[0].message.content is not text")
         usage = payload.get("usage") if isinstance(payload.get("usage"), dict) else {}
-        return BackendAnswer(
-            text=content,
+        return BackendAnswer(  # a server may echo the key into an answer too: it goes no further
+            text=self._redact(content),
             latency_s=latency_s,
             prompt_tokens=_int_or_none(usage.get("prompt_tokens")),
             completion_tokens=_int_or_none(usage.get("completion_tokens")),
-            model=str(payload.get("model", self.model)),
+            model=self._redact(_model_name(payload, self.model)),
             backend=self.name,
         )
+
+    def _redact(self, text: str) -> str:
+        return text.replace(self._api_key, "[redacted]") if self._api_key else text
