@@ -201,6 +201,12 @@ SERVICE_COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+#: The commands that run highway-env, in this process or in the processes they start.
+SIM_COMMANDS = ("eval", "collect", "up", "sim", "ablate", "bench")
+REFERENCE_SIM_HELP = ("step the traffic with highway-env's own code instead of the fast step of "
+                      "services/sim/traffic.py (the same episodes, slower; $COMDRIVE_REFERENCE_SIM=1 does the same)")
+
+
 def _add_group(sub, name: str, help_text: str, commands: dict[str, tuple[str, str, str, str]]) -> None:
     """A subcommand with sub-subcommands: {verb: (module, add_fn, run_fn, help)}."""
     import importlib
@@ -274,12 +280,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes")
     add_executor_arguments(p)
     p.set_defaults(func=cmd_collect)
+
+    # every command that steps highway-env takes it, before or after its name
+    parser.add_argument("--reference-sim", action="store_true", help=REFERENCE_SIM_HELP)
+    for name in SIM_COMMANDS:
+        sub.choices[name].add_argument("--reference-sim", action="store_true", default=argparse.SUPPRESS,
+                                       help=REFERENCE_SIM_HELP)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.reference_sim:  # the environment carries it into worker and service processes
+        from services.sim.traffic import REFERENCE_ENV
+
+        os.environ[REFERENCE_ENV] = "1"
     args.argv = list(sys.argv[1:] if argv is None else argv)  # what a result's provenance records
     _setup_logging(args.verbose)
     return args.func(args)

@@ -12,7 +12,7 @@ from pathlib import Path
 from services.common import jsonio, provenance
 from services.common.executors import add_executor_arguments
 
-BENCHES = ("bus", "planner", "style", "all", "soak", "realtime", "style-authority", "set-speed")  # the last four: long, not in "all"
+BENCHES = ("bus", "planner", "style", "all", "soak", "realtime", "style-authority", "set-speed", "sim")  # from "soak" on: long, not in "all"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,13 +33,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--minutes", type=float, default=10.0, help="soak: wall minutes")
     parser.add_argument("--realtime", action="store_true", help="soak: sim in real-time mode")
     parser.add_argument("--planner", default=None, help="soak: override the stack's planner (e.g. diffusion)")
-    parser.add_argument("--scenarios", default="highway-4-2.0,highway-5-2.5",
-                        help="realtime, style-authority: comma-separated scenarios")
+    parser.add_argument("--scenarios", default=None,
+                        help="realtime, style-authority: comma-separated scenarios (default highway-4-2.0,highway-5-2.5); "
+                             "sim: (default all)")
     parser.add_argument("--seeds", type=int, default=None,
                         help="episodes per scenario (realtime: default 3) or per regime (style-authority: "
                              "default 10), seeds from 1000")
     parser.add_argument("--no-viz", action="store_true", help="realtime: leave the viz out")
-    parser.add_argument("--planners", default="diffusion,fts", help="style-authority: comma-separated planners")
+    parser.add_argument("--planners", default=None,
+                        help="style-authority: comma-separated planners (default diffusion,fts); sim: (default expert)")
     parser.add_argument("--regimes", default="base,aggressive,conservative",
                         help="style-authority: base, aggressive, conservative (forced extremes) or backend URLs "
                              "(the style stream on, e.g. mock://,oracle://)")
@@ -51,6 +53,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     result: dict = provenance.record(getattr(args, "argv", None))
+    if args.which != "sim":
+        args.scenarios = args.scenarios or "highway-4-2.0,highway-5-2.5"
+        args.planners = args.planners or "diffusion,fts"
     if args.which in ("bus", "all"):
         from services.bench.bus import print_report, run_bus_bench
 
@@ -103,6 +108,29 @@ def run(args: argparse.Namespace) -> int:
             10 if args.seeds is None else args.seeds, args.workers, 1000 if args.seed_start is None else args.seed_start,
             args.executor, args.ray_address)
         print_sa(result["style_authority"])
+    if args.which == "sim":
+        from tqdm import tqdm
+
+        from services.bench.sim import print_report as print_sim, run_sim_bench
+        from services.sim.scenarios import SCENARIOS, ScenarioError, get_scenario
+
+        scenarios = list(SCENARIOS) if args.scenarios in (None, "all") else args.scenarios.split(",")
+        seeds = 2 if args.seeds is None else args.seeds
+        try:
+            for name in scenarios:
+                get_scenario(name)
+        except ScenarioError as exc:
+            raise SystemExit(f"comdrive bench sim: {exc}") from None
+        if seeds < 1:
+            raise SystemExit("comdrive bench sim: --seeds must be >= 1")
+        planners = ["expert"] if args.planners is None else args.planners.split(",")
+        for planner in planners:
+            if planner not in ("expert", "fts", "diffusion"):
+                raise SystemExit(f"comdrive bench sim: unknown planner {planner!r}; valid: expert, fts, diffusion")
+        with tqdm(total=len(scenarios) * len(planners) * seeds, desc="sim bench", unit="ep") as bar:
+            result.update(run_sim_bench(scenarios, seeds, planners, 1000 if args.seed_start is None else args.seed_start,
+                                        progress=lambda *_: bar.update(1)))
+        print_sim(result)
     if args.which == "set-speed":
         from services.bench.set_speed import print_report as print_ss, run_set_speed_bench
 

@@ -161,11 +161,20 @@ def run_episode(
     style_hook: StyleHook | None = None,
     expert_params: ExpertParams | None = None,
     on_step: Callable[[SceneState], None] | None = None,
+    reference_sim: bool | None = None,
+    on_sim: Callable[[HighwaySim], None] | None = None,
 ) -> EpisodeRecord:
-    """Run one episode with ``planner`` ("expert" lets highway-env's IDM/MOBIL drive)."""
+    """Run one episode with ``planner`` ("expert" lets highway-env's IDM/MOBIL drive).
+
+    ``reference_sim``: step the traffic with highway-env's own code (default:
+    ``$COMDRIVE_REFERENCE_SIM``); ``on_sim`` is called with the sim before its first reset
+    (the sim benchmark times it)."""
     scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
     expert = planner == "expert"
-    sim = HighwaySim(scenario, seed, expert=expert, expert_params=expert_params, render=style_hook is not None)
+    sim = HighwaySim(scenario, seed, expert=expert, expert_params=expert_params, render=style_hook is not None,
+                     reference_sim=reference_sim)
+    if on_sim is not None:
+        on_sim(sim)
     if not expert and cycle is None:
         cycle = PlanningCycle(
             make_proposer(planner), average_candidates=planner == "diffusion-avg"
@@ -275,15 +284,8 @@ def aggregate(scenario: str, planner: str, episodes: list[dict], latencies: list
     }
 
 
+#: The expert's episode of each (scenario, seed) this process has evaluated (:func:`evaluate`).
 _REFERENCES: dict[tuple[str, int], EpisodeRecord] = {}
-
-
-def _reference(scenario: str, seed: int) -> EpisodeRecord:
-    """The expert's episode on ``seed`` (cached: several planners share one reference)."""
-    key = (scenario, seed)
-    if key not in _REFERENCES:
-        _REFERENCES[key] = run_episode(scenario, seed, "expert")
-    return _REFERENCES[key]
 
 
 def evaluate(
@@ -305,7 +307,13 @@ def evaluate(
     called as the episodes finish."""
     if planner not in PLANNERS:
         raise ValueError(f"unknown planner {planner!r}; valid: {', '.join(PLANNERS)}")
-    jobs = [(scenario, planner, seed, style_hook_factory, cycle_factory) for seed in seeds]
+    # the expert's episodes first, each once per process (several planners and regimes share them),
+    # and every planner's job carries its reference instead of playing it again in its worker
+    missing = [seed for seed in seeds if (scenario, seed) not in _REFERENCES]
+    for seed, record in zip(missing, _map(pool, _reference_job, [(scenario, seed) for seed in missing])):
+        _REFERENCES[(scenario, seed)] = record
+    jobs = [(scenario, planner, seed, style_hook_factory, cycle_factory, _REFERENCES[(scenario, seed)])
+            for seed in seeds]
     if pool is None:
         results = []
         for job in jobs:
@@ -335,11 +343,25 @@ def evaluate(
     return report
 
 
+def _map(pool: Executor | None, fn: Callable, jobs: list) -> list:
+    """``fn`` over ``jobs``, in ``pool`` where there is one, results in the jobs' order."""
+    if pool is None:
+        return [fn(job) for job in jobs]
+    futures = [pool.submit(fn, job) for job in jobs]
+    return [future.result() for future in futures]
+
+
+def _reference_job(job: tuple[str, int]) -> EpisodeRecord:
+    """The expert's episode of one (scenario, seed): the comfort reference of every planner."""
+    scenario, seed = job
+    return run_episode(scenario, seed, "expert")
+
+
 def _seed_job(job: tuple) -> tuple[dict, list[float], dict | None]:
     """One seed of :func:`evaluate`: (episode summary, planner latencies in ms, style summary
-    or None). ``job``: (scenario, planner, seed, style_hook_factory, cycle_factory)."""
-    scenario, planner, seed, style_hook_factory, cycle_factory = job
-    reference = _reference(scenario, seed)
+    or None). ``job``: (scenario, planner, seed, style_hook_factory, cycle_factory, the expert's
+    record of that seed)."""
+    scenario, planner, seed, style_hook_factory, cycle_factory, reference = job
     style_summary = None
     if planner == "expert":
         record = reference

@@ -16,11 +16,13 @@ import numpy as np
 from highway_env.envs.highway_env import HighwayEnv
 from highway_env.envs.merge_env import MergeEnv
 from highway_env.envs.roundabout_env import RoundaboutEnv
+from highway_env.road.lane import StraightLane
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.graphics import VehicleGraphics
 
 from services.common.geometry import point_along_polyline
 from services.common.messages import AgentState, Control, EgoState, LaneGeometry, SceneState
+from services.sim import traffic
 from services.sim.scenarios import Scenario, get_scenario
 
 log = logging.getLogger(__name__)
@@ -70,6 +72,14 @@ ENV_CLASSES: dict[str, type] = {
 }
 
 
+def _centreline(lane, s: np.ndarray) -> np.ndarray:
+    """``lane.position(s_i, 0.0)`` for each ``s_i`` (M, 2): a straight lane's in one array operation
+    (the same arithmetic in the same order, so the same floats), any other lane's point by point."""
+    if type(lane) is StraightLane:
+        return lane.start + s[:, None] * lane.direction + 0.0 * lane.direction_lateral
+    return np.array([lane.position(s_i, 0.0) for s_i in s])
+
+
 def _lane_id(index: tuple[str, str, int]) -> str:
     return f"{index[0]}>{index[1]}#{index[2]}"
 
@@ -78,7 +88,9 @@ class HighwaySim:
     """One highway-env episode with our conventions (10 Hz, continuous actions).
 
     ``expert=True`` replaces the ego with highway-env's IDM/MOBIL vehicle; controls passed
-    to :meth:`step` are then ignored.
+    to :meth:`step` are then ignored. The traffic steps with :mod:`services.sim.traffic` (the same
+    results, faster) unless ``reference_sim`` (default: ``$COMDRIVE_REFERENCE_SIM``) asks for
+    highway-env's own code.
     """
 
     def __init__(
@@ -88,7 +100,9 @@ class HighwaySim:
         expert: bool = False,
         expert_params: ExpertParams | None = None,
         render: bool = True,
+        reference_sim: bool | None = None,
     ) -> None:
+        self.reference_sim = traffic.reference_requested() if reference_sim is None else bool(reference_sim)
         self.scenario = get_scenario(scenario) if isinstance(scenario, str) else scenario
         self.seed = int(seed)
         self.expert = expert
@@ -113,6 +127,8 @@ class HighwaySim:
     def reset(self) -> SceneState:
         self.env.reset(seed=self.seed)
         self._skip_observation()
+        if not self.reference_sim:
+            traffic.install(self.unwrapped.road)
         self.step_index = 0
         self.terminated = False
         self.truncated = False
@@ -242,9 +258,7 @@ class HighwaySim:
                     if s_hi - s_lo < 1.0:
                         s_lo, s_hi = 0.0, lane.length
                     n = max(int(math.ceil((s_hi - s_lo) / LANE_STEP_M)), 1)
-                    samples = np.array(
-                        [lane.position(s, 0.0) for s in np.linspace(s_lo, s_hi, n + 1)]
-                    )
+                    samples = _centreline(lane, np.linspace(s_lo, s_hi, n + 1))
                     dist = np.linalg.norm(samples - position, axis=1)
                     if dist.min() > AGENT_RADIUS_M:
                         continue

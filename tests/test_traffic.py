@@ -1,0 +1,153 @@
+"""The fast traffic step (services/sim/traffic.py) against highway-env's own code.
+
+Unit level: every neighbour query on crowded roads with ties, and every collision of vehicles
+packed closer than their size, each against highway-env's :class:`Road` on the same state.
+Episode level: the same vehicle states after every step, expert and FTS, on every scenario; and
+a fast step that misses a neighbour is caught by the same comparison.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from highway_env.road.road import Road
+
+from services.eval.closed_loop import run_episode
+from services.sim import traffic
+from services.sim.adapter import HighwaySim, _centreline
+from services.sim.scenarios import SCENARIOS, get_scenario
+
+
+def _lanes(road: Road) -> list[tuple]:
+    return [(f, t, i) for f, tos in road.network.graph.items() for t, lanes in tos.items() for i in range(len(lanes))]
+
+
+def _crowd(sim: HighwaySim, rng: np.random.Generator) -> None:
+    """Put every vehicle at a random place near the ego, a third of them exactly on another's
+    longitudinal coordinate (ties), with random headings and speeds."""
+    road = sim.unwrapped.road
+    ego = sim.ego_vehicle
+    vehicles = road.vehicles
+    for k, v in enumerate(vehicles):
+        if k and rng.random() < 0.35:
+            other = vehicles[rng.integers(k)]
+            v.position[:] = other.position + np.array([0.0, rng.choice([0.0, 4.0, -4.0])])
+        else:
+            v.position[:] = ego.position + rng.uniform([-60.0, -6.0], [60.0, 16.0])
+        v.heading = float(rng.normal(0.0, 0.2))
+        v.speed = float(rng.uniform(-2.0, 30.0))
+        v.lane_index = road.network.get_closest_lane_index(v.position, v.heading)
+        v.lane = road.network.get_lane(v.lane_index)
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_every_neighbour_query_equals_highway_env(name):
+    rng = np.random.default_rng(7)
+    sim = HighwaySim(name, 1000, render=False, reference_sim=True)
+    try:
+        sim.reset()
+        road = sim.unwrapped.road
+        lanes = _lanes(road)
+        queries = 0
+        for _ in range(6):
+            _crowd(sim, rng)
+            road._comdrive_phase = traffic._ActPhase(road)
+            try:
+                for vehicle in road.vehicles:
+                    for lane_index in [None] + lanes:
+                        want = Road.neighbour_vehicles(road, vehicle, lane_index)
+                        got = traffic._neighbour_vehicles(road, vehicle, lane_index)
+                        assert got[0] is want[0] and got[1] is want[1], (lane_index, vehicle)
+                        queries += 1
+            finally:
+                road._comdrive_phase = None
+        assert queries > 200
+    finally:
+        sim.close()
+
+
+@pytest.mark.parametrize("name", ["highway-5-3.0", "merge", "roundabout"])
+def test_collisions_in_a_packed_crowd_equal_highway_env(name, monkeypatch):
+    monkeypatch.setattr(traffic, "MIN_ENTITIES", 0)  # the fast check on the small roads too
+    rng = np.random.default_rng(11)
+    crashes = 0
+    for trial in range(8):
+        states = []
+        crowd_seed = int(rng.integers(1 << 30))
+        for reference in (True, False):
+            sim = HighwaySim(name, 1000 + trial, render=False, reference_sim=reference)
+            sim.reset()
+            _crowd(sim, np.random.default_rng(crowd_seed))
+            road = sim.unwrapped.road
+            (Road.step if reference else traffic._step)(road, 0.1)
+            states.append([(tuple(v.position), v.crashed, None if v.impact is None else tuple(v.impact))
+                           for v in road.vehicles])
+            sim.close()
+        assert states[0] == states[1]
+        crashes += sum(crashed for _, crashed, _ in states[0])
+    assert crashes > 0, "the crowd should hold some collisions"
+
+
+def _vehicle_states(sim: HighwaySim) -> list[tuple]:
+    return [(tuple(v.position), v.speed, v.heading, v.lane_index, v.crashed) for v in sim.unwrapped.road.vehicles]
+
+
+def _episode_states(scenario, seed: int, planner: str, reference: bool) -> list[list[tuple]]:
+    """Every vehicle's state after every step of one episode."""
+    states, sims = [], []
+    run_episode(scenario, seed, planner, reference_sim=reference, on_sim=sims.append,
+                on_step=lambda scene: states.append(_vehicle_states(sims[0])))
+    return states
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+@pytest.mark.parametrize("planner", ["expert", "fts"])
+def test_episodes_equal_highway_env_step_for_step(name, planner, monkeypatch):
+    monkeypatch.setattr(traffic, "MIN_ENTITIES", 0)  # the fast step on the small roads too
+    scenario = get_scenario(name, duration=5.0)
+    for seed in (1000, 1001):
+        reference = _episode_states(scenario, seed, planner, reference=True)
+        fast = _episode_states(scenario, seed, planner, reference=False)
+        assert len(reference) > 10
+        assert fast == reference, f"{name} {planner} seed {seed}"
+
+
+def test_a_fast_step_that_misses_a_neighbour_is_caught(monkeypatch):
+    """The comparison above can fail: a neighbour search that drops the farthest car on each lane
+    changes the episode."""
+    scenario = get_scenario("highway-4-2.0", duration=3.0)
+    reference = _episode_states(scenario, 1000, "expert", reference=True)
+    on = traffic._ActPhase.on
+
+    def missing_one(self, lane):
+        s_all, on_lane = on(self, lane)
+        return s_all, on_lane[:-1]
+
+    monkeypatch.setattr(traffic._ActPhase, "on", missing_one)
+    assert _episode_states(scenario, 1000, "expert", reference=False) != reference
+
+
+def test_the_environment_variable_selects_highway_envs_code(monkeypatch):
+    monkeypatch.setenv(traffic.REFERENCE_ENV, "1")
+    sim = HighwaySim("highway-4-2.0", 1000, render=False)
+    sim.reset()
+    assert sim.reference_sim and "step" not in vars(sim.unwrapped.road)
+    sim.close()
+    monkeypatch.delenv(traffic.REFERENCE_ENV)
+    sim = HighwaySim("highway-4-2.0", 1000, render=False)
+    sim.reset()
+    assert not sim.reference_sim and "step" in vars(sim.unwrapped.road)
+    sim.close()
+
+
+@pytest.mark.parametrize("name", ["highway-4-2.0", "merge", "roundabout"])
+def test_lane_samples_equal_lane_position(name):
+    sim = HighwaySim(name, 1000, render=False)
+    sim.reset()
+    road = sim.unwrapped.road
+    for index in _lanes(road):
+        lane = road.network.get_lane(index)
+        s = np.linspace(-13.7, lane.length + 3.3, 97)
+        assert np.array_equal(_centreline(lane, s), np.array([lane.position(x, 0.0) for x in s]))
+    sim.close()
