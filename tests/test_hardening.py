@@ -640,10 +640,7 @@ def test_everything_listens_on_loopback_by_default(monkeypatch: pytest.MonkeyPat
     assert endpoint_host(stack.listen) == "127.0.0.1"
     compose = yaml.safe_load((DEPLOY / "compose.yaml").read_text())
     published = {name: svc.get("ports", []) for name, svc in compose["services"].items()}
-    assert published["zenohd"], "zenohd is published"
-    for name, ports in published.items():
-        for port in ports:
-            assert str(port).startswith("127.0.0.1:"), (name, port)  # never on every interface
+    assert not any(published.values()), published  # the router is reached inside compose only
 
 
 # -------------------------------------------------------------------- TLS + access control
