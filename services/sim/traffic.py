@@ -23,6 +23,7 @@ keeps highway-env's code throughout, for comparison.
 from __future__ import annotations
 
 import bisect
+import math
 import os
 import types
 
@@ -86,12 +87,15 @@ class _ActPhase:
             on.append(bool(eligible) and bool(lane.on_lane(entity.position, s_i, lat_i, margin=1)))
         return s_all, on
 
-    def on(self, lane) -> tuple[list[float], list[tuple[float, int]]]:
+    def on(self, lane) -> tuple[list[float], list[tuple[float, int]] | None]:
         """Each entity's longitudinal coordinate on ``lane``, and the (coordinate, index) of those on
-        it (highway-env's ``on_lane`` with a 1 m margin; landmarks never count), sorted."""
+        it (highway-env's ``on_lane`` with a 1 m margin; landmarks never count), sorted; None for
+        the latter where a coordinate is not finite."""
         cached = self._sorted.get(id(lane))
         if cached is None or cached[0] is not lane:
             s_all, on = self._project(lane)
+            if not all(map(math.isfinite, s_all)):  # no order to keep: highway-env's scan decides
+                return s_all, None
             cached = (lane, s_all, sorted((s_i, i) for i, (s_i, o) in enumerate(zip(s_all, on)) if o))
             self._sorted[id(lane)] = cached
         return cached[1], cached[2]
@@ -126,6 +130,8 @@ def _neighbour_vehicles(road: Road, vehicle, lane_index=None):
         s = s_all[me]
     else:
         me, s = None, lane.local_coordinates(vehicle.position)[0]
+    if on is None or not math.isfinite(s):
+        return Road.neighbour_vehicles(road, vehicle, lane_index)
     k = bisect.bisect_left(on, (s, -1))  # the first entry with coordinate >= s
     front = nearest = None
     for s_v, i in on[k:]:
