@@ -16,7 +16,7 @@ from services.planner import fts
 from services.planner import realtime as rt
 from services.planner.core import FixedTrajectorySet, PlanningCycle
 from services.planner.diffusion.demo import demo_scene
-from tests.conftest import free_endpoint, make_scene, straight_lanes, wait_until
+from tests.conftest import LOCKSTEP_DEADLINE_S, free_endpoint, make_scene, straight_lanes, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -172,7 +172,7 @@ def test_realtime_stack_with_diffusion_reports_ages_and_degrades_when_forced(tmp
     proc = subprocess.run(
         [sys.executable, "-m", "services.cli", "up", "--stack", str(stack), "--scenario", "highway-4-2.0",
          "--duration", "6", "--mode", "realtime", "--no-reference", "--zenoh-listen", endpoint,
-         "--run-dir", str(tmp_path), "--summary", str(summary)],
+         "--run-dir", str(tmp_path / "run"), "--summary", str(summary)],
         cwd=REPO, capture_output=True, text=True, timeout=240,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -180,10 +180,61 @@ def test_realtime_stack_with_diffusion_reports_ages_and_degrades_when_forced(tmp
     episode = report["per_episode"][0]
     assert episode["steps"] == 60
     assert set(episode["control_age_ms"]) == {"p50", "p99"} and episode["control_age_ms"]["p50"] > 0
-    assert episode["plan_age_s"]["p99"] >= 0.0
+    # each control follows the plan of an earlier scene, and the one before the first plan is flagged
+    assert 0.1 - 1e-6 <= episode["plan_age_s"]["p50"] <= rt.DEFAULT_MAX_PLAN_AGE_S, episode["plan_age_s"]
+    assert 1 <= episode["stale_plans"] < episode["steps"]
     samplers = report["samplers"]
     assert "ddim-10x8" in samplers and "truncated-2x8" in samplers, samplers
     assert episode["degraded_plans"] > 0
+
+
+@pytest.mark.slow
+def test_realtime_planner_brakes_on_every_stale_plan_while_degraded(tmp_path):
+    """The planner and sim processes in real time, with a budget no cycle meets (the sampler steps
+    down) and a plan age bound below one step (every plan is stale by the next scene): every control
+    after the first plan brakes at the stale profile's deceleration, flagged, the sim counts each
+    one, and the ego slows down accordingly."""
+    from services.common import bus as busmod
+    from services.common.messages import Control, SceneState
+    from services.common.wire import EpisodeSummary, PlanMessage
+    from tests.procs import spawn, stop
+
+    endpoint = free_endpoint()
+    bus = busmod.open_session(listen=endpoint, connect=[])
+    scenes: dict[int, SceneState] = {}
+    controls: dict[int, Control] = {}
+    plans: list[PlanMessage] = []
+    episodes: list[EpisodeSummary] = []
+    bus.subscribe(bus.topic_key("sim/scene"), SceneState, lambda sc: scenes.setdefault(sc.step, sc), maxsize=4096)
+    bus.subscribe(bus.topic_key("planner/control"), Control, lambda c: controls.setdefault(c.step, c), maxsize=4096)
+    bus.subscribe(bus.topic_key("planner/plan"), PlanMessage, plans.append, maxsize=4096)
+    bus.subscribe(bus.topic_key("sim/episode"), EpisodeSummary, episodes.append)
+    planner = spawn("planner", endpoint, "--planner", "diffusion", "--mode", "realtime", "--cycle-budget-ms", "0.5",
+                    "--max-plan-age-s", "0.05", log_path=tmp_path / "planner.log")
+    sim = None
+    try:
+        assert not bus.wait_alive(["planner"], 120), (tmp_path / "planner.log").read_text()
+        sim = spawn("sim", endpoint, "--mode", "realtime", "--scenario", "highway-4-2.0", "--seed", "1000",
+                    "--duration", "5", "--camera-hz", "0", log_path=tmp_path / "sim.log")
+        assert wait_until(lambda: episodes, 240, poll_s=0.1), (tmp_path / "sim.log").read_text()[-2000:]
+    finally:
+        if sim is not None:
+            stop(sim)
+        stop(planner)
+        bus.close()
+    episode = episodes[0]
+    assert any(p.degraded and p.sampler.startswith("truncated") for p in plans), {p.sampler for p in plans}
+    assert all(c.stale_plan for c in controls.values())  # before the first plan too (no plan yet)
+    assert episode.stale_plans == episode.steps - episode.deadline_misses  # the sim counted every one
+    braking = {k: c for k, c in controls.items() if c.plan_age_s > 0.0}  # a plan held, at least a step old
+    assert len(braking) >= 30, sorted(controls)
+    for k, control in braking.items():
+        assert control.plan_age_s >= 0.1 - 1e-6, (k, control)
+        if scenes[k].ego.speed_mps > 0.5:  # (at a standstill the command only stops the car)
+            assert control.accel_mps2 == pytest.approx(STALE_DECEL_MPS2, abs=0.05), (k, control)
+    start, end = scenes[min(braking) + 1], scenes[max(scenes)]
+    drop_mps = start.ego.speed_mps - end.ego.speed_mps
+    assert drop_mps >= min(0.75 * -STALE_DECEL_MPS2 * (end.sim_time_s - start.sim_time_s), start.ego.speed_mps - 1.0)
 
 
 @pytest.mark.slow
@@ -210,7 +261,8 @@ def test_lockstep_stack_with_diffusion_still_reproduces_the_in_process_run(tmp_p
     try:
         assert not bus.wait_alive(["planner"], 120), (tmp_path / "planner.log").read_text()
         sim = spawn("sim", endpoint, "--scenario", "highway-5-2.5", "--seed", str(seed), "--duration",
-                    str(duration), "--camera-hz", "0", "--deadline-s", "5", log_path=tmp_path / "sim.log")
+                    str(duration), "--camera-hz", "0", "--deadline-s", str(LOCKSTEP_DEADLINE_S),
+                    log_path=tmp_path / "sim.log")
         assert wait_until(lambda: episodes, 240, poll_s=0.1), (tmp_path / "sim.log").read_text()[-2000:]
         assert episodes[0].deadline_misses == 0
         assert episodes[0].plan_age_s == [0.0] * episodes[0].steps and episodes[0].stale_plans == 0

@@ -17,7 +17,7 @@ from services.common.messages import SceneState
 from services.common.wire import EpisodeSummary, WeightsInForce, WeightUpdate
 from services.eval.closed_loop import run_episode
 from services.sim.scenarios import get_scenario
-from tests.conftest import free_endpoint, wait_until
+from tests.conftest import LOCKSTEP_DEADLINE_S, free_endpoint, wait_until
 from tests.procs import clean_up, kill_group, send, services_left, spawn, stop, wait_for_services
 
 pytestmark = pytest.mark.slow
@@ -47,8 +47,8 @@ def test_lockstep_stack_reproduces_the_in_process_run(tmp_path):
         for payload in (b"\x00junk", b"\xc1", b""):
             bus.put_raw(bus.topic_key("sim/scene"), payload, busmod.encoding_tag(SceneState))
             bus.put_raw(bus.topic_key("style/weights"), payload, busmod.encoding_tag(WeightUpdate))
-        sim = spawn("sim", endpoint, "--scenario", "highway-4-2.0", "--seed", "1003",
-                    "--duration", str(duration), "--camera-hz", "0", log_path=tmp_path / "sim.log")
+        sim = spawn("sim", endpoint, "--scenario", "highway-4-2.0", "--seed", "1003", "--duration", str(duration),
+                    "--camera-hz", "0", "--deadline-s", str(LOCKSTEP_DEADLINE_S), log_path=tmp_path / "sim.log")
         assert wait_until(lambda: episodes, 120, poll_s=0.1), (tmp_path / "sim.log").read_text()[-2000:]
         weights = bus.query(bus.topic_key("planner/weights"), WeightsInForce, timeout_s=5.0)
         assert weights is not None and weights.seq == -1  # no style: base weights
