@@ -23,7 +23,7 @@ from services.common.messages import Control, SceneState
 from services.common.wire import Adjustment, StyleDecision, WeightUpdate
 from services.planner.style_gate import MAX_SEQ_STEP, StyleGate
 from tests.conftest import free_port, wait_until
-from tests.procs import clean_up
+from tests.procs import clean_up, started
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -200,6 +200,9 @@ def test_a_peer_without_credentials_cannot_steer_a_running_stack(tmp_path: Path)
         controls = insider.publisher(insider.topic_key("planner/control"), Control)
         seen = wait_until(lambda: scenes.peek() is not None or proc.poll() is not None, 120)
         assert seen and proc.poll() is None, "the episode ended before the attack"
+        style_pid = started(run_dir)["style"][0]
+        cmdline = Path(f"/proc/{style_pid}/cmdline").read_bytes().split(b"\0")
+        assert b"--zenoh-config" in cmdline and not any(b"mock://" in a for a in cmdline), cmdline
         insider.publisher(insider.topic_key("style/weights"), WeightUpdate).put(_update(2**62, "aggressive"))
         forged = 0
         while proc.poll() is None:
@@ -225,3 +228,25 @@ def test_a_peer_without_credentials_cannot_steer_a_running_stack(tmp_path: Path)
     assert attacked["refused"]["sim"].get("control_ahead", 0) == 0  # the forged controls never reached it
     assert attacked["tampered"] and attacked["tamper_evidence"] == {"planner seq_jump": 1}
     assert attacked["success_rate"] == 0.0 and "TAMPERED" in out
+
+
+def test_the_backend_url_goes_to_the_style_through_its_environment() -> None:
+    from services.launch.up import _secrets_to_env
+    from services.style.service import ENV_BACKEND
+
+    url = "openai+https://vlm.internal:8443/v1?model=m&api_key_env=VLM_KEY"
+    args, env = _secrets_to_env("style", ["--backend", url, "--cpus", "others"])
+    assert args == ["--cpus", "others"] and env == {ENV_BACKEND: url}
+    assert _secrets_to_env("planner", ["--planner", "fts"]) == (["--planner", "fts"], {})
+
+
+def test_up_refuses_a_run_dir_that_holds_an_earlier_run(tmp_path: Path) -> None:
+    earlier = tmp_path / "run"
+    earlier.mkdir()
+    (earlier / "summary.json").write_text('{"earlier": true}')
+    proc = subprocess.run([sys.executable, "-m", "services.cli", "up", "--run-dir", str(earlier),
+                           "--duration", "1"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0
+    assert "is not empty" in proc.stderr and "--overwrite" in proc.stderr
+    assert (earlier / "summary.json").read_text() == '{"earlier": true}'
+    assert sorted(p.name for p in earlier.iterdir()) == ["summary.json"]

@@ -78,7 +78,8 @@ def stop_process_group(proc: subprocess.Popen, grace_s: float = GRACE_S, name: s
 class Child:
     """One service process; output goes to ``<run_dir>/<name>.log``."""
 
-    def __init__(self, name: str, argv: list[str], log_path: Path, required: bool) -> None:
+    def __init__(self, name: str, argv: list[str], log_path: Path, required: bool,
+                 env: dict[str, str] | None = None) -> None:
         self.name = name
         self.argv = argv
         self.required = required
@@ -91,7 +92,7 @@ class Child:
             stdin=subprocess.DEVNULL,
             start_new_session=True,  # own process group: signals reach its children too
             # the child stops by itself if this launcher dies without stopping it (SIGKILL)
-            env={**os.environ, busmod.ENV_PARENT_PID: str(os.getpid())},
+            env={**os.environ, **(env or {}), busmod.ENV_PARENT_PID: str(os.getpid())},
         )
         self.start_ticks = process_start_ticks(self.proc.pid)
         self.reported = False

@@ -289,10 +289,10 @@ def run(args: argparse.Namespace) -> int:
         for spec in stack.services:
             if spec.name == "sim":
                 continue
-            argv = _service_argv(spec.name, _service_args(spec.name, list(spec.args), args, recording), endpoint,
-                                 extra_bus + _own_config(configs, spec.name))
+            service_args, env = _secrets_to_env(spec.name, _service_args(spec.name, list(spec.args), args, recording))
+            argv = _service_argv(spec.name, service_args, endpoint, extra_bus + _own_config(configs, spec.name))
             log.info("starting %s: %s", spec.name, " ".join(_shown_argv(argv[3:])))
-            children.append(Child(spec.name, argv, run_dir / f"{spec.name}.log", spec.required))
+            children.append(Child(spec.name, argv, run_dir / f"{spec.name}.log", spec.required, env))
             write_processes(run_dir, children)
         names = [c.name for c in children]
         deadline = time.monotonic() + stack.ready_timeout_s
@@ -546,6 +546,18 @@ def _planner_name(stack: Stack, args: argparse.Namespace) -> str:
     if spec and "--planner" in spec.args:
         return spec.args[spec.args.index("--planner") + 1]
     return "fts"
+
+
+def _secrets_to_env(name: str, args: list[str]) -> tuple[list[str], dict[str, str]]:
+    """The style's backend URL moves from its arguments to its environment
+    (``services.style.service.ENV_BACKEND``): a command line is readable by every local user."""
+    if name != "style" or "--backend" not in args:
+        return args, {}
+    from services.style.service import ENV_BACKEND
+
+    i = args.index("--backend")
+    url = args[i + 1] if i + 1 < len(args) else ""
+    return args[:i] + args[i + 2:], {ENV_BACKEND: url}
 
 
 def _service_args(name: str, base: list[str], args: argparse.Namespace, recording: Path | None) -> list[str]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import threading
 import time
 
@@ -90,9 +91,15 @@ class StyleService:
         return 0
 
 
+#: The backend URL from the environment: how `comdrive up` hands it over, so that it never
+#: shows on a command line (``/proc/<pid>/cmdline`` is readable by every local user).
+ENV_BACKEND = "COMDRIVE_STYLE_BACKEND"
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--backend", default="mock://",
-                        help="mock://[?faults] | ollama://HOST:PORT/MODEL | openai+http://HOST:PORT/v1?model=NAME")
+    parser.add_argument("--backend", default=None,
+                        help="mock://[?faults] | ollama://HOST:PORT/MODEL | openai+http://HOST:PORT/v1?model=NAME "
+                             f"(default: ${ENV_BACKEND}, else mock://)")
     parser.add_argument("--period-s", type=float, default=DEFAULT_PERIOD_S)
     parser.add_argument("--timeout-s", type=float, default=DEFAULT_TIMEOUT_S, help="abandon a request after this")
     parser.add_argument("--shots", type=int, default=DEFAULT_SHOTS, help="few-shot examples per prompt")
@@ -106,6 +113,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cpu.apply_from_args(args, "style")  # before anything starts a thread (deploy/stack.toml)
+    if args.backend is None:
+        args.backend = os.environ.get(ENV_BACKEND) or "mock://"
     try:
         backend = make_backend(args.backend)
         examples = load_default_examples(args.examples)
