@@ -39,6 +39,8 @@ from services.common.wire import (
     MAX_IMAGE_BYTES,
     MAX_IMAGE_SIDE_PX,
     CameraFrame,
+    EpisodeSummary,
+    StyleStatus,
     WeightsInForce,
     WeightUpdate,
     jpeg_size,
@@ -48,7 +50,7 @@ from services.launch.stack import StackError
 from services.sim.scenarios import SCENARIOS, ScenarioError, get_scenario
 from services.style.backends import BackendError, MockBackend, OpenAIBackend, make_backend
 from services.style.prompting import DEFAULT_TEMPLATE_DIR, PromptBuilder, PromptTemplateError
-from tests.conftest import free_port, jpeg_claiming, tiny_jpeg
+from tests.conftest import free_port, jpeg_claiming, tiny_jpeg, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
@@ -774,28 +776,50 @@ def test_tls_router_enforces_who_publishes_what(tls_mesh: Callable[[str], busmod
     updates = planner.queue(planner.topic_key("style/weights"), WeightUpdate)
     stray = sim.queue(sim.key("viz", "anything"), Control)
     alive = viz.watch_alive()
-    planner.queryable(planner.topic_key("planner/weights"),
-                      lambda: WeightsInForce(weights=W.base_weights(), style="", seq=-1))
+    style_marks = sim.queue(sim.topic_key("style/status"), StyleStatus)
+    sim_marks = planner.queue(planner.topic_key("sim/episode"), EpisodeSummary)
+    weights_key = planner.topic_key("planner/weights")
+    planner.queryable(weights_key, lambda: WeightsInForce(weights=W.base_weights(), style="", seq=-1))
     style.queryable(style.key("planner", "weights_forged"),
                     lambda: WeightsInForce(weights=W.base_weights(), style="aggressive", seq=99))
-    time.sleep(0.5)  # declarations reach the router
+    control_pub = planner.publisher(planner.topic_key("planner/control"), Control)
+    forged_control_pub = style.publisher(style.topic_key("planner/control"), Control)
+    update_pub = style.publisher(style.topic_key("style/weights"), WeightUpdate)
+    forged_update_pub = sim.publisher(sim.topic_key("style/weights"), WeightUpdate)
+    # the declarations have reached the router: every ego publisher, allowed or not, sees its
+    # subscriber, and the planner's queryable answers
+    wait_until(lambda: all(p.matched for p in (control_pub, forged_control_pub, update_pub, forged_update_pub)),
+               10.0, what="every publisher to see its subscriber")
+    wait_until(lambda: sim.query(weights_key, WeightsInForce, 1.0) is not None, 10.0, what="the planner's queryable")
     control = Control(step=1, accel_mps2=0.0, steering_rad=0.0)
     forged = Control(step=666, accel_mps2=5.0, steering_rad=0.5)
     update = WeightUpdate(seq=1, sim_time_s=0.0, style="aggressive", adjustments=[], source="style")
-    planner.publisher(planner.topic_key("planner/control"), Control).put(control)
-    style.publisher(style.topic_key("planner/control"), Control).put(forged)  # denied
+    control_pub.put(control)
+    forged_control_pub.put(forged)  # denied
     style.put_raw(style.topic_key("planner/control"), *busmod.encode(forged))  # denied
     other_car.publisher(other_car.topic_key("planner/control"), Control).put(forged)  # denied: not its vehicle
-    style.publisher(style.topic_key("style/weights"), WeightUpdate).put(update)
-    sim.publisher(sim.topic_key("style/weights"), WeightUpdate).put(
-        msgspec.structs.replace(update, seq=666))  # denied
+    update_pub.put(update)
+    forged_update_pub.put(msgspec.structs.replace(update, seq=666))  # denied
     viz.put_raw(viz.key("viz", "anything"), *busmod.encode(forged))  # denied
     for service, bus in (("planner", planner), ("viz", viz)):
         bus.declare_alive(service)
     style.declare_alive("sim")  # a forged liveliness token: denied
     assert controls.get(timeout_s=3.0) == control
     assert updates.get(timeout_s=3.0) == update
-    time.sleep(0.5)
+    # Whatever was let through has arrived once a message sent after it on the same two links has:
+    # the router reads each sender's link in order and writes each receiver's in order. The style
+    # and the sim send an allowed marker to the receiver of their refused puts; the viz, which may
+    # send nothing, makes a query round trip, and then the sim one. (The other car may do nothing
+    # at all: its put went out before all of these.)
+    style.publisher(style.topic_key("style/status"), StyleStatus).put(StyleStatus(
+        sim_time_s=0.0, ticks=0, requests=0, skipped=0, abandoned=0, accepted=0, rejected=0, rejections={},
+        backend="marker"))
+    sim.publisher(sim.topic_key("sim/episode"), EpisodeSummary).put(EpisodeSummary(
+        scenario="marker", seed=0, steps=0, sim_time_s=0.0, crashed=False, offroad=False, deadline_misses=0,
+        reason="marker"))
+    assert viz.query(weights_key, WeightsInForce, 3.0) is not None
+    assert sim.query(weights_key, WeightsInForce, 3.0) is not None
+    assert style_marks.get(timeout_s=3.0) is not None and sim_marks.get(timeout_s=3.0) is not None
     assert controls.drain() == [] and updates.drain() == [] and stray.received == 0
     assert sim.query(sim.topic_key("planner/weights"), WeightsInForce, 2.0).seq == -1
     assert sim.query(sim.key("planner", "weights_forged"), WeightsInForce, 1.0) is None
