@@ -64,12 +64,19 @@ QUESTION_TEMPLATE = "question.md.j2"
 #: iterator handed to a filter or a method (``range(n)|map(...)|join``) is consumed through a
 #: counter that stops it at MAX_PROMPT_CHARS. Time: one render may take at most
 #: MAX_RENDER_S seconds (checked on every line and call of the template's code, so a loop
-#: that builds nothing stops too).
+#: that builds nothing stops too). The filters and string methods that can build more than they
+#: are given (``replace``, ``join``, ``format`` and ``%``, ``indent``, ``wordwrap``,
+#: ``expandtabs``) have their result's size predicted from their operands and are refused before
+#: they run (``str.translate`` is refused outright), so no single call in C builds a huge value.
 MAX_PROMPT_CHARS = 100_000
 MAX_TEMPLATE_INT = 100_000
 MAX_TEMPLATE_EXPONENT = 64
 MAX_RANGE_ITEMS = 100_000
 MAX_RENDER_S = 1.0
+#: Largest integer a template may compute, in bits (10**1233): ``**`` and ``*`` on integers are
+#: refused *before* they run when their result would be larger, so no big-number arithmetic in
+#: C (which the per-line time check cannot interrupt) ever runs long.
+MAX_TEMPLATE_INT_BITS = 4096
 _BIG_FORMAT_WIDTH = re.compile(r"[%{:][^%{}:]{0,8}?\d{6,}")
 
 
@@ -125,7 +132,94 @@ def _violation(reason: str) -> jinja2.exceptions.SecurityError:
 def _check_result(value: Any) -> Any:
     if _too_long(value):
         raise _violation(f"values longer than {MAX_PROMPT_CHARS} are not allowed")
+    if isinstance(value, int) and value.bit_length() > MAX_TEMPLATE_INT_BITS:
+        raise _violation(f"integers above {MAX_TEMPLATE_INT_BITS} bits are not allowed")
     return value
+
+
+def _refuse_if_larger(predicted: int, what: str) -> None:
+    if predicted > MAX_PROMPT_CHARS:
+        raise _violation(f"{what} would build {predicted} characters, more than {MAX_PROMPT_CHARS}: not run")
+
+
+def _arg(args: Sequence[Any], kwargs: dict[str, Any], i: int, name: str, default: Any = None) -> Any:
+    return args[i] if len(args) > i else kwargs.get(name, default)
+
+
+def _predict_replace(s: Any, old: Any, new: Any, count: Any = None) -> None:
+    """``s.replace(old, new[, count])``: its size, from counting ``old`` (no copy is made)."""
+    if not (isinstance(s, str) and isinstance(old, str) and isinstance(new, str)):
+        return
+    n = len(s) + 1 if old == "" else s.count(old)
+    if isinstance(count, int) and count >= 0:
+        n = min(n, count)
+    _refuse_if_larger(len(s) + n * (len(new) - len(old)), "replace")
+
+
+def _predict_join(sep: Any, items: Any) -> Any:
+    """``sep.join(items)``: its size; an iterator is first taken in through the counter."""
+    if isinstance(items, collections.abc.Iterator):
+        items = list(_bounded_iter(items))
+    if isinstance(sep, str) and isinstance(items, (list, tuple, set, frozenset, dict, str)):
+        _refuse_if_larger(_size(items) + len(sep) * max(len(items) - 1, 0), "join")
+    return items
+
+
+def _predict_format(fmt: Any, args: Sequence[Any], kwargs: dict[str, Any], marker: str) -> None:
+    """``fmt.format(...)`` / ``fmt % ...``: each replacement field may hold the largest argument."""
+    if not isinstance(fmt, str):
+        return
+    _check_format(fmt)
+    largest = max((_size(v) if isinstance(v, (str, bytes, list, tuple, set, frozenset, dict)) else 32
+                   for v in (*args, *kwargs.values())), default=0)
+    _refuse_if_larger(len(fmt) + fmt.count(marker) * largest, "format")
+
+
+def _predict_method(method: Any, args: Sequence[Any], kwargs: dict[str, Any]) -> tuple[Any, ...]:
+    """Refuse a string method whose result would be too large, before it runs; the args."""
+    method = getattr(method, "__wrapped__", method)  # jinja2 wraps str.format in a safe formatter
+    owner, name = getattr(method, "__self__", None), getattr(method, "__name__", "")
+    if not isinstance(owner, str):
+        return tuple(args)
+    if name == "replace":
+        _predict_replace(owner, _arg(args, kwargs, 0, "old"), _arg(args, kwargs, 1, "new"), _arg(args, kwargs, 2, "count"))
+    elif name == "join" and args:
+        args = (_predict_join(owner, args[0]), *args[1:])
+    elif name in ("format", "format_map"):
+        values = [*args, *(args[0].values() if name == "format_map" and args and isinstance(args[0], dict) else ())]
+        _predict_format(owner, values, kwargs, "{")
+    elif name == "expandtabs":
+        tabsize = _arg(args, kwargs, 0, "tabsize", 8)
+        if isinstance(tabsize, int):
+            _refuse_if_larger(len(owner) + owner.count("\t") * max(tabsize, 0), "expandtabs")
+    elif name in ("translate", "maketrans"):  # a table may map each character to a long string
+        raise _violation(f"str.{name} is not allowed in a prompt template")
+    return tuple(args)
+
+
+def _predict_filter(fn: Any, args: tuple[Any, ...], kwargs: dict[str, Any]) -> tuple[Any, ...]:
+    """Refuse a filter whose result would be too large, before it runs; the args."""
+    f = jinja2.filters
+    if fn is f.do_replace and len(args) >= 4:  # (eval_ctx, s, old, new[, count])
+        _predict_replace(str(args[1]), args[2], args[3], _arg(args, kwargs, 4, "count"))
+    elif fn is f.do_join and len(args) >= 2:  # (eval_ctx, value, d='', attribute=None)
+        items = _predict_join(str(_arg(args, kwargs, 2, "d", "")), args[1])
+        args = (args[0], items, *args[2:])
+    elif fn is f.do_indent and args:  # (s, width=4, first=False, blank=False)
+        width = _arg(args, kwargs, 1, "width", 4)
+        text = str(args[0])
+        if isinstance(width, str):
+            _refuse_if_larger(len(text) + (text.count("\n") + 1) * len(width), "indent")
+        elif isinstance(width, int):
+            _refuse_if_larger(len(text) + (text.count("\n") + 1) * max(width, 0), "indent")
+    elif fn is f.do_wordwrap and len(args) >= 2:  # (environment, s, width=79, break_long_words, wrapstring)
+        text, width = str(args[1]), _arg(args, kwargs, 2, "width", 79)
+        wrap = _arg(args, kwargs, 4, "wrapstring", None)
+        if isinstance(width, int) and width > 0:
+            _refuse_if_larger(len(text) + (len(text) // width + 1) * len(wrap or "\n"), "wordwrap")
+    elif fn is f.do_format and args:  # (value, *args, **kwargs)
+        _predict_format(args[0], args[1:], kwargs, "%")
+    return args
 
 
 def _check_numbers(args: Sequence[Any], kwargs: dict[str, Any]) -> None:
@@ -178,12 +272,19 @@ class BoundedSandbox(jinja2.sandbox.SandboxedEnvironment):
             if isinstance(n, int) and isinstance(seq, (str, bytes, list, tuple)) and \
                     max(_size(seq), 1) * max(n, 0) > MAX_PROMPT_CHARS:
                 raise _violation(f"repetition longer than {MAX_PROMPT_CHARS} items is not allowed")
+            if isinstance(left, int) and isinstance(right, int) and \
+                    left.bit_length() + right.bit_length() > MAX_TEMPLATE_INT_BITS:
+                raise _violation(f"integers above {MAX_TEMPLATE_INT_BITS} bits are not allowed")
         elif operator == "**":
             if isinstance(right, (int, float)) and abs(right) > MAX_TEMPLATE_EXPONENT and \
                     isinstance(left, (int, float)) and abs(left) > 1:
                 raise _violation(f"exponents above {MAX_TEMPLATE_EXPONENT} are not allowed")
+            if isinstance(left, int) and isinstance(right, int) and right > 0 and \
+                    left.bit_length() * right > MAX_TEMPLATE_INT_BITS:  # before the C loop runs
+                raise _violation(f"integers above {MAX_TEMPLATE_INT_BITS} bits are not allowed")
         elif operator == "%":
-            _check_format(left)
+            _predict_format(left, right if isinstance(right, tuple) else
+                            list(right.values()) if isinstance(right, dict) else [right], {}, "%")
         return _check_result(super().call_binop(context, operator, left, right))
 
     def getattr(self, obj: Any, attribute: str) -> Any:
@@ -193,7 +294,7 @@ class BoundedSandbox(jinja2.sandbox.SandboxedEnvironment):
 
     def call(__self, __context: Any, __obj: Any, *args: Any, **kwargs: Any) -> Any:  # noqa: N805
         _check_numbers(args, kwargs)
-        args = tuple(_bounded_args(args))
+        args = _predict_method(__obj, tuple(_bounded_args(args)), kwargs)
         return _check_result(super().call(__context, __obj, *args, **kwargs))
 
 
@@ -203,7 +304,8 @@ def _bounded_filter(fn: Any) -> Any:
         _check_numbers(args[1:], kwargs)
         if fn is jinja2.filters.do_format and args:
             _check_format(args[0])
-        return _check_result(fn(*_bounded_args(args), **kwargs))
+        args = _predict_filter(fn, tuple(_bounded_args(args)), kwargs)
+        return _check_result(fn(*args, **kwargs))
 
     return wrapper
 
