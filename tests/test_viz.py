@@ -176,8 +176,8 @@ def test_a_recording_to_a_file_is_written_in_few_bounded_chunks(tmp_path: Path) 
     """To a file, chunks are cut every BATCH_FLUSH_S at most, so ~1 s of logging (90 steps, 10 ms
     apart) is one chunk per entity; and a batch holds at most BATCH_FLUSH_ROWS rows of an entity (~1 kB
     a row while it waits), however fast the steps come: a burst is cut into full chunks. The
-    file has no index (rerun 0.41 would keep ~2.2 kB a chunk in memory for it until the end),
-    and reads all the same."""
+    file is written without an index (rerun 0.41 would keep ~2.2 kB a chunk in memory for it
+    until the end) and gets it once closed (``rerun rrd optimize``: ``rerun rrd verify`` passes)."""
     path = tmp_path / "rec.rrd"
     with Recorder.open(save_path=path) as recorder:
         assert recorder.flush_every_s == rec.BATCH_FLUSH_S >= 10.0
@@ -189,7 +189,7 @@ def test_a_recording_to_a_file_is_written_in_few_bounded_chunks(tmp_path: Path) 
     chunks = collections.Counter(c.entity_path for c in RrdReader(path).stream() if not c.is_static)
     assert len(chunks) >= 10 and max(chunks.values()) == 1, chunks
     assert segment_files(path) == [path]  # one file: rotation is off by default
-    assert not check_for_rrd_footer(path)
+    assert check_for_rrd_footer(path)  # added at close
     indexed = tmp_path / "indexed.rrd"
     with Recorder.open(save_path=indexed, index=True) as recorder:  # comdrive viz --index
         recorder.log_scene(make_scene(0))

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import datetime
 import logging
+import os
+import subprocess
 import uuid
 from pathlib import Path
 
@@ -51,9 +53,10 @@ DEFAULT_SEGMENT_MB = 0.0
 #: each of the viz's chunks, 4,944 chunks (~11 MB, the viz's whole growth) in a 10-minute
 #: lockstep soak of 15,000 steps, and more the longer the run (upstream: rerun-io/rerun#12623).
 #: Without it the file is a valid .rrd that rerun reads from start to end, the way a file still
-#: being written is read; ``rerun rrd optimize FILE.rrd > OUT.rrd`` adds the index afterwards.
-#: rerun logs one warning (to stderr) for each file opened so, and its readers call such a file
-#: legacy (``RrdReader.stream()`` reads it, ``store()`` does not).
+#: being written is read, but ``rerun rrd verify`` fails it ("Missing RRD footer") and rerun's
+#: readers call it legacy; so once the file is closed (a run's end, SIGTERM) the viz has rerun's
+#: own ``rrd optimize`` rewrite it with the index (:func:`add_index`), which costs the recording
+#: process no memory.
 WRITE_FOOTER = False
 
 #: Chunk batching of a recording written to a file only: chunks cut at most every
@@ -65,6 +68,38 @@ WRITE_FOOTER = False
 #: drained after a stall) held 215 MB, kept after the flush; capped, the same burst costs 2 MB.
 #: That freed rows also leave the process is the purge delay set in :mod:`services.viz`. With a
 #: live viewer the default batching stays (data shows as it comes).
+#: Seconds a closing viz gives ``rerun rrd optimize`` to end one file with its index, inside the
+#: launcher's grace period before SIGKILL (services.launch.processes.GRACE_S); past it the file
+#: stays valid but without the index.
+INDEX_AT_CLOSE_TIMEOUT_S = 4.0
+
+
+def add_index(path: Path, timeout_s: float = INDEX_AT_CLOSE_TIMEOUT_S) -> bool:
+    """Rewrite the closed recording ``path`` with rerun's chunk index (the .rrd footer that
+    ``rerun rrd verify`` and other tools expect) by rerun's own ``rrd optimize``, with the CLI
+    rerun-sdk ships; in place, atomically. The index then costs the viz no memory while it
+    records (WRITE_FOOTER). False, and the file as it was, when that fails."""
+    import rerun_cli
+
+    cli = Path(rerun_cli.__file__).parent / "rerun"
+    tmp = path.with_name(f".{path.name}.indexed.tmp")
+    try:
+        done = subprocess.run([str(cli), "rrd", "optimize", "--max-rows", str(BATCH_FLUSH_ROWS), str(path),
+                               "-o", str(tmp)],  # chunks as the viz cut them: merged up to one batch
+                              capture_output=True, timeout=timeout_s, stdin=subprocess.DEVNULL)
+        if done.returncode != 0 or not tmp.is_file():
+            tail = done.stderr.decode(errors="replace").strip().splitlines()[-1:] or [""]
+            log.warning("could not add the index to %s (exit %d): %s", path, done.returncode, tail[0][:200])
+            return False
+        os.replace(tmp, path)
+        return True
+    except (OSError, subprocess.TimeoutExpired) as err:
+        log.warning("could not add the index to %s: %s", path, " ".join(str(err).split())[:200])
+        return False
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 BATCH_FLUSH_S = 10.0
 BATCH_FLUSH_ROWS = 100
 BATCH_FLUSH_BYTES = 16 * 2**20
@@ -392,12 +427,17 @@ class Recorder:
             log.warning("flushing the recording: %s", " ".join(str(err).split()))
 
     def close(self) -> None:
-        """Flush and close every sink (ends the .rrd file). Idempotent."""
+        """Flush and close every sink (ends the .rrd file), then end each file without an index
+        with one (:func:`add_index`). Idempotent."""
         if self._closed:
             return
         self._closed = True
         self.flush()
         self.stream.disconnect()
+        if not self._index:
+            for path in self.segment_paths:
+                if path.is_file() and path.stat().st_size > 0:
+                    add_index(path)
 
     def __enter__(self) -> Recorder:
         return self
