@@ -171,6 +171,7 @@ def status_line(collector: Collector) -> str:
         f"/{scene.lane_count}  style={style}  "
         f"planner={collector.planner_hz():5.1f} Hz{' ' + collector.latest_sampler if collector.latest_sampler else ''}"
         f"  decisions={len(collector.decisions)}"
+        + (f"  REFUSED {sum(collector.planner_refused.values())}" if any(collector.planner_refused.values()) else "")
     )
 
 
