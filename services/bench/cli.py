@@ -12,7 +12,7 @@ from pathlib import Path
 from services.common import jsonio, provenance
 from services.common.executors import add_executor_arguments
 
-BENCHES = ("bus", "planner", "style", "all", "soak", "realtime", "style-authority", "set-speed", "sim")  # from "soak" on: long, not in "all"
+BENCHES = ("bus", "planner", "style", "all", "soak", "realtime", "style-authority", "set-speed", "sim", "episode-profile")  # from "soak" on: long, not in "all"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,7 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "default 10), seeds from 1000")
     parser.add_argument("--no-viz", action="store_true", help="realtime: leave the viz out")
     parser.add_argument("--planners", default=None,
-                        help="style-authority: comma-separated planners (default diffusion,fts); sim: (default expert)")
+                        help="style-authority: comma-separated planners (default diffusion,fts); sim: (default expert); "
+                             "episode-profile: one (default diffusion)")
     parser.add_argument("--regimes", default="base,aggressive,conservative",
                         help="style-authority: base, aggressive, conservative (forced extremes) or backend URLs "
                              "(the style stream on, e.g. mock://,oracle://)")
@@ -53,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     result: dict = provenance.record(getattr(args, "argv", None))
-    if args.which != "sim":
+    if args.which not in ("sim", "episode-profile"):
         args.scenarios = args.scenarios or "highway-4-2.0,highway-5-2.5"
         args.planners = args.planners or "diffusion,fts"
     if args.which in ("bus", "all"):
@@ -131,6 +132,15 @@ def run(args: argparse.Namespace) -> int:
             result.update(run_sim_bench(scenarios, seeds, planners, 1000 if args.seed_start is None else args.seed_start,
                                         progress=lambda *_: bar.update(1)))
         print_sim(result)
+    if args.which == "episode-profile":
+        from services.bench.sim import print_profile, profile_episode
+
+        scenario = (args.scenarios or "highway-4-2.0").split(",")[0]
+        planner = (args.planners or "diffusion").split(",")[0]
+        seeds = 2 if args.seeds is None else args.seeds
+        start = 1000 if args.seed_start is None else args.seed_start
+        result.update(profile_episode(scenario, list(range(start, start + seeds)), planner))
+        print_profile(result)
     if args.which == "set-speed":
         from services.bench.set_speed import print_report as print_ss, run_set_speed_bench
 

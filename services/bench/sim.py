@@ -107,3 +107,79 @@ def print_report(result: dict) -> None:
     print(f"\nTraffic step, highway-env's own vs ours (seeds {sim['seeds'][0]}-{sim['seeds'][-1]}; 'identical': "
           "episodes whose every vehicle's position, speed, heading, lane and crash matched after every step)")
     print(table(sim["rows"], COLUMNS))
+
+
+def profile_episode(scenario: str, seeds: list[int], planner: str = "diffusion") -> dict:
+    """CPU seconds of each part of ``planner``'s episodes on ``seeds``, in this process, one torch
+    thread: the traffic step, the scene the sim builds, the proposer (its model among it), the
+    scorer, the tracker, the rest of the planning cycle, the rest of the episode loop, and the
+    summary's metrics."""
+    import torch
+
+    from services.eval import closed_loop
+    from services.planner import core
+
+    torch.set_num_threads(1)
+    clock: dict[str, float] = {}
+
+    def timed(fn, key):
+        def call(*args, **kwargs):
+            t0 = time.process_time()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                clock[key] = clock.get(key, 0.0) + time.process_time() - t0
+        return call
+
+    cycle = closed_loop.cycle_builder(planner)()
+    model = getattr(cycle.proposer, "model", None)
+    cycle.proposer.propose = timed(cycle.proposer.propose, "proposer")
+    if model is not None:
+        model.predict = timed(model.predict, "proposer_model")
+    cycle.run = timed(cycle.run, "cycle")
+    saved = core.score, core.track
+    core.score, core.track = timed(core.score, "scorer"), timed(core.track, "tracker")
+
+    def on_sim(sim) -> None:
+        sim.env.step = timed(sim.env.step, "traffic")
+        sim.step = timed(sim.step, "sim_step")
+
+    steps = 0
+    try:
+        t0 = time.process_time()
+        for seed in seeds:
+            reference = closed_loop.run_episode(scenario, seed, "expert")
+            t_episode = time.process_time()
+            record = closed_loop.run_episode(scenario, seed, planner, cycle=cycle, on_sim=on_sim)
+            clock["episode"] = clock.get("episode", 0.0) + time.process_time() - t_episode
+            timed(closed_loop.summarise_episode, "metrics")(record, reference)
+            steps += record.steps
+        total = time.process_time() - t0
+    finally:
+        core.score, core.track = saved
+    parts = {
+        "traffic step": clock.get("traffic", 0.0),
+        "scene": clock.get("sim_step", 0.0) - clock.get("traffic", 0.0),
+        "proposer: model": clock.get("proposer_model", 0.0),
+        "proposer: the rest": clock.get("proposer", 0.0) - clock.get("proposer_model", 0.0),
+        "scorer": clock.get("scorer", 0.0),
+        "tracker": clock.get("tracker", 0.0),
+        "cycle: the rest": clock["cycle"] - clock.get("proposer", 0.0) - clock.get("scorer", 0.0)
+        - clock.get("tracker", 0.0),
+        "episode loop: the rest": clock["episode"] - clock.get("sim_step", 0.0) - clock["cycle"],
+        "metrics": clock.get("metrics", 0.0),
+    }
+    episode = sum(parts.values())
+    rows = [{"part": name, "cpu_s": s, "ms_per_step": 1000.0 * s / steps, "share": s / episode}
+            for name, s in parts.items()]
+    return {"episode_profile": {"scenario": scenario, "planner": planner, "seeds": seeds, "steps": steps,
+                                "cpu_s": episode, "expert_reference_cpu_s": total - episode, "rows": rows}}
+
+
+def print_profile(result: dict) -> None:
+    prof = result["episode_profile"]
+    print(f"\n{prof['planner']} on {prof['scenario']}, seeds {prof['seeds'][0]}-{prof['seeds'][-1]}: "
+          f"{prof['cpu_s']:.1f} CPU s over {prof['steps']} steps (the expert's reference episodes: "
+          f"{prof['expert_reference_cpu_s']:.1f} CPU s more)")
+    print(table(prof["rows"], [("part", "part", "s"), ("cpu_s", "CPU s", ".2f"),
+                               ("ms_per_step", "ms / step", ".2f"), ("share", "share", ".1%")]))
