@@ -2,10 +2,11 @@
 through the weights gate × style × with or without fallbacks and escapes.
 
 Whatever the weights, C_coll marks exactly the candidates the hard check (``collision``) says
-collide, and the choice is collision-free wherever a collision-free candidate exists; the one
-exception is the design's own: with no own candidate free at the full margin, an own candidate
-free at a narrower margin tier comes before a braking fallback (docs/design/scorer.md, "Scale:
-collision-free first", "Margin tiers").
+collide, and the choice is collision-free wherever a collision-free candidate exists. Two
+exceptions are the design's own: with no own candidate free at the full margin, an own candidate
+free at a narrower margin tier comes before a braking fallback; and an escape is a way out only
+where MOBIL wants its lane change (then it is taken free, or not at all) (docs/design/scorer.md,
+"Scale: collision-free first", "Margin tiers", "Escapes").
 """
 
 from __future__ import annotations
@@ -72,10 +73,12 @@ def cases(draw):
     scene = make_scene(ego=ego, agents=draw(agents(n_lanes, ego_lane, speed)), ego_lane=ego_lane,
                        lanes=straight_lanes(n_lanes, LANE_WIDTH_M, x0_m=-100.0, x1_m=400.0),
                        target_y_m=draw(st.integers(0, n_lanes - 1)) * LANE_WIDTH_M)
-    # own candidates: some of the FTS set (often none that brakes) and a few more of the same kind
-    # (lane shift in lanes, acceleration m/s²)
-    chosen = draw(st.lists(st.sampled_from(fts.PROFILES), min_size=1, unique=True))
-    extra = draw(st.lists(st.tuples(st.integers(-1, 1), st.floats(-8.0, 3.0)), max_size=4))
+    # own candidates: some of the FTS set and a few more of the same kind (lane shift in lanes,
+    # acceleration m/s²); half the time like a learned set, which seldom brakes and never hard
+    learned = draw(st.booleans())
+    pool = [p for p in fts.PROFILES if not learned or p not in fts.SAFETY_PROFILES]
+    chosen = draw(st.lists(st.sampled_from(pool), min_size=1, unique=True))
+    extra = draw(st.lists(st.tuples(st.integers(-1, 1), st.floats(-1.0 if learned else -8.0, 3.0)), max_size=4))
     profiles = tuple(chosen) + tuple((f"extra{i}", lat, acc) for i, (lat, acc) in enumerate(extra))
     return dict(scene=scene, profiles=profiles, adjustments=draw(adjustments()),
                 style=draw(st.sampled_from((None, "aggressive", "conservative"))),
@@ -122,13 +125,16 @@ def test_no_valid_weights_make_the_scorer_take_a_colliding_candidate_over_a_free
 
     selected = result.selected
     free = ~marked
-    event("an own candidate free" if (free & own).any() else "only fallbacks or escapes free" if free.any()
-          else "none free")
+    event("an own candidate free" if (free & own).any() else "only fallbacks (and escapes) free"
+          if (free & fallback).any() else "only escapes free" if free.any() else "none free")
+    event("an escape taken" if escape[selected] else "a fallback taken" if fallback[selected] else "an own one taken")
     event(f"margin tier {result.margin_tier}")
     if (free & own).any():  # some own candidate keeps the full margin: the choice is free, never a fallback
         assert free[selected] and not fallback[selected] and result.margin_tier == 0
-    elif free.any():  # only fallbacks or escapes are free: one of them, or an own one at a narrower margin
+    elif (free & fallback).any():  # only fallbacks (and escapes) are free: a free one, or an own one at a narrower margin
         assert free[selected] or (proposed[selected] and result.margin_tier >= 1)
+    if escape[selected]:  # an escape is taken only free (and where MOBIL wants it: else it is no way out)
+        assert free[selected]
     if result.margin_tier:  # taken at a narrower margin: own, proposed, and free of any bare violation
         assert proposed[selected] and not bare[selected]
     # whatever else: never a contact sooner than the latest one the rule could have had
