@@ -231,13 +231,13 @@ def test_a_peer_without_credentials_cannot_steer_a_running_stack(tmp_path: Path)
 
 
 def test_the_backend_url_goes_to_the_style_through_its_environment() -> None:
-    from services.launch.up import _secrets_to_env
+    from services.launch.secure_run import secrets_to_env
     from services.style.service import ENV_BACKEND
 
     url = "openai+https://vlm.internal:8443/v1?model=m&api_key_env=VLM_KEY"
-    args, env = _secrets_to_env("style", ["--backend", url, "--cpus", "others"])
+    args, env = secrets_to_env("style", ["--backend", url, "--cpus", "others"])
     assert args == ["--cpus", "others"] and env == {ENV_BACKEND: url}
-    assert _secrets_to_env("planner", ["--planner", "fts"]) == (["--planner", "fts"], {})
+    assert secrets_to_env("planner", ["--planner", "fts"]) == (["--planner", "fts"], {})
 
 
 def test_up_refuses_a_run_dir_that_holds_an_earlier_run(tmp_path: Path) -> None:

@@ -31,12 +31,12 @@ from pathlib import Path
 import numpy as np
 
 from services.common import bus as busmod
-from services.common.bus import trust
 from services.common import jsonio
 from services.common import weights as W
 from services.common.runs import new_run_dir
 from services.common.messages import SceneState
 from services.common.wire import EpisodeSummary, PlanMessage, StyleDecision, StyleStatus
+from services.launch import secure_run
 from services.launch.processes import Child, write_processes
 from services.launch.stack import Stack, StackError, load
 from services.viz.segments import segment_files
@@ -225,23 +225,6 @@ def episode_report(
     return out
 
 
-#: What a sim may turn away in a run nobody tampered with: an answer to an earlier step (a
-#: re-sent scene answered twice).
-BENIGN_REFUSALS = frozenset({"control_stale"})
-
-
-def refusals(reports: list[dict], planner: dict[str, int], launcher: dict[str, dict[str, int]]) -> dict:
-    """What each part of the stack turned away over the run, and whether any of it says that
-    someone tampered with the run (anything but :data:`BENIGN_REFUSALS`)."""
-    sim = sum((collections.Counter(r.get("refused", {})) for r in reports), collections.Counter())
-    seen = {f"{key} {kind}": n for key, kinds in launcher.items() for kind, n in kinds.items() if kind != "overflow"}
-    suspicious = {f"sim {k}": n for k, n in sim.items() if k not in BENIGN_REFUSALS and n}
-    suspicious.update({f"planner {k}": n for k, n in planner.items() if n})
-    suspicious.update({f"launcher {k}": n for k, n in seen.items() if n})
-    return {"refused": {"sim": dict(sim), "planner": dict(planner), "launcher": seen},
-            "tampered": bool(suspicious), "tamper_evidence": suspicious}
-
-
 def run(args: argparse.Namespace) -> int:
     from services.common.table import table
     from services.eval import metrics as M
@@ -269,7 +252,7 @@ def run(args: argparse.Namespace) -> int:
     configs: dict[str, Path] = {}
     try:
         if secure:  # per-run identities, TLS with mutual authentication, each service its own keys
-            endpoint, configs = secure_bus(run_dir / "bus", args.vehicle, [s.name for s in stack.services], endpoint)
+            endpoint, configs = secure_run.secure_bus(run_dir / "bus", args.vehicle, [s.name for s in stack.services], endpoint)
             bus = busmod.open_session(str(configs["launcher"]), vehicle=args.vehicle)
         else:
             bus = busmod.open_session(args.zenoh_config, listen=endpoint, connect=[], vehicle=args.vehicle)
@@ -290,8 +273,8 @@ def run(args: argparse.Namespace) -> int:
         for spec in stack.services:
             if spec.name == "sim":
                 continue
-            service_args, env = _secrets_to_env(spec.name, _service_args(spec.name, list(spec.args), args, recording))
-            argv = _service_argv(spec.name, service_args, endpoint, extra_bus + _own_config(configs, spec.name))
+            service_args, env = secure_run.secrets_to_env(spec.name, _service_args(spec.name, list(spec.args), args, recording))
+            argv = _service_argv(spec.name, service_args, endpoint, extra_bus + secure_run.own_config(configs, spec.name))
             log.info("starting %s: %s", spec.name, " ".join(_shown_argv(argv[3:])))
             children.append(Child(spec.name, argv, run_dir / f"{spec.name}.log", spec.required, env))
             write_processes(run_dir, children)
@@ -307,7 +290,7 @@ def run(args: argparse.Namespace) -> int:
             raise ServiceFailed(sorted(missing)[0], f"service(s) {sorted(missing)} not alive after {stack.ready_timeout_s:.0f} s")
         sim_spec = stack.get("sim")
         argv = _service_argv("sim", _service_args("sim", list(sim_spec.args), args, recording), endpoint,
-                             extra_bus + _own_config(configs, "sim"))
+                             extra_bus + secure_run.own_config(configs, "sim"))
         log.info("all services alive; starting sim: %s", " ".join(_shown_argv(argv[3:])))
         children.append(Child("sim", argv, run_dir / "sim.log", True))
         write_processes(run_dir, children)
@@ -360,7 +343,7 @@ def run(args: argparse.Namespace) -> int:
         end_reason = "interrupted"
     else:
         end_reason = "completed"
-    trust_report = refusals(reports, planner_refused, dropped_by_key)
+    trust_report = secure_run.refusals(reports, planner_refused, dropped_by_key)
     if trust_report["tampered"]:  # a run somebody tampered with never reports a success
         for report in reports:
             report["success"] = False
@@ -380,7 +363,7 @@ def run(args: argparse.Namespace) -> int:
     summary["recording_segments"] = [str(p) for p in segments]
     summary["run_dir"] = str(run_dir)
     summary["bus_messages_dropped"] = dropped
-    summary["bus"] = _bus_report(secure, args.vehicle, configs)
+    summary["bus"] = secure_run.bus_report(secure, args.vehicle, configs, configured=bool(args.zenoh_config or os.environ.get(busmod.ENV_CONFIG)))
     summary.update(trust_report)
     summary.update(style_summary(decisions))
     summary["style_effect"] = merge_style_effects(reports)
@@ -399,7 +382,7 @@ def run(args: argparse.Namespace) -> int:
         return 1 if failure is not None else 130
 
     print(table([summary], EVAL_COLUMNS))
-    print(_trust_line(summary))
+    print(secure_run.trust_line(summary))
     if stack.get("style"):
         print(style_table(summary))
     for entry in lost:
@@ -430,44 +413,6 @@ def _claim_run_dir(args: argparse.Namespace) -> Path:
             raise SystemExit(f"comdrive up: cannot create --run-dir {run_dir}: {exc.strerror}") from None
     os.chmod(run_dir, 0o700)
     return run_dir
-
-
-def secure_bus(directory: Path, vehicle: str, services: list[str], endpoint: str) -> tuple[str, dict[str, Path]]:
-    """Identities and zenoh configs of one run (:mod:`services.common.bus.trust`): the TLS
-    endpoint the launcher listens on, and a config file per role (the services, ``launcher``,
-    and ``monitor`` for read-only tools), each under ``directory`` (0700, files 0600)."""
-    endpoint = trust.tls_endpoint(endpoint)
-    roles = [*services, "launcher", "monitor"]
-    identities = trust.make_identities(directory, vehicle, roles)
-    configs = {}
-    for role, identity in identities.items():
-        if role == "launcher":
-            configs[role] = identity.write_config(directory / f"{role}.json5", listen=[endpoint])
-        else:  # a service listens on a port of its own (peers link directly), a monitor only connects
-            listen = ["tls/127.0.0.1:0"] if role in services else []
-            configs[role] = identity.write_config(directory / f"{role}.json5", listen=listen, connect=[endpoint])
-    return endpoint, configs
-
-
-def _bus_report(secure: bool, vehicle: str, configs: dict[str, Path]) -> dict:
-    if not secure:
-        return {"authenticated": False, "transport": "as configured" if configs else "plain tcp"}
-    return {"authenticated": True, "transport": "tls, mutual (per-run CA)", "access_control": "deny by default",
-            "identities": {role: trust.common_name(role, vehicle) for role in configs}}
-
-
-def _trust_line(summary: dict) -> str:
-    bus = summary["bus"]
-    line = ("bus: mutual TLS, per-run identities, each service its own keys" if bus["authenticated"]
-            else "bus: NOT authenticated (plain or user-configured zenoh)")
-    if summary["tampered"]:
-        evidence = ", ".join(f"{k} {n}" for k, n in sorted(summary["tamper_evidence"].items()))
-        return f"{line}\nTAMPERED: messages refused ({evidence}); no episode counts as a success"
-    return f"{line}; nothing refused"
-
-
-def _own_config(configs: dict[str, Path], name: str) -> list[str]:
-    return ["--zenoh-config", str(configs[name])] if name in configs else []
 
 
 def _collect_episodes(collector: Collector, done: int, args: argparse.Namespace, reports: list[dict],
@@ -547,18 +492,6 @@ def _planner_name(stack: Stack, args: argparse.Namespace) -> str:
     if spec and "--planner" in spec.args:
         return spec.args[spec.args.index("--planner") + 1]
     return "fts"
-
-
-def _secrets_to_env(name: str, args: list[str]) -> tuple[list[str], dict[str, str]]:
-    """The style's backend URL moves from its arguments to its environment
-    (``services.style.service.ENV_BACKEND``): a command line is readable by every local user."""
-    if name != "style" or "--backend" not in args:
-        return args, {}
-    from services.style.service import ENV_BACKEND
-
-    i = args.index("--backend")
-    url = args[i + 1] if i + 1 < len(args) else ""
-    return args[:i] + args[i + 2:], {ENV_BACKEND: url}
 
 
 def _service_args(name: str, base: list[str], args: argparse.Namespace, recording: Path | None) -> list[str]:
