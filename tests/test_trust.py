@@ -22,7 +22,7 @@ from services.common.bus import trust
 from services.common.messages import Control, SceneState
 from services.common.wire import Adjustment, StyleDecision, WeightUpdate
 from services.planner.style_gate import MAX_SEQ_STEP, StyleGate
-from tests.conftest import free_port, wait_until
+from tests.conftest import free_port, make_scene, wait_until
 from tests.procs import clean_up, started
 
 REPO = Path(__file__).resolve().parents[1]
@@ -146,11 +146,17 @@ class Rogue:
             "transport": {"link": {"tls": {"root_ca_certificate": str(ca)}}}}))
         self.buses = [busmod.open_session(None, listen="tcp/127.0.0.1:0", connect=[f"tcp/127.0.0.1:{port}"]),
                       busmod.open_session(str(tls_config))]
-        self.scenes = [b.queue(b.topic_key("sim/scene"), SceneState, maxsize=1) for b in self.buses]
+        self.seen = 0  # scenes of the run (its own resets, step 0, come back to it locally)
+        for b in self.buses:
+            b.subscribe(b.topic_key("sim/scene"), SceneState, self._on_scene)
         self.sent = 0
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._attack, daemon=True)
         self.thread.start()
+
+    def _on_scene(self, scene: SceneState) -> None:
+        if scene.step > 0:
+            self.seen += 1
 
     def _attack(self) -> None:
         n = 0
@@ -164,14 +170,15 @@ class Rogue:
                     seq=10**6 + n, sim_time_s=0.0, style="aggressive", adjustments=[], rationale="rogue",
                     backend="rogue", model="rogue", prompt_hash="", latency_s=0.0, raw_answer="", question="",
                     accepted=True))
-                self.sent += 22
+                b.publisher(b.topic_key("sim/scene"), SceneState).put(make_scene(step=0, seed=1001))  # a reset
+                self.sent += 23
             n += 1
             time.sleep(0.02)
 
     def close(self) -> int:
         self.stop.set()
         self.thread.join(5)
-        got = sum(q.received for q in self.scenes)
+        got = self.seen
         for b in self.buses:
             b.close()
         return got
@@ -180,8 +187,9 @@ class Rogue:
 @pytest.mark.slow  # two `comdrive up` runs (processes, TLS)
 def test_a_peer_without_credentials_cannot_steer_a_running_stack(tmp_path: Path) -> None:
     """The same lockstep run twice, once under attack: a peer without credentials (plain TCP,
-    and TLS without a certificate) floods controls, weights with a huge seq and decisions; a
-    compromised style host (the style's own identity) sends controls and one huge-seq update.
+    and TLS without a certificate) floods controls, weights with a huge seq, decisions and scenes
+    that reset the episode; a compromised style host (the style's own identity) sends controls,
+    episode resets and one huge-seq update.
     The ego drives exactly as without them; the huge seq is refused and the run reported as
     tampered with (never a success); the rogue without credentials never even sees a scene."""
     reference, _ = _finish(_up(tmp_path / "ref", free_port()), tmp_path / "ref")
@@ -204,12 +212,15 @@ def test_a_peer_without_credentials_cannot_steer_a_running_stack(tmp_path: Path)
         cmdline = Path(f"/proc/{style_pid}/cmdline").read_bytes().split(b"\0")
         assert b"--zenoh-config" in cmdline and not any(b"mock://" in a for a in cmdline), cmdline
         insider.publisher(insider.topic_key("style/weights"), WeightUpdate).put(_update(2**62, "aggressive"))
+        resets = insider.publisher(insider.topic_key("sim/scene"), SceneState)
         forged = 0
         while proc.poll() is None:
             scene = scenes.peek()
             for ahead in (0, 1):  # the current step and the next: the sim must take neither
                 controls.put(Control(step=scene.step + ahead, accel_mps2=5.0, steering_rad=0.6))
                 forged += 1
+            if forged % 50 == 0:  # a scene that claims a new episode: only the sim may publish scenes
+                resets.put(make_scene(step=0, seed=scene.seed))
             time.sleep(0.005)
         attacked, out = _finish(proc, run_dir)
     finally:
