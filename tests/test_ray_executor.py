@@ -8,6 +8,7 @@ start its own (``--workers 2``) and stop it, prompts eval gets one the test star
 from __future__ import annotations
 
 import json
+import socket
 import sys
 from pathlib import Path
 
@@ -46,6 +47,14 @@ def test_ray_missing_is_one_line_naming_the_extra(monkeypatch: pytest.MonkeyPatc
 def test_ray_address_needs_the_ray_executor() -> None:
     with pytest.raises(ExecutorError, match="--ray-address needs --executor ray"):
         open_executor("local", 2, "auto", local=lambda n: None)
+
+
+def test_an_address_where_no_cluster_answers_is_one_line() -> None:
+    with socket.socket() as probe:  # a port nothing listens on once the probe is closed
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    with pytest.raises(ExecutorError, match=f"--ray-address 127.0.0.1:{port}: no Ray cluster answers there"):
+        open_executor("ray", 2, f"127.0.0.1:{port}", local=lambda n: None)
 
 
 def test_local_executor_is_serial_for_one_worker() -> None:

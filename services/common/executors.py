@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import socket
+import time
 from collections.abc import Callable
 from concurrent.futures import Executor, Future
 from pathlib import Path
@@ -25,6 +27,8 @@ RAY_MISSING = "--executor ray needs Ray, an optional extra: pip install -e '.[cl
 #: The checkout a driver ships to a remote cluster's workers (its code, checkpoint and prompts),
 #: when it is one (an installed package is not: its workers must have the project installed).
 CHECKOUT = Path(__file__).resolve().parents[2]
+#: How long a cluster address may take to accept a connection (s).
+CONNECT_TIMEOUT_S = 5.0
 
 
 class ExecutorError(ValueError):
@@ -64,6 +68,28 @@ def _call(initializer: Callable[[], None] | None, fn: Callable, args: tuple, kwa
     return fn(*args, **kwargs)
 
 
+def _check_reachable(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    """Fail in one line when nothing listens at a ``HOST:PORT`` address: Ray itself waits for an
+    absent cluster for minutes. ``auto`` and ``local`` are Ray's to resolve."""
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise ExecutorError(f"--ray-address {address}: no Ray cluster answers there ({exc})") from None
+
+
+def _one_line(address: str | None, exc: BaseException) -> str:
+    """Ray's refusal to start or join, with its cause (a cluster with token authentication refuses
+    a driver without ``RAY_AUTH_MODE=token`` and the token)."""
+    why = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    cause = exc.__cause__
+    if cause is not None and str(cause).strip():
+        why += f" ({str(cause).strip().splitlines()[0][:200]})"
+    return f"--ray-address {address}: {why}" if address else f"a local Ray: {why}"
+
+
 class RayExecutor(Executor):
     """Each ``submit`` one Ray task of one CPU; ``initializer`` runs once in each worker process
     before its first task (e.g. one torch thread, as in a process pool's workers).
@@ -80,7 +106,10 @@ class RayExecutor(Executor):
         self._initializer = initializer
         self._owned = not ray.is_initialized()
         self._pending: set = set()
+        t0 = time.perf_counter()
         if self._owned:
+            if address is not None:
+                _check_reachable(address)
             try:
                 if address is None:
                     # "local": a Ray of its own, never one that another command started on this machine
@@ -90,9 +119,11 @@ class RayExecutor(Executor):
                     ray.init(address=address, runtime_env=self._runtime_env(address),
                              logging_level=logging.WARNING)
             except (ConnectionError, ValueError, RuntimeError) as exc:
-                raise ExecutorError(f"--ray-address {address}: {exc}".splitlines()[0]) from None
+                raise ExecutorError(_one_line(address, exc)) from None
         self._task = ray.remote(num_cpus=1)(_call)
-        log.info("ray: %s CPUs", ray.cluster_resources().get("CPU", 0))
+        joined = "the Ray already joined" if not self._owned else address or "a local Ray"
+        log.info("ray: %s (%g CPUs) in %.1f s", joined, ray.cluster_resources().get("CPU", 0),
+                 time.perf_counter() - t0)
 
     @staticmethod
     def _runtime_env(address: str) -> dict | None:
