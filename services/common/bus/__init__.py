@@ -11,6 +11,8 @@ Import the names below from ``services.common.bus``; each role lives in its own 
 * :mod:`~services.common.bus.endpoints` publishers, subscribers, queryables, liveliness
 * :mod:`~services.common.bus.session`   :class:`Bus` and :func:`open_session`
 * :mod:`~services.common.bus.lifecycle` :func:`run_service`: signals, parent watch, close
+* :mod:`~services.common.bus.trust`     who may talk: per-run certificates (mutual TLS) and the
+  access rules, each service its own keys of its own vehicle (no zenoh import)
 
 Never fork a process after :func:`open_session`; start other processes with ``subprocess``.
 """
