@@ -15,8 +15,6 @@ x-service: &service
     context: ..
     dockerfile: deploy/Dockerfile
   user: "10001:10001"   # the image's comdrive user, never root
-  read_only: true
-  tmpfs: [/tmp]
   environment:
     ZENOH_CONFIG: /app/deploy/zenoh-client-tls.json5
   depends_on: [zenohd]
@@ -26,7 +24,6 @@ services:
   zenohd:
     image: eclipse/zenoh:1.10.2
     user: "10001:10001"
-    read_only: true
     command: ["-c", "/etc/zenoh/router.json5"]
     volumes:
       - ./zenoh-router-tls.json5:/etc/zenoh/router.json5:ro
