@@ -3,7 +3,8 @@
 FROM python:3.11-slim
 RUN apt-get update && apt-get install -y --no-install-recommends libgl1 libglib2.0-0 \
     && rm -rf /var/lib/apt/lists/* \
-    && useradd --system --uid 10001 --user-group --home-dir /app --no-create-home comdrive
+    && groupadd --system --gid 10001 comdrive \
+    && useradd --system --uid 10001 --gid 10001 --home-dir /app --no-create-home comdrive
 WORKDIR /app
 COPY . /app
 # CPU build of torch first, pinned, so no dependency pulls a CUDA build.
