@@ -79,8 +79,9 @@ class Child:
     """One service process; output goes to ``<run_dir>/<name>.log``."""
 
     def __init__(self, name: str, argv: list[str], log_path: Path, required: bool,
-                 env: dict[str, str] | None = None) -> None:
+                 env: dict[str, str] | None = None, grace_s: float = GRACE_S) -> None:
         self.name = name
+        self.grace_s = grace_s  # SIGTERM, then SIGKILL after this long
         self.argv = argv
         self.required = required
         self.log_path = log_path
@@ -109,7 +110,7 @@ class Child:
         return " | ".join(text[-lines:])
 
     def stop(self) -> None:
-        stop_process_group(self.proc, GRACE_S, self.name)
+        stop_process_group(self.proc, self.grace_s, self.name)
         self._log.close()
 
 

@@ -37,9 +37,9 @@ from services.common.runs import new_run_dir
 from services.common.messages import SceneState
 from services.common.wire import EpisodeSummary, PlanMessage, StyleDecision, StyleStatus
 from services.launch import secure_run
-from services.launch.processes import Child, write_processes
+from services.launch.processes import GRACE_S, Child, write_processes
 from services.launch.stack import Stack, StackError, load
-from services.viz.segments import segment_files
+from services.viz.segments import INDEX_AT_CLOSE_TIMEOUT_S, segment_files
 
 log = logging.getLogger(__name__)
 
@@ -276,7 +276,8 @@ def run(args: argparse.Namespace) -> int:
             service_args, env = secure_run.secrets_to_env(spec.name, _service_args(spec.name, list(spec.args), args, recording))
             argv = _service_argv(spec.name, service_args, endpoint, extra_bus + secure_run.own_config(configs, spec.name))
             log.info("starting %s: %s", spec.name, " ".join(_shown_argv(argv[3:])))
-            children.append(Child(spec.name, argv, run_dir / f"{spec.name}.log", spec.required, env))
+            grace = GRACE_S + INDEX_AT_CLOSE_TIMEOUT_S if spec.name == "viz" else GRACE_S  # it indexes its file
+            children.append(Child(spec.name, argv, run_dir / f"{spec.name}.log", spec.required, env, grace))
             write_processes(run_dir, children)
         names = [c.name for c in children]
         deadline = time.monotonic() + stack.ready_timeout_s

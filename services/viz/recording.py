@@ -32,7 +32,7 @@ from services.viz.formatters import (
     Pose2D, box_outlines, candidates_to_world, cost_colors, decision_markdown, format_decision,
     format_episode, lane_edges, style_value,
 )
-from services.viz.segments import segment_path
+from services.viz.segments import INDEX_AT_CLOSE_TIMEOUT_S, segment_path
 
 log = logging.getLogger(__name__)
 
@@ -68,12 +68,6 @@ WRITE_FOOTER = False
 #: drained after a stall) held 215 MB, kept after the flush; capped, the same burst costs 2 MB.
 #: That freed rows also leave the process is the purge delay set in :mod:`services.viz`. With a
 #: live viewer the default batching stays (data shows as it comes).
-#: Seconds a closing viz gives ``rerun rrd optimize`` to end one file with its index, inside the
-#: launcher's grace period before SIGKILL (services.launch.processes.GRACE_S); past it the file
-#: stays valid but without the index.
-INDEX_AT_CLOSE_TIMEOUT_S = 4.0
-
-
 def add_index(path: Path, timeout_s: float = INDEX_AT_CLOSE_TIMEOUT_S) -> bool:
     """Rewrite the closed recording ``path`` with rerun's chunk index (the .rrd footer that
     ``rerun rrd verify`` and other tools expect) by rerun's own ``rrd optimize``, with the CLI
