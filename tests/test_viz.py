@@ -377,6 +377,11 @@ def test_service_records_the_bus(tmp_path: Path, children: list[Child], stop_by:
             child.proc.send_signal(signal.SIGTERM)
         assert child.proc.wait(timeout=15) == 0, child.log
     assert child.wait_line("recording saved", 2.0), child.log
+    import rerun_cli  # the recording a stopped viz leaves passes rerun's own check (SIGTERM too)
+
+    verify = subprocess.run([str(Path(rerun_cli.__file__).parent / "rerun"), "rrd", "verify", str(path)],
+                            capture_output=True, text=True, timeout=60)
+    assert verify.returncode == 0, verify.stdout[-500:] + verify.stderr[-500:]
 
     rows = read_rows(path)
     expected = bp.entity_paths_for(base_weights(), COST_TERMS)
