@@ -256,6 +256,9 @@ def run(args: argparse.Namespace) -> int:
             bus = busmod.open_session(str(configs["launcher"]), vehicle=args.vehicle)
         else:
             bus = busmod.open_session(args.zenoh_config, listen=endpoint, connect=[], vehicle=args.vehicle)
+    except ImportError as exc:  # the identities need the cryptography package (a dependency)
+        raise SystemExit(f"comdrive up: the authenticated bus needs the 'cryptography' package ({exc}); "
+                         "install it (pip install -e .) or pass --plain-bus") from None
     except (busmod.BusError, ValueError) as exc:
         raise SystemExit(f"comdrive up: {exc}") from None
     extra_bus = ["--vehicle", args.vehicle]
