@@ -158,7 +158,7 @@ def _write_private(path: Path, data: bytes) -> None:
 
 
 def make_identities(directory: Path, vehicle: str, roles: Iterable[str] = tuple(PUBLISHES),
-                    hosts: Iterable[str] = ("localhost", "127.0.0.1"),
+                    hosts: Iterable[str] = ("localhost", "127.0.0.1", "::1"),
                     extra_keys: dict[str, Iterable[str]] | None = None) -> dict[str, Identity]:
     """A fresh CA and one certificate per role under ``directory`` (created 0700; keys 0600).
 
