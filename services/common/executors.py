@@ -12,6 +12,7 @@ reach its workers: docs/design/evaluation.md, "Harness".
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import socket
@@ -29,6 +30,8 @@ RAY_MISSING = "--executor ray needs Ray, an optional extra: pip install -e '.[cl
 CHECKOUT = Path(__file__).resolve().parents[2]
 #: How long a cluster address may take to accept a connection (s).
 CONNECT_TIMEOUT_S = 5.0
+#: Ray's setting of its workers' niceness, relative to the raylet's.
+NICENESS_ENV = "RAY_worker_niceness"
 
 
 class ExecutorError(ValueError):
@@ -66,6 +69,21 @@ def _call(initializer: Callable[[], None] | None, fn: Callable, args: tuple, kwa
         initializer()
         _INITIALISED.add(initializer)
     return fn(*args, **kwargs)
+
+
+@contextlib.contextmanager
+def _worker_niceness_of_the_driver():
+    """A local Ray's workers at the driver's priority, as a process pool's are. Ray starts its
+    workers 15 nicer than its daemons (``RAY_worker_niceness``), so on a machine busy with other
+    work its episodes got the cores last and ran slower than the pool's (docs/design/evaluation.md,
+    "Ray"). A value the user exported stays; the raylet reads it once, at start."""
+    before = os.environ.get(NICENESS_ENV)
+    os.environ.setdefault(NICENESS_ENV, "0")
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(NICENESS_ENV, None)
 
 
 def _check_reachable(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
@@ -113,8 +131,9 @@ class RayExecutor(Executor):
             try:
                 if address is None:
                     # "local": a Ray of its own, never one that another command started on this machine
-                    ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), include_dashboard=False,
-                             logging_level=logging.WARNING)
+                    with _worker_niceness_of_the_driver():
+                        ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), include_dashboard=False,
+                                 logging_level=logging.WARNING)
                 else:
                     ray.init(address=address, runtime_env=self._runtime_env(address),
                              logging_level=logging.WARNING)
