@@ -1,6 +1,7 @@
 """`comdrive eval --workers N`: the same report as the serial run, but for the latencies."""
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -83,3 +84,17 @@ def test_pool_workers_end_when_their_parent_is_killed():
         proc.stdout.close()
         for worker in workers:  # the workers this test started, should they have outlived it
             send(worker, signal.SIGKILL)
+
+
+def test_a_worker_whose_parent_died_before_it_started_exits_at_once():
+    """A worker that starts after its pool's parent died has init for its parent already: told the
+    pid it was started by, it exits at once instead of waiting for a change that never comes."""
+    code = ("import sys, time; from services.common.workers import exit_with_parent; "
+            "exit_with_parent(int(sys.argv[1])); time.sleep(60); sys.exit(0)")
+    # the pid it was started by, no longer its parent (a pid that is not this test's)
+    done = subprocess.run([sys.executable, "-c", code, str(os.getpid() + 1)], cwd=REPO, timeout=30)
+    assert done.returncode == 1
+    # its parent alive: the worker goes on (and ends here on its own)
+    code_alive = ("import os, sys; from services.common.workers import exit_with_parent; "
+                  "exit_with_parent(os.getppid()); sys.exit(0)")
+    assert subprocess.run([sys.executable, "-c", code_alive], cwd=REPO, timeout=30).returncode == 0

@@ -16,11 +16,17 @@ import time
 POLL_S = 0.5
 
 
-def exit_with_parent(poll_s: float = POLL_S) -> None:
+def exit_with_parent(parent: int | None = None, poll_s: float = POLL_S) -> None:
     """In a worker process: exit (status 1, no clean-up: the parent that wanted the results is
     gone) as soon as the process that started it has died. A daemon thread polls the parent pid;
-    an orphan is handed to another parent (init or a subreaper), which is what it watches for."""
-    parent = os.getppid()
+    an orphan is handed to another parent (init or a subreaper), which is what it watches for.
+
+    ``parent``: the pid of the process that started the pool (``initargs=(os.getpid(),)``). Without
+    it a worker whose parent died while it was still starting would take init for its parent and
+    never notice; with it, such a worker exits at once."""
+    parent = os.getppid() if parent is None else parent
+    if os.getppid() != parent:
+        os._exit(1)
 
     def watch() -> None:
         while True:

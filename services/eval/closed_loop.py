@@ -391,10 +391,10 @@ def cycle_builder(planner: str, **options) -> Callable[[], PlanningCycle]:
     return functools.partial(_cached_cycle, planner, tuple(sorted(options.items())))
 
 
-def _init_worker() -> None:
+def _init_worker(parent: int | None = None) -> None:
     """A worker process of :func:`worker_pool`: one torch thread (several workers share the cores),
-    gone with the parent (``services.common.workers``)."""
-    exit_with_parent()
+    gone with the parent, pid ``parent`` where given (``services.common.workers``)."""
+    exit_with_parent(parent)
     os.environ["OMP_NUM_THREADS"] = "1"
     import torch
 
@@ -409,7 +409,7 @@ def worker_pool(workers: int) -> ProcessPoolExecutor:
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_init_worker)
+                               initializer=_init_worker, initargs=(os.getpid(),))
 
 
 def episode_executor(workers: int, executor: str = "local", ray_address: str | None = None) -> Executor | None:

@@ -194,7 +194,7 @@ def _job(args: tuple[str, int]) -> tuple[str, int, dict[str, np.ndarray] | None]
 
 def _process_pool(workers: int) -> ProcessPoolExecutor:
     """``workers`` processes for the episodes, each gone with its parent."""
-    return ProcessPoolExecutor(max_workers=workers, initializer=exit_with_parent)
+    return ProcessPoolExecutor(max_workers=workers, initializer=exit_with_parent, initargs=(os.getpid(),))
 
 
 def _concat(chunks: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
