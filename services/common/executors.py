@@ -6,7 +6,7 @@ returns its future (``ObjectRef.future()``), so a caller written for a process p
 ``as_completed``, or ``map``) runs unchanged on a Ray cluster, and assembles its report in the
 same order. Ray is an optional extra (``pip install -e '.[cluster]'``); nothing imports it until a
 command asks for ``--executor ray``. How to start a cluster and how the checkpoint and prompts
-reach its workers: docs/design/evaluation.md, "Harness".
+reach its workers: docs/design/evaluation.md, "Ray: when one machine is not enough".
 """
 
 from __future__ import annotations
@@ -38,13 +38,15 @@ class ExecutorError(ValueError):
     """Ray missing, or its cluster not reachable; one line."""
 
 
-def add_executor_arguments(parser: argparse.ArgumentParser, prefix: str = "") -> None:
+def add_executor_arguments(parser: argparse.ArgumentParser, prefix: str = "", workers: bool = True) -> None:
     """``--executor {local,ray}`` and ``--ray-address ADDR``; ``prefix`` starts their help (e.g.
-    ``"style-authority: "`` on a parser shared by several commands)."""
+    ``"style-authority: "`` on a parser shared by several commands); ``workers``: whether the
+    command has ``--workers`` (the local pool's processes, a local Ray's CPUs)."""
+    where = ("local (this process, or --workers processes) or ray (Ray tasks; a local Ray of --workers CPUs, "
+             "every core when --workers is 1, unless --ray-address)" if workers else
+             "local (this process) or ray (Ray tasks; a local Ray of every core, unless --ray-address)")
     parser.add_argument("--executor", choices=EXECUTORS, default="local",
-                        help=f"{prefix}where the jobs run: local (this process, or --workers processes) or "
-                             "ray (Ray tasks; a local Ray of --workers CPUs, every core when --workers is 1, "
-                             "unless --ray-address)")
+                        help=f"{prefix}where the jobs run: {where}")
     parser.add_argument("--ray-address", metavar="ADDR", default=None,
                         help=f"{prefix}with --executor ray: join this Ray cluster ('auto': the one `ray start` "
                              "began on this machine) instead of starting a local one")
@@ -76,7 +78,8 @@ def _worker_niceness_of_the_driver():
     """A local Ray's workers at the driver's priority, as a process pool's are. Ray starts its
     workers 15 nicer than its daemons (``RAY_worker_niceness``), so on a machine busy with other
     work its episodes got the cores last and ran slower than the pool's (docs/design/evaluation.md,
-    "Ray"). A value the user exported stays; the raylet reads it once, at start."""
+    "Ray: when one machine is not enough"). A value the user exported stays; the raylet reads it
+    once, at start."""
     before = os.environ.get(NICENESS_ENV)
     os.environ.setdefault(NICENESS_ENV, "0")
     try:

@@ -303,7 +303,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout-s", type=float, default=DEFAULT_TIMEOUT_S,
                         help=f"per-request timeout (default {DEFAULT_TIMEOUT_S:g} s)")
     parser.add_argument("--out", required=True, help="write the JSON report here")
-    add_executor_arguments(parser)
+    add_executor_arguments(parser, workers=False)
 
 
 def side_by_side(reports: dict[str, dict[str, Any]]) -> str:
