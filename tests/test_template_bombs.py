@@ -1,15 +1,19 @@
 """Prompt templates that would build gigabytes or compute for minutes in one call in C: each is
-refused before the call runs, within 2 s and 100 MB (services/style/prompting.py, the sandbox)."""
+refused before the call runs (services/style/prompting.py, the sandbox).
+
+"Before it runs" is shown without a clock, so that a loaded machine cannot change the verdict: the
+render's own time limit is lifted for the test, so only the sandbox's size predictions can refuse
+the bomb, and the memory traced during the render stays far below what the call would build."""
 
 from __future__ import annotations
 
 import shutil
-import time
 import tracemalloc
 from pathlib import Path
 
 import pytest
 
+from services.style import prompting
 from services.style.prompting import DEFAULT_TEMPLATE_DIR, PromptBuilder, PromptTemplateError
 
 BOMBS = {
@@ -33,7 +37,9 @@ INJECT_AT_LINE = 7  # a plain-text line of prompts/system.md.j2
 
 
 @pytest.mark.parametrize("case", list(BOMBS))
-def test_a_template_bomb_is_refused_before_it_goes_off(case: str, tmp_path: Path) -> None:
+def test_a_template_bomb_is_refused_before_it_goes_off(case: str, tmp_path: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(prompting, "MAX_RENDER_S", 3600.0)  # no time limit to fall back on
     directory = tmp_path / "prompts"
     shutil.copytree(DEFAULT_TEMPLATE_DIR, directory)
     system = directory / "system.md.j2"
@@ -42,16 +48,14 @@ def test_a_template_bomb_is_refused_before_it_goes_off(case: str, tmp_path: Path
     system.write_text("\n".join(lines) + "\n")
     builder = PromptBuilder(directory)
     tracemalloc.start()
-    t0 = time.perf_counter()
     try:
         with pytest.raises(PromptTemplateError) as err:
             builder.render_system()
-        took_s = time.perf_counter() - t0
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
     assert "sandbox violation" in err.value.reason and err.value.line == INJECT_AT_LINE, err.value
-    assert took_s < 2.0, took_s
+    assert "took longer" not in err.value.reason, err.value
     assert peak < 100 * 2**20, peak / 2**20
     system.write_text("\n".join(lines[:INJECT_AT_LINE - 1] + lines[INJECT_AT_LINE:]) + "\n")
     assert PromptBuilder(directory).render_system()  # the same directory renders without the bomb

@@ -181,5 +181,8 @@ def print_profile(result: dict) -> None:
     print(f"\n{prof['planner']} on {prof['scenario']}, seeds {prof['seeds'][0]}-{prof['seeds'][-1]}: "
           f"{prof['cpu_s']:.1f} CPU s over {prof['steps']} steps (the expert's reference episodes: "
           f"{prof['expert_reference_cpu_s']:.1f} CPU s more)")
-    print(table(prof["rows"], [("part", "part", "s"), ("cpu_s", "CPU s", ".2f"),
-                               ("ms_per_step", "ms / step", ".2f"), ("share", "share", ".1%")]))
+    print(table(prof["rows"], PROFILE_COLUMNS))
+
+
+PROFILE_COLUMNS = [("part", "part", "s"), ("cpu_s", "CPU s", ".2f"), ("ms_per_step", "ms / step", ".2f"),
+                   ("share", "share", ".1%")]

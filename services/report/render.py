@@ -284,6 +284,24 @@ def realtime(data: dict) -> str:
     return md(rows, present(rows, columns))
 
 
+def sim_bench(data: dict) -> str:
+    """`comdrive bench sim`: highway-env's traffic step against ours, and the episodes that matched."""
+    from services.bench.sim import COLUMNS
+
+    return md(data["sim"]["rows"], COLUMNS)
+
+
+def episode_profile(data: dict) -> str:
+    """`comdrive bench episode-profile`: each part of an episode's CPU time."""
+    from services.bench.sim import PROFILE_COLUMNS
+
+    prof = data["episode_profile"]
+    head = (f"{prof['planner']} on {prof['scenario']}, seeds {prof['seeds'][0]}–{prof['seeds'][-1]}: "
+            f"{prof['cpu_s']:.1f} CPU s over {prof['steps']} steps; the expert's reference episodes "
+            f"{prof['expert_reference_cpu_s']:.1f} CPU s more.\n\n")
+    return head + md(prof["rows"], PROFILE_COLUMNS)
+
+
 def soak(data: dict) -> str:
     """`comdrive bench soak`: memory and file descriptors per process after the warm-up."""
     block = data["soak"]
@@ -296,6 +314,7 @@ def soak(data: dict) -> str:
 
 
 RENDERERS: dict[str, Callable[[dict], str]] = {
+    "sim-bench": sim_bench, "episode-profile": episode_profile,
     "eval": eval_runs, "ablation-closed": ablation_closed, "open-loop": open_loop, "ablation-open": ablation_open,
     "style-authority": style_authority, "style-stream": style_stream, "prompts-eval": prompts_eval,
     "set-speed": set_speed, "closed-loop-steps": closed_loop_steps, "bench": bench, "realtime": realtime,
