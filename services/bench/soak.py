@@ -15,7 +15,6 @@ start and end. Figures from a loaded machine vary; nothing here asserts.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import math
 import os
@@ -30,7 +29,6 @@ from pathlib import Path
 
 import numpy as np
 
-from services.common import jsonio
 from services.viz.segments import segment_files
 
 log = logging.getLogger(__name__)
@@ -321,37 +319,3 @@ def print_report(report: dict) -> None:
         print(f"viz recording: {report['recording_mb']:.1f} MB in {report['recording_segments']} segment(s)")
     if report.get("failed"):
         print(f"FAILED: {report['failed']} (logs: {report['run_dir']})")
-
-
-# --------------------------------------------------------------------------------- CLI
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--minutes", type=float, default=10.0, help="wall minutes (default: %(default)s)")
-    parser.add_argument("--realtime", action="store_true", help="sim and style on the wall clock")
-    parser.add_argument("--sample-s", type=float, default=10.0, help="seconds between samples")
-    parser.add_argument("--episode-s", type=float, default=EPISODE_S, help="sim seconds per episode")
-    parser.add_argument("--no-viz", action="store_true", help="leave the viz service out")
-    parser.add_argument("--planner", default=None, help="override the stack's planner (e.g. diffusion)")
-    parser.add_argument("--stack", default=None, help="stack file (default: deploy/stack.toml)")
-    parser.add_argument("--run-dir", default=None, help="logs and summary (default: a temporary dir)")
-    parser.add_argument("--out", default=None, help="write the report (with every sample) as JSON")
-
-
-def run(args: argparse.Namespace) -> int:
-    try:
-        report = run_soak(args.minutes, args.realtime, sample_s=args.sample_s, episode_s=args.episode_s,
-                          no_viz=args.no_viz, stack=args.stack, run_dir=args.run_dir, planner=args.planner)
-    except (ValueError, RuntimeError) as exc:
-        raise SystemExit(f"comdrive bench soak: {exc}") from None
-    print_report(report)
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        jsonio.write_atomic(args.out, report)
-        print(f"wrote {args.out}")
-    return 0 if not report["failed"] else 1
-
-
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="comdrive bench soak", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    sys.exit(run(parser.parse_args()))

@@ -1,6 +1,6 @@
 """Open-loop evaluation on held-out expert data (docs/design/evaluation.md, "Metrics").
 
-    comdrive eval --open-loop --planner diffusion --data data/expert --out results/ol.json
+    comdrive open-loop --planner diffusion --data data/expert --out results/ol.json
 
 For every sampled step of the TEST split the planner proposes candidates, DATS picks one
 (the candidates' mean for ``diffusion-avg``; the back-off where the planning cycle would back
@@ -42,11 +42,9 @@ as they are (history = the expert's earlier futures), the usual open-loop protoc
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -357,47 +355,5 @@ def format_report(reports: dict | list[dict]) -> str:
 
 
 def print_table(reports: dict | list[dict]) -> None:
-    """Print :func:`format_report` (what ``comdrive eval --open-loop`` shows)."""
+    """Print :func:`format_report` (what ``comdrive open-loop`` shows)."""
     print(format_report(reports))
-
-
-def run_from_args(args: argparse.Namespace) -> int:
-    """``comdrive eval --open-loop``: each planner of ``--planner a,b`` in turn, with a progress
-    bar; prints the table, writes ``--out`` (one report, or ``{"runs": [...]}``); a bad input
-    is one ``comdrive eval:`` line."""
-    from tqdm import tqdm
-
-    from services.common import provenance
-    from services.planner.diffusion.checkpoint import CheckpointError
-    from services.eval.report import write_reports
-
-    meta = provenance.record(getattr(args, "argv", None))
-    if not getattr(args, "data", None):
-        raise SystemExit("comdrive eval --open-loop: --data DIR is required (a `comdrive collect` output)")
-    warmup = WARMUP_STEPS if getattr(args, "warmup_steps", None) is None else args.warmup_steps
-    reports = []
-    for planner in args.planner.split(","):
-        bars: list[tqdm] = []  # made on the first episode: an early error prints no empty bar
-
-        def progress(done: int, total: int, samples: int, _planner: str = planner) -> None:
-            if not bars:
-                bars.append(tqdm(total=total, desc=f"open loop {_planner}", unit="ep", file=sys.stderr))
-            bars[0].update(done - bars[0].n)
-            bars[0].set_postfix(samples=samples)
-
-        try:
-            reports.append(run_open_loop(planner, args.data, checkpoint=args.checkpoint,
-                                         n_anchors=args.n_anchors, mode=args.sampler,
-                                         stride=args.stride, progress=progress, warmup_steps=warmup,
-                                         noise_scale=getattr(args, "noise_scale", None),
-                                         noise_per=getattr(args, "noise_per", None),
-                                         escapes=not getattr(args, "no_escapes", False)))
-        except (OpenLoopError, CheckpointError) as exc:
-            raise SystemExit(f"comdrive eval: {exc}") from None
-        finally:
-            for bar in bars:
-                bar.close()
-    print_table(reports)
-    if args.out:
-        print(f"wrote {write_reports(reports, args.out, meta)}")
-    return 0

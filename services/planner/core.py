@@ -170,31 +170,6 @@ def executed_plan(scene: SceneState, candidates: np.ndarray, selected: int,
     return candidates[selected], selected, False
 
 
-def diffusion_options(args) -> SamplingOptions:
-    """The diffusion proposer's :class:`~services.planner.diffusion_proposer.SamplingOptions` from a
-    command line (``--n-anchors``, ``--sampler``, ``--noise-scale``, ``--noise-per``,
-    ``--history-hold``, ``--no-escapes``); an option not given keeps its default."""
-    from services.planner.diffusion_proposer import SamplingOptions
-
-    return SamplingOptions().replace(
-        n_anchors=getattr(args, "n_anchors", None), mode=getattr(args, "sampler", None),
-        noise_scale=getattr(args, "noise_scale", None), noise_per=getattr(args, "noise_per", None),
-        history_hold_steps=getattr(args, "history_hold", None),
-        escape_candidates=not getattr(args, "no_escapes", False))
-
-
-def add_diffusion_arguments(parser) -> None:
-    """The diffusion proposer's sampling and history options (``comdrive eval``, ``comdrive planner``)."""
-    parser.add_argument("--noise-scale", type=float, default=None,
-                        help="diffusion start-noise standard deviation (default: the proposer's, 0.5)")
-    parser.add_argument("--noise-per", choices=("episode", "cycle"), default=None,
-                        help="draw the diffusion start noise once per episode (default) or every cycle")
-    parser.add_argument("--history-hold", type=int, default=None, metavar="STEPS",
-                        help="refresh the diffusion history slots every STEPS cycles (default 5; 1: every cycle)")
-    parser.add_argument("--no-escapes", action="store_true",
-                        help="no MOBIL-gated lane-change escapes beside the diffusion candidates")
-
-
 def make_proposer(name: str, options: SamplingOptions | None = None, **settings) -> Proposer:
     """Proposer by planner name; unknown names fail with the valid choices. For the diffusion
     planners, ``options`` says how to sample (default :class:`SamplingOptions`' defaults) and

@@ -34,7 +34,8 @@ from services.common import cpu
 from services.common.messages import Control, SceneState
 from services.common.wire import PlanMessage, WeightsInForce, WeightUpdate
 from services.planner import realtime as rt
-from services.planner.core import CycleResult, PlanningCycle, add_diffusion_arguments, diffusion_options, make_proposer
+from services.planner.core import CycleResult, PlanningCycle, make_proposer
+from services.planner.sampling_args import add_diffusion_arguments, sampling_options
 from services.planner.style_gate import DEFAULT_TTL_S, StyleGate
 
 log = logging.getLogger(__name__)
@@ -247,8 +248,6 @@ class PlannerService:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planner", default="fts", choices=PLANNERS)
     parser.add_argument("--checkpoint", default=None, help="diffusion checkpoint (default: shipped)")
-    parser.add_argument("--n-anchors", type=int, default=8, help="diffusion candidates")
-    parser.add_argument("--sampler", choices=("ddim", "truncated"), default="ddim")
     add_diffusion_arguments(parser)
     parser.add_argument("--weights-ttl-s", type=float, default=DEFAULT_TTL_S,
                         help="back to base weights after this long without an update (sim s)")
@@ -274,7 +273,7 @@ def build_cycle(args: argparse.Namespace) -> PlanningCycle:
         import torch
 
         torch.set_num_threads(max(args.threads, 1))
-        options = {"checkpoint": args.checkpoint, "threads": args.threads, "options": diffusion_options(args)}
+        options = {"checkpoint": args.checkpoint, "threads": args.threads, "options": sampling_options(args)}
     proposer = make_proposer(args.planner, **options)
     return PlanningCycle(proposer, average_candidates=args.planner == "diffusion-avg")
 
