@@ -1,0 +1,139 @@
+"""What `comdrive up` hears on the bus while it runs: every scene, plan, style decision and
+episode summary (deduplicated by step), for the summary; and the one-line live status."""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+
+from services.common import bus as busmod
+from services.common.messages import SceneState
+from services.common.weights import BASE_WEIGHTS
+from services.common.wire import EpisodeSummary, PlanMessage, StyleDecision, StyleStatus
+
+
+class Collector:
+    """Everything the summary needs, gathered from the bus (deduplicated by step)."""
+
+    def __init__(self, bus: busmod.Bus) -> None:
+        self.scenes: dict[tuple[int, int], SceneState] = {}  # (seed, step)
+        self.plans: dict[tuple[int, int], PlanMessage] = {}
+        self.decisions: list[StyleDecision] = []
+        self.episodes: list[EpisodeSummary] = []
+        self._lock = threading.Lock()
+        self.latest_scene: SceneState | None = None
+        self.latest_style = ""
+        self.latest_target_speed = 0.0  # the style's target speed in force (m/s), 0 without a style
+        self.latest_sampler = ""  # the planner's sampler setting, "*" appended while degraded
+        self.plan_times: collections.deque[float] = collections.deque(maxlen=50)
+        self.planner_refused: dict[str, int] = {}  # the newest plan's count (the planner's, since it started)
+        self._subs = [
+            bus.subscribe(bus.topic_key("sim/scene"), SceneState, self._on_scene, maxsize=4096),
+            bus.subscribe(bus.topic_key("planner/plan"), PlanMessage, self._on_plan, maxsize=4096),
+            bus.subscribe(bus.topic_key("style/decision"), StyleDecision, self._on_decision),
+            bus.subscribe(bus.topic_key("sim/episode"), EpisodeSummary, self._on_episode),
+            bus.subscribe(bus.topic_key("style/status"), StyleStatus, self._on_status),
+        ]
+        self.style_status: StyleStatus | None = None
+        self.first_scene_wall: dict[int, float] = {}
+        self.episode_wall: dict[int, float] = {}
+        self.started_wall = time.monotonic()
+        self.lost: dict[str, dict] = {}  # optional services that exited, by name
+
+    def note_lost(self, name: str, exit_code: int) -> dict:
+        """An optional service exited: when (wall time since the launcher started, and sim
+        time and step of the newest scene), with which code."""
+        with self._lock:
+            scene = self.latest_scene
+            entry = {
+                "service": name,
+                "exit_code": exit_code,
+                "wall_s": round(time.monotonic() - self.started_wall, 3),
+                "seed": scene.seed if scene is not None else None,
+                "sim_time_s": scene.sim_time_s if scene is not None else None,
+                "step": scene.step if scene is not None else None,
+            }
+            if name == "style":  # filled in by the first plan on base weights after the loss
+                entry["base_weights_from_sim_time_s"] = None
+                entry["base_weights_after_s"] = None
+            self.lost[name] = entry
+            return entry
+
+    def _note_base_weights(self, plan: PlanMessage) -> None:
+        """After the style service's loss: the first plan of that episode on base weights."""
+        entry = self.lost.get("style")
+        if entry is None or entry["base_weights_from_sim_time_s"] is not None or entry["sim_time_s"] is None:
+            return
+        scene = self.latest_scene
+        same_episode = scene is not None and scene.seed == entry["seed"]
+        if same_episode and plan.style == "" and plan.weights == BASE_WEIGHTS and plan.sim_time_s >= entry["sim_time_s"]:
+            entry["base_weights_from_sim_time_s"] = plan.sim_time_s
+            entry["base_weights_after_s"] = round(plan.sim_time_s - entry["sim_time_s"], 3)
+
+    def _on_scene(self, scene: SceneState) -> None:
+        with self._lock:
+            self.first_scene_wall.setdefault(scene.seed, time.monotonic())
+            self.scenes.setdefault((scene.seed, scene.step), scene)
+            self.latest_scene = scene
+
+    def _on_plan(self, plan: PlanMessage) -> None:
+        with self._lock:
+            seed = self.latest_scene.seed if self.latest_scene is not None else -1
+            self.plans.setdefault((seed, plan.step), plan)
+            self.plan_times.append(time.monotonic())
+            self.latest_style = plan.style
+            self.latest_target_speed = plan.target_speed_mps
+            self.latest_sampler = plan.sampler + ("*" if plan.degraded else "")
+            self.planner_refused = dict(plan.refused)
+            self._note_base_weights(plan)
+
+    def _on_decision(self, decision: StyleDecision) -> None:
+        with self._lock:
+            self.decisions.append(decision)
+
+    def _on_status(self, status: StyleStatus) -> None:
+        with self._lock:
+            self.style_status = status
+
+    def _on_episode(self, summary: EpisodeSummary) -> None:
+        with self._lock:
+            self.episode_wall[summary.seed] = time.monotonic() - self.first_scene_wall.get(summary.seed, time.monotonic())
+            self.episodes.append(summary)
+
+    def take_episode(self, seed: int) -> tuple[list[SceneState], list[PlanMessage]]:
+        """The scenes and plans of the episode of ``seed`` (removed from the collector)."""
+        with self._lock:
+            scenes = [self.scenes.pop(k) for k in sorted(k for k in self.scenes if k[0] == seed)]
+            plans = [self.plans.pop(k) for k in sorted(k for k in self.plans if k[0] == seed)]
+        return scenes, plans
+
+    def planner_hz(self) -> float:
+        with self._lock:
+            times = list(self.plan_times)
+        if len(times) < 2 or time.monotonic() - times[-1] > 2.0:
+            return 0.0
+        return (len(times) - 1) / max(times[-1] - times[0], 1e-6)
+
+    def dropped(self) -> int:
+        return sum(sum(s.dropped.values()) for s in self._subs)
+
+
+def status_line(collector: Collector) -> str:
+    from services.eval.closed_loop import time_headway_s
+
+    scene = collector.latest_scene
+    if scene is None:
+        return "waiting for the first scene…"
+    thw = time_headway_s(scene)
+    style = collector.latest_style or "base"
+    if collector.latest_target_speed > 0:
+        style += f" (target {collector.latest_target_speed:4.1f} m/s)"
+    return (
+        f"t={scene.sim_time_s:6.1f}s  v={scene.ego.speed_mps:5.1f} m/s  "
+        f"headway={'  — ' if thw != thw else f'{thw:4.1f}'} s  lane={scene.lane_index}"
+        f"/{scene.lane_count}  style={style}  "
+        f"planner={collector.planner_hz():5.1f} Hz{' ' + collector.latest_sampler if collector.latest_sampler else ''}"
+        f"  decisions={len(collector.decisions)}"
+        + (f"  REFUSED {sum(collector.planner_refused.values())}" if any(collector.planner_refused.values()) else "")
+    )
