@@ -118,3 +118,33 @@ def test_no_module_over_the_size_limit() -> None:
 def test_the_walk_sees_each_form_of_import(source: str, expected: str) -> None:
     probe = SERVICES / "planner" / "probe.py"  # not on disk: the source is given
     assert expected in {name for _, name in _imports(probe, source)}
+
+
+#: modules besides the commands' own (services.cli.COMMANDS) that may import argparse, each
+#: with its reason: flags several commands share, or a process entry point of its own
+ARGPARSE_ALSO = {
+    "services/cli.py": "the entry point: the table of commands",
+    "services/common/bus/config.py": "the bus flags every service takes (add_bus_arguments)",
+    "services/common/bus/lifecycle.py": "a service's process from those flags (run_service)",
+    "services/common/cpu.py": "the CPU-budget flags every service takes",
+    "services/common/executors.py": "--executor and --ray-address of the commands that spread work",
+    "services/planner/sampling_args.py": "the diffusion sampling flags of eval, open-loop and planner",
+    "services/bench/bus.py": "its receiver process's own entry point (python -m services.bench.bus --receiver)",
+}
+
+
+def test_argparse_only_in_the_command_line_modules() -> None:
+    """Below the command line, options travel typed (dataclasses, plain arguments), never as an
+    argparse Namespace: only the modules that make a command's parser import argparse."""
+    from services.cli import COMMANDS, Group
+
+    entries = [e for entry in COMMANDS.values() for e in (entry.commands.values() if isinstance(entry, Group) else [entry])]
+    allowed = {e.module.replace(".", "/") + ".py" for e in entries} | set(ARGPARSE_ALSO)
+    assert all((ROOT / path).is_file() for path in allowed), "a module named here is gone"
+    bad = [
+        f"{_where(path, line)} imports {name}"
+        for path in _modules() if path.relative_to(ROOT).as_posix() not in allowed
+        for line, name in _imports(path)
+        if name.split(".")[0] == "argparse"
+    ]
+    assert not bad, "argparse outside the command-line modules:\n" + "\n".join(sorted(set(bad)))
