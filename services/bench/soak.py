@@ -169,69 +169,26 @@ def run_soak(
     run_dir = Path(run_dir) if run_dir else Path(tempfile.mkdtemp(prefix=f"comdrive-soak-{mode}-"))
     # lockstep runs far faster than real time: never let the episodes run out
     episodes = int(duration_s / (episode_s / 50.0)) + 2
-    argv = [sys.executable, "-m", "services.cli", "up", "--no-reference", "--mode", mode,
-            "--episodes", str(episodes), "--duration", str(episode_s), "--vehicle", vehicle,
-            "--zenoh-listen", endpoint, "--run-dir", str(run_dir / "run"),
-            "--summary", str(run_dir / "summary.json")]
-    if no_viz:
-        argv.append("--no-viz")
-    if planner:
-        argv += ["--planner", planner]
-    if stack:
-        argv += ["--stack", stack]
+    argv = _up_argv(mode, episodes, episode_s, vehicle, endpoint, run_dir, no_viz, planner, stack)
     run_dir.mkdir(parents=True, exist_ok=True)
     out_log = open(run_dir / "up.log", "wb")
     proc = subprocess.Popen(argv, cwd=REPO, stdout=out_log, stderr=subprocess.STDOUT)
     log.info("soak (%s, %.1f min): %s", mode, duration_min, " ".join(argv[3:]))
     tally: _EpisodeTally | None = None
     samples: list[dict] = []
-    failed: str | None = None
     bar = None
     try:
-        # the sim starts last, once every other service is alive
-        deadline = time.monotonic() + 180.0
-        while "sim" not in sample(proc.pid):
-            if proc.poll() is not None:
-                raise RuntimeError(f"comdrive up exited with {proc.returncode} before the sim started; "
-                                   f"see {run_dir / 'up.log'}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"the stack did not start in 180 s; see {run_dir / 'up.log'}")
-            time.sleep(0.2)
+        _wait_for_the_sim(proc, run_dir)
         tally = _EpisodeTally(endpoint, vehicle, run_dir / "run" / "bus" / "monitor.json5")
-        t0 = time.monotonic()
         if progress:
             from tqdm import tqdm
 
             bar = tqdm(total=round(duration_s), desc=f"soak {mode}", unit="s", file=sys.stderr)
-        next_at = t0
-        while (now := time.monotonic()) < t0 + duration_s:
-            if proc.poll() is not None:
-                failed = f"comdrive up exited with {proc.returncode} after {now - t0:.0f} s"
-                break
-            if now >= next_at:
-                services = sample(proc.pid)
-                samples.append({"t_s": round(now - t0, 1), "services": services})
-                next_at += sample_s
-                if bar is not None:
-                    done = tally.snapshot()
-                    bar.set_postfix(episodes=len(done), misses=sum(e["deadline_misses"] for e in done),
-                                    rss_mb=f"{sum(s['rss_kb'] for s in services.values()) / 1024:.0f}")
-            if bar is not None and min(int(now - t0), bar.total) > bar.n:
-                bar.update(min(int(now - t0), bar.total) - bar.n)
-            time.sleep(min(0.5, max(next_at - time.monotonic(), 0.01)))
-        if failed is None:
-            samples.append({"t_s": round(time.monotonic() - t0, 1), "services": sample(proc.pid)})
-        wall_s = time.monotonic() - t0
+        failed, wall_s = _sample_until(proc, duration_s, sample_s, samples, tally, bar)
     finally:
         if bar is not None:
             bar.close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)  # as Ctrl-C: the launcher stops every service
-            try:
-                proc.wait(60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        _interrupt(proc)
         time.sleep(0.2)
         done = tally.snapshot() if tally is not None else []
         if tally is not None:
@@ -248,6 +205,73 @@ def run_soak(
         "launcher_exit": proc.returncode, "failed": failed, "samples": samples,
     })
     return report
+
+
+def _up_argv(mode: str, episodes: int, episode_s: float, vehicle: str, endpoint: str, run_dir: Path,
+             no_viz: bool, planner: str | None, stack: str | None) -> list[str]:
+    """The `comdrive up` command line of a soak run."""
+    argv = [sys.executable, "-m", "services.cli", "up", "--no-reference", "--mode", mode,
+            "--episodes", str(episodes), "--duration", str(episode_s), "--vehicle", vehicle,
+            "--zenoh-listen", endpoint, "--run-dir", str(run_dir / "run"),
+            "--summary", str(run_dir / "summary.json")]
+    if no_viz:
+        argv.append("--no-viz")
+    if planner:
+        argv += ["--planner", planner]
+    if stack:
+        argv += ["--stack", stack]
+    return argv
+
+
+def _wait_for_the_sim(proc: subprocess.Popen, run_dir: Path, timeout_s: float = 180.0) -> None:
+    """Until the sim runs (it starts last, once every other service is alive); RuntimeError
+    where the launcher exits first or the stack takes longer than ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while "sim" not in sample(proc.pid):
+        if proc.poll() is not None:
+            raise RuntimeError(f"comdrive up exited with {proc.returncode} before the sim started; "
+                               f"see {run_dir / 'up.log'}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the stack did not start in {timeout_s:.0f} s; see {run_dir / 'up.log'}")
+        time.sleep(0.2)
+
+
+def _sample_until(proc: subprocess.Popen, duration_s: float, sample_s: float, samples: list[dict],
+                  tally: _EpisodeTally, bar) -> tuple[str | None, float]:
+    """Sample the launcher's processes every ``sample_s`` into ``samples`` for ``duration_s`` of
+    wall time (and once more at the end); (why it stopped early or None, the wall seconds)."""
+    failed: str | None = None
+    t0 = time.monotonic()
+    next_at = t0
+    while (now := time.monotonic()) < t0 + duration_s:
+        if proc.poll() is not None:
+            failed = f"comdrive up exited with {proc.returncode} after {now - t0:.0f} s"
+            break
+        if now >= next_at:
+            services = sample(proc.pid)
+            samples.append({"t_s": round(now - t0, 1), "services": services})
+            next_at += sample_s
+            if bar is not None:
+                done = tally.snapshot()
+                bar.set_postfix(episodes=len(done), misses=sum(e["deadline_misses"] for e in done),
+                                rss_mb=f"{sum(s['rss_kb'] for s in services.values()) / 1024:.0f}")
+        if bar is not None and min(int(now - t0), bar.total) > bar.n:
+            bar.update(min(int(now - t0), bar.total) - bar.n)
+        time.sleep(min(0.5, max(next_at - time.monotonic(), 0.01)))
+    if failed is None:
+        samples.append({"t_s": round(time.monotonic() - t0, 1), "services": sample(proc.pid)})
+    return failed, time.monotonic() - t0
+
+
+def _interrupt(proc: subprocess.Popen) -> None:
+    """Stop the launcher as Ctrl-C does (it stops every service); kill it after 60 s."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
 
 def summarise(samples: list[dict], episodes: list[dict], warmup_s: float) -> dict:

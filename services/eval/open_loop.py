@@ -227,27 +227,10 @@ def run_open_loop(
     to ``cold_start`` only (module docstring). Returns the report dict (``l2_m``, ``collision_rate_pct``, ``comfort_metric``,
     ``samples``, ``planner``, ``variant``, ``per_scenario``, ...).
     """
-    if planner not in PLANNERS:
-        raise OpenLoopError(f"open loop: unknown planner {planner!r}; valid: {', '.join(PLANNERS)}")
-    if stride < 1:
-        raise OpenLoopError(f"--stride must be >= 1, got {stride}")
-    if warmup_steps < 0:
-        raise OpenLoopError(f"--warmup-steps must be >= 0, got {warmup_steps}")
-    if planner != "fts" and (mode not in ("ddim", "truncated") or n_anchors < 1):
-        raise OpenLoopError(f"--sampler must be ddim or truncated and --n-anchors >= 1, "
-                            f"got {mode!r}, {n_anchors}")
+    _check(planner, stride, warmup_steps, mode, n_anchors)
     data = Path(data_dir)
     scenarios, seeds = read_test_split(data)
-    if noise_scale is not None and not 0.0 < noise_scale <= 2.0:
-        raise OpenLoopError(f"--noise-scale must be in (0, 2], got {noise_scale}")
-    if planner == "fts":
-        proposer = make_proposer(planner)
-    else:
-        from services.planner.diffusion_proposer import SamplingOptions
-
-        options = SamplingOptions().replace(n_anchors=n_anchors, mode=mode, noise_scale=noise_scale,
-                                            noise_per=noise_per or OPEN_LOOP_NOISE_PER, escape_candidates=escapes)
-        proposer = make_proposer(planner, options, checkpoint=checkpoint)
+    proposer = _proposer(planner, checkpoint, n_anchors, mode, noise_scale, noise_per, escapes)
     stored = _stored_targets(data)
     average = planner == "diffusion-avg"
 
@@ -290,12 +273,7 @@ def run_open_loop(
     variant: dict = {"stride": stride, "warmup_steps": warmup_steps, "data_dir": str(data), "scenarios": scenarios,
                      "test_seeds": [seeds[0], seeds[-1]], "episodes": len(jobs)}
     if planner != "fts":
-        info = getattr(proposer.model, "checkpoint_info", {})
-        variant.update(checkpoint=str(proposer.checkpoint_path), n_anchors=n_anchors, sampler=mode,
-                       noise_scale=proposer.noise_scale, noise_per=proposer.noise_per,
-                       escapes=proposer.escape_count > 0, checkpoint_data_hash=info.get("data_hash", ""),
-                       config={k: v for k, v in proposer.model.config.to_dict().items()
-                               if k.startswith("use_")})
+        variant.update(_diffusion_variant(proposer, n_anchors, mode))
     return {
         "mode": "open_loop",
         "planner": planner,
@@ -306,6 +284,43 @@ def run_open_loop(
         "regenerated_check": {"checked": checked, "mismatched": mismatched},
         "seconds": time.perf_counter() - t0,
     }
+
+
+def _check(planner: str, stride: int, warmup_steps: int, mode: str, n_anchors: int) -> None:
+    """:class:`OpenLoopError` for an option out of range, naming the flag."""
+    if planner not in PLANNERS:
+        raise OpenLoopError(f"open loop: unknown planner {planner!r}; valid: {', '.join(PLANNERS)}")
+    if stride < 1:
+        raise OpenLoopError(f"--stride must be >= 1, got {stride}")
+    if warmup_steps < 0:
+        raise OpenLoopError(f"--warmup-steps must be >= 0, got {warmup_steps}")
+    if planner != "fts" and (mode not in ("ddim", "truncated") or n_anchors < 1):
+        raise OpenLoopError(f"--sampler must be ddim or truncated and --n-anchors >= 1, "
+                            f"got {mode!r}, {n_anchors}")
+
+
+def _proposer(planner: str, checkpoint, n_anchors: int, mode: str, noise_scale: float | None,
+              noise_per: str | None, escapes: bool):
+    """The proposer of ``planner``; the diffusion planners draw their start noise per sample
+    unless ``noise_per`` says otherwise (module doc)."""
+    if noise_scale is not None and not 0.0 < noise_scale <= 2.0:
+        raise OpenLoopError(f"--noise-scale must be in (0, 2], got {noise_scale}")
+    if planner == "fts":
+        return make_proposer(planner)
+    from services.planner.diffusion_proposer import SamplingOptions
+
+    options = SamplingOptions().replace(n_anchors=n_anchors, mode=mode, noise_scale=noise_scale,
+                                        noise_per=noise_per or OPEN_LOOP_NOISE_PER, escape_candidates=escapes)
+    return make_proposer(planner, options, checkpoint=checkpoint)
+
+
+def _diffusion_variant(proposer, n_anchors: int, mode: str) -> dict:
+    """What a report records of a diffusion proposer: its checkpoint and how it sampled."""
+    info = getattr(proposer.model, "checkpoint_info", {})
+    return dict(checkpoint=str(proposer.checkpoint_path), n_anchors=n_anchors, sampler=mode,
+                noise_scale=proposer.noise_scale, noise_per=proposer.noise_per,
+                escapes=proposer.escape_count > 0, checkpoint_data_hash=info.get("data_hash", ""),
+                config={k: v for k, v in proposer.model.config.to_dict().items() if k.startswith("use_")})
 
 
 # ----------------------------------------------------------------------------- output
