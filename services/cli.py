@@ -110,8 +110,11 @@ class _Commands(argparse._SubParsersAction):
 
 
 def _with_default(parser: argparse.ArgumentParser, default: str, rest: list[str]) -> list[str]:
-    """``rest`` with ``default`` in front where it names none of ``parser``'s sub-commands (and
-    asks for no help: a bare ``comdrive bench --help`` lists the benches)."""
+    """``rest`` with ``default`` in front where it starts with a flag or is empty, names none of
+    ``parser``'s sub-commands and asks for no help (``comdrive bench --help`` lists the benches;
+    ``comdrive bench nope`` is an invalid choice)."""
+    if rest and not rest[0].startswith("-"):
+        return rest
     if set(_subcommands(parser)) & set(rest) or {"-h", "--help"} & set(rest):
         return rest
     return [default, *rest]

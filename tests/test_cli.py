@@ -77,6 +77,12 @@ def test_a_bare_bench_runs_all() -> None:
     assert (args.which, args.out, args.messages) == ("all", "f.json", 2000)
 
 
+def test_an_unknown_bench_is_an_invalid_choice(capsys) -> None:
+    with pytest.raises(SystemExit):
+        _parse("bench nope")
+    assert "invalid choice: 'nope'" in capsys.readouterr().err
+
+
 def test_open_loop_is_its_own_command_and_the_old_spelling_says_so(capsys) -> None:
     assert "--stride" not in _help("eval", capsys)
     assert "--scenario" not in _help("open-loop", capsys)
