@@ -179,7 +179,7 @@ def run_open_loop(args: argparse.Namespace) -> int:
     from services.eval.open_loop import WARMUP_STEPS, print_table
     from services.eval.report import write_reports
 
-    meta = provenance.record(getattr(args, "argv", None))
+    meta = provenance.record(args.argv)
     if not args.data:
         raise SystemExit("comdrive open-loop: --data DIR is required (a `comdrive collect` output)")
     warmup = WARMUP_STEPS if args.warmup_steps is None else args.warmup_steps

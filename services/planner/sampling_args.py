@@ -28,11 +28,10 @@ def add_diffusion_arguments(parser: argparse.ArgumentParser, history: bool = Tru
 
 
 def sampling_options(args: argparse.Namespace) -> SamplingOptions:
-    """The options of :func:`add_diffusion_arguments`; one not given keeps its default. A bad
-    value raises ValueError with one line."""
+    """The options of :func:`add_diffusion_arguments` (with ``history``); one not given keeps
+    its default. A bad value raises ValueError with one line."""
     from services.planner.diffusion_proposer import SamplingOptions
 
     return SamplingOptions().replace(
         n_anchors=args.n_anchors, mode=args.sampler, noise_scale=args.noise_scale, noise_per=args.noise_per,
-        history_hold_steps=getattr(args, "history_hold", None),  # absent where the command keeps no history
-        escape_candidates=not args.no_escapes)
+        history_hold_steps=args.history_hold, escape_candidates=not args.no_escapes)
