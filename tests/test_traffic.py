@@ -151,3 +151,54 @@ def test_lane_samples_equal_lane_position(name):
         s = np.linspace(-13.7, lane.length + 3.3, 97)
         assert np.array_equal(_centreline(lane, s), np.array([lane.position(x, 0.0) for x in s]))
     sim.close()
+
+
+@pytest.mark.parametrize("name", ["highway-4-2.0", "highway-5-3.0"])
+def test_every_closest_lane_query_equals_highway_env(name):
+    """The closest-lane search and the lane coordinates on a network of straight lanes give
+    highway-env's for every position and heading: on and between lanes (exact ties halfway), past either end, headings
+    wrapped several turns, a NaN coordinate."""
+    sim, ref_sim = (HighwaySim(name, 1000, render=False, reference_sim=r) for r in (False, True))
+    sim.reset()
+    ref_sim.reset()
+    network, ref_network = sim.unwrapped.road.network, ref_sim.unwrapped.road.network
+    assert "get_closest_lane_index" in vars(network) and "get_closest_lane_index" not in vars(ref_network)
+    fast, reference = network.get_closest_lane_index, ref_network.get_closest_lane_index
+    lanes = [ref_network.get_lane(index) for index in _lanes(ref_sim.unwrapped.road)]
+    fast_lanes = [network.get_lane(index) for index in _lanes(sim.unwrapped.road)]
+    rng = np.random.default_rng(3)
+    queries = []
+    for _ in range(3000):
+        lane = lanes[rng.integers(len(lanes))]
+        s = rng.uniform(-50.0, lane.length + 50.0)
+        r = rng.choice([rng.uniform(-8.0, 8.0), lane.width / 2.0, -lane.width / 2.0, 0.0])
+        heading = rng.choice([rng.normal(0.0, 0.3), rng.uniform(-20.0, 20.0), np.pi, -np.pi, 0.0])
+        queries.append((lane.position(s, r), float(heading)))
+    queries += [(np.array([np.nan, 4.0]), 0.0), (np.array([10.0, 4.0]), float("nan")), (np.array([5.0, 2.0]), None)]
+    ties = 0
+    for position, heading in queries:
+        assert fast(position, heading) == reference(position, heading), (position, heading)
+        for lane, fast_lane in zip(lanes, fast_lanes):
+            assert "local_coordinates" in vars(fast_lane)
+            assert np.array_equal(fast_lane.local_coordinates(position), lane.local_coordinates(position),
+                                  equal_nan=True)
+        if heading is not None:
+            d = sorted(lane.distance_with_heading(position, heading) for lane in lanes)
+            ties += d[0] == d[1]
+    assert ties > 100  # the halfway points and zero headings did tie
+    sim.close()
+    ref_sim.close()
+
+
+def test_a_closest_lane_search_that_answers_the_next_lane_is_caught(monkeypatch):
+    """The episode comparison fails if the closest-lane search answers a neighbouring lane."""
+    scenario = get_scenario("highway-4-2.0", duration=3.0)
+    reference = _episode_states(scenario, 1000, "expert", reference=True)
+    closest = traffic._StraightLanes.closest
+
+    def off_by_a_lane(self, position, heading=None):
+        index = closest(self, position, heading)
+        return self.indexes[(self.indexes.index(index) + 1) % len(self.indexes)]
+
+    monkeypatch.setattr(traffic._StraightLanes, "closest", off_by_a_lane)
+    assert _episode_states(scenario, 1000, "expert", reference=False) != reference

@@ -13,6 +13,11 @@ collisions are checked, so both can share work without changing a single result:
 - **Collisions.** :meth:`Road.step` calls ``handle_collisions`` only for the pairs that
   highway-env's own spherical pre-check could let through (with a micrometre of slack), in
   highway-env's pair order; for every other pair the call does nothing.
+- **Straight lanes.** After each move every vehicle asks the network for its closest lane
+  (``RoadNetwork.get_closest_lane_index``, every lane's ``distance_with_heading``), and its
+  controllers ask lanes for its coordinates (``StraightLane.local_coordinates``). On a network of
+  straight lanes both run the same products and sums on floats kept per lane, in the same order,
+  and the closest lane is the one ``np.argmin`` picks of the same distances.
 
 :func:`install` puts both on one road (each reset builds a new road, so the sim installs it after
 every reset). Anything this module does not cover (connected-lane search, queries outside
@@ -211,8 +216,70 @@ def _step(road: Road, dt: float) -> None:
         vehicles[i].handle_collisions(entities[j], dt)
 
 
+class _StraightLanes:
+    """``RoadNetwork.get_closest_lane_index`` for a network whose lanes are all straight: each
+    lane's ``distance_with_heading`` (``StraightLane.local_coordinates``, ``local_angle`` and
+    ``wrap_to_pi``) written out on Python floats, the same operations in the same order; ties and
+    NaN go as ``np.argmin`` sends them in highway-env (the first minimum, or the first NaN)."""
+
+    def __init__(self, network) -> None:
+        self.network = network
+        self.indexes, self.lanes = [], []
+        for _from, to_dict in network.graph.items():
+            for _to, lanes in to_dict.items():
+                for _id, lane in enumerate(lanes):
+                    self.indexes.append((_from, _to, _id))
+                    self.lanes.append((float(lane.start[0]), float(lane.start[1]), float(lane.direction[0]),
+                                       float(lane.direction[1]), float(lane.direction_lateral[0]),
+                                       float(lane.direction_lateral[1]), float(lane.length), float(lane.heading)))
+
+    @staticmethod
+    def applies(network) -> bool:
+        return _VECTOR_PROJECTION and all(
+            type(lane) is StraightLane for to_dict in network.graph.values() for lanes in to_dict.values()
+            for lane in lanes)
+
+    def closest(self, position, heading=None):
+        if heading is None:
+            return type(self.network).get_closest_lane_index(self.network, position, heading)
+        px, py, heading = float(position[0]), float(position[1]), float(heading)
+        pi, two_pi = math.pi, 2 * math.pi  # np.pi and 2 * np.pi, the same floats
+        best, best_distance = 0, math.inf
+        for k, (sx, sy, ux, uy, lx, ly, length, lane_heading) in enumerate(self.lanes):
+            dx, dy = px - sx, py - sy
+            s, r = dx * ux + dy * uy, dx * lx + dy * ly
+            angle = abs(((heading - lane_heading + pi) % two_pi) - pi)
+            distance = abs(r) + max(s - length, 0) + max(0 - s, 0) + 1.0 * angle
+            if distance != distance:  # np.argmin: the first NaN
+                return self.indexes[k]
+            if distance < best_distance or k == 0:  # np.argmin: the first of equal minima
+                best, best_distance = k, distance
+        return self.indexes[best]
+
+
+def _local_coordinates(lane: StraightLane):
+    """``lane.local_coordinates`` of one position on Python floats: ``np.dot`` of the offset with
+    the lane's direction is the elementwise sum on this machine (``_VECTOR_PROJECTION``)."""
+    sx, sy = float(lane.start[0]), float(lane.start[1])
+    ux, uy = float(lane.direction[0]), float(lane.direction[1])
+    lx, ly = float(lane.direction_lateral[0]), float(lane.direction_lateral[1])
+
+    def local_coordinates(position) -> tuple[float, float]:
+        dx, dy = float(position[0]) - sx, float(position[1]) - sy
+        return dx * ux + dy * uy, dx * lx + dy * ly
+
+    return local_coordinates
+
+
 def install(road: Road) -> None:
-    """Give ``road`` the fast neighbour search and collision check (its own instance only)."""
+    """Give ``road`` the fast neighbour search and collision check, and a network of straight
+    lanes the fast closest-lane search and lane coordinates (its own instances only)."""
+    if _StraightLanes.applies(road.network):
+        road.network.get_closest_lane_index = _StraightLanes(road.network).closest
+        for to_dict in road.network.graph.values():
+            for lanes in to_dict.values():
+                for lane in lanes:
+                    lane.local_coordinates = _local_coordinates(lane)
     road.act = types.MethodType(_act, road)
     road.step = types.MethodType(_step, road)
     road.neighbour_vehicles = types.MethodType(_neighbour_vehicles, road)
