@@ -150,7 +150,8 @@ def straight(speed: float, accel: float = 0.0, y: float = 0.0) -> np.ndarray:
 def road_ctx(agents=(), lanes=(-4.0, 0.0, 4.0), target=(90.0, 0.0), ego_speed=0.0):
     """A scorer context: a straight road of lanes centred at the given y, the ego at the origin
     heading +x; agents (x, y, vx) keep their lanes at constant speed."""
-    from services.planner import scorer as S
+    from services.planner import context
+    from services.planner import scorer
 
     xs = np.linspace(-50, 200, 60)
     lane_lines = [np.stack([xs, np.full_like(xs, y)], -1) for y in lanes]
@@ -160,7 +161,7 @@ def road_ctx(agents=(), lanes=(-4.0, 0.0, 4.0), target=(90.0, 0.0), ego_speed=0.
         head.append(0.0)
         length.append(5.0)
         width.append(2.0)
-    return S.ScoringContext(
+    return context.ScoringContext(
         target=np.array(target),
         reference=lane_lines[list(lanes).index(0.0)] if 0.0 in lanes else lane_lines[0],
         lanes=lane_lines,

@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from services.planner import collision as C
+from services.planner import context
+from services.planner import collision
 from services.planner import diffusion_proposer as dp
 from services.planner import fts
-from services.planner import scorer as S
+from services.planner import scorer
 from services.planner.core import PlanningCycle, make_proposer
 from services.common.messages import AgentState
 from services.planner.diffusion.demo import demo_scene
@@ -73,7 +74,7 @@ def test_a_start_member_joins_the_own_candidates_near_standstill(checkpoint):
     p = DiffusionProposer(checkpoint)
     plans = p.propose(stopped, None)
     assert len(plans) == 8 + 1 + 2 + 3
-    ctx = S.ScoringContext.from_scene(stopped)
+    ctx = context.ScoringContext.from_scene(stopped)
     assert np.array_equal(plans[8], fts.start_members(ctx, 0.4, lane_width_m=4.0)[0])
     assert np.array_equal(plans[9:11], fts.propose_escapes(ctx, 0.4, lane_width_m=4.0))
     p.observe_selected(stopped, plans[9], index=9)
@@ -89,7 +90,7 @@ def test_escape_members_change_lane_to_either_side_within_the_cars_reach(checkpo
     left, right = plans[-5], plans[-4]  # fts.ESCAPE_PROFILES, before the braking members
     assert left[-1, 1] < -0.5 and right[-1, 1] > 0.5  # moving towards the lane on each side
     assert np.all(np.diff(left[:, 0]) > 0) and np.all(np.diff(right[:, 0]) > 0)  # and forwards
-    assert not C.inside_turning_circle(plans[-5:-3]).any()  # no sideways slide at low speed
+    assert not collision.inside_turning_circle(plans[-5:-3]).any()  # no sideways slide at low speed
     assert [fts.escape_change_distance_m(v) for v in (0.0, 5.0, 20.0)] == [15.0, 15.0, 60.0]
 
 

@@ -42,13 +42,13 @@ def test_start_member_only_near_standstill_with_the_own_lane_open():
 def test_a_stopped_ego_takes_the_start_member_over_plans_that_creep():
     """What the learned set plans from a standstill (0.2-0.9 m/s whatever the road ahead) costs
     more than the start member at base weights, so the base scorer drives off."""
-    from services.planner import scorer as S
+    from services.planner import scorer
     from tests.conftest import straight
 
     ctx = road_ctx(agents=[(8.0, 4.0, 0.0), (18.0, 4.0, 0.0)], ego_speed=0.4)
     creeping = np.stack([straight(0.2 + 0.1 * k) for k in range(8)])
     candidates = np.concatenate([creeping, fts.start_members(ctx, 0.4)])
-    assert S.score(candidates, ctx).selected == 8
+    assert scorer.score(candidates, ctx).selected == 8
 
 
 def test_the_cycle_reports_when_it_takes_the_start_member():

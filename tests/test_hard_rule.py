@@ -17,9 +17,10 @@ from hypothesis import strategies as st
 
 from services.common import weights as W
 from services.common.messages import AgentState, EgoState
-from services.planner import collision as C
+from services.planner import context
+from services.planner import collision
 from services.planner import fts
-from services.planner import scorer as S
+from services.planner import scorer
 from services.planner.core import with_pace_variants
 from tests.conftest import make_scene, straight_lanes
 
@@ -89,7 +90,7 @@ def cases(draw):
 @given(cases())
 def test_no_valid_weights_make_the_scorer_take_a_colliding_candidate_over_a_free_one(case):
     scene = case["scene"]
-    ctx = S.ScoringContext.from_scene(scene)
+    ctx = context.ScoringContext.from_scene(scene)
     speed = scene.ego.speed_mps
     parts = [fts.propose(ctx, speed, LANE_WIDTH_M, profiles=case["profiles"])]
     escape_count = fallback_count = 0
@@ -102,7 +103,7 @@ def test_no_valid_weights_make_the_scorer_take_a_colliding_candidate_over_a_free
     style = case["style"]
     points, n_variants = with_pace_variants(np.concatenate(parts), ctx, style, escape_count, fallback_count)
     weights = W.apply(W.BASE_WEIGHTS, case["adjustments"])
-    result = S.score(points, ctx, weights, style, fallback_count=fallback_count, escape_count=escape_count,
+    result = scorer.score(points, ctx, weights, style, fallback_count=fallback_count, escape_count=escape_count,
                      escape_side=case["escape_side"] if escape_count else 0, variant_count=n_variants)
 
     n = len(points)
@@ -111,7 +112,7 @@ def test_no_valid_weights_make_the_scorer_take_a_colliding_candidate_over_a_free
     escape = ~own & (index < n - fallback_count)
     fallback = index >= n - fallback_count
     proposed = own & (index < n - fallback_count - escape_count - n_variants)  # not a pace variant
-    check = C.collision_check(points, ctx)
+    check = collision.collision_check(points, ctx)
     hard = check.c_coll == 1.0
     bare = (check.contact | check.offroad | check.edge_hit | check.reverse | check.tight_turn).any(axis=1)
     first = check.first_contact_s()

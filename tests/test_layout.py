@@ -27,6 +27,7 @@ MAX_LINES = 600
 #: the modules of services/common that know zenoh (the transport lives behind them); the
 #: codec (services/common/bus/codec.py) and the process lifecycle do not
 COMMON_ZENOH = ("services/common/bus/config.py", "services/common/bus/endpoints.py",
+                "services/common/bus/liveliness.py", "services/common/bus/queryable.py",
                 "services/common/bus/session.py")
 #: other modules allowed to import zenoh, each with its reason
 ZENOH_ALSO = {
@@ -118,3 +119,78 @@ def test_no_module_over_the_size_limit() -> None:
 def test_the_walk_sees_each_form_of_import(source: str, expected: str) -> None:
     probe = SERVICES / "planner" / "probe.py"  # not on disk: the source is given
     assert expected in {name for _, name in _imports(probe, source)}
+
+
+def _module_name(path: Path) -> str:
+    """``services.common.bus`` for services/common/bus/__init__.py, else the dotted path."""
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _import_graph() -> dict[str, set[str]]:
+    """Each ``services`` module and the ``services`` modules it imports (the longest dotted prefix of
+    an imported name that is a module: ``from services.planner.scorer import score`` is an edge to
+    ``services.planner.scorer``). Imports under ``TYPE_CHECKING`` and inside functions count."""
+    paths = {_module_name(path): path for path in _modules()}
+    graph: dict[str, set[str]] = {}
+    for name, path in paths.items():
+        edges = set()
+        for _, imported in _imports(path):
+            parts = imported.split(".")
+            target = next((".".join(parts[:k]) for k in range(len(parts), 0, -1)
+                           if ".".join(parts[:k]) in paths), None)
+            if target is not None and target != name:
+                edges.add(target)
+        graph[name] = edges
+    return graph
+
+
+def _circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The import circles of ``graph``: each strongly connected set of two or more modules, sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    found: list[list[str]] = []
+
+    def visit(node: str) -> None:  # Tarjan's algorithm
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        for other in sorted(graph.get(node, ())):
+            if other not in index:
+                visit(other)
+                low[node] = min(low[node], low[other])
+            elif other in stack:
+                low[node] = min(low[node], index[other])
+        if low[node] == index[node]:
+            members = []
+            while True:
+                member = stack.pop()
+                members.append(member)
+                if member == node:
+                    break
+            if len(members) > 1:
+                found.append(sorted(members))
+
+    for node in sorted(graph):
+        if node not in index:
+            visit(node)
+    return sorted(found)
+
+
+@pytest.mark.parametrize("graph, expected", [
+    ({"a": {"b"}, "b": {"a"}, "c": {"a"}}, [["a", "b"]]),
+    ({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}, [["a", "b", "c"]]),
+    ({"a": {"b"}, "b": {"c"}, "c": set()}, []),
+])
+def test_the_circle_finder_sees_circles(graph: dict[str, set[str]], expected: list[list[str]]) -> None:
+    assert _circles(graph) == expected
+
+
+def test_no_import_circles_among_services_modules() -> None:
+    graph = _import_graph()
+    circles = [
+        " <-> ".join(members) + ": " + "; ".join(
+            f"{a} imports {', '.join(sorted(graph[a] & set(members)))}" for a in members)
+        for members in _circles(graph)
+    ]
+    assert not circles, "import circles among services/ modules (move the shared part out):\n" + "\n".join(circles)

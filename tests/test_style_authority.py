@@ -14,9 +14,10 @@ from services.common import weights as W
 from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
 from services.eval.closed_loop import EpisodeRecord, driving_style_figures, time_headway_s
 from services.eval.style_authority import FORCED, ForcedStyle, format_table, hook_factory, ratios
-from services.planner import collision as C
+from services.planner import context
+from services.planner import collision
 from services.planner import fts
-from services.planner import scorer as S
+from services.planner import scorer
 from services.planner import style_costs as sc
 from services.planner.core import FixedTrajectorySet, PlanningCycle, proposed_index, with_pace_variants
 from services.style import judges
@@ -39,17 +40,17 @@ SCENES = {
 }
 
 
-def spread(ctx: S.ScoringContext) -> np.ndarray:
+def spread(ctx: context.ScoringContext) -> np.ndarray:
     """FTS's eight members at 20 m/s and their pace variants."""
     own = fts.propose(ctx, ctx.ego_speed_mps, lane_width_m=4.0)
     return np.concatenate([own, sc.pace_variants(own, 30.0)])
 
 
-def select(scene: str, style: str, adjustment: W.Adjustment | None) -> tuple[int, S.ScoreResult, np.ndarray]:
+def select(scene: str, style: str, adjustment: W.Adjustment | None) -> tuple[int, scorer.ScoreResult, np.ndarray]:
     ctx = road_ctx(**SCENES[scene])
     pts = spread(ctx)
     w = W.apply(W.BASE_WEIGHTS, [adjustment] if adjustment else [])
-    result = S.score(pts, ctx, w, style)
+    result = scorer.score(pts, ctx, w, style)
     return result.selected, result, pts
 
 
@@ -65,7 +66,7 @@ def lever(weight: str, scene: str, style: str) -> tuple[dict, dict]:
 
 
 def end_speed(plan: np.ndarray) -> float:
-    return float(np.linalg.norm(plan[-1] - plan[-2]) / S.DT_S)
+    return float(np.linalg.norm(plan[-1] - plan[-2]) / context.DT_S)
 
 
 # ----------------------------------------------------------------------------- one lever per weight
@@ -130,13 +131,13 @@ def test_no_weight_in_the_levels_makes_a_colliding_candidate_win():
     exists the choice is collision-free, and the collision margin itself is the same."""
     ctx = road_ctx(agents=[(40.0, 0.0, 15.0), (5.0, -4.0, 20.0)], ego_speed=20.0)
     pts = spread(ctx)
-    hard = C.collision_check(pts, ctx).c_coll
+    hard = collision.collision_check(pts, ctx).c_coll
     assert hard.min() == 0.0 and hard.max() == 1.0  # the scene has both kinds
     extremes = [[W.Adjustment(name, level, factor)] for name in W.WEIGHT_NAMES
                 for level, factor in (("I", 3.0), ("III", 0.1)) if not (name in W.NEVER_LOWERED and level == "III")]
     extremes += [list(adj) for adj, _ in FORCED.values()]
     for adjustments, style in itertools.product(extremes, ("aggressive", "conservative", None)):
-        result = S.score(pts, ctx, W.apply(W.BASE_WEIGHTS, adjustments), style)
+        result = scorer.score(pts, ctx, W.apply(W.BASE_WEIGHTS, adjustments), style)
         assert hard[result.selected] == 0.0, (adjustments, style)
         assert np.array_equal(result.costs["c_coll"] >= 1.0, hard == 1.0)  # graded risk stays below 1
 
@@ -144,18 +145,18 @@ def test_no_weight_in_the_levels_makes_a_colliding_candidate_win():
 def test_without_a_style_the_scorer_is_the_base_dats():
     ctx = road_ctx(agents=[(35.0, 0.0, 17.0)], ego_speed=20.0)
     pts = fts.propose(ctx, 20.0, lane_width_m=4.0)
-    result = S.score(pts, ctx, None, None)
-    assert np.array_equal(result.costs["c_lon"], S.c_lon(pts))
-    assert np.array_equal(result.costs["c_dis"], S.c_dis(pts, ctx.target, ctx.speed_max_mps))
+    result = scorer.score(pts, ctx, None, None)
+    assert np.array_equal(result.costs["c_lon"], scorer.c_lon(pts))
+    assert np.array_equal(result.costs["c_dis"], scorer.c_dis(pts, ctx.target, ctx.speed_max_mps))
     assert set(np.unique(result.costs["c_coll"])) <= {0.0, 1.0}
 
 
 # ----------------------------------------------------------------------------- cost terms
 def test_graded_risk_falls_with_the_gap_and_the_closing_speed():
     ctx = road_ctx(agents=[(30.0, 0.0, 20.0)], ego_speed=20.0)
-    t = S.DT_S * np.arange(1, 7)
+    t = context.DT_S * np.arange(1, 7)
     plans = np.stack([np.stack([v * t, np.zeros(6)], -1) for v in (22.0, 20.0, 18.0, 15.0)])
-    _, unit, speed = C._ego_poses(*C._segments(plans), S.DT_S)
+    _, unit, speed = collision._ego_poses(*collision._segments(plans), context.DT_S)
     risk = sc.c_risk(plans, unit, speed, ctx.agents_future, ctx.agents_length, ctx.ego_length_m, 3.0)
     assert np.all(np.diff(risk) < 0) and risk[0] > 0.1
     far = road_ctx(agents=[(150.0, 0.0, 20.0)], ego_speed=20.0)
@@ -165,7 +166,7 @@ def test_graded_risk_falls_with_the_gap_and_the_closing_speed():
 
 
 def test_c_lon_counts_the_step_from_the_measured_acceleration():
-    t = S.DT_S * np.arange(1, 7)
+    t = context.DT_S * np.arange(1, 7)
     braking = np.stack([20.0 * t - 0.5 * 2.0 * t**2, np.zeros(6)], -1)[None]
     steady = sc.c_lon_style(braking, 20.0, -2.0)  # already braking at 2 m/s²: no step
     sudden = sc.c_lon_style(braking, 20.0, 0.0)  # from cruising: a step of 2 m/s²
@@ -182,7 +183,7 @@ def test_target_speeds_by_style():
 
 
 def test_pace_variants_keep_the_path_and_move_the_timing():
-    t = S.DT_S * np.arange(1, 7)
+    t = context.DT_S * np.arange(1, 7)
     curve = np.stack([20.0 * t, 0.02 * (20.0 * t) ** 2 / 20.0], -1)[None]  # a gentle bend
     slow, fast = sc.pace_variants(curve, 30.0, (-1.0, 1.0))
     arc = lambda p: np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(np.vstack([[0, 0], p]), axis=0), axis=1))])
@@ -193,7 +194,7 @@ def test_pace_variants_keep_the_path_and_move_the_timing():
     slower = sc.pace_variants(standing, 30.0, (-1.0,))
     assert np.all(slower == 0.0)  # never backwards
     capped = sc.pace_variants(np.stack([29.0 * t, np.zeros(6)], -1)[None], 30.0, (3.0,))
-    assert np.all(np.diff(np.vstack([[0, 0], capped[0]])[:, 0]) <= 30.0 * S.DT_S + 1e-9)
+    assert np.all(np.diff(np.vstack([[0, 0], capped[0]])[:, 0]) <= 30.0 * context.DT_S + 1e-9)
 
 
 def _escape_taken(agents, style) -> bool:
@@ -203,7 +204,7 @@ def _escape_taken(agents, style) -> bool:
         own = np.concatenate([own, sc.pace_variants(own, 30.0)])
     esc = fts.propose_escapes(ctx, 20.0, lane_width_m=4.0)
     fb = fts.propose(ctx, 20.0, lane_width_m=4.0, profiles=fts.SAFETY_PROFILES)
-    r = S.score(np.concatenate([own, esc, fb]), ctx, None, style, fallback_count=len(fb), escape_count=len(esc))
+    r = scorer.score(np.concatenate([own, esc, fb]), ctx, None, style, fallback_count=len(fb), escape_count=len(esc))
     return len(own) <= r.selected < len(own) + len(esc)
 
 
@@ -404,7 +405,7 @@ def test_below_the_full_margin_a_style_has_no_say(regime):
     """2 m behind a slower car at 25 m/s no plan keeps the full margin: the choice among the
     braking plans is the base DATS's, whatever the style's weights and pace variants. Priced with
     the style's terms, a variant braking 0.75 m/s² less than its plan won."""
-    from services.planner import scorer as S
+    from services.planner import scorer
     from services.planner.style_costs import pace_variants
     from tests.conftest import road_ctx, straight
 
@@ -414,7 +415,7 @@ def test_below_the_full_margin_a_style_has_no_say(regime):
     candidates = np.concatenate([own, variants])
     adjustments, style = FORCED[regime]
     weights = W.apply(W.BASE_WEIGHTS, adjustments)
-    base = S.score(own, ctx)
+    base = scorer.score(own, ctx)
     assert (base.costs["c_coll"] == 1).all()
-    assert S.score(candidates, ctx, weights, style, variant_count=len(variants)).selected == base.selected
-    assert S.score(candidates, ctx, weights, style).selected >= len(own)  # were they the style's own
+    assert scorer.score(candidates, ctx, weights, style, variant_count=len(variants)).selected == base.selected
+    assert scorer.score(candidates, ctx, weights, style).selected >= len(own)  # were they the style's own

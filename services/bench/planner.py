@@ -101,7 +101,8 @@ def run_planner_bench(n_iters: int = 300, threads: int = 1, verbose: bool = Fals
     from services.planner.core import FixedTrajectorySet, PlanningCycle
     from services.planner.diffusion.features import featurize
     from services.planner.diffusion_proposer import DiffusionProposer, SamplingOptions
-    from services.planner.scorer import ScoringContext, score
+    from services.planner.context import ScoringContext
+    from services.planner.scorer import score
 
     if n_iters < 1:
         raise ValueError(f"n_iters must be >= 1, got {n_iters}")

@@ -27,7 +27,8 @@ from services.common import jsonio
 from services.eval.collect import expert_samples
 from services.eval.open_loop import OPEN_LOOP_NOISE_PER, WARMUP_STEPS, _Totals, read_test_split, sample_metrics
 from services.planner.core import executed_plan
-from services.planner.scorer import ScoringContext, score
+from services.planner.context import ScoringContext
+from services.planner.scorer import score
 
 log = logging.getLogger(__name__)
 

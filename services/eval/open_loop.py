@@ -59,7 +59,8 @@ from services.eval.collect import SCENARIO_NAMES, ExpertSample, expert_samples
 from services.planner.diffusion.features import HISTORY_OFFSETS_STEPS
 from services.planner.core import executed_plan, make_proposer
 from services.planner.collision import ego_boxes
-from services.planner.scorer import ScoringContext, score
+from services.planner.context import ScoringContext
+from services.planner.scorer import score
 
 log = logging.getLogger(__name__)
 

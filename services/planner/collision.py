@@ -18,16 +18,12 @@ gap of a lane change at 15 m/s pointed diagonally across the next lane into the 
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
 from services.common import geometry as geo
-
-if TYPE_CHECKING:
-    from services.planner.scorer import ScoringContext
-
-DT_S = 0.5  # waypoint spacing: the real one (a public re-implementation used 0.1 s: a bug)
+from services.planner.context import DT_S, ScoringContext
 
 #: Collision margin: forward inflation d0 + τ·v of the ego box, lateral inflation each side.
 MARGIN_D0_M = 2.0
@@ -230,7 +226,7 @@ def inside_turning_circle(points: np.ndarray, radius_m: float = MIN_TURN_RADIUS_
     return np.logical_or.accumulate(gap < radius_m - tolerance_m, axis=-1)
 
 
-def _margin_hits(points: np.ndarray, ctx: ScoringContext, poses: tuple[np.ndarray, np.ndarray, np.ndarray],
+def margin_hits(points: np.ndarray, ctx: ScoringContext, poses: tuple[np.ndarray, np.ndarray, np.ndarray],
                  lane_heading: np.ndarray | None, margin: Margin, dt_s: float) -> np.ndarray:
     """(N, A, T): the ego box inflated by ``margin`` at each waypoint of ``points`` (N, T, 2) overlaps
     agent a's predicted box (``poses``: :func:`_ego_poses`; ``lane_heading``: :func:`lane_headings`
@@ -270,7 +266,7 @@ def collision_check(points: np.ndarray, ctx: ScoringContext, dt_s: float = DT_S,
         if ctx.lanes:
             lane_heading = lane_headings(points, ctx.reference,
                                          None if frenet_sl is None else frenet_sl[0][:, 1:])
-        hit = _margin_hits(points, ctx, poses, lane_heading, MARGIN_TIERS[0], dt_s)  # (N, A, T)
+        hit = margin_hits(points, ctx, poses, lane_heading, MARGIN_TIERS[0], dt_s)  # (N, A, T)
         touch = np.zeros_like(hit)
         if hit.any():  # the bare box lies inside the inflated one: it counts only where that hit
             bare = _box_params(points, poses, ctx.ego_length_m, ctx.ego_width_m, False)

@@ -17,7 +17,8 @@ from services.common.messages import Control, SceneState
 from services.common.wire import candidate_kind
 from services.planner import fts
 from services.planner.backoff import back_off_plan
-from services.planner.scorer import ScoreResult, ScoringContext, score
+from services.planner.context import ScoringContext
+from services.planner.scorer import ScoreResult, score
 from services.planner.style_costs import pace_variants
 from services.planner.tracker import TrackerConfig, track
 

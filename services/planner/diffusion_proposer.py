@@ -63,7 +63,7 @@ from services.planner.diffusion.checkpoint import CheckpointError, load_checkpoi
 from services.planner.diffusion.features import HISTORY_OFFSETS_STEPS, HistoryPlan, featurize
 from services.planner.diffusion.policy import DiffusionPlanner
 from services.planner import fts
-from services.planner.scorer import ScoringContext
+from services.planner.context import ScoringContext
 
 log = logging.getLogger(__name__)
 

@@ -12,7 +12,7 @@ import numpy as np
 
 from services.common import geometry as geo
 from services.planner import mobil
-from services.planner.scorer import DT_S, ScoringContext
+from services.planner.context import DT_S, ScoringContext
 from services.planner.tracker import ACCEL_RANGE_MPS2
 
 HORIZON = 6  # waypoints at 0.5 s … 3 s

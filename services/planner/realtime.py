@@ -31,7 +31,7 @@ import numpy as np
 from services.common import geometry as geo
 from services.common.messages import Control, SceneState
 from services.planner import fts
-from services.planner.scorer import ScoringContext
+from services.planner.context import ScoringContext
 from services.planner.tracker import TrackerConfig, track
 
 #: A plan older than this (sim seconds between its scene and the current one) is a fault.

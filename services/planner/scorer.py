@@ -40,21 +40,19 @@ from collections.abc import Mapping
 import numpy as np
 
 from services.common import geometry as geo
-from services.common.messages import SceneState
 from services.common.weights import BASE_WEIGHTS, WEIGHT_NAMES
 from services.planner import mobil
-from services.planner import style_costs as sc
+from services.planner.context import DT_S, ScoringContext
+from services.planner import style_costs
 from services.planner.collision import (
-    DT_S,
     LEAVING_MARGIN,
     MARGIN_TIERS,
     CollisionCheck,
     Margin,
-    _margin_hits,
+    margin_hits,
     collision_check,
     lane_headings,
 )
-from services.planner.prediction import predict_agents
 
 J_MAX_MPS3 = 5.0
 A_LAT_MAX_MPS2 = 4.89
@@ -72,124 +70,6 @@ WEIGHT_OF: dict[str, str] = {
     "c_lon": "w_lon",
     "c_cent": "w_cent",
 }
-
-
-#: A vehicle reported with negative speed rolls back (highway-env's IDM cars reverse when stopped
-#: nearer their leader than their standstill gap; crashed cars settle back): it is predicted
-#: moving backwards at its speed, at most this fast. Predicted standing still, a car rolling back at
-#: 1 m/s was met by an ego still easing towards where it had been (highway-5-3.0 seed 1001 under
-#: the oracle's conservative style); speeds may reach -40 m/s for a moment, hence the cap.
-ROLLBACK_MAX_MPS = 2.0
-#: A car rolling back whose heading turns faster than this (rad/s) turns in place: its box is
-#: predicted turning at its measured yaw rate, by at most ``TURN_MAX_RAD`` over the horizon, where it
-#: goes along its lane without drifting sideways (:func:`predict_agents`). highway-env's IDM cars
-#: that roll back steer out of their lane as they go (its lane-keeping steering is unstable in
-#: reverse): at highway-5-2.5 seed 1007 one swung into the ego lane at 0.3 rad/s for 1.6 s; predicted
-#: with its heading held, the hard rule saw it there only when it was 22 m ahead, and the ego braked at
-#: 8 m/s². A car going forwards keeps its heading (a lane change is in :func:`predict_agents`; turned
-#: on at a lane changer's yaw rate, a car cutting in at 2.4 m/s swung across the ego lane and its
-#: escape lane: docs/design/scorer.md, "Agent prediction").
-TURNING_MIN_RADPS = 0.05
-TURN_MAX_RAD = 0.8
-
-
-def rolling_back_share(speeds_mps: np.ndarray) -> np.ndarray:
-    """(A,) the share of each agent's reported velocity it is predicted with: 1 when moving
-    forwards, else at most ``ROLLBACK_MAX_MPS`` backwards."""
-    back = np.maximum(-np.asarray(speeds_mps, dtype=float), 0.0)
-    return np.where(back > ROLLBACK_MAX_MPS, ROLLBACK_MAX_MPS / np.maximum(back, 1e-9), 1.0)
-
-
-@dataclasses.dataclass
-class ScoringContext:
-    """Everything the scorer needs about the world, in the ego frame of this cycle."""
-
-    target: np.ndarray  # (2,) navigation target, metres
-    reference: np.ndarray  # (M, 2) ego lane centreline: Frenet reference
-    lanes: list[np.ndarray]  # each (M_i, 2) lane centreline
-    lane_half_widths: np.ndarray  # (L,)
-    agents_future: np.ndarray  # (A, T, 2) agent centres at the waypoint times
-    agents_heading: np.ndarray  # (A,) heading in the ego frame, rad
-    agents_length: np.ndarray  # (A,)
-    agents_width: np.ndarray  # (A,)
-    ego_length_m: float = 5.0
-    ego_width_m: float = 2.0
-    speed_min_mps: float = 20.0
-    speed_max_mps: float = 30.0
-    #: The agents now (A, 2) and their velocities (A, 2), the ego's speed and its lane's width: what
-    #: the MOBIL gate of the escape candidates reads (``mobil``).
-    agents_pos: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2)))
-    agents_vel: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 2)))
-    ego_speed_mps: float = 0.0
-    lane_width_m: float = 4.0
-    #: The ego's measured longitudinal acceleration (m/s²): where a style's C_lon starts from.
-    ego_accel_mps2: float = 0.0
-    #: (A,) the yaw rate each agent's box turns at (rad/s; 0 unless it turns in place,
-    #: ``TURNING_MIN_RADPS``). Empty: none turns.
-    agents_yaw_rate: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
-
-    def agents_headings(self, dt_s: float = DT_S) -> np.ndarray:
-        """(A, T) each agent's predicted heading at the waypoint times (ego frame, rad)."""
-        t = dt_s * np.arange(1, self.agents_future.shape[1] + 1)
-        if not self.agents_yaw_rate.any():  # none turns (the common case): no new array
-            return np.broadcast_to(self.agents_heading[:, None], (len(self.agents_heading), len(t)))
-        turn = np.clip(self.agents_yaw_rate[:, None] * t[None, :], -TURN_MAX_RAD, TURN_MAX_RAD)
-        return self.agents_heading[:, None] + turn
-
-    @classmethod
-    def from_scene(cls, scene: SceneState, horizon: int = 6, dt_s: float = DT_S) -> ScoringContext:
-        ego = scene.ego
-        origin = np.array([ego.x_m, ego.y_m])
-        heading = ego.heading_rad
-        target = geo.world_to_ego(np.array([scene.target_x_m, scene.target_y_m]), origin, heading)
-        # the lanes without the interior points of their straight stretches (the same lines; the
-        # lane geometry below costs in proportion to the segments), all moved to the ego frame at once
-        lanes = geo.drop_straight_points([lane.centerline for lane in scene.lanes])
-        if lanes:
-            moved = geo.world_to_ego(np.concatenate(lanes), origin, heading)
-            lanes = np.split(moved, np.cumsum([len(lane) for lane in lanes])[:-1])
-        if lanes:
-            reference = lanes[scene.ego_lane]
-        else:
-            reference = np.array([[0.0, 0.0], [max(float(np.linalg.norm(target)), 1.0), 0.0]])
-        times = dt_s * np.arange(1, horizon + 1)  # (T,)
-        half_widths = np.array([lane.width_m / 2 for lane in scene.lanes])
-        if scene.agents:
-            pos = geo.world_to_ego(np.array([[a.x_m, a.y_m] for a in scene.agents]), origin, heading)
-            motion = np.array([(a.vx_mps, a.vy_mps, a.speed_mps) for a in scene.agents])
-            vel = motion[:, :2] * rolling_back_share(motion[:, 2])[:, None]
-            vel = vel @ geo.rotation(heading)  # world -> ego frame (row vectors)
-            yaw_rate = np.array([a.yaw_rate_radps for a in scene.agents])
-            turning = (motion[:, 2] < 0.0) & (np.abs(yaw_rate) > TURNING_MIN_RADPS)
-            agents_yaw_rate = np.where(turning, yaw_rate, 0.0)
-            agents_future = predict_agents(pos, vel, lanes, times, turning)
-            agents_heading = np.array([a.heading_rad for a in scene.agents]) - heading
-            agents_length = np.array([a.length_m for a in scene.agents])
-            agents_width = np.array([a.width_m for a in scene.agents])
-        else:
-            agents_future = np.zeros((0, horizon, 2))
-            agents_heading = agents_length = agents_width = agents_yaw_rate = np.zeros(0)
-            pos = vel = np.zeros((0, 2))
-        return cls(
-            target=target,
-            reference=reference,
-            lanes=lanes,
-            lane_half_widths=half_widths,
-            agents_future=agents_future,
-            agents_heading=agents_heading,
-            agents_length=agents_length,
-            agents_width=agents_width,
-            ego_length_m=ego.length_m,
-            ego_width_m=ego.width_m,
-            speed_min_mps=scene.speed_min_mps,
-            speed_max_mps=scene.speed_max_mps,
-            agents_pos=pos,
-            agents_vel=vel,
-            ego_speed_mps=ego.speed_mps,
-            lane_width_m=scene.lanes[scene.ego_lane].width_m if scene.lanes else 4.0,
-            ego_accel_mps2=ego.accel_mps2,
-            agents_yaw_rate=agents_yaw_rate,
-        )
 
 
 @dataclasses.dataclass
@@ -316,7 +196,7 @@ def _lanes_go_on(ctx: ScoringContext, sides: np.ndarray, s0: float | None = None
 
 def escapes_wanted(points: np.ndarray, ctx: ScoringContext,
                    frenet_sl: tuple[np.ndarray, np.ndarray] | None = None, escape_side: int = 0,
-                   gate: sc.MobilParams = sc.MOBIL_BY_STYLE[None]) -> np.ndarray:
+                   gate: style_costs.MobilParams = style_costs.MOBIL_BY_STYLE[None]) -> np.ndarray:
     """(E,) whether MOBIL wants the lane change of each escape candidate ``points`` (E, T, 2):
     the lane on the side it moves to (``frenet_sl``: :func:`frenet` of the points, when the caller
     has it), which must go on ahead (:func:`lane_goes_on`). ``escape_side``: the side of a lane
@@ -436,7 +316,7 @@ def score(
         selected = _select(free, base_total, first, clear, proposed, ~escape & (proposed | ~own))
         selected, tier = _narrower_margin(points, ctx, dt_s, sl, check, proposed, base_total, selected)
     if escape_count and (escape & free).any() and (escape_side or not _changes_lane(sl[1][selected], ctx)):
-        gate = sc.MOBIL_BY_STYLE.get(style, sc.MOBIL_BY_STYLE[None])
+        gate = style_costs.MOBIL_BY_STYLE.get(style, style_costs.MOBIL_BY_STYLE[None])
         esc_sl = (sl[0][escape], sl[1][escape])
         wanted = escape & free
         wanted[escape] &= escapes_wanted(points[escape], ctx, esc_sl, escape_side, gate)
@@ -461,17 +341,17 @@ def style_terms(points: np.ndarray, ctx: ScoringContext, style: str, hard: np.nd
     ``poses``: the ego's poses along the candidates (``CollisionCheck.poses``)."""
     if style not in ("aggressive", "conservative"):
         raise ValueError(f"unknown style {style!r} (valid: aggressive, conservative, None)")
-    lead = sc.leader_speed(ctx.agents_pos, ctx.agents_vel)
-    v_target = sc.target_speed(style, ctx.speed_min_mps, ctx.speed_max_mps, lead)
+    lead = style_costs.leader_speed(ctx.agents_pos, ctx.agents_vel)
+    v_target = style_costs.target_speed(style, ctx.speed_min_mps, ctx.speed_max_mps, lead)
     horizon_s = dt_s * points.shape[1]
     _, unit, speed = poses
-    risk = sc.c_risk(points, unit, speed, ctx.agents_future, ctx.agents_length, ctx.ego_length_m,
-                     sc.RISK_TIME_GAP_S[style], dt_s)
+    risk = style_costs.c_risk(points, unit, speed, ctx.agents_future, ctx.agents_length, ctx.ego_length_m,
+                     style_costs.RISK_TIME_GAP_S[style], dt_s)
     return {
-        "c_coll": np.where(hard > 0, hard, sc.RISK_SHARE * risk),
-        "c_dis": sc.c_dis_style(points, ctx.target, v_target, ctx.speed_max_mps, horizon_s),
-        "c_speed": sc.c_speed_style(points, v_target, dt_s),
-        "c_lon": sc.c_lon_style(points, ctx.ego_speed_mps, ctx.ego_accel_mps2, dt_s),
+        "c_coll": np.where(hard > 0, hard, style_costs.RISK_SHARE * risk),
+        "c_dis": style_costs.c_dis_style(points, ctx.target, v_target, ctx.speed_max_mps, horizon_s),
+        "c_speed": style_costs.c_speed_style(points, v_target, dt_s),
+        "c_lon": style_costs.c_lon_style(points, ctx.ego_speed_mps, ctx.ego_accel_mps2, dt_s),
     }, v_target
 
 
@@ -490,7 +370,7 @@ def _free_at(points: np.ndarray, ctx: ScoringContext, dt_s: float, sl: tuple[np.
     poses = tuple(p[rows] for p in check.poses)
     lane_heading = lane_headings(pts, ctx.reference, sl[0][rows][:, 1:]) if ctx.lanes else None
     other = (check.contact | check.offroad | check.edge_hit | check.reverse | check.tight_turn)[rows]  # (R, T)
-    return ~(_margin_hits(pts, ctx, poses, lane_heading, margin, dt_s).any(axis=1) | other).any(axis=1)
+    return ~(margin_hits(pts, ctx, poses, lane_heading, margin, dt_s).any(axis=1) | other).any(axis=1)
 
 
 def _narrower_margin(points: np.ndarray, ctx: ScoringContext, dt_s: float, sl: tuple[np.ndarray, np.ndarray],

@@ -8,7 +8,9 @@ Import the names below from ``services.common.bus``; each role lives in its own 
   drop counting (no zenoh)
 * :mod:`~services.common.bus.config`    :class:`BusConfig`, the shared ``--zenoh-*`` options,
   the one-line errors of a bad configuration
-* :mod:`~services.common.bus.endpoints` publishers, subscribers, queryables, liveliness
+* :mod:`~services.common.bus.endpoints` publishers and subscribers
+* :mod:`~services.common.bus.queryable` queryables
+* :mod:`~services.common.bus.liveliness` liveliness tokens and watches
 * :mod:`~services.common.bus.session`   :class:`Bus` and :func:`open_session`
 * :mod:`~services.common.bus.lifecycle` :func:`run_service`: signals, parent watch, close
 * :mod:`~services.common.bus.trust`     who may talk: per-run certificates (mutual TLS) and the
@@ -42,14 +44,10 @@ from services.common.bus.config import (
     add_bus_arguments,
 )
 from services.common.bus.endpoints import (
-    AliveEvent,
-    AliveToken,
-    AliveWatch,
     CallbackSubscription,
     InlineSubscription,
     Latest,
     Publisher,
-    Queryable,
     Queue,
     Subscription,
 )
@@ -61,6 +59,8 @@ from services.common.bus.lifecycle import (
     run_service,
     watch_parent,
 )
+from services.common.bus.liveliness import AliveEvent, AliveToken, AliveWatch
+from services.common.bus.queryable import Queryable
 from services.common.bus.session import Bus, open_session
 
 __all__ = [

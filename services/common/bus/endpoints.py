@@ -1,6 +1,7 @@
-"""The entities a :class:`~services.common.bus.session.Bus` declares on its zenoh session:
-typed publishers, subscribers (newest only, in order, with a callback), queryables and
-liveliness tokens and watches. Create them through the bus, which closes them.
+"""The publishers and subscribers a :class:`~services.common.bus.session.Bus` declares on its
+zenoh session: typed publishers, subscribers (newest only, in order, with a callback, inline).
+Create them through the bus, which closes them. Queryables live in
+:mod:`~services.common.bus.queryable`, liveliness in :mod:`~services.common.bus.liveliness`.
 
 Threading
 ---------
@@ -19,12 +20,11 @@ the same ring of one.
 from __future__ import annotations
 
 import collections
-import dataclasses
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterable
-from typing import TYPE_CHECKING, Any, Generic, TypeVar
+from collections.abc import Callable
+from typing import Any, Generic, Protocol, TypeVar
 
 import msgspec
 import zenoh
@@ -37,21 +37,29 @@ from services.common.bus.codec import (
 from services.common.bus.config import _one_line
 from services.common.messages import SCHEMA_VERSION
 
-if TYPE_CHECKING:
-    from services.common.bus.session import Bus
-
 log = logging.getLogger(__name__)
 
 T = TypeVar("T", bound=msgspec.Struct)
 
 
-def _check_key(key_expr: str) -> str:
+class Bus(Protocol):
+    """What an endpoint reads of the :class:`~services.common.bus.session.Bus` that declares it
+    (a protocol, so that this module need not import the session, which imports it)."""
+
+    vehicle: str
+    _session: zenoh.Session
+
+    @property
+    def closed(self) -> bool: ...
+
+
+def check_key(key_expr: str) -> str:
     if not isinstance(key_expr, str) or not key_expr.startswith(keyexprs.ROOT + "/"):
         raise ValueError(f"key {key_expr!r} is outside {keyexprs.ROOT}/ (build it with keyexprs)")
     return key_expr
 
 
-def _check_registry(key_expr: str, msg_type: type[msgspec.Struct]) -> None:
+def check_registry(key_expr: str, msg_type: type[msgspec.Struct]) -> None:
     topic = keyexprs.topic_for_key(key_expr)
     if topic is not None and topic.message_type != msg_type.__name__:
         raise TypeError(
@@ -401,184 +409,3 @@ class InlineSubscription(Subscription[T]):
             self.handler_errors += 1
             if self.handler_errors == 1:
                 log.exception("inline handler for %s raised; later errors are only counted", self.key)
-
-
-# ---------------------------------------------------------------------------- queryables
-class Queryable:
-    """Answers queries on one key with ``handler()``, run on a worker thread (not zenoh's).
-
-    ``handler`` returns the ``msgspec.Struct`` to reply with, or None for "nothing yet"
-    (the querier then gets no value). An exception in it is logged and replied as an error.
-    """
-
-    def __init__(
-        self, bus: Bus, key_expr: str, handler: Callable[[], msgspec.Struct | None],
-        maxsize: int = 16,
-    ) -> None:
-        self.key = key_expr
-        self.handler = handler
-        self.answered = 0
-        self._topic = keyexprs.topic_for_key(key_expr)
-        self._drops = DropCounter(f"queryable {key_expr}")
-        self._pending: collections.deque[zenoh.Query] = collections.deque(maxlen=maxsize)
-        self._cond = threading.Condition(threading.Lock())
-        self._closed = False
-        self._zq = bus._session.declare_queryable(key_expr, self._on_query)
-        self._thread = threading.Thread(target=self._run, name=f"bus-q {key_expr}", daemon=True)
-        self._thread.start()
-
-    # Runs on a zenoh callback thread: only hands the query to the worker.
-    def _on_query(self, query: zenoh.Query) -> None:
-        with self._cond:
-            full = len(self._pending) == self._pending.maxlen
-            self._pending.append(query)  # a full deque drops the oldest query (finalised)
-            self._cond.notify_all()
-        if full:
-            self._drops.count("overflow", "too many pending queries, oldest dropped")
-
-    def _run(self) -> None:
-        while True:
-            with self._cond:
-                self._cond.wait_for(lambda: bool(self._pending) or self._closed)
-                if self._closed:
-                    self._pending.clear()
-                    return
-                query = self._pending.popleft()
-            try:
-                self._answer(query)
-            finally:
-                try:
-                    query.drop()
-                except Exception:  # noqa: BLE001 - already finalised or session closed
-                    pass
-
-    def _answer(self, query: zenoh.Query) -> None:
-        try:
-            msg = self.handler()
-        except Exception as err:  # noqa: BLE001
-            log.exception("queryable %s: handler raised", self.key)
-            self._reply_err(query, f"handler error: {err}")
-            return
-        if msg is None:
-            self._reply_err(query, "no data yet")
-            return
-        if self._topic is not None and type(msg).__name__ != self._topic.message_type:
-            log.error(
-                "queryable %s: handler returned %s, registry says %s",
-                self.key, type(msg).__name__, self._topic.message_type,
-            )
-            self._reply_err(query, "server error: wrong reply type")
-            return
-        try:
-            payload, tag = encode_checked(msg), encoding_tag(type(msg))
-        except PayloadTooLarge as err:
-            log.error("queryable %s: %s", self.key, err)
-            self._reply_err(query, "server error: reply too large")
-            return
-        try:
-            query.reply(self.key, payload, encoding=tag)
-            self.answered += 1
-        except zenoh.ZError as err:
-            log.debug("queryable %s: reply failed: %s", self.key, _one_line(err))
-
-    def _reply_err(self, query: zenoh.Query, text: str) -> None:
-        try:
-            query.reply_err(text.encode(), encoding="text/plain")
-        except zenoh.ZError as err:
-            log.debug("queryable %s: error reply failed: %s", self.key, _one_line(err))
-
-    def _close(self) -> None:
-        with self._cond:
-            self._closed = True
-            self._cond.notify_all()
-
-    def _join(self, timeout_s: float) -> None:
-        if self._thread is not threading.current_thread():
-            self._thread.join(timeout_s)
-
-
-# ---------------------------------------------------------------------------- liveliness
-@dataclasses.dataclass(frozen=True)
-class AliveEvent:
-    """A service's liveliness token appeared (``alive``) or went away; ``time_s`` monotonic."""
-
-    service: str
-    alive: bool
-    time_s: float
-
-
-class AliveWatch:
-    """Tracks the services of one vehicle through their liveliness tokens.
-
-    Tokens already present are reported on creation; a service whose process dies (or
-    closes its session) is reported as gone within zenoh's lease time (seconds).
-    """
-
-    def __init__(self, bus: Bus, vehicle: str, max_events: int = 1024) -> None:
-        self.vehicle = vehicle
-        self._alive: set[str] = set()
-        self._seen: set[str] = set()
-        self._events: collections.deque[AliveEvent] = collections.deque(maxlen=max_events)
-        self._cond = threading.Condition(threading.Lock())
-        self._closed = False
-        self._zsub = bus._session.liveliness().declare_subscriber(
-            keyexprs.alive_pattern(vehicle), self._on_sample, history=True
-        )
-
-    # Runs on a zenoh callback thread: O(1) bookkeeping only.
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        service = keyexprs.service_from_alive_key(str(sample.key_expr))
-        if service is None:
-            return
-        alive = sample.kind == zenoh.SampleKind.PUT
-        with self._cond:
-            if alive:
-                self._alive.add(service)
-                self._seen.add(service)
-            else:
-                self._alive.discard(service)
-            self._events.append(AliveEvent(service, alive, time.monotonic()))
-            self._cond.notify_all()
-
-    def alive(self) -> set[str]:
-        """Services whose token is present now."""
-        with self._cond:
-            return set(self._alive)
-
-    def gone(self) -> set[str]:
-        """Services that were seen alive and whose token has since gone away."""
-        with self._cond:
-            return self._seen - self._alive
-
-    def wait_for(self, services: Iterable[str], timeout_s: float) -> set[str]:
-        """Wait up to ``timeout_s`` s for all ``services`` to be alive; return the missing ones."""
-        wanted = set(services)
-        with self._cond:
-            self._cond.wait_for(lambda: wanted <= self._alive or self._closed, timeout_s)
-            return wanted - self._alive
-
-    def next_event(self, timeout_s: float | None = 0.0) -> AliveEvent | None:
-        """The oldest unread appear/disappear event, waiting up to ``timeout_s`` s."""
-        with self._cond:
-            self._cond.wait_for(lambda: bool(self._events) or self._closed, timeout_s)
-            return self._events.popleft() if self._events else None
-
-    def _close(self) -> None:
-        with self._cond:
-            self._closed = True
-            self._cond.notify_all()
-
-
-class AliveToken:
-    """This process's liveliness token for one service; gone when undeclared or the bus closes."""
-
-    def __init__(self, bus: Bus, service: str) -> None:
-        self.service = service
-        self.key = keyexprs.alive_key(bus.vehicle, service)
-        self._token = bus._session.liveliness().declare_token(self.key)
-
-    def undeclare(self) -> None:
-        try:
-            self._token.undeclare()
-        except zenoh.ZError:
-            pass

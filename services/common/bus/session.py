@@ -19,9 +19,11 @@ from services.common import keyexprs
 from services.common.bus.codec import Codec, DecodeFailure, DropCounter
 from services.common.bus.config import BusConfig, BusError, _one_line
 from services.common.bus.endpoints import (
-    AliveToken, AliveWatch, CallbackSubscription, InlineSubscription, Latest, Publisher, Queryable, Queue,
-    Subscription, _check_key, _check_registry,
+    CallbackSubscription, InlineSubscription, Latest, Publisher, Queue, Subscription, check_key,
+    check_registry,
 )
+from services.common.bus.liveliness import AliveToken, AliveWatch
+from services.common.bus.queryable import Queryable
 
 log = logging.getLogger(__name__)
 
@@ -122,8 +124,8 @@ class Bus:
         """Typed publisher. ``block``: congestion control BLOCK (default: the registry's
         ``event`` flag, DROP for periodic state topics)."""
         self._check_open()
-        _check_key(key_expr)
-        _check_registry(key_expr, msg_type)
+        check_key(key_expr)
+        check_registry(key_expr, msg_type)
         if block is None:
             topic = keyexprs.topic_for_key(key_expr)
             block = bool(topic and topic.event)
@@ -132,15 +134,15 @@ class Bus:
     def latest(self, key_expr: str, msg_type: type[T]) -> Latest[T]:
         """Subscriber keeping only the newest message (ring of one)."""
         self._check_open()
-        _check_key(key_expr)
-        _check_registry(key_expr, msg_type)
+        check_key(key_expr)
+        check_registry(key_expr, msg_type)
         return self._register("_subs", Latest(self, key_expr, msg_type))
 
     def queue(self, key_expr: str, msg_type: type[T], maxsize: int = 64) -> Queue[T]:
         """Subscriber handing every message over in order (up to ``maxsize`` buffered)."""
         self._check_open()
-        _check_key(key_expr)
-        _check_registry(key_expr, msg_type)
+        check_key(key_expr)
+        check_registry(key_expr, msg_type)
         return self._register("_subs", Queue(self, key_expr, msg_type, maxsize))
 
     def subscribe(
@@ -148,8 +150,8 @@ class Bus:
     ) -> CallbackSubscription[T]:
         """Subscriber calling ``callback(msg)`` on a worker thread (never on zenoh's)."""
         self._check_open()
-        _check_key(key_expr)
-        _check_registry(key_expr, msg_type)
+        check_key(key_expr)
+        check_registry(key_expr, msg_type)
         return self._register(
             "_subs", CallbackSubscription(self, key_expr, msg_type, callback, maxsize)
         )
@@ -159,8 +161,8 @@ class Bus:
         with no hand-off: only for a short handler on a real-time path (see
         :class:`~services.common.bus.endpoints.InlineSubscription`)."""
         self._check_open()
-        _check_key(key_expr)
-        _check_registry(key_expr, msg_type)
+        check_key(key_expr)
+        check_registry(key_expr, msg_type)
         return self._register("_subs", InlineSubscription(self, key_expr, msg_type, handler))
 
     def put_raw(self, key_expr: str, payload: bytes, encoding: str) -> None:
@@ -177,7 +179,7 @@ class Bus:
     ) -> Queryable:
         """Answer queries on ``key_expr`` with ``handler()`` (run on a worker thread)."""
         self._check_open()
-        _check_key(key_expr)
+        check_key(key_expr)
         return self._register("_queryables", Queryable(self, key_expr, handler))
 
     def query(self, key_expr: str, msg_type: type[T], timeout_s: float = 1.0) -> T | None:
@@ -186,7 +188,7 @@ class Bus:
         Blocks the caller up to ``timeout_s`` seconds; never call it from a zenoh callback.
         """
         self._check_open()
-        _check_key(key_expr)
+        check_key(key_expr)
         codec = Codec(msg_type)
         try:
             replies = self._session.get(key_expr, timeout=timeout_s)
