@@ -237,17 +237,6 @@ def drop_straight_points(polylines: list, max_turn_rad: float = STRAIGHT_TURN_RA
     return [o if len(o) >= 2 else np.asarray(q, dtype=float) for o, q in zip(out, polylines)]
 
 
-def resample_polyline(polyline: np.ndarray, step_m: float) -> np.ndarray:
-    """Points every ``step_m`` along a polyline (keeps both ends)."""
-    poly = np.asarray(polyline, dtype=float)
-    seg_len = np.linalg.norm(np.diff(poly, axis=0), axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
-    total = cum[-1]
-    n = max(int(np.ceil(total / step_m)), 1)
-    s = np.linspace(0.0, total, n + 1)
-    return np.stack([np.interp(s, cum, poly[:, 0]), np.interp(s, cum, poly[:, 1])], axis=1)
-
-
 def point_along_polyline(polyline: np.ndarray, s_m: float) -> np.ndarray:
     """The point at arc length ``s_m`` (clamped to the polyline)."""
     poly = np.asarray(polyline, dtype=float)

@@ -20,7 +20,7 @@ import numpy as np
 from services.common.executors import open_executor
 from services.common.messages import SceneState
 from services.common.workers import exit_with_parent
-from services.eval import metrics as M
+from services.eval import metrics
 from services.eval.report import intervals as report_intervals
 from services.planner.core import PlanningCycle, make_proposer
 from services.sim.adapter import ExpertParams, HighwaySim
@@ -79,8 +79,8 @@ class EpisodeRecord:
         self.crashed |= scene.crashed
         self.offroad |= not scene.on_road
 
-    def kinematics(self) -> M.Kinematics:
-        return M.kinematics_from_states(np.array(self.speeds), np.array(self.headings), self.dt_s)
+    def kinematics(self) -> metrics.Kinematics:
+        return metrics.kinematics_from_states(np.array(self.speeds), np.array(self.headings), self.dt_s)
 
     def progress_m(self) -> float:
         xy = np.stack([self.xs, self.ys], axis=1)
@@ -216,12 +216,12 @@ def run_episode(
 def summarise_episode(record: EpisodeRecord, reference: EpisodeRecord | None) -> dict:
     """Per-episode figures (same keys as the aggregate, plus the seed)."""
     k = record.kinematics()
-    comfort_exec = float(M.within_comfort_bounds(k).mean()) if len(record.speeds) else float("nan")
+    comfort_exec = float(metrics.within_comfort_bounds(k).mean()) if len(record.speeds) else float("nan")
     if record.plans:
-        comfort_plans = float(np.mean([M.plan_is_comfortable(p) for p in record.plans]))
+        comfort_plans = float(np.mean([metrics.plan_is_comfortable(p) for p in record.plans]))
         poses = list(zip(record.xs, record.ys, record.headings))
         consistency = [
-            M.plan_shift_distance(record.plans[i - 1], record.plans[i], poses[i - 1], poses[i], record.dt_s)
+            metrics.plan_shift_distance(record.plans[i - 1], record.plans[i], poses[i - 1], poses[i], record.dt_s)
             for i in range(1, len(record.plans))
         ]
         consistency = [c for c in consistency if math.isfinite(c)]
@@ -229,9 +229,9 @@ def summarise_episode(record: EpisodeRecord, reference: EpisodeRecord | None) ->
     else:
         comfort_plans, tc = float("nan"), float("nan")
     comfort = (
-        M.executed_comfort_metric(k, reference.kinematics()) if reference is not None else float("nan")
+        metrics.executed_comfort_metric(k, reference.kinematics()) if reference is not None else float("nan")
     )
-    lat = M.percentiles(record.latencies_ms)
+    lat = metrics.percentiles(record.latencies_ms)
     return {
         "seed": record.seed,
         "steps": record.steps,
@@ -241,7 +241,7 @@ def summarise_episode(record: EpisodeRecord, reference: EpisodeRecord | None) ->
         "mean_speed_mps": float(np.mean(record.speeds)),
         "progress_m": record.progress_m(),
         "comfort_rate_executed": comfort_exec,
-        "comfort_outside": M.comfort_outside(k),
+        "comfort_outside": metrics.comfort_outside(k),
         "comfort_rate_plans": comfort_plans,
         "comfort_metric": comfort,
         "temporal_consistency_m": tc,
@@ -278,7 +278,7 @@ def aggregate(scenario: str, planner: str, episodes: list[dict], latencies: list
         "temporal_consistency_m": _nanmean([e["temporal_consistency_m"] for e in episodes]),
         **{f"{kind}_rate": _nanmean([e.get(f"{kind}_rate", math.nan) for e in episodes]) for kind, _ in CYCLE_KINDS},
         **{key: _nanmean([e.get(key, math.nan) for e in episodes]) for key in STYLE_FIGURES},
-        "planner_latency_ms": M.percentiles(latencies),
+        "planner_latency_ms": metrics.percentiles(latencies),
         "intervals": report_intervals(episodes),
         "per_episode": episodes,
     }

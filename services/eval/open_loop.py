@@ -54,7 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from services.common import geometry as geo
-from services.eval import metrics as M
+from services.eval import metrics
 from services.eval.collect import SCENARIO_NAMES, ExpertSample, expert_samples
 from services.planner.diffusion.features import HISTORY_OFFSETS_STEPS
 from services.planner.core import executed_plan, make_proposer
@@ -117,7 +117,7 @@ def collisions_at_horizons(
 
 def plan_comfort_metric(plan: np.ndarray, target: np.ndarray, dt_s: float = 0.5) -> float:
     """The paper's comfort metric of a plan's kinematics against the expert target's."""
-    return M.comfort_metric(M.kinematics_from_waypoints(plan, dt_s), M.kinematics_from_waypoints(target, dt_s))
+    return metrics.comfort_metric(metrics.kinematics_from_waypoints(plan, dt_s), metrics.kinematics_from_waypoints(target, dt_s))
 
 
 def sample_metrics(plan: np.ndarray, sample: ExpertSample) -> dict:

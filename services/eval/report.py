@@ -15,7 +15,7 @@ from pathlib import Path
 
 from services.common import jsonio
 from services.common.table import Column
-from services.eval import stats as S
+from services.eval import stats
 
 EVAL_COLUMNS: tuple[Column, ...] = (
     ("scenario", "scenario", "s"),
@@ -82,10 +82,10 @@ def intervals(episodes: Sequence[dict]) -> dict[str, dict]:
     out = {}
     for figure, flag in RATE_FLAGS.items():
         if any(flag in e for e in episodes):
-            out[figure] = S.rate([e.get(flag) for e in episodes]).as_dict()
+            out[figure] = stats.rate([e.get(flag) for e in episodes]).as_dict()
     for figure in MEAN_FIGURES:
         if any(figure in e for e in episodes):
-            out[figure] = S.bootstrap_mean([e.get(figure) for e in episodes]).as_dict()
+            out[figure] = stats.bootstrap_mean([e.get(figure) for e in episodes]).as_dict()
     return out
 
 
@@ -98,7 +98,7 @@ def paired(base: dict, other: dict, columns: Sequence[Column] = PAIRED_COLUMNS) 
     for figure, _, _ in columns:
         a, b = [_value(x, figure) for x, _ in pairs], [_value(y, figure) for _, y in pairs]
         if any(v is not None for v in a) and any(v is not None for v in b):
-            out[figure] = S.paired_difference(a, b).as_dict()
+            out[figure] = stats.paired_difference(a, b).as_dict()
     return out
 
 
@@ -136,7 +136,7 @@ def interval_rows(rows: Sequence[dict], columns: Sequence[Column]) -> tuple[list
         for key, _, fmt in columns:
             if key in keys:
                 iv = interval_of(row, key)
-                text = S.Interval.from_dict(iv).text(fmt) if iv else _plain(row.get(key), fmt)
+                text = stats.Interval.from_dict(iv).text(fmt) if iv else _plain(row.get(key), fmt)
                 shown[key] = None if text == "-" else text
         out.append(shown)
     return out, [(key, title, "s" if key in keys else fmt) for key, title, fmt in columns]

@@ -22,17 +22,17 @@ import functools
 import math
 from collections.abc import Callable
 
-from services.common import weights as W
+from services.common import weights
 from services.common.messages import SceneState
-from services.eval import report as R
+from services.eval.report import interval_rows, intervals, paired
 from services.eval.stats import Interval
 from services.style.judges import EXTREME_ANSWERS
 
 #: The two extreme updates (``judges.EXTREME_ANSWERS``, the answers of ``mock://?style=``) as
 #: adjustments: the top of level I / II on the weights that push a style, the bottom of level III on
 #: those that hold it back.
-FORCED: dict[str, tuple[tuple[W.Adjustment, ...], str]] = {
-    style: (tuple(W.Adjustment(**a) for a in answer["adjustments"]), answer["style"])
+FORCED: dict[str, tuple[tuple[weights.Adjustment, ...], str]] = {
+    style: (tuple(weights.Adjustment(**a) for a in answer["adjustments"]), answer["style"])
     for style, answer in EXTREME_ANSWERS.items()
 }
 REGIME_NAMES = ("base", *FORCED)
@@ -46,7 +46,7 @@ class ForcedStyle:
         if regime not in FORCED:
             raise ValueError(f"unknown forced regime {regime!r}; valid: {', '.join(FORCED)}")
         adjustments, self.style = FORCED[regime]
-        self.weights = W.apply(W.BASE_WEIGHTS, adjustments)
+        self.weights = weights.apply(weights.BASE_WEIGHTS, adjustments)
 
     def __call__(self, scene: SceneState, sim) -> tuple[dict[str, float], str | None]:
         return dict(self.weights), self.style
@@ -99,7 +99,7 @@ def row(planner: str, scenario: str, regime: str, report: dict) -> dict:
     for _, key, _ in COLUMNS:
         if key not in out:
             out[key] = report.get(key, math.nan)
-    every = R.intervals(report["per_episode"])
+    every = intervals(report["per_episode"])
     out["intervals"] = {key: every[key] for _, key, _ in COLUMNS if key in every}
     return out
 
@@ -120,7 +120,7 @@ def against_base(reports: list[dict], bases: list[dict] = ()) -> list[dict]:
         b = base.get((report["planner"], report["scenario"]))
         if regime(report) != "base" and b is not None:
             out.append({"planner": report["planner"], "scenario": report["scenario"], "regime": regime(report),
-                        "baseline": "base", **R.paired(b, report, PAIRED_COLUMNS)})
+                        "baseline": "base", **paired(b, report, PAIRED_COLUMNS)})
     return out
 
 
@@ -130,7 +130,7 @@ def format_paired(items: list[dict]) -> str:
 
     columns = [("planner", "planner", "s"), ("scenario", "scenario", "s"), ("regime", "regime", "s"),
                ("baseline", "vs", "s"), ("seeds", "seeds", "d"), *PAIRED_COLUMNS]
-    return table(*R.interval_rows(items, columns), markdown=True)
+    return table(*interval_rows(items, columns), markdown=True)
 
 
 def format_table(rows: list[dict]) -> str:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import collections
 
-from services.common import weights as W
 from services.common.messages import SceneState
 from services.planner.style_gate import DEFAULT_TTL_S, StyleGate
 from services.sim.adapter import HighwaySim
@@ -53,4 +52,4 @@ class InProcessStyle:
         }
 
 
-__all__ = ["InProcessStyle", "W"]
+__all__ = ["InProcessStyle"]

@@ -33,7 +33,7 @@ from services.common import bus as busmod
 from services.common import cpu
 from services.common.messages import Control, SceneState
 from services.common.wire import PlanMessage, WeightsInForce, WeightUpdate
-from services.planner import realtime as rt
+from services.planner import realtime
 from services.planner.core import CycleResult, PlanningCycle, add_diffusion_arguments, diffusion_options, make_proposer
 from services.planner.style_gate import DEFAULT_TTL_S, StyleGate
 
@@ -44,8 +44,8 @@ PLANNERS = ("fts", "diffusion", "diffusion-avg")
 
 class PlannerService:
     def __init__(self, bus: busmod.Bus, cycle: PlanningCycle, planner_name: str, ttl_s: float,
-                 mode: str = "lockstep", max_plan_age_s: float = rt.DEFAULT_MAX_PLAN_AGE_S,
-                 degrader: rt.Degrader | None = None, worker_nice: int = 0) -> None:
+                 mode: str = "lockstep", max_plan_age_s: float = realtime.DEFAULT_MAX_PLAN_AGE_S,
+                 degrader: realtime.Degrader | None = None, worker_nice: int = 0) -> None:
         self.bus = bus
         self.cycle = cycle
         self.planner_name = planner_name
@@ -53,7 +53,7 @@ class PlannerService:
         self.max_plan_age_s = max_plan_age_s
         self.degrader = degrader
         self.worker_nice = worker_nice
-        self._held: rt.HeldPlan | None = None  # newest finished plan (real time)
+        self._held: realtime.HeldPlan | None = None  # newest finished plan (real time)
         self._held_lock = threading.Lock()
         self._work = threading.Condition(threading.Lock())
         self._newest: SceneState | None = None  # newest scene not yet planned (real time)
@@ -138,7 +138,7 @@ class PlannerService:
                 fallback_count=int(proposer.fallback_count),
                 escape_count=int(proposer.escape_count),
                 back_off=result.back_off,
-                sampler=rt.level_name(mode, proposer.n_anchors) if mode else "",
+                sampler=realtime.level_name(mode, proposer.n_anchors) if mode else "",
                 degraded=self.degrader is not None and self.degrader.degraded,
                 target_speed_mps=result.result.target_speed_mps,
                 refused=self.refused(),
@@ -165,7 +165,7 @@ class PlannerService:
             self._work.notify()
         with self._held_lock:
             held = self._held
-        answer = rt.realtime_control(scene, held, self.max_plan_age_s, self.cycle.tracker)
+        answer = realtime.realtime_control(scene, held, self.max_plan_age_s, self.cycle.tracker)
         self.control_pub.put(answer.control)
         self._last = (scene.step, scene.sim_time_s, answer.control)
         if answer.stale:
@@ -201,7 +201,7 @@ class PlannerService:
             latency_ms = (time.perf_counter() - start) * 1000.0
             sampler = self.degrader.name if self.degrader is not None else ""
             with self._held_lock:
-                self._held = rt.HeldPlan.from_cycle(scene, result.plan, result.back_off, sampler)
+                self._held = realtime.HeldPlan.from_cycle(scene, result.plan, result.back_off, sampler)
             self.cycles += 1
             self._publish_plan(scene, result, weights, style, latency_ms)
             if self.degrader is not None:
@@ -255,7 +255,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the sim shares the CPU)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                         help="realtime: control at once from the latest plan, planning in a worker")
-    parser.add_argument("--max-plan-age-s", type=float, default=rt.DEFAULT_MAX_PLAN_AGE_S,
+    parser.add_argument("--max-plan-age-s", type=float, default=realtime.DEFAULT_MAX_PLAN_AGE_S,
                         help="real time: a plan older than this is a fault (brake along the lane)")
     parser.add_argument("--cycle-budget-ms", type=float, default=80.0,
                         help="real time: median cycle above this steps the diffusion sampler down")
@@ -292,8 +292,8 @@ def run(args: argparse.Namespace) -> int:
     degrader = None
     proposer = cycle.proposer
     if args.mode == "realtime" and not args.no_degrade and hasattr(proposer, "mode"):
-        levels = rt.degrade_levels(proposer.mode, proposer.n_anchors, bool(proposer.model.anchors_fitted))
-        degrader = rt.Degrader(levels, budget_ms=args.cycle_budget_ms)
+        levels = realtime.degrade_levels(proposer.mode, proposer.n_anchors, bool(proposer.model.anchors_fitted))
+        degrader = realtime.Degrader(levels, budget_ms=args.cycle_budget_ms)
     return busmod.run_service(
         args, "planner", lambda bus: PlannerService(bus, cycle, args.planner, args.weights_ttl_s, mode=args.mode,
                                                     max_plan_age_s=args.max_plan_age_s, degrader=degrader,

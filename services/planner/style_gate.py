@@ -25,7 +25,7 @@ import collections
 import logging
 import time
 
-from services.common import weights as W
+from services.common import weights
 from services.common.wire import WeightUpdate
 
 log = logging.getLogger(__name__)
@@ -33,7 +33,7 @@ log = logging.getLogger(__name__)
 DEFAULT_TTL_S = 15.0  # three 5 s style periods
 
 #: Why the gate refused an update: the weights contract's codes plus its own.
-REJECTION_CODES: tuple[str, ...] = ("stale_seq", "seq_jump", "unknown_style", *W.UPDATE_ERROR_CODES)
+REJECTION_CODES: tuple[str, ...] = ("stale_seq", "seq_jump", "unknown_style", *weights.UPDATE_ERROR_CODES)
 #: How far past the last accepted ``seq`` an update may be (updates the planner never got).
 MAX_SEQ_STEP = 64
 #: A rejection code already logged is logged again at most this often (wall clock, seconds).
@@ -45,7 +45,7 @@ class StyleGate:
         if ttl_s <= 0:
             raise ValueError(f"ttl_s must be positive, got {ttl_s}")
         self.ttl_s = ttl_s
-        self.weights: dict[str, float] = W.base_weights()
+        self.weights: dict[str, float] = weights.base_weights()
         self.style: str | None = None
         self.seq = -1
         self.last_seq = -1  # the last accepted seq; survives reset()
@@ -59,7 +59,7 @@ class StyleGate:
 
     def reset(self) -> None:
         """Back to base weights (new episode, or TTL)."""
-        self.weights = W.base_weights()
+        self.weights = weights.base_weights()
         self.style = None
         self.seq = -1
         self.updated_at_s = None
@@ -71,12 +71,12 @@ class StyleGate:
             seq = update.seq
             if isinstance(seq, bool) or not isinstance(seq, int):
                 reason = f"seq {seq!r} is not an integer"
-            elif not isinstance(update.style, str) or update.style not in W.STYLES:
+            elif not isinstance(update.style, str) or update.style not in weights.STYLES:
                 code, reason = "unknown_style", f"unknown style {update.style!r}"
             else:
                 try:
-                    new = W.apply(W.BASE_WEIGHTS, update.adjustments)
-                except W.WeightUpdateError as err:
+                    new = weights.apply(weights.BASE_WEIGHTS, update.adjustments)
+                except weights.WeightUpdateError as err:
                     code, reason = err.code, err.reason
                 else:
                     order = self._order(seq)

@@ -12,8 +12,8 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from services.common.table import table
-from services.eval import report as R
-from services.eval import style_authority as SA
+from services.eval import report
+from services.eval.style_authority import PAIRED_COLUMNS, against_base
 from services.eval.report import EVAL_COLUMNS
 
 Columns = list[tuple[str, str, str]]
@@ -54,8 +54,8 @@ def md(rows: list[dict], columns: Columns) -> str:
 def md_intervals(rows: list[dict], columns: Columns) -> str:
     """:func:`md` with each figure that has an interval as ``value [lo, hi]``; the intervals of a
     row with ``per_episode`` are computed from it (``report.intervals``)."""
-    rows = [{**r, "intervals": R.intervals(r["per_episode"])} if r.get("per_episode") else r for r in rows]
-    return md(*R.interval_rows(rows, columns))
+    rows = [{**r, "intervals": report.intervals(r["per_episode"])} if r.get("per_episode") else r for r in rows]
+    return md(*report.interval_rows(rows, columns))
 
 
 PAIRED_HEAD = "Paired differences on the same seeds ({what}), 95 % bootstrap intervals:\n\n"
@@ -64,11 +64,11 @@ PAIRED_HEAD = "Paired differences on the same seeds ({what}), 95 % bootstrap int
 def comparisons(data: dict) -> str:
     """Each planner against the first one of its scenario, as paired differences ('' if none)."""
     rows = data["runs"] if "runs" in data else [data]
-    compared = R.comparisons([r for r in rows if r.get("per_episode")])
+    compared = report.comparisons([r for r in rows if r.get("per_episode")])
     if not compared:
         return ""
-    columns = present(compared, list(R.COMPARISON_COLUMNS))
-    return PAIRED_HEAD.format(what="planner − vs") + md(*R.interval_rows(compared, columns))
+    columns = present(compared, list(report.COMPARISON_COLUMNS))
+    return PAIRED_HEAD.format(what="planner − vs") + md(*report.interval_rows(compared, columns))
 
 
 def eval_reports(data: dict) -> list[dict]:
@@ -84,12 +84,12 @@ def eval_reports(data: dict) -> list[dict]:
 def regimes_against_base(data: dict, baseline: dict | None = None) -> str:
     """Each style regime against base on the same seeds ('' if no base ran); ``baseline``: a
     result on the same commit whose reports are base."""
-    paired = SA.against_base(eval_reports(data), eval_reports(baseline) if baseline else [])
+    paired = against_base(eval_reports(data), eval_reports(baseline) if baseline else [])
     if not paired:
         return ""
     columns: Columns = [("planner", "planner", "s"), ("scenario", "scenario", "s"), ("regime", "regime", "s"),
-                        ("baseline", "vs", "s"), ("seeds", "seeds", "d"), *SA.PAIRED_COLUMNS]
-    return PAIRED_HEAD.format(what="regime − base") + md(*R.interval_rows(paired, present(paired, columns)))
+                        ("baseline", "vs", "s"), ("seeds", "seeds", "d"), *PAIRED_COLUMNS]
+    return PAIRED_HEAD.format(what="regime − base") + md(*report.interval_rows(paired, present(paired, columns)))
 
 
 def _scalar_rows(data: dict, prefix: str = "", skip: tuple[str, ...] = ()) -> list[dict]:

@@ -23,16 +23,12 @@ from services.common.bus.codec import (
     DROP_KINDS,
     IMAGE_PAYLOAD_BYTES,
     MAX_PAYLOAD_BYTES,
-    MIME,
-    Codec,
     DecodeFailure,
-    DropCounter,
     PayloadTooLarge,
     decode,
     encode,
     encode_checked,
     encoding_tag,
-    payload_limit,
 )
 from services.common.bus.config import (
     DEFAULT_ENDPOINT,
@@ -53,25 +49,17 @@ from services.common.bus.endpoints import (
 )
 from services.common.bus.lifecycle import (
     ENV_PARENT_PID,
-    PARENT_POLL_S,
     install_signal_handlers,
     open_from_args,
     run_service,
-    watch_parent,
 )
-from services.common.bus.liveliness import AliveEvent, AliveToken, AliveWatch
-from services.common.bus.queryable import Queryable
 from services.common.bus.session import Bus, open_session
 
 __all__ = [
-    "DROP_KINDS", "IMAGE_PAYLOAD_BYTES", "MAX_PAYLOAD_BYTES", "MIME", "Codec", "DecodeFailure",
-    "DropCounter", "PayloadTooLarge", "decode", "encode", "encode_checked", "encoding_tag",
-    "payload_limit",
-    "DEFAULT_ENDPOINT", "ENV_CONFIG", "ZENOH_RX_MAX_MESSAGE_BYTES", "BusConfig", "BusConfigError",
-    "BusError", "add_bus_arguments",
-    "AliveEvent", "AliveToken", "AliveWatch", "CallbackSubscription", "InlineSubscription", "Latest", "Publisher",
-    "Queryable", "Queue", "Subscription",
-    "ENV_PARENT_PID", "PARENT_POLL_S", "install_signal_handlers", "open_from_args", "run_service",
-    "watch_parent",
-    "Bus", "open_session",
+    "DROP_KINDS", "IMAGE_PAYLOAD_BYTES", "MAX_PAYLOAD_BYTES", "DecodeFailure", "PayloadTooLarge",
+    "decode", "encode", "encode_checked", "encoding_tag", "DEFAULT_ENDPOINT", "ENV_CONFIG",
+    "ZENOH_RX_MAX_MESSAGE_BYTES", "BusConfig", "BusConfigError", "BusError", "add_bus_arguments",
+    "CallbackSubscription", "InlineSubscription", "Latest", "Publisher", "Queue", "Subscription",
+    "ENV_PARENT_PID", "install_signal_handlers", "open_from_args", "run_service", "Bus",
+    "open_session",
 ]

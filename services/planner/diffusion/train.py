@@ -1,5 +1,6 @@
 """Training loop of the diffusion planner (DDPM ε-prediction; AdamW lr 5e-4, wd 0.01; EMA).
 
+    # load_npz_dataset, dataset_hash: services.planner.diffusion.dataset
     model, metrics = train(load_npz_dataset("data/train.npz"), PlannerConfig(), TrainConfig(epochs=50),
                            val_arrays=load_npz_dataset("data/val.npz"))
     save_checkpoint("runs/planner.pt", model, data_hash=dataset_hash(train_arrays), metrics=metrics)
@@ -25,13 +26,7 @@ from tqdm.auto import tqdm
 
 from services.planner.diffusion.augment import Augment, augment_batch
 from services.planner.diffusion.config import PlannerConfig
-from services.planner.diffusion.dataset import (  # noqa: F401  (re-exported: the format lives there)
-    DatasetError,
-    dataset_hash,
-    load_npz_dataset,
-    save_npz_dataset,
-    validate_dataset,
-)
+from services.planner.diffusion.dataset import validate_dataset
 from services.planner.diffusion.ema import EMA
 from services.planner.diffusion.features import FEATURE_KEYS
 from services.planner.diffusion.policy import DiffusionPlanner

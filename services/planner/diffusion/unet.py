@@ -203,7 +203,3 @@ class ConditionalUnet1D(nn.Module):
                 x = self.upsample(x)  # (B, c1, 6)
         x = self.final(x)
         return x.transpose(1, 2)  # (B, T, 2)
-
-
-def count_parameters(module: nn.Module) -> int:
-    return sum(p.numel() for p in module.parameters())

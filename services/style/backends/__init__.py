@@ -32,21 +32,13 @@ The modules, one role each (import the names below from ``services.style.backend
 * :mod:`~services.style.backends.urls`    URL parsing (:func:`make_backend`), secrets, redaction
 """
 
-from services.style.backends.base import (
-    DEFAULT_OLLAMA_MODEL,
-    DEFAULT_OLLAMA_PORT,
-    VALID_FORMS,
-    Backend,
-    BackendAnswer,
-    BackendError,
-)
-from services.style.backends.frames import FrameScene, analyse_frame, mock_decision
+from services.style.backends.base import Backend, BackendAnswer, BackendError
+from services.style.backends.frames import analyse_frame
 from services.style.backends.http import MAX_RESPONSE_BYTES, OllamaBackend, OpenAIBackend
-from services.style.backends.mock import MockBackend, OracleBackend
+from services.style.backends.mock import MockBackend
 from services.style.backends.urls import make_backend, redact_url
 
 __all__ = [
-    "DEFAULT_OLLAMA_MODEL", "DEFAULT_OLLAMA_PORT", "VALID_FORMS", "Backend", "BackendAnswer",
-    "BackendError", "FrameScene", "analyse_frame", "mock_decision", "MAX_RESPONSE_BYTES",
-    "OllamaBackend", "OpenAIBackend", "MockBackend", "OracleBackend", "make_backend", "redact_url",
+    "Backend", "BackendAnswer", "BackendError", "analyse_frame", "MAX_RESPONSE_BYTES",
+    "OllamaBackend", "OpenAIBackend", "MockBackend", "make_backend", "redact_url",
 ]
