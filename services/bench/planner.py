@@ -3,7 +3,7 @@ recorded real scenes, the whole planning cycle and its parts (the one planner be
 
 One cycle = ``PlanningCycle.run``: featurize + network + DATS scoring + tracking, the same code
 the planner service runs at 10 Hz. The scenes come from a short expert rollout of
-highway-4-2.0 (seed 1000, an evaluation seed), replayed in order (history builds up as in a
+``SCENARIO`` at ``SEED`` (an evaluation seed), replayed in order (history builds up as in a
 real episode; the cycles are reset when the replay wraps around). Variants, interleaved in
 one run so that all share the machine's load (the order rotates every iteration):
 

@@ -4,8 +4,8 @@ highway-env's IDM vehicles reverse when their gap to the car ahead falls below t
 (their speed has no floor at zero). In a jam the queue ahead then rolls back at up to ~1.5 m/s,
 car after car, and the expert, an IDM vehicle too, rolls back with it. The planner's candidates
 never reverse (the scorer rules out plans that turn back on themselves, and the tracker never
-brakes the car below standstill), so the ego stood still and was hit
-(highway-5-3.0 seed 1001, docs/design/scorer.md, "Back-off").
+brakes the car below standstill), so the ego stood still and was hit (docs/design/scorer.md,
+"Back-off").
 
 :func:`back_off_plan` is a reflex next to the scorer's choice (``PlanningCycle``). The ego must be
 slow (``STOPPED_MPS``) and the car ahead in its lane must come backwards, closer than
@@ -27,9 +27,8 @@ from services.planner import mobil
 
 #: The reflex engages at or below this ego speed (m/s; it is negative while backing off). Not only
 #: at standstill: an ego still creeping towards a car that rolls back closes the gap from its side
-#: too. At 0.5 m/s the reflex came 0.1 m before the contact (highway-5-3.0 seed 1001 with the style
-#: stream, 1.5 m/s at 1.7 m, when the scorer still predicted such a car standing still); from 2 m/s
-#: the back-off plan stops the car in under a second and rolls it back.
+#: too, and a lower threshold engaged too late; from here the back-off plan stops the car in under
+#: a second and rolls it back (docs/design/scorer.md, "Back-off").
 STOPPED_MPS = 2.0
 #: The car ahead counts as reversing when it comes towards the ego faster than this (m/s).
 REVERSING_MPS = 0.2

@@ -219,7 +219,7 @@ def inside_turning_circle(points: np.ndarray, radius_m: float = MIN_TURN_RADIUS_
 
     Near standstill a lane change that keeps its lateral profile (FTS's 4 s quintic, a learned
     plan's sideways step) asks the car to slide sideways; the tracker steers hard instead and the
-    ego creeps forwards into a stopped car half a metre ahead (highway-5-3.0 seed 1005, FTS).
+    ego creeps forwards into a stopped car close ahead (docs/design/scorer.md, "The hard rule: C_coll").
     """
     p = np.asarray(points, dtype=float)
     gap = np.hypot(p[..., 0], np.abs(p[..., 1]) - radius_m)  # distance to the nearer circle's centre

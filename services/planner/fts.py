@@ -33,9 +33,9 @@ NAMES: tuple[str, ...] = tuple(p[0] for p in PROFILES)
 #: candidate in every set) so that the scorer always has a way out when the model proposes none:
 #: graded, so that the cheapest one that is free is taken (easing off at -1.5 m/s² where that is
 #: enough, rather than a -4 m/s² stop whose jerk breaks the comfort bounds). The emergency member
-#: brakes as hard as the sim lets a car (``tracker.ACCEL_RANGE_MPS2``, -8 m/s²): spawned 2 m behind
-#: a car braking at 6 m/s², the ego stops clear at -8 and hits it at -7 (highway-5-2.5 seed 1007;
-#: docs/design/scorer.md, "Braking fallbacks").
+#: brakes as hard as the sim lets a car (``tracker.ACCEL_RANGE_MPS2``): a spawn close behind a
+#: braking car is cleared at the sim's limit and not a step short of it (docs/design/scorer.md,
+#: "Braking fallbacks").
 SAFETY_PROFILES: tuple[tuple[str, int, float], ...] = tuple(
     p for p in PROFILES if p[0] in ("keep_ease", "keep_brake", "emergency")
 )
@@ -44,8 +44,8 @@ SAFETY_PROFILES: tuple[tuple[str, int, float], ...] = tuple(
 #: ``START_BELOW_MPS`` and IDM (``mobil``), behind the leader of the ego's lane, would drive off at
 #: ``START_MIN_ACCEL_MPS2`` or more: lane keeping at IDM's acceleration, at most
 #: ``START_ACCEL_MAX_MPS2``. The learned planner, trained on an expert that seldom stops, plans
-#: 0.2–0.9 m/s from a standstill even with its lane free; nothing else in the base scorer offers a
-#: start (highway-5-3.0 seed 1000 stood for 16 s at under 1 m/s with no car ahead in its lane).
+#: a crawl from a standstill even with its lane free, and nothing else in the base scorer offers a
+#: start (docs/design/scorer.md, "Starting from a standstill").
 #: It is an own candidate: the hard rule and the costs decide whether it is taken.
 START_BELOW_MPS = 5.0
 START_MIN_ACCEL_MPS2 = 0.5

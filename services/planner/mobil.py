@@ -14,8 +14,8 @@ driver model (IDM), both as highway-env's own vehicles use them:
   its own leader by more than ``MIN_GAIN_MPS2``, and the target lane's *outlook* (the lowest
   speed among its cars up to the look-ahead) is no worse than the ego lane's. IDM sees the nearest
   car only: right behind its own leader the ego gains by moving beside it even where the lane
-  beside slows to a pile-up 60 m on (highway-5-3.0 seed 1000, where such an escape stood the ego
-  still for the rest of the episode);
+  beside slows to a pile-up further on, and such an escape can stand the ego still for the rest
+  of the episode (docs/design/scorer.md, "Escapes");
 * safety: neither the ego behind its new leader nor the new follower behind the ego has to
   brake harder than ``MAX_BRAKING_IMPOSED_MPS2``;
 * hysteresis: a lane change under way (the proposer's ``escape_side``) needs the safety

@@ -41,10 +41,9 @@ def predict_agents(pos: np.ndarray, vel: np.ndarray, lanes: list[np.ndarray], ti
       lane in that direction (its own, if it is heading back to it); with no such lane it keeps
       its lateral place.
     * An agent that turns in place (``turning`` (A,) bool: rolling back and turning, see the
-      scorer's ``TURNING_MIN_RADPS``) keeps its lateral place too. Its reported velocity runs
-      along its heading, and a car reversing with its wheels turned does not go that way: at
-      highway-5-2.5 seed 1007 one rolling back at 1.1 m/s moved 0.7 m towards the ego lane in
-      1.6 s while its velocity pointed 0.4 m/s away from it. Its box turns instead
+      context's ``TURNING_MIN_RADPS``) keeps its lateral place too. Its reported velocity runs
+      along its heading, and a car reversing with its wheels turned does not go that way
+      (docs/design/scorer.md, "Agent prediction"). Its box turns instead
       (``ScoringContext.agents_headings``).
 
     Without lanes it is plain constant velocity.

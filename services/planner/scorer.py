@@ -254,19 +254,16 @@ def score(
     (the cheapest such escape), unless the choice already ends in another lane and no escape is
     under way: the escapes are there for a learned set that stays behind a blocked lane, and where
     a learned plan changes lanes itself it follows the expert's timing better than the fixed escape
-    profile (on the test split, 8 of the 9 escapes taken had replaced a learned plan that changed
-    lanes already; keeping those plans cut these samples' L2 from 3.2 m to 0.75 m on average). An
-    escape once begun is finished as an escape: handing it to a slower learned lane change half-way
-    lost the free lane in one dense episode (highway-5-2.5 seed 1006, 18.7 -> 15.1 m/s; docs/design/scorer.md,
-    "Escapes").
+    profile. An escape once begun is finished as an escape: handed to a slower learned lane change
+    half-way, the free lane can be lost (docs/design/scorer.md, "Escapes").
 
     ``variant_count``: how many of the own candidates, the last ones, are a style's pace variants
     (``core.with_pace_variants``). A style chooses among the own candidates that keep the full
     margin. Where none does, it has no say: the narrower margins, the fallbacks and the tie-break
     choose among the proposer's own candidates and the fallbacks at base weights and base terms,
-    exactly as without a style (docs/design/scorer.md, "Braking fallbacks"). Priced with the style's
-    terms there, a pace variant braking 0.75 m/s² less than its learned plan won on cost, and the ego
-    hit the car it was braking for (highway-5-2.5 seed 1007, under either forced style).
+    exactly as without a style: priced with the style's terms there, a pace variant that brakes less
+    than its learned plan can win on cost and hit the car it was braking for (docs/design/scorer.md,
+    "Braking fallbacks").
     """
     points = np.asarray(points, dtype=float)
     if points.ndim != 3 or points.shape[-1] != 2 or points.shape[0] == 0:

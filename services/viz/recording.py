@@ -43,15 +43,14 @@ APPLICATION_ID = "comdrive"
 DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
 
 #: Default size of one recording segment file (see :meth:`Recorder.maybe_rotate`); 0: the
-#: whole run in one file (no rotation: each new stream keeps ~2-3 MB that rerun 0.41 never
-#: gives back, and without the file's index (WRITE_FOOTER) one stream no longer grows).
+#: whole run in one file (no rotation: each new stream keeps memory that rerun 0.41 never
+#: gives back, and without the file's index (WRITE_FOOTER) one stream no longer grows; (docs/design/bus.md, "The recorder's memory")).
 DEFAULT_SEGMENT_MB = 0.0
 
 #: Whether a recording file ends with rerun's index of its chunks (the .rrd footer; ``comdrive
-#: viz --index`` asks for it). rerun 0.41
-#: builds that index in memory as it writes and keeps it until the file is closed: ~2.2 kB for
-#: each of the viz's chunks, 4,944 chunks (~11 MB, the viz's whole growth) in a 10-minute
-#: lockstep soak of 15,000 steps, and more the longer the run (upstream: rerun-io/rerun#12623).
+#: viz --index`` asks for it). rerun 0.41 builds that index in memory as it writes and keeps it
+#: until the file is closed, a cost that grows with the run (upstream: rerun-io/rerun#12623;
+#: (docs/design/bus.md, "The recorder's memory")).
 #: Without it the file is a valid .rrd that rerun reads from start to end, the way a file still
 #: being written is read, but ``rerun rrd verify`` fails it ("Missing RRD footer") and rerun's
 #: readers call it legacy; so once the file is closed (a run's end, SIGTERM) the viz has rerun's
@@ -63,9 +62,9 @@ WRITE_FOOTER = False
 #: BATCH_FLUSH_S, or once an entity has BATCH_FLUSH_ROWS rows waiting (10 s of the sim's 10
 #: Hz). Few large chunks make a smaller file that reads faster than rerun's default batching (a
 #: chunk per entity every 200 ms, and at every explicit flush); a recording is then written
-#: every BATCH_FLUSH_S. A row waiting in a batch costs ~1 kB, hence the row cap: by time alone
-#: a lockstep run at 30 steps/s held 300 rows an entity, and a burst of 2,000 steps (queues
-#: drained after a stall) held 215 MB, kept after the flush; capped, the same burst costs 2 MB.
+#: every BATCH_FLUSH_S. A row waiting in a batch holds memory, hence the row cap: by time alone
+#: a burst of fast lockstep steps (queues drained after a stall) raised the memory for good
+#: (docs/design/bus.md, "The recorder's memory").
 #: That freed rows also leave the process is the purge delay set in :mod:`services.viz`. With a
 #: live viewer the default batching stays (data shows as it comes).
 def add_index(path: Path, timeout_s: float = INDEX_AT_CLOSE_TIMEOUT_S) -> bool:
@@ -236,8 +235,8 @@ class Recorder:
         """Go on in a new segment file once the current one holds ``segment_bytes``.
 
         For file size only: memory is held flat by the batching (BATCH_FLUSH_ROWS) and the file
-        without an index (WRITE_FOOTER), and each new stream costs ~2-3 MB that rerun 0.41
-        keeps. Segments are ``recording.rrd``, ``recording.1.rrd``, … with one recording id,
+        without an index (WRITE_FOOTER), and each new stream costs memory that rerun 0.41
+        keeps (docs/design/bus.md, "The recorder's memory"). Segments are ``recording.rrd``, ``recording.1.rrd``, … with one recording id,
         so ``rerun runs/<dir>/recording*.rrd`` shows them as one recording.
         """
         if not self.segment_bytes or not self.segment_paths or self._closed:

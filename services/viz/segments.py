@@ -10,7 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 #: Seconds a closing viz gives rerun's ``rrd optimize`` to end one recording file with its index
-#: (``recording.add_index``; about 1.5 s for 27 MB on a loaded 2-core machine); past it the file
+#: (``recording.add_index``; docs/design/bus.md, "The recorder's memory"); past it the file
 #: stays valid but without the index. The launcher waits this long for the viz to stop.
 INDEX_AT_CLOSE_TIMEOUT_S = 60.0
 
