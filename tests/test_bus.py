@@ -34,6 +34,7 @@ from services.common.wire import (
     CameraFrame, EpisodeSummary, PlanMessage, StyleDecision, StyleStatus, WeightsInForce,
     WeightUpdate,
 )
+from services.common.keyexprs import PLANNER_CONTROL, SIM_SCENE
 from tests.conftest import bus_pair, free_port, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -161,8 +162,8 @@ def test_peer_file_opens_with_overrides(endpoint: str) -> None:
     path = str(REPO / "deploy" / "zenoh-peer.json5")
     with open_session(path, listen=endpoint, connect=[]) as a, \
             open_session(path, connect=[endpoint]) as b:
-        pub = a.publisher(a.topic_key("planner/control"), Control)
-        sub = b.queue(b.topic_key("planner/control"), Control)
+        pub = a.publisher(PLANNER_CONTROL)
+        sub = b.queue(PLANNER_CONTROL)
         wait_matched(pub)
         pub.put(SAMPLES["Control"])
         assert sub.get(timeout_s=5.0) == SAMPLES["Control"]
@@ -197,22 +198,22 @@ def test_round_trip_every_wire_type(pair: tuple[Bus, Bus]) -> None:
     a, b = pair
     for name, msg in SAMPLES.items():
         key = a.key("test", name.lower())
-        sub = b.queue(key, type(msg))
-        pub = a.publisher(key, type(msg))
+        sub = b.queue(key, msg_type=type(msg))
+        pub = a.publisher(key, msg_type=type(msg))
         wait_matched(pub)
         assert pub.put(msg)
         assert sub.get(timeout_s=5.0) == msg, name
     # and on the registry's own keys (type checked against the registry)
     for topic in keyexprs.TOPICS.values():
         if topic.kind == "pub":
-            a.publisher(topic.key(VEHICLE), TYPES[topic.message_type])
+            a.publisher(topic.key(VEHICLE), msg_type=TYPES[topic.message_type])
     with pytest.raises(TypeError, match="carries SceneState"):
-        a.publisher(a.topic_key("sim/scene"), Control)
+        a.publisher(a.topic_key("sim/scene"), msg_type=Control)
     with pytest.raises(TypeError, match="publishes Control"):
         wrong = SAMPLES["SceneState"]
-        a.publisher(a.key("test", "x"), Control).put(wrong)  # type: ignore[arg-type]
+        a.publisher(a.key("test", "x"), msg_type=Control).put(wrong)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="outside"):
-        a.latest("comdrive/x", Control)
+        a.latest("comdrive/x", msg_type=Control)
 
 
 def test_wildcard_and_three_peer_mesh(endpoint: str) -> None:
@@ -220,9 +221,9 @@ def test_wildcard_and_three_peer_mesh(endpoint: str) -> None:
     with open_session(listen=endpoint, connect=[], vehicle=VEHICLE) as hub, \
             open_session(connect=[endpoint], vehicle=VEHICLE) as p1, \
             open_session(connect=[endpoint], vehicle=VEHICLE) as p2:
-        everything = hub.queue(keyexprs.wildcard(), Control)
-        direct = p2.queue(p2.topic_key("planner/control"), Control)
-        pub = p1.publisher(p1.topic_key("planner/control"), Control)
+        everything = hub.queue(keyexprs.wildcard(), msg_type=Control)
+        direct = p2.queue(PLANNER_CONTROL)
+        pub = p1.publisher(PLANNER_CONTROL)
         assert wait_until(lambda: pub.matched)
 
         def both_reached() -> bool:  # until both subscribers' declarations have reached p1
@@ -239,8 +240,8 @@ def test_wildcard_and_three_peer_mesh(endpoint: str) -> None:
 def test_latest_returns_only_newest(pair: tuple[Bus, Bus]) -> None:
     a, b = pair
     key = a.topic_key("planner/control")
-    latest = b.latest(key, Control)
-    pub = a.publisher(key, Control, block=True)
+    latest = b.latest(key, msg_type=Control)
+    pub = a.publisher(key, block=True, msg_type=Control)
     wait_matched(pub)
     assert latest.get() is None and latest.wait(0.05) is None
     for step in range(50):
@@ -256,8 +257,8 @@ def test_latest_returns_only_newest(pair: tuple[Bus, Bus]) -> None:
 def test_malformed_payloads_dropped_and_counted(pair: tuple[Bus, Bus]) -> None:
     a, b = pair
     key = a.topic_key("sim/scene")
-    sub = b.queue(key, SceneState)
-    pub = a.publisher(key, SceneState)
+    sub = b.queue(key, msg_type=SceneState)
+    pub = a.publisher(key, msg_type=SceneState)
     wait_matched(pub)
     tag = busmod.encoding_tag(SceneState)
     good = msgspec.msgpack.encode(scene())
@@ -295,7 +296,7 @@ def test_malformed_payloads_dropped_and_counted(pair: tuple[Bus, Bus]) -> None:
 def test_queue_overflow_and_callback_variant(pair: tuple[Bus, Bus]) -> None:
     a, b = pair
     key = a.topic_key("style/weights")
-    q = b.queue(key, WeightUpdate, maxsize=3)
+    q = b.queue(key, maxsize=3, msg_type=WeightUpdate)
     seen: list[int] = []
     done = threading.Event()
 
@@ -306,8 +307,8 @@ def test_queue_overflow_and_callback_variant(pair: tuple[Bus, Bus]) -> None:
         if msg.seq == 9:
             done.set()
 
-    cb = b.subscribe(key, WeightUpdate, on_update)
-    pub = a.publisher(key, WeightUpdate)  # an event topic: congestion control BLOCK
+    cb = b.subscribe(key, on_update, msg_type=WeightUpdate)
+    pub = a.publisher(key, msg_type=WeightUpdate)  # an event topic: congestion control BLOCK
     wait_matched(pub)
     for seq in range(10):
         pub.put(msgspec.structs.replace(SAMPLES["WeightUpdate"], seq=seq))
@@ -334,8 +335,8 @@ def test_inline_handler_runs_on_the_callback_thread_in_order_and_survives_its_er
         if msg.step == 9:
             done.set()
 
-    sub = b.inline(key, SceneState, on_scene)
-    pub = a.publisher(key, SceneState, block=True)
+    sub = b.inline(key, on_scene, msg_type=SceneState)
+    pub = a.publisher(key, block=True, msg_type=SceneState)
     wait_matched(pub)
     for step in range(10):
         pub.put(scene(step=step))
@@ -350,8 +351,8 @@ def test_inline_handler_runs_on_the_callback_thread_in_order_and_survives_its_er
 def test_fuzz_never_raises_and_counts_everything(pair: tuple[Bus, Bus]) -> None:
     a, b = pair
     key = a.topic_key("sim/scene")
-    sub = b.queue(key, SceneState, maxsize=10_000)
-    pub = a.publisher(key, SceneState)
+    sub = b.queue(key, maxsize=10_000, msg_type=SceneState)
+    pub = a.publisher(key, msg_type=SceneState)
     wait_matched(pub)
     rng = random.Random(1234)
     tag = busmod.encoding_tag(SceneState)
@@ -406,18 +407,18 @@ def test_queryable_round_trip(pair: tuple[Bus, Bus], caplog: pytest.LogCaptureFi
         return state["w"]
 
     a.queryable(key, handler)
-    wait_until(lambda: b.query(key, WeightsInForce, timeout_s=2.0) is None and caller_threads, 10.0,
+    wait_until(lambda: b.query(key, timeout_s=2.0, msg_type=WeightsInForce) is None and caller_threads, 10.0,
                what="the queryable's declaration to reach the querier")
-    assert b.query(key, WeightsInForce, timeout_s=2.0) is None  # handler has nothing yet
+    assert b.query(key, timeout_s=2.0, msg_type=WeightsInForce) is None  # handler has nothing yet
     state["w"] = SAMPLES["WeightsInForce"]
-    assert b.query(key, WeightsInForce, timeout_s=2.0) == SAMPLES["WeightsInForce"]
-    assert a.query(key, WeightsInForce, timeout_s=2.0) == SAMPLES["WeightsInForce"]  # same session
+    assert b.query(key, timeout_s=2.0, msg_type=WeightsInForce) == SAMPLES["WeightsInForce"]
+    assert a.query(key, timeout_s=2.0, msg_type=WeightsInForce) == SAMPLES["WeightsInForce"]  # same session
     assert caller_threads == {f"bus-q {key}"}  # handler ran on the bus worker, not zenoh's
     # wrong reply type is caught on both ends; no queryable answers quickly with None
-    assert b.query(key, Control, timeout_s=2.0) is None
+    assert b.query(key, timeout_s=2.0, msg_type=Control) is None
     assert b.dropped() == {"<query replies>": {"type": 1}}
     start = time.monotonic()
-    assert b.query(b.key("nobody", "here"), Control, timeout_s=30.0) is None
+    assert b.query(b.key("nobody", "here"), timeout_s=30.0, msg_type=Control) is None
     assert time.monotonic() - start < 15.0  # at once, not at the timeout (a generous bound: load cannot reach it)
 
     broken_calls: list[str] = []
@@ -429,7 +430,7 @@ def test_queryable_round_trip(pair: tuple[Bus, Bus], caplog: pytest.LogCaptureFi
     cam_key = a.topic_key("sim/camera_latest")
     a.queryable(cam_key, broken)
     with caplog.at_level(logging.DEBUG, logger="services.common.bus.session"):
-        wait_until(lambda: b.query(cam_key, CameraFrame, timeout_s=2.0) is None and broken_calls, 10.0,
+        wait_until(lambda: b.query(cam_key, timeout_s=2.0, msg_type=CameraFrame) is None and broken_calls, 10.0,
                    what="the raising handler to be asked")
     # None because the handler raised, and said so in an error reply: not because nobody answered
     replies = [r.getMessage() for r in caplog.records if r.name == "services.common.bus.session"]
@@ -459,9 +460,9 @@ def test_liveliness_appear_and_disappear(pair: tuple[Bus, Bus]) -> None:
 # ---------------------------------------------------------------------- close / processes
 def test_close_is_idempotent(endpoint: str) -> None:
     bus = open_session(listen=endpoint, connect=[])
-    pub = bus.publisher(bus.key("test", "x"), Control)
-    latest = bus.latest(bus.key("test", "x"), Control)
-    bus.subscribe(bus.key("test", "y"), Control, lambda _m: None)
+    pub = bus.publisher(bus.key("test", "x"), msg_type=Control)
+    latest = bus.latest(bus.key("test", "x"), msg_type=Control)
+    bus.subscribe(bus.key("test", "y"), lambda _m: None, msg_type=Control)
     bus.queryable(bus.key("test", "q"), lambda: None)
     bus.declare_alive("sim")
     bus.close()
@@ -470,7 +471,7 @@ def test_close_is_idempotent(endpoint: str) -> None:
     assert pub.put(SAMPLES["Control"]) is False
     assert latest.wait(0.01) is None
     with pytest.raises(BusError, match="closed"):
-        bus.latest(bus.key("test", "x"), Control)
+        bus.latest(bus.key("test", "x"), msg_type=Control)
     assert not [t for t in threading.enumerate() if t.name.startswith("bus-")]
     with open_session(listen=f"tcp/127.0.0.1:{free_port()}", connect=[]) as other:
         other.close()  # inside the with: exiting closes it again, harmlessly
@@ -484,8 +485,8 @@ CHILD = textwrap.dedent("""
     stop = threading.Event()
     install_signal_handlers(stop)
     bus = open_session(connect=[endpoint], vehicle="t")
-    bus.latest(bus.key("planner", "control"), Control)
-    bus.subscribe(bus.key("test", "y"), Control, lambda m: None)
+    bus.latest(bus.key("planner", "control"), msg_type=Control)
+    bus.subscribe(bus.key("test", "y"), lambda m: None, msg_type=Control)
     bus.queryable(bus.key("test", "q"), lambda: None)
     bus.declare_alive("child")
     print("ready", flush=True)
@@ -563,8 +564,8 @@ def test_an_oversize_message_is_refused_by_its_publisher(pair: tuple[Bus, Bus]) 
     """Checked when it is encoded: a receiver would drop it anyway, so it is never sent."""
     a, b = pair
     key = a.topic_key("style/decision")
-    sub = b.queue(key, StyleDecision)
-    pub = a.publisher(key, StyleDecision)
+    sub = b.queue(key, msg_type=StyleDecision)
+    pub = a.publisher(key, msg_type=StyleDecision)
     wait_matched(pub)
     huge = msgspec.structs.replace(SAMPLES["StyleDecision"], raw_answer="x" * (busmod.MAX_PAYLOAD_BYTES + 1))
     assert pub.put(huge) is False and pub.refused == 1 and pub.sent == 0

@@ -25,6 +25,7 @@ from services.common import weights as W
 from services.common.messages import Control, SceneState
 from services.common.wire import EpisodeSummary, PlanMessage, StyleDecision, StyleStatus
 from services.sim.service import FALLBACK_DECEL_MPS2
+from services.common.keyexprs import PLANNER_CONTROL, PLANNER_PLAN, SIM_EPISODE, SIM_SCENE, STYLE_DECISION, STYLE_STATUS
 from tests.conftest import free_endpoint, wait_until
 from tests.procs import (
     clean_up, is_running, kill_group, monitor_bus, send, services_left, spawn, stop, wait_for_services,
@@ -47,14 +48,12 @@ class Tap:
         self.statuses: list[StyleStatus] = []
         self.episodes: list[EpisodeSummary] = []
         self.latest: SceneState | None = None
-        bus.subscribe(bus.topic_key("sim/scene"), SceneState, self._on_scene, maxsize=4096)
-        bus.subscribe(bus.topic_key("planner/plan"), PlanMessage,
-                      lambda p: self.plans.setdefault(p.step, p), maxsize=4096)
-        bus.subscribe(bus.topic_key("planner/control"), Control,
-                      lambda c: self.controls.setdefault(c.step, (time.monotonic(), c)), maxsize=4096)
-        bus.subscribe(bus.topic_key("style/decision"), StyleDecision, self.decisions.append)
-        bus.subscribe(bus.topic_key("style/status"), StyleStatus, self.statuses.append, maxsize=1024)
-        bus.subscribe(bus.topic_key("sim/episode"), EpisodeSummary, self.episodes.append)
+        bus.subscribe(SIM_SCENE, self._on_scene, maxsize=4096)
+        bus.subscribe(PLANNER_PLAN, lambda p: self.plans.setdefault(p.step, p), maxsize=4096)
+        bus.subscribe(PLANNER_CONTROL, lambda c: self.controls.setdefault(c.step, (time.monotonic(), c)), maxsize=4096)
+        bus.subscribe(STYLE_DECISION, self.decisions.append)
+        bus.subscribe(STYLE_STATUS, self.statuses.append, maxsize=1024)
+        bus.subscribe(SIM_EPISODE, self.episodes.append)
 
     def _on_scene(self, scene: SceneState) -> None:
         self.scenes.setdefault(scene.step, scene)
@@ -467,7 +466,7 @@ def test_peers_reconnect_when_the_listener_restarts(tmp_path):
         reopened = time.monotonic()
         tap2 = Tap(bus2)
         first_scene = threading.Event()
-        bus2.subscribe(bus2.topic_key("sim/scene"), SceneState, lambda _s: first_scene.set())
+        bus2.subscribe(SIM_SCENE, lambda _s: first_scene.set())
         reconnected = first_scene.wait(15.0)
         reconnect_s = time.monotonic() - reopened
         watch = bus2.watch_alive()

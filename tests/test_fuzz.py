@@ -56,6 +56,7 @@ from services.style.answer import (
     Rejection,
     parse_answer,
 )
+from services.common.keyexprs import PLANNER_PLAN
 from tests.conftest import bus_pair, free_endpoint, jpeg_claiming, tiny_jpeg, wait_until
 
 pytestmark = pytest.mark.slow  # fuzzing: tens of thousands of inputs, real zenoh sessions
@@ -800,14 +801,14 @@ def test_fuzz_bus_every_message_type(pair: tuple[Bus, Bus]) -> None:
         for i, (msg_type, (topic, kind, _, _)) in enumerate(TYPES.items()):
             plans[msg_type] = build_plan(rng, msg_type, per_type, huge_mb=1 + i % 8)
             key = b.topic_key(topic)
-            checks[msg_type] = b.queue(key, msg_type, maxsize=per_type + 10)
+            checks[msg_type] = b.queue(key, maxsize=per_type + 10, msg_type=msg_type)
             if kind == "latest":
-                service_subs[msg_type] = b.latest(key, msg_type)
+                service_subs[msg_type] = b.latest(key, msg_type=msg_type)
             elif kind == "queue":
-                service_subs[msg_type] = b.queue(key, msg_type, maxsize=64)
+                service_subs[msg_type] = b.queue(key, maxsize=64, msg_type=msg_type)
             else:
-                service_subs[msg_type] = b.subscribe(key, msg_type, delivered[msg_type].append)
-        probe = a.publisher(a.topic_key("planner/plan"), PlanMessage)
+                service_subs[msg_type] = b.subscribe(key, delivered[msg_type].append, msg_type=msg_type)
+        probe = a.publisher(PLANNER_PLAN)
         assert wait_until(lambda: probe.matched, 10.0)
         time.sleep(0.3)  # every subscriber's declaration reached the publishing session
         # Publish everything, the types interleaved, each key in its plan's order.
@@ -921,7 +922,7 @@ def test_fuzz_query_replies(pair: tuple[Bus, Bus]) -> None:
                 item = (bit_mutate(rng, good), tag, None)
             replies.clear()
             replies.append(item)
-            result = b.query(key, WeightsInForce, timeout_s=2.0)  # never raises
+            result = b.query(key, timeout_s=2.0, msg_type=WeightsInForce)  # never raises
             if item[2] is True:
                 assert result == TYPES[WeightsInForce][2](MARK)
             elif item[2] is False:

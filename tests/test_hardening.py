@@ -49,6 +49,7 @@ from services.launch.stack import StackError
 from services.sim.scenarios import SCENARIOS, ScenarioError, get_scenario
 from services.style.backends import BackendError, MockBackend, OpenAIBackend, make_backend
 from services.style.prompting import DEFAULT_TEMPLATE_DIR, PromptBuilder, PromptTemplateError
+from services.common.keyexprs import PLANNER_CONTROL, PLANNER_WEIGHTS, SIM_EPISODE, STYLE_STATUS, STYLE_WEIGHTS
 from tests.conftest import free_port, jpeg_claiming, tiny_jpeg, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -771,32 +772,32 @@ def tls_mesh(tmp_path: Path) -> Iterator[Callable[[str], busmod.Bus]]:
 def test_tls_router_enforces_who_publishes_what(tls_mesh: Callable[[str], busmod.Bus]) -> None:
     planner, style, sim, viz = (tls_mesh(n) for n in ("planner", "style", "sim", "viz"))
     other_car = tls_mesh("other-car")  # the planner of another vehicle, certified by the same CA
-    controls = sim.queue(sim.topic_key("planner/control"), Control)
-    updates = planner.queue(planner.topic_key("style/weights"), WeightUpdate)
-    stray = sim.queue(sim.key("viz", "anything"), Control)
+    controls = sim.queue(PLANNER_CONTROL)
+    updates = planner.queue(STYLE_WEIGHTS)
+    stray = sim.queue(sim.key("viz", "anything"), msg_type=Control)
     alive = viz.watch_alive()
-    style_marks = sim.queue(sim.topic_key("style/status"), StyleStatus)
-    sim_marks = planner.queue(planner.topic_key("sim/episode"), EpisodeSummary)
+    style_marks = sim.queue(STYLE_STATUS)
+    sim_marks = planner.queue(SIM_EPISODE)
     weights_key = planner.topic_key("planner/weights")
     planner.queryable(weights_key, lambda: WeightsInForce(weights=W.base_weights(), style="", seq=-1))
     style.queryable(style.key("planner", "weights_forged"),
                     lambda: WeightsInForce(weights=W.base_weights(), style="aggressive", seq=99))
-    control_pub = planner.publisher(planner.topic_key("planner/control"), Control)
-    forged_control_pub = style.publisher(style.topic_key("planner/control"), Control)
-    update_pub = style.publisher(style.topic_key("style/weights"), WeightUpdate)
-    forged_update_pub = sim.publisher(sim.topic_key("style/weights"), WeightUpdate)
+    control_pub = planner.publisher(PLANNER_CONTROL)
+    forged_control_pub = style.publisher(PLANNER_CONTROL)
+    update_pub = style.publisher(STYLE_WEIGHTS)
+    forged_update_pub = sim.publisher(STYLE_WEIGHTS)
     # the declarations have reached the router: every ego publisher, allowed or not, sees its
     # subscriber, and the planner's queryable answers
     wait_until(lambda: all(p.matched for p in (control_pub, forged_control_pub, update_pub, forged_update_pub)),
                10.0, what="every publisher to see its subscriber")
-    wait_until(lambda: sim.query(weights_key, WeightsInForce, 1.0) is not None, 10.0, what="the planner's queryable")
+    wait_until(lambda: sim.query(weights_key, 1.0, msg_type=WeightsInForce) is not None, 10.0, what="the planner's queryable")
     control = Control(step=1, accel_mps2=0.0, steering_rad=0.0)
     forged = Control(step=666, accel_mps2=5.0, steering_rad=0.5)
     update = WeightUpdate(seq=1, sim_time_s=0.0, style="aggressive", adjustments=[], source="style")
     control_pub.put(control)
     forged_control_pub.put(forged)  # denied
     style.put_raw(style.topic_key("planner/control"), *busmod.encode(forged))  # denied
-    other_car.publisher(other_car.topic_key("planner/control"), Control).put(forged)  # denied: not its vehicle
+    other_car.publisher(PLANNER_CONTROL).put(forged)  # denied: not its vehicle
     update_pub.put(update)
     forged_update_pub.put(msgspec.structs.replace(update, seq=666))  # denied
     viz.put_raw(viz.key("viz", "anything"), *busmod.encode(forged))  # denied
@@ -810,18 +811,18 @@ def test_tls_router_enforces_who_publishes_what(tls_mesh: Callable[[str], busmod
     # and the sim send an allowed marker to the receiver of their refused puts; the viz, which may
     # send nothing, makes a query round trip, and then the sim one. (The other car may do nothing
     # at all: its put went out before all of these.)
-    style.publisher(style.topic_key("style/status"), StyleStatus).put(StyleStatus(
+    style.publisher(STYLE_STATUS).put(StyleStatus(
         sim_time_s=0.0, ticks=0, requests=0, skipped=0, abandoned=0, accepted=0, rejected=0, rejections={},
         backend="marker"))
-    sim.publisher(sim.topic_key("sim/episode"), EpisodeSummary).put(EpisodeSummary(
+    sim.publisher(SIM_EPISODE).put(EpisodeSummary(
         scenario="marker", seed=0, steps=0, sim_time_s=0.0, crashed=False, offroad=False, deadline_misses=0,
         reason="marker"))
-    assert viz.query(weights_key, WeightsInForce, 3.0) is not None
-    assert sim.query(weights_key, WeightsInForce, 3.0) is not None
+    assert viz.query(weights_key, 3.0, msg_type=WeightsInForce) is not None
+    assert sim.query(weights_key, 3.0, msg_type=WeightsInForce) is not None
     assert style_marks.get(timeout_s=3.0) is not None and sim_marks.get(timeout_s=3.0) is not None
     assert controls.drain() == [] and updates.drain() == [] and stray.received == 0
-    assert sim.query(sim.topic_key("planner/weights"), WeightsInForce, 2.0).seq == -1
-    assert sim.query(sim.key("planner", "weights_forged"), WeightsInForce, 1.0) is None
+    assert sim.query(PLANNER_WEIGHTS, 2.0).seq == -1
+    assert sim.query(sim.key("planner", "weights_forged"), 1.0, msg_type=WeightsInForce) is None
     assert alive.wait_for({"planner", "viz"}, 3.0) == set()
     assert "sim" not in alive.alive()
     # a certificate from another CA (even with a valid CN) and plain TCP never get in

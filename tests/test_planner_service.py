@@ -23,6 +23,7 @@ from services.planner.service import PlannerService
 from services.planner.style_gate import DEFAULT_TTL_S
 from services.sim.adapter import HighwaySim
 from services.sim.scenarios import get_scenario
+from services.common.keyexprs import PLANNER_CONTROL, PLANNER_PLAN, SIM_SCENE
 from tests.conftest import LOCKSTEP_DEADLINE_S, bus_pair, make_scene, straight_lanes, wait_until
 
 VEHICLE = "svc"
@@ -59,8 +60,8 @@ def test_lockstep_service_drives_the_in_process_trajectory(endpoint: str) -> Non
     """The bus changes nothing: 2 s of highway-5-2.5 through the service equal ``run_episode``'s."""
     scenario, seed = get_scenario("highway-5-2.5", duration=2.0), 1004
     with bus_pair(endpoint, VEHICLE) as (sim_bus, planner_bus):
-        controls = sim_bus.queue(sim_bus.topic_key("planner/control"), Control)
-        scene_pub = sim_bus.publisher(sim_bus.topic_key("sim/scene"), SceneState)
+        controls = sim_bus.queue(PLANNER_CONTROL)
+        scene_pub = sim_bus.publisher(SIM_SCENE)
         service = PlannerService(planner_bus, PlanningCycle(make_proposer("fts")), "fts", DEFAULT_TTL_S)
         wait_until(lambda: scene_pub.matched and service.control_pub.matched, 10.0,
                    what="the scene and control subscriptions")
@@ -111,9 +112,9 @@ def test_realtime_controls_brake_on_a_stale_plan_and_recover_when_planning_resum
     once the worker goes on they follow its new plan again."""
     proposer = StallingFTS()
     with bus_pair(endpoint, VEHICLE) as (sim_bus, planner_bus):
-        controls = sim_bus.queue(sim_bus.topic_key("planner/control"), Control)
-        plans = sim_bus.queue(sim_bus.topic_key("planner/plan"), PlanMessage)
-        scene_pub = sim_bus.publisher(sim_bus.topic_key("sim/scene"), SceneState)
+        controls = sim_bus.queue(PLANNER_CONTROL)
+        plans = sim_bus.queue(PLANNER_PLAN)
+        scene_pub = sim_bus.publisher(SIM_SCENE)
         service = PlannerService(planner_bus, PlanningCycle(proposer), "fts", DEFAULT_TTL_S, mode="realtime",
                                  max_plan_age_s=0.5)
         wait_until(lambda: scene_pub.matched and service.control_pub.matched and service.plan_pub.matched,

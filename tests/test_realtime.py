@@ -16,6 +16,7 @@ from services.planner import fts
 from services.planner import realtime as rt
 from services.planner.core import FixedTrajectorySet, PlanningCycle
 from services.planner.diffusion.demo import demo_scene
+from services.common.keyexprs import PLANNER_CONTROL, PLANNER_PLAN, SIM_EPISODE, SIM_SCENE
 from tests.conftest import LOCKSTEP_DEADLINE_S, free_endpoint, make_scene, straight_lanes, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -205,10 +206,10 @@ def test_realtime_planner_brakes_on_every_stale_plan_while_degraded(tmp_path):
     controls: dict[int, Control] = {}
     plans: list[PlanMessage] = []
     episodes: list[EpisodeSummary] = []
-    bus.subscribe(bus.topic_key("sim/scene"), SceneState, lambda sc: scenes.setdefault(sc.step, sc), maxsize=4096)
-    bus.subscribe(bus.topic_key("planner/control"), Control, lambda c: controls.setdefault(c.step, c), maxsize=4096)
-    bus.subscribe(bus.topic_key("planner/plan"), PlanMessage, plans.append, maxsize=4096)
-    bus.subscribe(bus.topic_key("sim/episode"), EpisodeSummary, episodes.append)
+    bus.subscribe(SIM_SCENE, lambda sc: scenes.setdefault(sc.step, sc), maxsize=4096)
+    bus.subscribe(PLANNER_CONTROL, lambda c: controls.setdefault(c.step, c), maxsize=4096)
+    bus.subscribe(PLANNER_PLAN, plans.append, maxsize=4096)
+    bus.subscribe(SIM_EPISODE, episodes.append)
     planner = spawn("planner", endpoint, "--planner", "diffusion", "--mode", "realtime", "--cycle-budget-ms", "0.5",
                     "--max-plan-age-s", "0.05", log_path=tmp_path / "planner.log")
     sim = None
@@ -253,8 +254,8 @@ def test_lockstep_stack_with_diffusion_still_reproduces_the_in_process_run(tmp_p
     bus = busmod.open_session(listen=endpoint, connect=[])
     scenes: dict[int, SceneState] = {}
     episodes: list[EpisodeSummary] = []
-    bus.subscribe(bus.topic_key("sim/scene"), SceneState, lambda sc: scenes.setdefault(sc.step, sc), maxsize=4096)
-    bus.subscribe(bus.topic_key("sim/episode"), EpisodeSummary, episodes.append)
+    bus.subscribe(SIM_SCENE, lambda sc: scenes.setdefault(sc.step, sc), maxsize=4096)
+    bus.subscribe(SIM_EPISODE, episodes.append)
 
     planner = spawn("planner", endpoint, "--planner", "diffusion", log_path=tmp_path / "planner.log")
     sim = None

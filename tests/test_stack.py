@@ -14,9 +14,10 @@ import pytest
 
 from services.common import bus as busmod
 from services.common.messages import SceneState
-from services.common.wire import EpisodeSummary, WeightsInForce, WeightUpdate
+from services.common.wire import EpisodeSummary, WeightUpdate
 from services.eval.closed_loop import run_episode
 from services.sim.scenarios import get_scenario
+from services.common.keyexprs import PLANNER_PLAN, PLANNER_WEIGHTS, SIM_CAMERA_LATEST, SIM_EPISODE, SIM_SCENE, STYLE_DECISION
 from tests.conftest import LOCKSTEP_DEADLINE_S, free_endpoint, wait_until
 from tests.procs import clean_up, kill_group, send, services_left, spawn, stop, wait_for_services
 
@@ -37,8 +38,8 @@ def test_lockstep_stack_reproduces_the_in_process_run(tmp_path):
     bus = busmod.open_session(listen=endpoint, connect=[])
     scenes: dict[int, SceneState] = {}
     episodes: list[EpisodeSummary] = []
-    bus.subscribe(bus.topic_key("sim/scene"), SceneState, lambda s: scenes.setdefault(s.step, s), maxsize=4096)
-    bus.subscribe(bus.topic_key("sim/episode"), EpisodeSummary, episodes.append)
+    bus.subscribe(SIM_SCENE, lambda s: scenes.setdefault(s.step, s), maxsize=4096)
+    bus.subscribe(SIM_EPISODE, episodes.append)
     planner = spawn("planner", endpoint, "--planner", "fts", log_path=tmp_path / "planner.log")
     sim = None
     try:
@@ -50,7 +51,7 @@ def test_lockstep_stack_reproduces_the_in_process_run(tmp_path):
         sim = spawn("sim", endpoint, "--scenario", "highway-4-2.0", "--seed", "1003", "--duration", str(duration),
                     "--camera-hz", "0", "--deadline-s", str(LOCKSTEP_DEADLINE_S), log_path=tmp_path / "sim.log")
         assert wait_until(lambda: episodes, 120, poll_s=0.1), (tmp_path / "sim.log").read_text()[-2000:]
-        weights = bus.query(bus.topic_key("planner/weights"), WeightsInForce, timeout_s=5.0)
+        weights = bus.query(PLANNER_WEIGHTS, timeout_s=5.0)
         assert weights is not None and weights.seq == -1  # no style: base weights
         assert episodes[0].deadline_misses == 0
         assert sim.wait(30) == 0
@@ -181,9 +182,9 @@ def test_style_decisions_reach_the_planner_and_expire_when_style_dies(tmp_path):
     plans: dict[int, PlanMessage] = {}
     decisions: list[StyleDecision] = []
     latest: list[SceneState] = []
-    bus.subscribe(bus.topic_key("planner/plan"), PlanMessage, lambda p: plans.setdefault(p.step, p), maxsize=4096)
-    bus.subscribe(bus.topic_key("style/decision"), StyleDecision, decisions.append)
-    bus.subscribe(bus.topic_key("sim/scene"), SceneState, lambda s: latest.append(s), maxsize=4096)
+    bus.subscribe(PLANNER_PLAN, lambda p: plans.setdefault(p.step, p), maxsize=4096)
+    bus.subscribe(STYLE_DECISION, decisions.append)
+    bus.subscribe(SIM_SCENE, lambda s: latest.append(s), maxsize=4096)
     planner = spawn("planner", endpoint, "--weights-ttl-s", str(ttl), log_path=tmp_path / "planner.log")
     style = spawn("style", endpoint, "--backend", "mock://", log_path=tmp_path / "style.log")
     sim = None
@@ -195,9 +196,7 @@ def test_style_decisions_reach_the_planner_and_expire_when_style_dies(tmp_path):
         frame = None
         while time.monotonic() < deadline and sim.poll() is None:
             if frame is None and latest and latest[-1].sim_time_s >= 2.0:
-                from services.common.wire import CameraFrame
-
-                frame = bus.query(bus.topic_key("sim/camera_latest"), CameraFrame, timeout_s=5.0)
+                frame = bus.query(SIM_CAMERA_LATEST, timeout_s=5.0)
                 assert frame is not None and frame.jpeg[:2] == b"\xff\xd8" and frame.width == 560
             if killed_at is None and latest and latest[-1].sim_time_s >= 11.0:
                 kill_group(style)
@@ -240,8 +239,8 @@ def test_faulty_backend_never_applies_an_invalid_update(tmp_path):
     bus = busmod.open_session(listen=endpoint, connect=[])
     plans: list[PlanMessage] = []
     decisions: list[StyleDecision] = []
-    bus.subscribe(bus.topic_key("planner/plan"), PlanMessage, plans.append, maxsize=8192)
-    bus.subscribe(bus.topic_key("style/decision"), StyleDecision, decisions.append)
+    bus.subscribe(PLANNER_PLAN, plans.append, maxsize=8192)
+    bus.subscribe(STYLE_DECISION, decisions.append)
     faults = "mock://?malformed=0.3&unknown_weight=0.2&out_of_range=0.2&seed=3"
     planner = spawn("planner", endpoint, log_path=tmp_path / "planner.log")
     style = spawn("style", endpoint, "--backend", faults, "--period-s", "1", log_path=tmp_path / "style.log")

@@ -22,6 +22,7 @@ from services.common.bus import trust
 from services.common.messages import Control, SceneState
 from services.common.wire import Adjustment, StyleDecision, WeightUpdate
 from services.planner.style_gate import MAX_SEQ_STEP, StyleGate
+from services.common.keyexprs import PLANNER_CONTROL, SIM_SCENE, STYLE_DECISION, STYLE_WEIGHTS
 from tests.conftest import free_port, make_scene, wait_until
 from tests.procs import clean_up, started
 
@@ -148,7 +149,7 @@ class Rogue:
                       busmod.open_session(str(tls_config))]
         self.seen = 0  # scenes of the run (its own resets, step 0, come back to it locally)
         for b in self.buses:
-            b.subscribe(b.topic_key("sim/scene"), SceneState, self._on_scene)
+            b.subscribe(SIM_SCENE, self._on_scene)
         self.sent = 0
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._attack, daemon=True)
@@ -163,14 +164,14 @@ class Rogue:
         while not self.stop.is_set():
             for b in self.buses:
                 for step in range(n % 20 * 20, n % 20 * 20 + 20):  # every step of the episode, over and over
-                    b.publisher(b.topic_key("planner/control"), Control).put(
+                    b.publisher(PLANNER_CONTROL).put(
                         Control(step=step, accel_mps2=5.0, steering_rad=0.6))
-                b.publisher(b.topic_key("style/weights"), WeightUpdate).put(_update(2**62 + n, "aggressive"))
-                b.publisher(b.topic_key("style/decision"), StyleDecision).put(StyleDecision(
+                b.publisher(STYLE_WEIGHTS).put(_update(2**62 + n, "aggressive"))
+                b.publisher(STYLE_DECISION).put(StyleDecision(
                     seq=10**6 + n, sim_time_s=0.0, style="aggressive", adjustments=[], rationale="rogue",
                     backend="rogue", model="rogue", prompt_hash="", latency_s=0.0, raw_answer="", question="",
                     accepted=True))
-                b.publisher(b.topic_key("sim/scene"), SceneState).put(make_scene(step=0, seed=1001))  # a reset
+                b.publisher(SIM_SCENE).put(make_scene(step=0, seed=1001))  # a reset
                 self.sent += 23
             n += 1
             time.sleep(0.02)
@@ -204,15 +205,15 @@ def test_a_peer_without_credentials_cannot_steer_a_running_stack(tmp_path: Path)
         rogue = Rogue(port, run_dir / "bus" / "ca.pem", tmp_path)
         # the style host, compromised: its own identity, its own (any) port
         insider = busmod.open_session(str(run_dir / "bus" / "style.json5"))
-        scenes = insider.latest(insider.topic_key("sim/scene"), SceneState)
-        controls = insider.publisher(insider.topic_key("planner/control"), Control)
+        scenes = insider.latest(SIM_SCENE)
+        controls = insider.publisher(PLANNER_CONTROL)
         seen = wait_until(lambda: scenes.peek() is not None or proc.poll() is not None, 120)
         assert seen and proc.poll() is None, "the episode ended before the attack"
         style_pid = started(run_dir)["style"][0]
         cmdline = Path(f"/proc/{style_pid}/cmdline").read_bytes().split(b"\0")
         assert b"--zenoh-config" in cmdline and not any(b"mock://" in a for a in cmdline), cmdline
-        insider.publisher(insider.topic_key("style/weights"), WeightUpdate).put(_update(2**62, "aggressive"))
-        resets = insider.publisher(insider.topic_key("sim/scene"), SceneState)
+        insider.publisher(STYLE_WEIGHTS).put(_update(2**62, "aggressive"))
+        resets = insider.publisher(SIM_SCENE)
         forged = 0
         while proc.poll() is None:
             scene = scenes.peek()

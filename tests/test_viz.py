@@ -27,6 +27,7 @@ from rerun_bindings import check_for_rrd_footer
 
 from services.common import bus as busmod
 from services.common.bus import open_session
+from services.common.keyexprs import Topic
 from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
 from services.common.weights import Adjustment, base_weights
 from services.common.wire import CameraFrame, EpisodeSummary, PlanMessage, StyleDecision
@@ -358,7 +359,7 @@ def test_service_records_the_bus(tmp_path: Path, children: list[Child], stop_by:
         assert not missing, child.log
         assert child.wait_line("recording to", 1.0), child.log
         pubs = {
-            name: bus.publisher(bus.topic_key(name), msg_type)
+            name: bus.publisher(bus.topic_key(name), msg_type=msg_type)
             for name, msg_type in [("sim/scene", SceneState), ("planner/plan", PlanMessage),
                                    ("sim/camera", CameraFrame), ("style/decision", StyleDecision),
                                    ("sim/episode", EpisodeSummary)]
@@ -413,8 +414,8 @@ class _FakeBus:
     def topic_key(self, name: str) -> str:
         return name
 
-    def queue(self, key: str, _msg_type: type, maxsize: int = 64) -> _FakeQueue:
-        return self.queues.setdefault(key, _FakeQueue())
+    def queue(self, topic: Topic, maxsize: int = 64) -> _FakeQueue:
+        return self.queues.setdefault(topic.name, _FakeQueue())
 
     def dropped(self) -> dict[str, dict[str, int]]:
         return {}

@@ -40,6 +40,7 @@ from pathlib import Path
 
 import msgspec
 import numpy as np
+from services.common.keyexprs import SIM_SCENE
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -115,8 +116,8 @@ def _receiver(bus_endpoint: str, raw_endpoint: str, count: int, out: str, vehicl
     bus = busmod.open_session(config_path, connect=[bus_endpoint], vehicle=vehicle)
     try:
         raw_sub = raw.declare_subscriber(RAW_KEY, on_raw)
-        bus.inline(bus.topic_key("sim/scene"), SceneState, on_scene)
-        queue = bus.queue(bus.key(*QUEUED_TOPIC), SceneState, maxsize=count + 100)
+        bus.inline(SIM_SCENE, on_scene)
+        queue = bus.queue(bus.key(*QUEUED_TOPIC), maxsize=count + 100, msg_type=SceneState)
         bus.declare_alive("planner")
         deadline = time.monotonic() + 120
         while len(queued) < count and time.monotonic() < deadline:
@@ -174,8 +175,8 @@ def _round(scenes: list, raw_payload: bytes, n: int, rate_hz: float, tmp: Path,
         if bus.wait_alive(["planner"], READY_TIMEOUT_S):
             raise RuntimeError("bench receiver did not come up")
         msg_type = type(scenes[0])
-        pubs = {"inline": bus.publisher(bus.topic_key("sim/scene"), msg_type, block=True),
-                "queued": bus.publisher(bus.key(*QUEUED_TOPIC), msg_type, block=True)}
+        pubs = {"inline": bus.publisher(SIM_SCENE, block=True),
+                "queued": bus.publisher(bus.key(*QUEUED_TOPIC), block=True, msg_type=msg_type)}
         raw_pub = raw.declare_publisher(RAW_KEY, congestion_control=zenoh.CongestionControl.BLOCK)
         deadline = time.monotonic() + READY_TIMEOUT_S
         while not (all(p.matched for p in pubs.values()) and raw_pub.matching_status.matching):

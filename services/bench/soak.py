@@ -32,6 +32,7 @@ import numpy as np
 
 from services.common import jsonio
 from services.viz.segments import segment_files
+from services.common.keyexprs import SIM_EPISODE
 
 log = logging.getLogger(__name__)
 
@@ -118,7 +119,6 @@ class _EpisodeTally:
         """``monitor_config``: the run's read-only identity (``<run dir>/bus/monitor.json5``, written
         by `comdrive up` on an authenticated bus); without it, a plain session on ``endpoint``."""
         from services.common import bus as busmod
-        from services.common.wire import EpisodeSummary
 
         self._lock = threading.Lock()
         self.episodes: list[dict] = []
@@ -126,7 +126,7 @@ class _EpisodeTally:
             self.bus = busmod.open_session(str(monitor_config), vehicle=vehicle)
         else:
             self.bus = busmod.open_session(connect=[endpoint], vehicle=vehicle)
-        self.bus.subscribe(self.bus.topic_key("sim/episode"), EpisodeSummary, self._on_episode)
+        self.bus.subscribe(SIM_EPISODE, self._on_episode)
 
     def _on_episode(self, summary) -> None:
         with self._lock:

@@ -10,15 +10,21 @@ nothing. Subscribe to ``comdrive/@v1/**`` (see :func:`wildcard`) to see every to
 ``<vehicle>`` lets several stacks share one zenoh network; the default is ``ego``.
 
 :data:`TOPICS` is the registry of every topic on the bus, with its message type, rate,
-producer and consumers; :func:`markdown_table` renders it for the README. The message
-types live in :mod:`services.common.messages` (scene, control) and
-:mod:`services.common.wire` (everything else). This module imports no zenoh.
+producer and consumers; :func:`markdown_table` renders it for the README. Each entry carries
+its message class. This module imports no zenoh.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import re
+
+import msgspec
+
+from services.common.messages import Control, SceneState
+from services.common.wire import (
+    CameraFrame, EpisodeSummary, PlanMessage, StyleDecision, StyleStatus, WeightsInForce, WeightUpdate,
+)
 
 #: Root of the versioned key space; ``@v1`` changes only with a breaking wire change.
 ROOT = "comdrive/@v1"
@@ -92,15 +98,15 @@ class Topic:
     """One registry entry: a publication (``kind="pub"``) or a queryable (``"queryable"``).
 
     ``name`` is ``<service>/<topic>``; ``service`` is the producing service (the key's
-    service chunk); ``message_type`` is the ``msgspec.Struct`` class name carried in the
-    encoding tag; ``rate`` is human-readable (sim time in lockstep mode). ``event``: every
+    service chunk); ``message`` is the ``msgspec.Struct`` class it carries (its name is in the
+    encoding tag), so that a caller names the topic alone (``bus.publisher(STYLE_WEIGHTS)``); ``rate`` is human-readable (sim time in lockstep mode). ``event``: every
     message matters (publish with congestion control BLOCK, never dropped by the sender);
     periodic state topics are not events, a newer sample supersedes a lost one.
     """
 
     service: str
     topic: str
-    message_type: str
+    message: type[msgspec.Struct]
     rate: str
     consumers: tuple[str, ...]
     description: str
@@ -112,6 +118,11 @@ class Topic:
         check_name("topic", self.topic)
         if self.kind not in ("pub", "queryable"):
             raise KeyExprError(f"topic {self.name}: kind must be pub or queryable")
+
+    @property
+    def message_type(self) -> str:
+        """The class name of :attr:`message`, as the encoding tag carries it."""
+        return self.message.__name__
 
     @property
     def name(self) -> str:
@@ -128,28 +139,31 @@ class Topic:
         return key(vehicle, self.service, self.topic)
 
 
-_ENTRIES: tuple[Topic, ...] = (
-    Topic("sim", "scene", "SceneState", "10 Hz", ("planner", "style", "viz"),
-          "World state of one sim step: ego, agents, lanes, target, sim time."),
-    Topic("sim", "camera", "CameraFrame", "~1 Hz", ("style", "viz"),
-          "Rendered front view as one JPEG (560x560 by default)."),
-    Topic("sim", "camera_latest", "CameraFrame", "on request", ("style",),
-          "Queryable: the newest camera frame.", kind="queryable"),
-    Topic("sim", "episode", "EpisodeSummary", "per episode", ("eval", "viz"),
-          "End-of-episode outcome: steps, crash, off-road, deadline misses.", event=True),
-    Topic("planner", "control", "Control", "10 Hz", ("sim",),
-          "Acceleration and steering answering the scene of the same step."),
-    Topic("planner", "plan", "PlanMessage", "10 Hz", ("viz", "eval"),
-          "All candidates, their per-term costs (incl. C_total) and the selected one."),
-    Topic("planner", "weights", "WeightsInForce", "on request", ("style", "viz", "eval"),
-          "Queryable: the scorer weights the planner applies now.", kind="queryable"),
-    Topic("style", "decision", "StyleDecision", "0.2 Hz (every 5 s)", ("viz", "eval"),
-          "Every VLM answer, accepted or rejected, with prompt hash and latency.", event=True),
-    Topic("style", "weights", "WeightUpdate", "0.2 Hz (every 5 s)", ("planner", "viz"),
-          "Accepted adjustment set (reset-then-adjust from base weights).", event=True),
-    Topic("style", "status", "StyleStatus", "every tick (5 s)", ("eval", "viz"),
-          "Style-stream counters: ticks, requests, skipped ticks, abandoned requests."),
-)
+#: The topics, each named once (``<SERVICE>_<TOPIC>``); pass one to the bus, which takes its key
+#: for the bus's vehicle and its message class.
+SIM_SCENE = Topic("sim", "scene", SceneState, "10 Hz", ("planner", "style", "viz"),
+    "World state of one sim step: ego, agents, lanes, target, sim time.")
+SIM_CAMERA = Topic("sim", "camera", CameraFrame, "~1 Hz", ("style", "viz"),
+    "Rendered front view as one JPEG (560x560 by default).")
+SIM_CAMERA_LATEST = Topic("sim", "camera_latest", CameraFrame, "on request", ("style",),
+    "Queryable: the newest camera frame.", kind="queryable")
+SIM_EPISODE = Topic("sim", "episode", EpisodeSummary, "per episode", ("eval", "viz"),
+    "End-of-episode outcome: steps, crash, off-road, deadline misses.", event=True)
+PLANNER_CONTROL = Topic("planner", "control", Control, "10 Hz", ("sim",),
+    "Acceleration and steering answering the scene of the same step.")
+PLANNER_PLAN = Topic("planner", "plan", PlanMessage, "10 Hz", ("viz", "eval"),
+    "All candidates, their per-term costs (incl. C_total) and the selected one.")
+PLANNER_WEIGHTS = Topic("planner", "weights", WeightsInForce, "on request", ("style", "viz", "eval"),
+    "Queryable: the scorer weights the planner applies now.", kind="queryable")
+STYLE_DECISION = Topic("style", "decision", StyleDecision, "0.2 Hz (every 5 s)", ("viz", "eval"),
+    "Every VLM answer, accepted or rejected, with prompt hash and latency.", event=True)
+STYLE_WEIGHTS = Topic("style", "weights", WeightUpdate, "0.2 Hz (every 5 s)", ("planner", "viz"),
+    "Accepted adjustment set (reset-then-adjust from base weights).", event=True)
+STYLE_STATUS = Topic("style", "status", StyleStatus, "every tick (5 s)", ("eval", "viz"),
+    "Style-stream counters: ticks, requests, skipped ticks, abandoned requests.")
+
+_ENTRIES: tuple[Topic, ...] = (SIM_SCENE, SIM_CAMERA, SIM_CAMERA_LATEST, SIM_EPISODE, PLANNER_CONTROL,
+                               PLANNER_PLAN, PLANNER_WEIGHTS, STYLE_DECISION, STYLE_WEIGHTS, STYLE_STATUS)
 
 #: Registry of every topic, by ``<service>/<topic>`` name.
 TOPICS: dict[str, Topic] = {t.name: t for t in _ENTRIES}

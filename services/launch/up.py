@@ -40,6 +40,7 @@ from services.launch import secure_run
 from services.launch.processes import GRACE_S, Child, write_processes
 from services.launch.stack import Stack, StackError, load
 from services.viz.segments import INDEX_AT_CLOSE_TIMEOUT_S, segment_files
+from services.common.keyexprs import PLANNER_PLAN, SIM_EPISODE, SIM_SCENE, STYLE_DECISION, STYLE_STATUS
 
 log = logging.getLogger(__name__)
 
@@ -65,11 +66,11 @@ class Collector:
         self.plan_times: collections.deque[float] = collections.deque(maxlen=50)
         self.planner_refused: dict[str, int] = {}  # the newest plan's count (the planner's, since it started)
         self._subs = [
-            bus.subscribe(bus.topic_key("sim/scene"), SceneState, self._on_scene, maxsize=4096),
-            bus.subscribe(bus.topic_key("planner/plan"), PlanMessage, self._on_plan, maxsize=4096),
-            bus.subscribe(bus.topic_key("style/decision"), StyleDecision, self._on_decision),
-            bus.subscribe(bus.topic_key("sim/episode"), EpisodeSummary, self._on_episode),
-            bus.subscribe(bus.topic_key("style/status"), StyleStatus, self._on_status),
+            bus.subscribe(SIM_SCENE, self._on_scene, maxsize=4096),
+            bus.subscribe(PLANNER_PLAN, self._on_plan, maxsize=4096),
+            bus.subscribe(STYLE_DECISION, self._on_decision),
+            bus.subscribe(SIM_EPISODE, self._on_episode),
+            bus.subscribe(STYLE_STATUS, self._on_status),
         ]
         self.style_status: StyleStatus | None = None
         self.first_scene_wall: dict[int, float] = {}

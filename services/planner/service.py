@@ -32,10 +32,11 @@ import time
 from services.common import bus as busmod
 from services.common import cpu
 from services.common.messages import Control, SceneState
-from services.common.wire import PlanMessage, WeightsInForce, WeightUpdate
+from services.common.wire import PlanMessage, WeightsInForce
 from services.planner import realtime
 from services.planner.core import CycleResult, PlanningCycle, add_diffusion_arguments, diffusion_options, make_proposer
 from services.planner.style_gate import DEFAULT_TTL_S, StyleGate
+from services.common.keyexprs import PLANNER_CONTROL, PLANNER_PLAN, PLANNER_WEIGHTS, SIM_SCENE, STYLE_WEIGHTS
 
 log = logging.getLogger(__name__)
 
@@ -60,10 +61,10 @@ class PlannerService:
         self.stale_controls = 0
         self.gate = StyleGate(ttl_s)
         self._gate_lock = threading.Lock()
-        self.updates = bus.queue(bus.topic_key("style/weights"), WeightUpdate, maxsize=16)
-        self.control_pub = bus.publisher(bus.topic_key("planner/control"), Control)
-        self.plan_pub = bus.publisher(bus.topic_key("planner/plan"), PlanMessage)
-        self.weights_q = bus.queryable(bus.topic_key("planner/weights"), self._weights_in_force)
+        self.updates = bus.queue(STYLE_WEIGHTS, maxsize=16)
+        self.control_pub = bus.publisher(PLANNER_CONTROL)
+        self.plan_pub = bus.publisher(PLANNER_PLAN)
+        self.weights_q = bus.queryable(PLANNER_WEIGHTS, self._weights_in_force)
         self.stop = threading.Event()
         self._now_s = 0.0
         self._last: tuple[int, float, Control] | None = None  # (step, sim time, control)
@@ -74,9 +75,9 @@ class PlannerService:
         self.scenes: busmod.Latest[SceneState] | None = None
         self.scene_handler: busmod.InlineSubscription[SceneState] | None = None
         if mode == "realtime":
-            self.scene_handler = bus.inline(bus.topic_key("sim/scene"), SceneState, self.handle)
+            self.scene_handler = bus.inline(SIM_SCENE, self.handle)
         else:
-            self.scenes = bus.latest(bus.topic_key("sim/scene"), SceneState)
+            self.scenes = bus.latest(SIM_SCENE)
 
     def _weights_in_force(self) -> WeightsInForce:
         with self._gate_lock:

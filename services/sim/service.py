@@ -32,6 +32,7 @@ from services.common.messages import Control, SceneState
 from services.common.wire import CameraFrame, EpisodeSummary
 from services.sim.adapter import HighwaySim
 from services.sim.scenarios import ScenarioError, get_scenario
+from services.common.keyexprs import PLANNER_CONTROL, SIM_CAMERA, SIM_CAMERA_LATEST, SIM_EPISODE, SIM_SCENE
 
 log = logging.getLogger(__name__)
 
@@ -57,13 +58,13 @@ class SimService:
     def __init__(self, bus: busmod.Bus, args: argparse.Namespace) -> None:
         self.bus = bus
         self.args = args
-        self.scene_pub = bus.publisher(bus.topic_key("sim/scene"), SceneState)
-        self.camera_pub = bus.publisher(bus.topic_key("sim/camera"), CameraFrame)
-        self.episode_pub = bus.publisher(bus.topic_key("sim/episode"), EpisodeSummary)
-        self.controls = bus.queue(bus.topic_key("planner/control"), Control, maxsize=32)
+        self.scene_pub = bus.publisher(SIM_SCENE)
+        self.camera_pub = bus.publisher(SIM_CAMERA)
+        self.episode_pub = bus.publisher(SIM_EPISODE)
+        self.controls = bus.queue(PLANNER_CONTROL, maxsize=32)
         self._latest_frame: CameraFrame | None = None
         self._frame_lock = threading.Lock()
-        self.camera_q = bus.queryable(bus.topic_key("sim/camera_latest"), self._camera_latest)
+        self.camera_q = bus.queryable(SIM_CAMERA_LATEST, self._camera_latest)
         self.stop = threading.Event()
         self.refused: collections.Counter[str] = collections.Counter()  # this episode's, by reason
 

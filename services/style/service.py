@@ -19,7 +19,7 @@ import time
 from services.common import bus as busmod
 from services.common import cpu
 from services.common.messages import SceneState
-from services.common.wire import CameraFrame, StyleDecision, StyleStatus, WeightUpdate
+from services.common.wire import CameraFrame
 from services.style.backends import make_backend
 from services.style.fewshot import FewShotError
 from services.style.prompting import PromptBuilder, PromptTemplateError
@@ -30,6 +30,7 @@ from services.style.stream import (
     StyleStream,
     load_default_examples,
 )
+from services.common.keyexprs import SIM_CAMERA, SIM_CAMERA_LATEST, SIM_SCENE, STYLE_DECISION, STYLE_STATUS, STYLE_WEIGHTS
 
 log = logging.getLogger(__name__)
 
@@ -39,11 +40,11 @@ class StyleService:
         self.bus = bus
         self.stream = stream
         self.mode = mode
-        self.scenes = bus.latest(bus.topic_key("sim/scene"), SceneState)
-        self.frames = bus.latest(bus.topic_key("sim/camera"), CameraFrame)
-        self.decision_pub = bus.publisher(bus.topic_key("style/decision"), StyleDecision)
-        self.weights_pub = bus.publisher(bus.topic_key("style/weights"), WeightUpdate)
-        self.status_pub = bus.publisher(bus.topic_key("style/status"), StyleStatus)
+        self.scenes = bus.latest(SIM_SCENE)
+        self.frames = bus.latest(SIM_CAMERA)
+        self.decision_pub = bus.publisher(STYLE_DECISION)
+        self.weights_pub = bus.publisher(STYLE_WEIGHTS)
+        self.status_pub = bus.publisher(STYLE_STATUS)
         self.stop = threading.Event()
         self._frame: CameraFrame | None = None
         self._scene: SceneState | None = None
@@ -59,7 +60,7 @@ class StyleService:
         if frame is not None:
             self._frame = frame
         if self._frame is None:
-            self._frame = self.bus.query(self.bus.topic_key("sim/camera_latest"), CameraFrame, timeout_s=1.0)
+            self._frame = self.bus.query(SIM_CAMERA_LATEST, timeout_s=1.0)
         return self._frame.jpeg if self._frame is not None else None
 
     def run(self) -> int:

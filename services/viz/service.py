@@ -29,10 +29,11 @@ from services.common import bus as busmod
 from services.common import cpu
 from services.common.runs import new_run_dir
 from services.common.messages import SceneState
-from services.common.wire import CameraFrame, EpisodeSummary, PlanMessage, StyleDecision
+from services.common.wire import PlanMessage
 from services.viz.recording import (
     DEFAULT_GRPC_URL, DEFAULT_SEGMENT_MB, DEFAULT_VIEWER_PORT, Pose2D, Recorder, RecorderError,
 )
+from services.common.keyexprs import PLANNER_PLAN, SIM_CAMERA, SIM_EPISODE, SIM_SCENE, STYLE_DECISION, Topic
 
 log = logging.getLogger(__name__)
 
@@ -108,14 +109,14 @@ class VizService:
         self.errors: collections.Counter[str] = collections.Counter()
         self._held: list[PlanMessage] = []  # plans waiting one round for their scene
 
-        def q(name: str, msg_type: type) -> busmod.Queue:
-            return bus.queue(bus.topic_key(name), msg_type, maxsize=QUEUE_SIZES[name])
+        def q(topic: Topic) -> busmod.Queue:
+            return bus.queue(topic, maxsize=QUEUE_SIZES[topic.name])
 
-        self.scenes = q("sim/scene", SceneState)
-        self.plans = q("planner/plan", PlanMessage)
-        self.cameras = q("sim/camera", CameraFrame)
-        self.decisions = q("style/decision", StyleDecision)
-        self.episodes = q("sim/episode", EpisodeSummary)
+        self.scenes = q(SIM_SCENE)
+        self.plans = q(PLANNER_PLAN)
+        self.cameras = q(SIM_CAMERA)
+        self.decisions = q(STYLE_DECISION)
+        self.episodes = q(SIM_EPISODE)
 
     def _safely(self, kind: str, fn: Callable[..., Any], *args: Any) -> None:
         """One bad message (or a rerun hiccup) is logged once per kind, never fatal."""

@@ -61,7 +61,7 @@ def check_key(key_expr: str) -> str:
 
 def check_registry(key_expr: str, msg_type: type[msgspec.Struct]) -> None:
     topic = keyexprs.topic_for_key(key_expr)
-    if topic is not None and topic.message_type != msg_type.__name__:
+    if topic is not None and topic.message is not msg_type:
         raise TypeError(
             f"{topic.name} carries {topic.message_type}, not {msg_type.__name__} "
             "(see services.common.keyexprs.TOPICS)"

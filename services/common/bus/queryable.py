@@ -79,7 +79,7 @@ class Queryable:
         if msg is None:
             self._reply_err(query, "no data yet")
             return
-        if self._topic is not None and type(msg).__name__ != self._topic.message_type:
+        if self._topic is not None and type(msg) is not self._topic.message:
             log.error(
                 "queryable %s: handler returned %s, registry says %s",
                 self.key, type(msg).__name__, self._topic.message_type,

@@ -16,6 +16,7 @@ import msgspec
 import zenoh
 
 from services.common import keyexprs
+from services.common.keyexprs import Topic
 from services.common.bus.codec import Codec, DecodeFailure, DropCounter
 from services.common.bus.config import BusConfig, BusError, _one_line
 from services.common.bus.endpoints import (
@@ -117,52 +118,59 @@ class Bus:
         if self._closed:
             raise BusError("bus is closed")
 
+    def _route(self, topic: Topic | str, msg_type: type[T] | None) -> tuple[str, type[T]]:
+        """(key, message class) of a registered ``topic`` for this vehicle, or of a raw key with
+        the ``msg_type`` it carries (keys outside the registry: tools and tests)."""
+        self._check_open()
+        if isinstance(topic, Topic):
+            if msg_type is not None:
+                raise TypeError(f"{topic.name} carries {topic.message_type}: pass the topic alone")
+            return topic.key(self.vehicle), topic.message
+        check_key(topic)
+        if msg_type is None:
+            raise TypeError(f"key {topic!r}: pass msg_type, or the registry's Topic")
+        check_registry(topic, msg_type)
+        return topic, msg_type
+
     # -- pub/sub
     def publisher(
-        self, key_expr: str, msg_type: type[T], *, block: bool | None = None
+        self, topic: Topic | str, *, msg_type: type[T] | None = None, block: bool | None = None
     ) -> Publisher[T]:
-        """Typed publisher. ``block``: congestion control BLOCK (default: the registry's
-        ``event`` flag, DROP for periodic state topics)."""
-        self._check_open()
-        check_key(key_expr)
-        check_registry(key_expr, msg_type)
+        """Typed publisher of ``topic`` (or of a raw key carrying ``msg_type``). ``block``:
+        congestion control BLOCK (default: the registry's ``event`` flag, DROP for periodic state
+        topics)."""
+        key_expr, msg_type = self._route(topic, msg_type)
         if block is None:
-            topic = keyexprs.topic_for_key(key_expr)
-            block = bool(topic and topic.event)
+            entry = keyexprs.topic_for_key(key_expr)
+            block = bool(entry and entry.event)
         return Publisher(self, key_expr, msg_type, block)
 
-    def latest(self, key_expr: str, msg_type: type[T]) -> Latest[T]:
+    def latest(self, topic: Topic | str, *, msg_type: type[T] | None = None) -> Latest[T]:
         """Subscriber keeping only the newest message (ring of one)."""
-        self._check_open()
-        check_key(key_expr)
-        check_registry(key_expr, msg_type)
+        key_expr, msg_type = self._route(topic, msg_type)
         return self._register("_subs", Latest(self, key_expr, msg_type))
 
-    def queue(self, key_expr: str, msg_type: type[T], maxsize: int = 64) -> Queue[T]:
+    def queue(self, topic: Topic | str, maxsize: int = 64, *, msg_type: type[T] | None = None) -> Queue[T]:
         """Subscriber handing every message over in order (up to ``maxsize`` buffered)."""
-        self._check_open()
-        check_key(key_expr)
-        check_registry(key_expr, msg_type)
+        key_expr, msg_type = self._route(topic, msg_type)
         return self._register("_subs", Queue(self, key_expr, msg_type, maxsize))
 
     def subscribe(
-        self, key_expr: str, msg_type: type[T], callback: Callable[[T], Any], maxsize: int = 64
+        self, topic: Topic | str, callback: Callable[[T], Any], maxsize: int = 64, *,
+        msg_type: type[T] | None = None,
     ) -> CallbackSubscription[T]:
         """Subscriber calling ``callback(msg)`` on a worker thread (never on zenoh's)."""
-        self._check_open()
-        check_key(key_expr)
-        check_registry(key_expr, msg_type)
+        key_expr, msg_type = self._route(topic, msg_type)
         return self._register(
             "_subs", CallbackSubscription(self, key_expr, msg_type, callback, maxsize)
         )
 
-    def inline(self, key_expr: str, msg_type: type[T], handler: Callable[[T], Any]) -> InlineSubscription[T]:
+    def inline(self, topic: Topic | str, handler: Callable[[T], Any], *,
+               msg_type: type[T] | None = None) -> InlineSubscription[T]:
         """Subscriber calling ``handler(msg)`` on zenoh's callback thread for this subscription,
         with no hand-off: only for a short handler on a real-time path (see
         :class:`~services.common.bus.endpoints.InlineSubscription`)."""
-        self._check_open()
-        check_key(key_expr)
-        check_registry(key_expr, msg_type)
+        key_expr, msg_type = self._route(topic, msg_type)
         return self._register("_subs", InlineSubscription(self, key_expr, msg_type, handler))
 
     def put_raw(self, key_expr: str, payload: bytes, encoding: str) -> None:
@@ -175,20 +183,27 @@ class Bus:
 
     # -- queries
     def queryable(
-        self, key_expr: str, handler: Callable[[], msgspec.Struct | None]
+        self, topic: Topic | str, handler: Callable[[], msgspec.Struct | None]
     ) -> Queryable:
-        """Answer queries on ``key_expr`` with ``handler()`` (run on a worker thread)."""
+        """Answer queries on ``topic`` (or a raw key) with ``handler()`` (run on a worker thread)."""
         self._check_open()
-        check_key(key_expr)
+        key_expr = topic.key(self.vehicle) if isinstance(topic, Topic) else check_key(topic)
         return self._register("_queryables", Queryable(self, key_expr, handler))
 
-    def query(self, key_expr: str, msg_type: type[T], timeout_s: float = 1.0) -> T | None:
-        """Ask the queryable(s) on ``key_expr``; the first valid reply, or None.
+    def query(self, topic: Topic | str, timeout_s: float = 1.0, *,
+              msg_type: type[T] | None = None) -> T | None:
+        """Ask the queryable(s) on ``topic`` (or a raw key carrying ``msg_type``); the first valid
+        reply, or None.
 
         Blocks the caller up to ``timeout_s`` seconds; never call it from a zenoh callback.
         """
-        self._check_open()
-        check_key(key_expr)
+        if isinstance(topic, Topic):
+            key_expr, msg_type = self._route(topic, msg_type)
+        else:  # a raw key: any type may be asked for (a reply of another type is dropped)
+            self._check_open()
+            key_expr = check_key(topic)
+            if msg_type is None:
+                raise TypeError(f"key {topic!r}: pass msg_type, or the registry's Topic")
         codec = Codec(msg_type)
         try:
             replies = self._session.get(key_expr, timeout=timeout_s)
