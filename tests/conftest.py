@@ -129,7 +129,7 @@ def make_scene(ego: EgoState | None = None, agents: Sequence[AgentState] = (),
     200 m ahead in its lane, speed band 20-30 m/s. ``fields`` override any other field."""
     ego = ego if ego is not None else EgoState(x_m=0.0, y_m=0.0, heading_rad=0.0, speed_mps=20.0)
     values: dict[str, Any] = dict(
-        scenario="highway-v0", seed=1, sim_time_s=step / 10, dt_s=0.1, ego_lane=0,
+        scenario="highway-v0", seed=1, episode_id="test", sim_time_s=step / 10, dt_s=0.1, ego_lane=0,
         target_x_m=ego.x_m + 200.0, target_y_m=ego.y_m, speed_min_mps=20.0, speed_max_mps=30.0)
     values.update(fields)
     return SceneState(step=step, ego=ego, agents=list(agents),

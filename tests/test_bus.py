@@ -55,7 +55,7 @@ def wait_matched(pub: busmod.Publisher) -> None:
 # ----------------------------------------------------------------------- sample messages
 def scene(step: int = 3) -> SceneState:
     return SceneState(
-        scenario="highway-v0", seed=7, step=step, sim_time_s=step * 0.1, dt_s=0.1,
+        scenario="highway-v0", seed=7, episode_id="test", step=step, sim_time_s=step * 0.1, dt_s=0.1,
         ego=EgoState(x_m=1.0, y_m=4.0, heading_rad=0.01, speed_mps=25.0),
         agents=[AgentState(id=2, x_m=30.0, y_m=4.0, heading_rad=0.0, speed_mps=22.0,
                            vx_mps=22.0, vy_mps=0.0)],

@@ -183,8 +183,11 @@ def test_history_is_own_plans_from_5_and_10_steps_back(checkpoint, monkeypatch):
     slots = p.history_for(later)  # wants 8 and 3: nothing within 2 steps of 8
     assert slots[0] is None and float(slots[1].points[0, 0]) == 3.0
     assert float(p.history_for(seq[11])[0].points[0, 0]) == 5.0  # wants 6, takes 5
-    # a new episode (steps go back) forgets the history without being told
+    # steps going back within the episode keep the history; a new episode id forgets it
+    # without being told
     p.propose(seq[0], None)
+    assert float(p.history_for(seq[11])[0].points[0, 0]) == 5.0
+    p.propose(msgspec.structs.replace(seq[0], episode_id="next"), None)
     assert p.history_for(seq[10]) == [None, None]
 
 

@@ -535,7 +535,7 @@ MARK = 7_000_000  # marker values of the valid messages (no mutation produces th
 
 def scene(mark: int) -> SceneState:
     return SceneState(
-        scenario="highway-v0", seed=7, step=mark, sim_time_s=0.3, dt_s=0.1,
+        scenario="highway-v0", seed=7, episode_id="test", step=mark, sim_time_s=0.3, dt_s=0.1,
         ego=EgoState(x_m=1.0, y_m=4.0, heading_rad=0.01, speed_mps=25.0, accel_mps2=0.5,
                      yaw_rate_radps=0.01, steering_rad=0.02),
         agents=[AgentState(id=2, x_m=30.0, y_m=4.0, heading_rad=0.0, speed_mps=22.0,

@@ -76,7 +76,7 @@ def test_no_plan_yet_eases_off_and_a_stale_plan_brakes_both_flagged():
     assert fresh.control.plan_age_s == pytest.approx(0.3) and not fresh.control.stale_plan
     stale = rt.realtime_control(_later(scene, 0.8, 20.0), held, max_age_s=0.5)
     assert stale.stale and not stale.missing and stale.control.stale_plan
-    other_episode = msgspec.structs.replace(_later(scene, 0.1, 2.5), seed=scene.seed + 1)
+    other_episode = msgspec.structs.replace(_later(scene, 0.1, 2.5), episode_id="another")
     assert rt.realtime_control(other_episode, held).missing  # a plan of another episode is none
 
 

@@ -366,7 +366,7 @@ def test_context_from_a_scene_predicts_agents_in_the_ego_frame_with_lanes():
     agent = AgentState(id=1, x_m=ax, y_m=ay, heading_rad=h - 0.2, speed_mps=float(np.hypot(vx, vy)),
                        vx_mps=vx, vy_mps=vy)
     scene = SceneState(
-        scenario="highway-v0", seed=1, step=10, sim_time_s=1.0, dt_s=0.1,
+        scenario="highway-v0", seed=1, episode_id="test", step=10, sim_time_s=1.0, dt_s=0.1,
         ego=EgoState(x_m=100.0, y_m=50.0, heading_rad=h, speed_mps=20.0, accel_mps2=0.0, yaw_rate_radps=0.0),
         agents=[agent], lanes=lanes, ego_lane=1, target_x_m=world(300.0, 0.0)[0],
         target_y_m=world(300.0, 0.0)[1], speed_min_mps=20.0, speed_max_mps=30.0, lane_index=1, lane_count=3)
@@ -382,7 +382,7 @@ def _swinging_car_scene(speed_mps: float, yaw_rate_radps: float) -> SceneState:
     heading turning at ``yaw_rate_radps``."""
     car = agent(1, 40.0, 3.4, speed_mps, heading_rad=-0.3, yaw_rate_radps=yaw_rate_radps)
     return SceneState(
-        scenario="highway-v0", seed=1, step=10, sim_time_s=1.0, dt_s=0.1,
+        scenario="highway-v0", seed=1, episode_id="test", step=10, sim_time_s=1.0, dt_s=0.1,
         ego=EgoState(x_m=0.0, y_m=0.0, heading_rad=0.0, speed_mps=14.0), agents=[car],
         lanes=straight_lanes(2, x0_m=-50.0), ego_lane=0, target_x_m=300.0, target_y_m=0.0,
         speed_min_mps=20.0, speed_max_mps=30.0, lane_index=0, lane_count=2)

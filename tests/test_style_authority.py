@@ -225,7 +225,7 @@ def _scene(step: int = 0) -> SceneState:
     lanes = [LaneGeometry.from_points(id=f"l{i}", points=np.stack([xs, np.full_like(xs, 4.0 * i)], -1).tolist(),
                           width_m=4.0, speed_limit_mps=30.0) for i in range(3)]
     return SceneState(
-        step=step, sim_time_s=0.1 * step, dt_s=0.1, seed=1, scenario="highway-4-2.0",
+        step=step, sim_time_s=0.1 * step, dt_s=0.1, seed=1, episode_id="test", scenario="highway-4-2.0",
         ego=EgoState(x_m=0.0, y_m=4.0, heading_rad=0.0, speed_mps=20.0, length_m=5.0, width_m=2.0),
         agents=[AgentState(id=1, x_m=40.0, y_m=4.0, heading_rad=0.0, speed_mps=17.0, vx_mps=17.0, vy_mps=0.0,
                            length_m=5.0, width_m=2.0)],

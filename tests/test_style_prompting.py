@@ -184,7 +184,7 @@ def test_facts_on_a_rotated_road() -> None:
     lanes = [LaneGeometry.from_points(id=f"a>b#{i}", points=[(-4.0 * i, 0.0), (-4.0 * i, 500.0)],
                           width_m=4.0, speed_limit_mps=30.0) for i in range(2)]
     scene = SceneState(
-        scenario="roundabout-v0", seed=0, step=0, sim_time_s=0.0, dt_s=0.1,
+        scenario="roundabout-v0", seed=0, episode_id="test", step=0, sim_time_s=0.0, dt_s=0.1,
         ego=EgoState(x_m=0.0, y_m=100.0, heading_rad=heading, speed_mps=10.0),
         agents=[AgentState(id=1, x_m=0.0, y_m=120.0, heading_rad=heading, speed_mps=12.0,
                            vx_mps=0.0, vy_mps=12.0)],

@@ -144,11 +144,15 @@ def test_gate_revalidates_and_rejects_whole_updates():
     assert gate.weights == before and gate.seq == 1
 
 
-def test_gate_resets_when_the_clock_goes_back():
+def test_gate_leaves_new_episodes_to_its_owner():
+    """Sim time going back is no new episode for the gate; the planner's EpisodeTracker tells
+    one and resets the gate (tests/test_episodes.py)."""
     gate = StyleGate()
     gate.apply(update(1), 10.0)
     gate.tick(0.0)
-    assert gate.weights == W.BASE_WEIGHTS
+    assert gate.seq == 1 and gate.weights != W.BASE_WEIGHTS
+    gate.reset()
+    assert gate.weights == W.BASE_WEIGHTS and gate.seq == -1 and gate.last_seq == 1
 
 
 def test_the_stream_aborts_the_request_it_abandons(scene):

@@ -48,7 +48,7 @@ COST_TERMS = ("c_coll", "c_dis", "c_dev", "c_speed", "c_lat", "c_lon", "c_cent",
 def make_scene(step: int, n_agents: int = 2) -> SceneState:
     x = 10.0 + 2.5 * step
     return SceneState(
-        scenario="highway-v0", seed=1001, step=step, sim_time_s=step * 0.1, dt_s=0.1,
+        scenario="highway-v0", seed=1001, episode_id="test", step=step, sim_time_s=step * 0.1, dt_s=0.1,
         ego=EgoState(x_m=x, y_m=4.0, heading_rad=0.1, speed_mps=25.0),
         agents=[
             AgentState(id=i + 1, x_m=x + 20.0 * (i + 1), y_m=4.0 * (i % 2), heading_rad=0.0,

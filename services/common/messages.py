@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import secrets
 import sys
 from typing import Annotated
 
@@ -33,7 +34,10 @@ import numpy as np
 #: ego and lanes encoded as arrays of their fields in declaration order (``array_like``), not maps.
 #: v3: every agent carries its yaw rate (``AgentState.yaw_rate_radps``). A v2 peer would drop the
 #: field without a word (array_like ignores trailing fields); the tag makes it refuse the sample.
-SCHEMA_VERSION = 3
+#: v4: every scene carries the id of its episode (``SceneState.episode_id``); a consumer asks it,
+#: through :class:`EpisodeTracker`, whether a new episode began, instead of guessing from the step
+#: or the sim time starting over.
+SCHEMA_VERSION = 4
 
 #: Bytes of one packed (x, y) float64 point.
 _POINT_BYTES = 16
@@ -76,6 +80,15 @@ NonNegative = Annotated[int, msgspec.Meta(ge=0)]
 #: A lane centreline: at least two packed (x, y) float64 points. That they are whole points and
 #: finite is checked by the scene that carries the lanes (:func:`_check_centrelines`), in one pass.
 PackedPoints = Annotated[bytes, msgspec.Meta(min_length=2 * _POINT_BYTES)]
+#: An episode's id: 1 to 64 ASCII letters, digits, ``.``, ``_`` or ``-`` (the sim draws 16 hex
+#: digits, :func:`new_episode_id`).
+EpisodeId = Annotated[str, msgspec.Meta(pattern=r"^[0-9A-Za-z._-]{1,64}\Z")]
+
+
+def new_episode_id() -> str:
+    """A fresh episode id: 16 random hex digits, so that no two episodes share one, not even
+    those of a restarted sim (whose steps and sim time start over like a new episode's)."""
+    return secrets.token_hex(8)
 
 
 def _check_centrelines(lanes: list[LaneGeometry]) -> None:
@@ -170,6 +183,8 @@ class LaneGeometry(msgspec.Struct, frozen=True, array_like=True):
 class SceneState(msgspec.Struct, frozen=True):
     """Everything the planner needs for one 10 Hz cycle (produced by the sim).
 
+    ``episode_id``: the episode this scene belongs to, drawn by the sim at each reset; a
+    consumer that keeps state across scenes asks :class:`EpisodeTracker` whether it changed.
     ``ego_lane`` indexes ``lanes`` (the lane the ego is on, the Frenet reference);
     ``route_lanes`` indexes ``lanes`` along the navigation route, in order;
     ``target_*`` is the navigation target point; ``speed_min_mps``/``speed_max_mps`` the
@@ -178,6 +193,7 @@ class SceneState(msgspec.Struct, frozen=True):
 
     scenario: str
     seed: int
+    episode_id: EpisodeId
     step: int
     sim_time_s: Finite
     dt_s: Positive
@@ -209,6 +225,23 @@ class SceneState(msgspec.Struct, frozen=True):
             if self.ego_lane >= len(self.lanes):
                 raise ValueError(f"SceneState.ego_lane {self.ego_lane} out of range")
             _check_centrelines(self.lanes)
+
+
+class EpisodeTracker:
+    """The one place that tells a new episode: the scene's ``episode_id`` differs from that of
+    the scene seen before it. Step and sim time start over with each episode, but a consumer
+    that missed scenes, or a sim that restarted, makes any rule built on them guess."""
+
+    def __init__(self) -> None:
+        #: the episode of the last scene seen; None before the first
+        self.episode_id: str | None = None
+
+    def is_new(self, scene: SceneState) -> bool:
+        """Whether ``scene`` opens another episode than the last scene's (the first scene does);
+        remembers its episode."""
+        new = scene.episode_id != self.episode_id
+        self.episode_id = scene.episode_id
+        return new
 
 
 class Trajectory(msgspec.Struct, frozen=True):

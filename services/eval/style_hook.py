@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import collections
 
-from services.common.messages import SceneState
+from services.common.messages import EpisodeTracker, SceneState
 from services.planner.style_gate import DEFAULT_TTL_S, StyleGate
 from services.sim.adapter import HighwaySim
 from services.style.backends import make_backend
@@ -22,11 +22,12 @@ class InProcessStyle:
             examples=load_default_examples(None),
         )
         self.gate = StyleGate(ttl_s)
+        self.episodes = EpisodeTracker()
         self.decisions = 0
         self.styles: collections.Counter[str] = collections.Counter()
 
     def __call__(self, scene: SceneState, sim: HighwaySim) -> tuple[dict[str, float], str | None]:
-        if scene.step == 0:
+        if self.episodes.is_new(scene):
             self.stream.reset_clock()
             self.gate.reset()
         now = scene.sim_time_s

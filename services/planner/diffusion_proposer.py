@@ -58,7 +58,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from services.common.messages import SceneState
+from services.common.messages import EpisodeTracker, SceneState
 from services.planner.diffusion.checkpoint import CheckpointError, load_checkpoint
 from services.planner.diffusion.features import HISTORY_OFFSETS_STEPS, HistoryPlan, featurize
 from services.planner.diffusion.policy import DiffusionPlanner
@@ -211,6 +211,7 @@ class DiffusionProposer:
         # lane change under way: (side, from lane, step begun, step last taken)
         self._escape: tuple[int, int, int, int] | None = None
         self._n_own = self.n_anchors  # own candidates (the model's + a start member) of the last set
+        self._episodes = EpisodeTracker()  # of the scenes proposed for
 
     # ------------------------------------------------------------------ Proposer protocol
     def reset(self) -> None:
@@ -231,8 +232,8 @@ class DiffusionProposer:
     def propose(self, scene: SceneState, ctx: ScoringContext | None = None) -> np.ndarray:
         """Candidates (n_anchors [+ a start member + the escapes + the fallbacks], 6, 2) float64,
         ego frame of ``scene``, metres."""
-        if self._plans and max(self._plans) > scene.step:
-            self.reset()  # plans from later steps: a new episode nobody told us about
+        if self._episodes.is_new(scene):
+            self.reset()  # a new episode, whether or not the caller said so
         if self._escape is not None:
             _, lane, begun, taken = self._escape
             if scene.ego_lane != lane or scene.step - begun > ESCAPE_MAX_STEPS \

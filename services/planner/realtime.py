@@ -46,7 +46,7 @@ class HeldPlan:
     """The selected plan of one finished planning cycle."""
 
     plan: np.ndarray  # (6, 2) ego frame of the scene it was made for, metres, 0.5 s apart
-    seed: int  # episode of that scene
+    episode_id: str  # of that scene
     step: int
     sim_time_s: float
     pose: tuple[float, float, float]  # (x_m, y_m, heading_rad) of the ego in that scene, world frame
@@ -56,7 +56,7 @@ class HeldPlan:
     @classmethod
     def from_cycle(cls, scene: SceneState, plan: np.ndarray, back_off: bool = False, sampler: str = "") -> HeldPlan:
         ego = scene.ego
-        return cls(np.array(plan, dtype=float), scene.seed, scene.step, scene.sim_time_s,
+        return cls(np.array(plan, dtype=float), scene.episode_id, scene.step, scene.sim_time_s,
                    (ego.x_m, ego.y_m, ego.heading_rad), back_off, sampler)
 
     def age_s(self, scene: SceneState) -> float:
@@ -64,7 +64,7 @@ class HeldPlan:
 
     def belongs_to(self, scene: SceneState) -> bool:
         """Made for an earlier (or the same) scene of ``scene``'s episode."""
-        return self.seed == scene.seed and self.step <= scene.step
+        return self.episode_id == scene.episode_id and self.step <= scene.step
 
 
 def shift_plan(held: HeldPlan, scene: SceneState, dt_s: float = 0.5) -> np.ndarray:

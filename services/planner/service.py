@@ -31,7 +31,7 @@ import time
 
 from services.common import bus as busmod
 from services.common import cpu
-from services.common.messages import Control, SceneState
+from services.common.messages import Control, EpisodeTracker, SceneState
 from services.common.wire import PlanMessage, WeightsInForce
 from services.planner import realtime
 from services.planner.core import CycleResult, PlanningCycle, add_diffusion_arguments, diffusion_options, make_proposer
@@ -66,8 +66,9 @@ class PlannerService:
         self.plan_pub = bus.publisher(PLANNER_PLAN)
         self.weights_q = bus.queryable(PLANNER_WEIGHTS, self._weights_in_force)
         self.stop = threading.Event()
-        self._now_s = 0.0
-        self._last: tuple[int, float, Control] | None = None  # (step, sim time, control)
+        self._now_s = 0.0  # sim time of the newest scene; written and read under the gate lock
+        self._last: tuple[str, int, float, Control] | None = None  # (episode, step, sim time, control)
+        self.episodes = EpisodeTracker()  # of the scenes answered
         self.cycles = 0
         # Lockstep: run() reads the newest scene. Real time: each scene is answered on its
         # subscription's callback thread as it is decoded, with no hand-off to the main thread
@@ -88,26 +89,32 @@ class PlannerService:
                 age_s=self.gate.age_s(self._now_s),
             )
 
-    def _apply_updates(self, now_s: float) -> None:
-        with self._gate_lock:  # in real time two threads call this: updates stay in order
+    def _apply_updates(self) -> None:
+        """The queued weight updates, at the newest scene's sim time. In real time two threads
+        call this; the gate lock keeps the updates in order and each one after any reset of the
+        scene it is timed by."""
+        with self._gate_lock:
             for update in self.updates.drain():
-                self.gate.apply(update, now_s)
+                self.gate.apply(update, self._now_s)
 
     def handle(self, scene: SceneState) -> None:
         start = time.perf_counter()
-        if self._last is not None and scene.step == self._last[0] and scene.sim_time_s == self._last[1]:
-            self.control_pub.put(self._last[2])  # a re-sent scene: answer again, plan once
+        last = self._last
+        if last is not None and (scene.episode_id, scene.step, scene.sim_time_s) == last[:3]:
+            self.control_pub.put(last[3])  # a re-sent scene: answer again, plan once
             return
-        if scene.step == 0 or (self._last is not None and scene.sim_time_s < self._last[1]):
+        new_episode = self.episodes.is_new(scene)
+        if new_episode:
             if self.mode == "realtime":  # the worker resets the cycle itself, between two of its runs
                 with self._held_lock:
                     self._held = None
             else:
-                self.cycle.reset()  # new episode
-            with self._gate_lock:
+                self.cycle.reset()
+        with self._gate_lock:
+            if new_episode:
                 self.gate.reset()
-        self._now_s = scene.sim_time_s
-        self._apply_updates(scene.sim_time_s)
+            self._now_s = scene.sim_time_s
+        self._apply_updates()
         with self._gate_lock:
             self.gate.tick(scene.sim_time_s)
             weights, style = dict(self.gate.weights), self.gate.style
@@ -117,7 +124,7 @@ class PlannerService:
         result = self.cycle.run(scene, weights, style)
         self.control_pub.put(result.control)
         latency_ms = (time.perf_counter() - start) * 1000.0
-        self._last = (scene.step, scene.sim_time_s, result.control)
+        self._last = (scene.episode_id, scene.step, scene.sim_time_s, result.control)
         self.cycles += 1
         self._publish_plan(scene, result, weights, style, latency_ms)
 
@@ -168,7 +175,7 @@ class PlannerService:
             held = self._held
         answer = realtime.realtime_control(scene, held, self.max_plan_age_s, self.cycle.tracker)
         self.control_pub.put(answer.control)
-        self._last = (scene.step, scene.sim_time_s, answer.control)
+        self._last = (scene.episode_id, scene.step, scene.sim_time_s, answer.control)
         if answer.stale:
             self.stale_controls += 1
             if not answer.missing and self.stale_controls == 1:
@@ -185,16 +192,15 @@ class PlannerService:
                 os.setpriority(os.PRIO_PROCESS, tid, min(os.getpriority(os.PRIO_PROCESS, tid) + self.worker_nice, 19))
             except OSError as exc:
                 log.warning("could not lower the planning worker's priority: %s", exc)
-        last: SceneState | None = None
+        episodes = EpisodeTracker()  # of the scenes this worker planned
         while not self.stop.is_set():
             with self._work:
                 self._work.wait_for(lambda: self._newest is not None or self.stop.is_set(), 0.1)
                 scene, self._newest = self._newest, None
             if scene is None:
                 continue
-            if last is None or scene.step == 0 or scene.seed != last.seed or scene.sim_time_s < last.sim_time_s:
-                self.cycle.reset()  # a new episode: no history from the last one
-            last = scene
+            if episodes.is_new(scene):
+                self.cycle.reset()  # no history from the last episode
             with self._gate_lock:
                 weights, style = dict(self.gate.weights), self.gate.style
             start = time.perf_counter()
@@ -226,11 +232,11 @@ class PlannerService:
             while not self.stop.is_set():
                 if self.scenes is None:  # real time: the scenes are answered as they arrive
                     self.stop.wait(0.1)
-                    self._apply_updates(self._now_s)
+                    self._apply_updates()
                     continue
                 scene = self.scenes.wait(timeout_s=0.1)
                 if scene is None:
-                    self._apply_updates(self._now_s)
+                    self._apply_updates()
                     continue
                 self.handle(scene)
         finally:

@@ -9,7 +9,8 @@ Only the next few updates in sequence are taken: ``seq`` must lie in (last accep
 last accepted + :data:`MAX_SEQ_STEP`]. A replayed or out-of-order update is rejected
 (``stale_seq``) and does not renew the TTL; a jump further ahead is rejected (``seq_jump``),
 so one forged update with a huge ``seq`` cannot lock the real stream out. The last accepted
-``seq`` outlives a reset to base weights (TTL, new episode); while the weights are at base, a
+``seq`` outlives a reset to base weights (TTL, or :meth:`StyleGate.reset` by the planner when
+its :class:`~services.common.messages.EpisodeTracker` sees a new episode); while the weights are at base, a
 small ``seq`` (a restarted style service counts from 1) and two updates in a row after a
 refused one (a stream that lost more than the step, or a planner joining a running one) are
 taken too. The bus lets only the style service publish ``style/weights``
@@ -120,14 +121,14 @@ class StyleGate:
         log.warning("weight update %r rejected (%s): %s%s", seq, code, reason[:200], more)
 
     def tick(self, now_s: float) -> None:
-        """Expire the update after ``ttl_s``; a clock going backwards (new episode) resets."""
+        """Expire the update after ``ttl_s`` (sim time ``now_s`` of the same episode: a new one is
+        the planner's to tell, with :meth:`reset`)."""
         if self.updated_at_s is None:
             return
         age = now_s - self.updated_at_s
-        if age < 0 or age > self.ttl_s:
-            if age > self.ttl_s:
-                self.expired += 1
-                log.info("no style update for %.1f s: back to base weights", age)
+        if age > self.ttl_s:
+            self.expired += 1
+            log.info("no style update for %.1f s: back to base weights", age)
             self.reset()
 
     def age_s(self, now_s: float) -> float | None:

@@ -21,7 +21,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.graphics import VehicleGraphics
 
 from services.common.geometry import point_along_polyline
-from services.common.messages import AgentState, Control, EgoState, LaneGeometry, SceneState
+from services.common.messages import AgentState, Control, EgoState, LaneGeometry, SceneState, new_episode_id
 from services.sim import traffic
 from services.sim.scenarios import Scenario, get_scenario
 
@@ -114,6 +114,8 @@ class HighwaySim:
         self.dt_s = 1.0 / self.env.unwrapped.config["policy_frequency"]
         self.duration_s = float(self.env.unwrapped.config["duration"])
         self.step_index = 0
+        #: the id stamped on this episode's scenes, drawn anew by every reset
+        self.episode_id = new_episode_id()
         self.terminated = False
         self.truncated = False
         self._agent_ids: dict[int, int] = {}
@@ -130,6 +132,7 @@ class HighwaySim:
         if not self.reference_sim:
             traffic.install(self.unwrapped.road)
         self.step_index = 0
+        self.episode_id = new_episode_id()
         self.terminated = False
         self.truncated = False
         self._agent_ids.clear()
@@ -351,6 +354,7 @@ class HighwaySim:
         return SceneState(
             scenario=self.scenario.name,
             seed=self.seed,
+            episode_id=self.episode_id,
             step=self.step_index,
             sim_time_s=self.sim_time_s,
             dt_s=self.dt_s,

@@ -18,7 +18,7 @@ import time
 
 from services.common import bus as busmod
 from services.common import cpu
-from services.common.messages import SceneState
+from services.common.messages import EpisodeTracker, SceneState
 from services.common.wire import CameraFrame
 from services.style.backends import make_backend
 from services.style.fewshot import FewShotError
@@ -48,6 +48,7 @@ class StyleService:
         self.stop = threading.Event()
         self._frame: CameraFrame | None = None
         self._scene: SceneState | None = None
+        self.episodes = EpisodeTracker()
         self._wall0 = time.monotonic()
 
     def _now_s(self) -> float:
@@ -63,14 +64,18 @@ class StyleService:
             self._frame = self.bus.query(SIM_CAMERA_LATEST, timeout_s=1.0)
         return self._frame.jpeg if self._frame is not None else None
 
+    def on_scene(self, scene: SceneState) -> None:
+        """Take ``scene`` as the newest; a new episode ticks again at its start, with a new frame."""
+        if self.episodes.is_new(scene):
+            self.stream.reset_clock()
+            self._frame = None
+        self._scene = scene
+
     def run(self) -> int:
         while not self.stop.is_set():
             scene = self.scenes.wait(timeout_s=0.05)
             if scene is not None:
-                if self._scene is not None and scene.sim_time_s < self._scene.sim_time_s:
-                    self.stream.reset_clock()  # new episode
-                    self._frame = None
-                self._scene = scene
+                self.on_scene(scene)
             result = self.stream.poll()
             if result is not None:
                 decision, update = result

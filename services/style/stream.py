@@ -78,7 +78,7 @@ class StyleStream:
 
     # -------------------------------------------------------------------- clock
     def reset_clock(self) -> None:
-        """A new episode (sim time went backwards): tick again at its start."""
+        """A new episode: tick again at its start."""
         self.next_tick_s = None
 
     def due(self, now_s: float) -> bool:

@@ -21,7 +21,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from services.common.messages import SceneState
+from services.common.messages import EpisodeTracker, SceneState
 from services.common.wire import CameraFrame, EpisodeSummary, PlanMessage, StyleDecision
 from services.viz.blueprint import (
     AGENTS, CAMERA, CANDIDATES, COST_PREFIX, CYCLE_LATENCY, EGO, EPISODE_LOG, LANE_CENTERLINES,
@@ -154,6 +154,7 @@ class Recorder:
         #: how often the owner should call :meth:`flush` (see BATCH_FLUSH_S)
         self.flush_every_s = LIVE_FLUSH_EVERY_S if connect_url is not None else FILE_FLUSH_EVERY_S
         self._last_time: tuple[int, float, float] | None = None  # (step, sim_time_s, dt_s)
+        self._episodes = EpisodeTracker()  # of the scenes logged
         self._crashed = False
         self._offroad = False
 
@@ -274,10 +275,7 @@ class Recorder:
     # -- messages
     def log_scene(self, scene: SceneState) -> None:
         """Lanes, agents, ego, target and the ego speed of one sim step."""
-        new_episode = self._last_time is not None and (
-            scene.step == 0 or scene.sim_time_s < self._last_time[1]
-        )
-        if new_episode:
+        if self._episodes.is_new(scene):
             self._crashed = self._offroad = False
         self._last_time = (scene.step, scene.sim_time_s, scene.dt_s)
         self._at(scene.sim_time_s, scene.step)

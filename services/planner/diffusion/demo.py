@@ -24,7 +24,7 @@ def demo_scene(n_agents: int = 10, n_lanes: int = 4, step: int = 0) -> SceneStat
                    heading_rad=0.0, speed_mps=float(rng.uniform(20, 30)), vx_mps=25.0, vy_mps=0.0)
         for i in range(n_agents)
     ]
-    return SceneState(scenario="highway-v0", seed=0, step=step, sim_time_s=step * 0.1, dt_s=0.1,
+    return SceneState(scenario="highway-v0", seed=0, episode_id="demo", step=step, sim_time_s=step * 0.1, dt_s=0.1,
                       ego=ego, agents=agents, lanes=lanes, ego_lane=1, target_x_m=600.0,
                       target_y_m=width, speed_min_mps=20.0, speed_max_mps=30.0, lane_index=1,
                       lane_count=n_lanes)

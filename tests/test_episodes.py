@@ -1,0 +1,179 @@
+"""A new episode is the scene's episode id changing, and nothing else: the tracker, and each
+consumer that keeps state across scenes (planner, its style gate, style service, recorder),
+resets on a new id and keeps its state when only step, sim time or seed go back or change.
+The diffusion proposer's history is checked in ``test_diffusion_proposer.py``, the real-time
+held plan in ``test_realtime.py``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import msgspec
+import pytest
+
+from services.common.messages import EpisodeTracker, SceneState
+from services.common.weights import Adjustment
+from services.common.wire import WeightUpdate
+from services.planner.core import PlanningCycle, make_proposer
+from services.planner.service import PlannerService
+from services.planner.style_gate import DEFAULT_TTL_S
+from services.viz.recording import Recorder
+from tests.conftest import make_scene
+
+
+def _same_episode_going_back(scene: SceneState) -> SceneState:
+    """``scene``'s episode at step 0, time 0, under another seed: no new episode."""
+    return msgspec.structs.replace(scene, step=0, sim_time_s=0.0, seed=scene.seed + 1)
+
+
+def _next_episode(scene: SceneState) -> SceneState:
+    return msgspec.structs.replace(scene, episode_id="next")
+
+
+def test_the_tracker_tells_a_new_id_and_nothing_else() -> None:
+    tracker = EpisodeTracker()
+    first = make_scene(step=5)
+    assert tracker.is_new(first)  # the first scene opens an episode
+    assert not tracker.is_new(msgspec.structs.replace(first, step=6, sim_time_s=0.6))
+    assert not tracker.is_new(_same_episode_going_back(first))
+    assert tracker.is_new(_next_episode(first))
+    assert not tracker.is_new(_next_episode(first))
+    assert tracker.episode_id == "next"
+
+
+def test_a_scene_without_a_valid_episode_id_is_refused_at_decode() -> None:
+    good = msgspec.msgpack.encode(make_scene(step=0))
+    assert msgspec.msgpack.decode(good, type=SceneState).episode_id == "test"
+    raw = msgspec.msgpack.decode(good)
+    for bad in ("", "a b", "x" * 65, "id\n", 7):
+        with pytest.raises(msgspec.ValidationError, match="episode_id"):
+            msgspec.msgpack.decode(msgspec.msgpack.encode({**raw, "episode_id": bad}), type=SceneState)
+    del raw["episode_id"]
+    with pytest.raises(msgspec.ValidationError, match="episode_id"):
+        msgspec.msgpack.decode(msgspec.msgpack.encode(raw), type=SceneState)
+
+
+def test_the_sim_draws_a_new_id_at_every_reset() -> None:
+    from services.sim.adapter import HighwaySim
+    from services.sim.scenarios import get_scenario
+
+    sim = HighwaySim(get_scenario("highway-4-2.0", duration=1.0), 1003, render=False)
+    try:
+        first = sim.reset()
+        assert sim.step(None).episode_id == first.episode_id
+        again = sim.reset()
+        assert again.episode_id != first.episode_id and again.seed == first.seed
+    finally:
+        sim.close()
+
+
+# ----------------------------------------------------------------- the planner and its gate
+class _Sink:
+    def __init__(self) -> None:
+        self.items: list[Any] = []
+        self.dropped: dict[str, int] = {}
+
+    def put(self, item: Any) -> None:
+        self.items.append(item)
+
+    def drain(self) -> list[Any]:
+        items, self.items = self.items, []
+        return items
+
+
+class _FakeBus:
+    """Just enough of ``Bus`` for :class:`PlannerService` and :class:`StyleService` without zenoh."""
+
+    def __init__(self) -> None:
+        self.topics: dict[str, _Sink] = {}
+
+    def _sink(self, topic, *_args, **_kwargs) -> _Sink:
+        return self.topics.setdefault(topic.name, _Sink())
+
+    queue = publisher = latest = inline = _sink
+
+    def queryable(self, topic, _handler) -> None:
+        return None
+
+
+def _update(seq: int) -> WeightUpdate:
+    return WeightUpdate(seq=seq, sim_time_s=0.0, style="conservative",
+                        adjustments=[Adjustment("w_lon", "I", 2.0)], source="test")
+
+
+def test_the_planner_resets_its_cycle_and_gate_on_a_new_episode_id_only(monkeypatch) -> None:
+    bus = _FakeBus()
+    service = PlannerService(bus, PlanningCycle(make_proposer("fts")), "fts", DEFAULT_TTL_S)  # type: ignore[arg-type]
+    resets = []
+    real_reset = service.cycle.reset
+    monkeypatch.setattr(service.cycle, "reset", lambda: (resets.append(1), real_reset()))
+    first = make_scene(step=3)
+    service.handle(first)
+    assert len(resets) == 1  # the first scene opens an episode
+    bus.topics["style/weights"].put(_update(1))
+    service.handle(msgspec.structs.replace(first, step=4, sim_time_s=0.4))
+    assert service.gate.seq == 1
+    service.handle(_same_episode_going_back(first))  # step, time and seed go back: same episode
+    assert len(resets) == 1 and service.gate.seq == 1
+    service.handle(_next_episode(first))
+    assert len(resets) == 2 and service.gate.seq == -1  # back to base weights
+    assert len(bus.topics["planner/control"].items) == 4
+
+
+def test_the_planner_answers_a_resent_scene_once_but_plans_a_new_episodes_same_step() -> None:
+    bus = _FakeBus()
+    service = PlannerService(bus, PlanningCycle(make_proposer("fts")), "fts", DEFAULT_TTL_S)  # type: ignore[arg-type]
+    scene = make_scene(step=0)
+    service.handle(scene)
+    service.handle(scene)  # re-sent: answered again, not planned again
+    assert service.cycles == 1 and len(bus.topics["planner/control"].items) == 2
+    service.handle(_next_episode(scene))  # the same step and time of another episode
+    assert service.cycles == 2
+
+
+# ----------------------------------------------------------------- the style service
+class _FakeStream:
+    def __init__(self) -> None:
+        self.clock_resets = 0
+
+    def reset_clock(self) -> None:
+        self.clock_resets += 1
+
+
+def test_the_style_service_restarts_its_clock_on_a_new_episode_id_only() -> None:
+    from services.style.service import StyleService
+
+    stream = _FakeStream()
+    service = StyleService(_FakeBus(), stream, "lockstep")  # type: ignore[arg-type]
+    first = make_scene(step=30)
+    service.on_scene(first)
+    assert stream.clock_resets == 1
+    service._frame = "a frame of this episode"  # type: ignore[assignment]
+    service.on_scene(_same_episode_going_back(first))
+    assert stream.clock_resets == 1 and service._frame is not None
+    service.on_scene(_next_episode(first))
+    assert stream.clock_resets == 2 and service._frame is None
+
+
+# ----------------------------------------------------------------- the recorder
+class _FakeRecordingStream:
+    def __init__(self) -> None:
+        self.texts: list[str] = []
+
+    def set_time(self, *_args, **_kwargs) -> None:
+        pass
+
+    def log(self, _path: str, item: Any) -> None:
+        text = getattr(item, "text", None)
+        if text is not None:
+            self.texts.append(str(text.as_arrow_array()[0]))
+
+
+def test_the_recorder_logs_a_crash_once_per_episode_id() -> None:
+    stream = _FakeRecordingStream()
+    recorder = Recorder(stream)  # type: ignore[arg-type]
+    crashed = msgspec.structs.replace(make_scene(step=5), crashed=True)
+    recorder.log_scene(crashed)
+    recorder.log_scene(_same_episode_going_back(crashed))  # still the crashed episode
+    recorder.log_scene(_next_episode(crashed))
+    assert [t.split(" (")[0] for t in stream.texts] == ["crashed at step 5", "crashed at step 5"]
