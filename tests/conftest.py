@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
+from services.common.contract.scene import AgentState, EgoState, LaneGeometry, SceneState
 
 # highway-env's pygame renderer wants an XDG runtime dir; never set SDL_VIDEODRIVER=dummy
 # (every frame would come back as one flat colour).

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from services.common.messages import AgentState, EgoState, SceneState
+from services.common.contract.scene import AgentState, EgoState, SceneState
 from services.planner import backoff
 from services.planner.core import FixedTrajectorySet, PlanningCycle
 from services.planner.tracker import track
@@ -91,11 +91,12 @@ def test_planning_cycle_executes_the_back_off_and_reports_it():
 def test_plan_message_carries_the_back_off_over_the_wire():
     from services.common.bus import decode, encode
     from services.common.weights import base_weights
-    from services.common.wire import PlanMessage
+    from services.common.contract.plan import PlanMessage
+    from services.planner.candidates import selected_kind
 
     out = PlanningCycle(FixedTrajectorySet()).run(scene([agent(1, 7.0, speed_mps=-1.0)]))
     msg = PlanMessage(step=100, sim_time_s=10.0, candidates=[[tuple(p) for p in c] for c in out.candidates.tolist()],
                       costs=out.result.as_lists(), selected=out.result.selected, weights=base_weights(),
                       style="", cycle_latency_ms=out.latency_ms, planner="fts", back_off=out.back_off)
     back = decode(PlanMessage, *encode(msg))
-    assert back.back_off and not back.fallback
+    assert back.back_off and selected_kind(back) != "fallback"

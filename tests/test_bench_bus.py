@@ -8,7 +8,7 @@ import msgspec
 import pytest
 
 from services.bench.bus import hop_latency
-from services.common.messages import LaneGeometry, SceneState
+from services.common.contract.scene import LaneGeometry, SceneState
 from tests.conftest import make_scene
 
 

@@ -26,14 +26,13 @@ import pytest
 from services.common import bus as busmod
 from services.common import keyexprs
 from services.common.bus import Bus, BusConfig, BusConfigError, BusError, open_session
-from services.common.messages import (
-    SCHEMA_VERSION, AgentState, Control, EgoState, LaneGeometry, SceneState,
-)
+from services.common.contract import SCHEMA_VERSION
+from services.common.contract.scene import AgentState, Control, EgoState, EpisodeSummary, LaneGeometry, SceneState
+from services.common.contract.camera import CameraFrame
+from services.common.contract.plan import PlanMessage, WeightsInForce
+from services.common.contract.style import StyleDecision, StyleStatus, WeightUpdate
 from services.common.weights import Adjustment, base_weights
-from services.common.wire import (
-    CameraFrame, EpisodeSummary, PlanMessage, StyleDecision, StyleStatus, WeightsInForce,
-    WeightUpdate,
-)
+from services.planner.candidates import selected_kind
 from services.common.keyexprs import PLANNER_CONTROL, SIM_SCENE
 from tests.conftest import bus_pair, free_port, wait_until
 
@@ -131,9 +130,9 @@ def test_wire_validation() -> None:
         msgspec.structs.replace(good, fallback_count=1, escape_count=1)
     three = msgspec.structs.replace(good, candidates=good.candidates * 2, selected=2, fallback_count=1,
                                     escape_count=2, costs={k: v * 2 for k, v in good.costs.items()})
-    assert (three.escape, three.fallback) == (True, False)  # [own, escape, escape, fallback]
-    assert msgspec.structs.replace(three, selected=3).fallback
-    assert not msgspec.structs.replace(three, selected=0).escape
+    assert selected_kind(three) == "escape"  # [own, escape, escape, fallback]
+    assert selected_kind(msgspec.structs.replace(three, selected=3)) == "fallback"
+    assert selected_kind(msgspec.structs.replace(three, selected=0)) == "own"
     with pytest.raises(ValueError, match="JPEG"):
         CameraFrame(step=0, sim_time_s=0.0, jpeg=b"PNG", width=1, height=1)
     with pytest.raises(ValueError, match="style"):
@@ -480,7 +479,7 @@ def test_close_is_idempotent(endpoint: str) -> None:
 CHILD = textwrap.dedent("""
     import sys, threading
     from services.common.bus import open_session, install_signal_handlers
-    from services.common.messages import Control
+    from services.common.contract.scene import Control
     mode, endpoint = sys.argv[1], sys.argv[2]
     stop = threading.Event()
     install_signal_handlers(stop)

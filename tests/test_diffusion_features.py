@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
+from services.common.contract.scene import AgentState, EgoState, LaneGeometry, SceneState
 from services.planner.diffusion.features import (
     AGENT_FEATURES,
     LANE_FEATURES,

@@ -13,7 +13,7 @@ from services.planner import diffusion_proposer as dp
 from services.planner import fts
 from services.planner import scorer
 from services.planner.core import PlanningCycle, make_proposer
-from services.common.messages import AgentState
+from services.common.contract.scene import AgentState
 from services.planner.diffusion.demo import demo_scene
 from services.planner.diffusion.checkpoint import CheckpointError
 from services.planner.diffusion_proposer import DiffusionProposer

@@ -11,9 +11,9 @@ from typing import Any
 import msgspec
 import pytest
 
-from services.common.messages import EpisodeTracker, SceneState
+from services.common.contract.scene import EpisodeTracker, SceneState
 from services.common.weights import Adjustment
-from services.common.wire import WeightUpdate
+from services.common.contract.style import WeightUpdate
 from services.planner.core import PlanningCycle, make_proposer
 from services.planner.service import PlannerService
 from services.planner.style_gate import DEFAULT_TTL_S

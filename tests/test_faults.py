@@ -22,8 +22,9 @@ import pytest
 
 from services.common import bus as busmod
 from services.common import weights as W
-from services.common.messages import Control, SceneState
-from services.common.wire import EpisodeSummary, PlanMessage, StyleDecision, StyleStatus
+from services.common.contract.scene import Control, EpisodeSummary, SceneState
+from services.common.contract.plan import PlanMessage
+from services.common.contract.style import StyleDecision, StyleStatus
 from services.sim.service import FALLBACK_DECEL_MPS2
 from services.common.keyexprs import PLANNER_CONTROL, PLANNER_PLAN, SIM_EPISODE, SIM_SCENE, STYLE_DECISION, STYLE_STATUS
 from tests.conftest import free_endpoint, wait_until

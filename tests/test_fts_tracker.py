@@ -52,7 +52,7 @@ def test_a_stopped_ego_takes_the_start_member_over_plans_that_creep():
 
 
 def test_the_cycle_reports_when_it_takes_the_start_member():
-    from services.common.messages import EgoState
+    from services.common.contract.scene import EgoState
     from services.planner.core import PlanningCycle
     from tests.conftest import make_scene, straight, straight_lanes
 

@@ -35,18 +35,12 @@ import pytest
 from services.common import bus as busmod
 from services.common import weights as W
 from services.common.bus import Bus
-from services.common.messages import SCHEMA_VERSION, AgentState, Control, EgoState, LaneGeometry, SceneState
+from services.common.contract import SCHEMA_VERSION
+from services.common.contract.scene import AgentState, Control, EgoState, EpisodeSummary, LaneGeometry, SceneState
 from services.common.weights import Adjustment
-from services.common.wire import (
-    MAX_IMAGE_BYTES,
-    CameraFrame,
-    EpisodeSummary,
-    PlanMessage,
-    StyleDecision,
-    StyleStatus,
-    WeightsInForce,
-    WeightUpdate,
-)
+from services.common.contract.camera import MAX_IMAGE_BYTES, CameraFrame
+from services.common.contract.plan import PlanMessage, WeightsInForce
+from services.common.contract.style import StyleDecision, StyleStatus, WeightUpdate
 from services.planner.style_gate import StyleGate
 from services.style.answer import (
     MAX_RATIONALE_CHARS,

@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from services.common import weights as W
-from services.common.messages import AgentState, EgoState
+from services.common.contract.scene import AgentState, EgoState
 from services.planner import context
 from services.planner import collision
 from services.planner import fts

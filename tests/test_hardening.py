@@ -33,17 +33,10 @@ from services.common import bus as busmod
 from services.common import keyexprs
 from services.common import weights as W
 from services.common.bus import DEFAULT_ENDPOINT, BusConfig, BusConfigError, BusError, open_session
-from services.common.messages import Control
-from services.common.wire import (
-    MAX_IMAGE_BYTES,
-    MAX_IMAGE_SIDE_PX,
-    CameraFrame,
-    EpisodeSummary,
-    StyleStatus,
-    WeightsInForce,
-    WeightUpdate,
-    jpeg_size,
-)
+from services.common.contract.scene import Control, EpisodeSummary
+from services.common.contract.camera import MAX_IMAGE_BYTES, MAX_IMAGE_SIDE_PX, CameraFrame, jpeg_size
+from services.common.contract.plan import WeightsInForce
+from services.common.contract.style import StyleStatus, WeightUpdate
 from services.launch import stack as stackmod
 from services.launch.stack import StackError
 from services.sim.scenarios import SCENARIOS, ScenarioError, get_scenario

@@ -15,8 +15,8 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from services.common.messages import Control, EgoState, SceneState
-from services.common.wire import PlanMessage
+from services.common.contract.scene import Control, EgoState, SceneState
+from services.common.contract.plan import PlanMessage
 from services.eval.closed_loop import run_episode
 from services.planner.core import FixedTrajectorySet, PlanningCycle, make_proposer
 from services.planner.service import PlannerService

@@ -11,7 +11,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from services.common.messages import EgoState
+from services.common.contract.scene import EgoState
 from services.planner import fts
 from services.planner import realtime as rt
 from services.planner.core import FixedTrajectorySet, PlanningCycle
@@ -196,8 +196,8 @@ def test_realtime_planner_brakes_on_every_stale_plan_while_degraded(tmp_path):
     after the first plan brakes at the stale profile's deceleration, flagged, the sim counts each
     one, and the ego slows down accordingly."""
     from services.common import bus as busmod
-    from services.common.messages import Control, SceneState
-    from services.common.wire import EpisodeSummary, PlanMessage
+    from services.common.contract.scene import Control, EpisodeSummary, SceneState
+    from services.common.contract.plan import PlanMessage
     from tests.procs import spawn, stop
 
     endpoint = free_endpoint()
@@ -243,8 +243,7 @@ def test_lockstep_stack_with_diffusion_still_reproduces_the_in_process_run(tmp_p
     """The real-time machinery must leave lockstep alone: the planner service with the diffusion
     planner (lockstep, the default) drives the same trajectory as the in-process runner."""
     from services.common import bus as busmod
-    from services.common.messages import SceneState
-    from services.common.wire import EpisodeSummary
+    from services.common.contract.scene import EpisodeSummary, SceneState
     from services.eval.closed_loop import run_episode
     from services.sim.scenarios import get_scenario
     from tests.procs import spawn, stop

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from services.common import geometry as geo
-from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
+from services.common.contract.scene import AgentState, EgoState, LaneGeometry, SceneState
 from services.common.weights import BASE_WEIGHTS
 from services.planner import context
 from services.planner import collision

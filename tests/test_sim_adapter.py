@@ -2,7 +2,7 @@ import cv2
 import numpy as np
 import pytest
 
-from services.common.messages import Control
+from services.common.contract.scene import Control
 from services.sim.adapter import HighwaySim
 from services.sim.scenarios import SCENARIOS, ScenarioError, get_scenario
 

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from services.common import bus as busmod
-from services.common.messages import SceneState
-from services.common.wire import EpisodeSummary, WeightUpdate
+from services.common.contract.scene import EpisodeSummary, SceneState
+from services.common.contract.style import WeightUpdate
 from services.eval.closed_loop import run_episode
 from services.sim.scenarios import get_scenario
 from services.common.keyexprs import PLANNER_PLAN, PLANNER_WEIGHTS, SIM_CAMERA_LATEST, SIM_EPISODE, SIM_SCENE, STYLE_DECISION
@@ -174,7 +174,8 @@ def test_style_decisions_reach_the_planner_and_expire_when_style_dies(tmp_path):
     """Decisions every 5 s sim time, each followed by those weights in force; SIGKILL the
     style service and the planner keeps driving, back on base weights after the TTL."""
     from services.common import weights as W
-    from services.common.wire import PlanMessage, StyleDecision
+    from services.common.contract.plan import PlanMessage
+    from services.common.contract.style import StyleDecision
 
     ttl = 3.0
     endpoint = free_endpoint()
@@ -233,7 +234,8 @@ def test_faulty_backend_never_applies_an_invalid_update(tmp_path):
     """A mock that answers malformed, unknown-weight and out-of-range answers: every such
     answer is rejected and counted with its reason, and no plan ever carries invalid weights."""
     from services.common import weights as W
-    from services.common.wire import PlanMessage, StyleDecision
+    from services.common.contract.plan import PlanMessage
+    from services.common.contract.style import StyleDecision
 
     endpoint = free_endpoint()
     bus = busmod.open_session(listen=endpoint, connect=[])

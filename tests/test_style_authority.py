@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from services.common import weights as W
-from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
+from services.common.contract.scene import AgentState, EgoState, LaneGeometry, SceneState
 from services.eval.closed_loop import EpisodeRecord, driving_style_figures, time_headway_s
 from services.eval.style_authority import FORCED, ForcedStyle, format_table, hook_factory, ratios
 from services.planner import context
@@ -386,7 +386,7 @@ def test_style_effect_splits_the_episode_by_the_style_in_force():
 def test_the_plan_message_carries_the_style_target_speed():
     import msgspec
 
-    from services.common.wire import PlanMessage
+    from services.common.contract.plan import PlanMessage
 
     cycle = PlanningCycle(FixedTrajectorySet())
     result = cycle.run(_scene(), W.apply(W.BASE_WEIGHTS, list(FORCED["conservative"][0])), "conservative")

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from services.common import weights
-from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
+from services.common.contract.scene import AgentState, EgoState, LaneGeometry, SceneState
 from services.style.answer import Decision, parse_answer, schema_form
 from services.style.facts import SceneFacts, facts_from_scene, scenario_kind
 from services.style.fewshot import Example

@@ -7,7 +7,7 @@ import pytest
 
 from services.common import weights as W
 from services.common.weights import Adjustment
-from services.common.wire import WeightUpdate
+from services.common.contract.style import WeightUpdate
 from services.planner.style_gate import StyleGate
 from services.style.backends import BackendAnswer, BackendError
 from services.style.stream import StyleStream

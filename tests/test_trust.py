@@ -19,8 +19,9 @@ import pytest
 from services.common import bus as busmod
 from services.common import weights as W
 from services.common.bus import trust
-from services.common.messages import Control, SceneState
-from services.common.wire import Adjustment, StyleDecision, WeightUpdate
+from services.common.contract.scene import Control, SceneState
+from services.common.contract.style import StyleDecision, WeightUpdate
+from services.common.weights import Adjustment
 from services.planner.style_gate import MAX_SEQ_STEP, StyleGate
 from services.common.keyexprs import PLANNER_CONTROL, SIM_SCENE, STYLE_DECISION, STYLE_WEIGHTS
 from tests.conftest import free_port, make_scene, wait_until

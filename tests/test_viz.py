@@ -28,9 +28,11 @@ from rerun_bindings import check_for_rrd_footer
 from services.common import bus as busmod
 from services.common.bus import open_session
 from services.common.keyexprs import Topic
-from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
+from services.common.contract.scene import AgentState, EgoState, EpisodeSummary, LaneGeometry, SceneState
 from services.common.weights import Adjustment, base_weights
-from services.common.wire import CameraFrame, EpisodeSummary, PlanMessage, StyleDecision
+from services.common.contract.camera import CameraFrame
+from services.common.contract.plan import PlanMessage
+from services.common.contract.style import StyleDecision
 from services.viz import blueprint as bp
 from services.viz import formatters as fmt
 from services.viz import recording as rec

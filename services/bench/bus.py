@@ -91,7 +91,7 @@ def _receiver(bus_endpoint: str, raw_endpoint: str, count: int, out: str, vehicl
     import zenoh
 
     from services.common import bus as busmod
-    from services.common.messages import SceneState
+    from services.common.contract.scene import SceneState
 
     raw_latencies: list[float] = []
     inline: list[tuple[float, int]] = []  # (latency ms, step), as for the queued path

@@ -21,10 +21,10 @@ import re
 
 import msgspec
 
-from services.common.messages import Control, SceneState
-from services.common.wire import (
-    CameraFrame, EpisodeSummary, PlanMessage, StyleDecision, StyleStatus, WeightsInForce, WeightUpdate,
-)
+from services.common.contract.scene import Control, EpisodeSummary, SceneState
+from services.common.contract.camera import CameraFrame
+from services.common.contract.plan import PlanMessage, WeightsInForce
+from services.common.contract.style import StyleDecision, StyleStatus, WeightUpdate
 
 #: Root of the versioned key space; ``@v1`` changes only with a breaking wire change.
 ROOT = "comdrive/@v1"

@@ -18,7 +18,7 @@ from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 import numpy as np
 
 from services.common.executors import open_executor
-from services.common.messages import SceneState
+from services.common.contract.scene import SceneState
 from services.common.workers import exit_with_parent
 from services.eval import metrics
 from services.eval.report import intervals as report_intervals

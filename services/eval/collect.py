@@ -39,7 +39,7 @@ import numpy as np
 
 from services.common.executors import open_executor
 from services.common.geometry import world_to_ego, wrap_angle
-from services.common.messages import SceneState
+from services.common.contract.scene import SceneState
 from services.common.workers import exit_with_parent
 # History = the expert's futures from HISTORY_OFFSETS_STEPS steps ago (0.5 s and 1.0 s).
 from services.planner.diffusion.features import (

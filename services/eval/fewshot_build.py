@@ -37,7 +37,7 @@ import numpy as np
 
 from services.common import jsonio
 from services.common.geometry import project_to_polyline, world_to_ego
-from services.common.messages import SceneState
+from services.common.contract.scene import SceneState
 from services.style.facts import SceneFacts, facts_from_scene
 from services.style.fewshot import FewShotError, load_examples
 from services.style.labelling import LABEL_RULE_VERSION, label

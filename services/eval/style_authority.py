@@ -23,7 +23,7 @@ import math
 from collections.abc import Callable
 
 from services.common import weights
-from services.common.messages import SceneState
+from services.common.contract.scene import SceneState
 from services.eval.report import interval_rows, intervals, paired
 from services.eval.stats import Interval
 from services.style.judges import EXTREME_ANSWERS

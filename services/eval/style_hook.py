@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import collections
 
-from services.common.messages import EpisodeTracker, SceneState
+from services.common.contract.scene import EpisodeTracker, SceneState
 from services.planner.style_gate import DEFAULT_TTL_S, StyleGate
 from services.sim.adapter import HighwaySim
 from services.style.backends import make_backend

@@ -34,11 +34,13 @@ from services.common import bus as busmod
 from services.common import jsonio
 from services.common import weights as W
 from services.common.runs import new_run_dir
-from services.common.messages import SceneState
-from services.common.wire import EpisodeSummary, PlanMessage, StyleDecision, StyleStatus
+from services.common.contract.scene import EpisodeSummary, SceneState
+from services.common.contract.plan import PlanMessage
+from services.common.contract.style import StyleDecision, StyleStatus
 from services.launch import secure_run
 from services.launch.processes import GRACE_S, Child, write_processes
 from services.launch.stack import Stack, StackError, load
+from services.planner.candidates import selected_kind
 from services.viz.segments import INDEX_AT_CLOSE_TIMEOUT_S, segment_files
 from services.common.keyexprs import PLANNER_PLAN, SIM_EPISODE, SIM_SCENE, STYLE_DECISION, STYLE_STATUS
 
@@ -204,8 +206,8 @@ def episode_report(
     record.plans = [np.asarray(p.candidates[p.selected], dtype=float) for p in plans]
     record.latencies_ms = [p.cycle_latency_ms for p in plans]
     record.styles = [p.style or None for p in plans]
-    record.fallbacks = sum(p.fallback for p in plans)
-    record.escapes = sum(p.escape for p in plans)
+    record.fallbacks = sum(selected_kind(p) == "fallback" for p in plans)
+    record.escapes = sum(selected_kind(p) == "escape" for p in plans)
     ref = None
     if reference:  # the expert on the same seed, for as long as this episode ran
         from services.sim.scenarios import get_scenario

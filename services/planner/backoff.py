@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from services.common import geometry as geo
-from services.common.messages import SceneState
+from services.common.contract.scene import SceneState
 from services.planner import mobil
 
 #: The reflex engages at or below this ego speed (m/s; it is negative while backing off). Not only

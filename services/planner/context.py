@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 
 from services.common import geometry as geo
-from services.common.messages import SceneState
+from services.common.contract.scene import SceneState
 from services.planner.prediction import predict_agents
 
 DT_S = 0.5  # waypoint spacing, seconds (docs/design/scorer.md, "The cost")

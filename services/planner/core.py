@@ -13,8 +13,8 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from services.common.messages import Control, SceneState
-from services.common.wire import candidate_kind
+from services.common.contract.scene import Control, SceneState
+from services.planner.candidates import candidate_kind
 from services.planner import fts
 from services.planner.backoff import back_off_plan
 from services.planner.context import ScoringContext

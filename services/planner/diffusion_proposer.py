@@ -58,7 +58,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from services.common.messages import EpisodeTracker, SceneState
+from services.common.contract.scene import EpisodeTracker, SceneState
 from services.planner.diffusion.checkpoint import CheckpointError, load_checkpoint
 from services.planner.diffusion.features import HISTORY_OFFSETS_STEPS, HistoryPlan, featurize
 from services.planner.diffusion.policy import DiffusionPlanner

@@ -29,7 +29,7 @@ import time
 import numpy as np
 
 from services.common import geometry as geo
-from services.common.messages import Control, SceneState
+from services.common.contract.scene import Control, SceneState
 from services.planner import fts
 from services.planner.context import ScoringContext
 from services.planner.tracker import TrackerConfig, track

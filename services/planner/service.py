@@ -31,8 +31,8 @@ import time
 
 from services.common import bus as busmod
 from services.common import cpu
-from services.common.messages import Control, EpisodeTracker, SceneState
-from services.common.wire import PlanMessage, WeightsInForce
+from services.common.contract.scene import Control, EpisodeTracker, SceneState
+from services.common.contract.plan import PlanMessage, WeightsInForce
 from services.planner import realtime
 from services.planner.core import CycleResult, PlanningCycle, add_diffusion_arguments, diffusion_options, make_proposer
 from services.planner.style_gate import DEFAULT_TTL_S, StyleGate

@@ -10,7 +10,7 @@ last accepted + :data:`MAX_SEQ_STEP`]. A replayed or out-of-order update is reje
 (``stale_seq``) and does not renew the TTL; a jump further ahead is rejected (``seq_jump``),
 so one forged update with a huge ``seq`` cannot lock the real stream out. The last accepted
 ``seq`` outlives a reset to base weights (TTL, or :meth:`StyleGate.reset` by the planner when
-its :class:`~services.common.messages.EpisodeTracker` sees a new episode); while the weights are at base, a
+its :class:`~services.common.contract.scene.EpisodeTracker` sees a new episode); while the weights are at base, a
 small ``seq`` (a restarted style service counts from 1) and two updates in a row after a
 refused one (a stream that lost more than the step, or a planner joining a running one) are
 taken too. The bus lets only the style service publish ``style/weights``
@@ -27,7 +27,7 @@ import logging
 import time
 
 from services.common import weights
-from services.common.wire import WeightUpdate
+from services.common.contract.style import WeightUpdate
 
 log = logging.getLogger(__name__)
 

@@ -26,7 +26,7 @@ import dataclasses
 import numpy as np
 
 from services.common import geometry as geo
-from services.common.messages import Control
+from services.common.contract.scene import Control
 
 ACCEL_RANGE_MPS2 = (-8.0, 5.0)  # the sim's ContinuousAction range (emergency braking to -8)
 STEERING_RANGE_RAD = (-np.pi / 4, np.pi / 4)

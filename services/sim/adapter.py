@@ -21,7 +21,9 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.graphics import VehicleGraphics
 
 from services.common.geometry import point_along_polyline
-from services.common.messages import AgentState, Control, EgoState, LaneGeometry, SceneState, new_episode_id
+from services.common.contract.scene import (
+    AgentState, Control, EgoState, LaneGeometry, SceneState, new_episode_id,
+)
 from services.sim import traffic
 from services.sim.scenarios import Scenario, get_scenario
 

@@ -28,8 +28,8 @@ import numpy as np
 from services.common import bus as busmod
 from services.common import cpu
 from services.common.geometry import project_to_polyline, world_to_ego
-from services.common.messages import Control, SceneState
-from services.common.wire import CameraFrame, EpisodeSummary
+from services.common.contract.scene import Control, EpisodeSummary, SceneState
+from services.common.contract.camera import CameraFrame
 from services.sim.adapter import HighwaySim
 from services.sim.scenarios import ScenarioError, get_scenario
 from services.common.keyexprs import PLANNER_CONTROL, SIM_CAMERA, SIM_CAMERA_LATEST, SIM_EPISODE, SIM_SCENE

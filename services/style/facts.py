@@ -1,6 +1,6 @@
 """Scene facts: the few numbers about the ego's surroundings that the style prompt states.
 
-:class:`SceneFacts` is computed from a :class:`services.common.messages.SceneState` by
+:class:`SceneFacts` is computed from a :class:`services.common.contract.scene.SceneState` by
 :func:`facts_from_scene`, rendered into the question template, stored with every few-shot
 example and compared by :func:`services.style.fewshot.select_examples`.
 
@@ -20,7 +20,7 @@ import msgspec
 import numpy as np
 
 from services.common.geometry import project_to_polyline, world_to_ego
-from services.common.messages import SceneState
+from services.common.contract.scene import SceneState
 
 log = logging.getLogger(__name__)
 

@@ -18,8 +18,8 @@ import time
 
 from services.common import bus as busmod
 from services.common import cpu
-from services.common.messages import EpisodeTracker, SceneState
-from services.common.wire import CameraFrame
+from services.common.contract.scene import EpisodeTracker, SceneState
+from services.common.contract.camera import CameraFrame
 from services.style.backends import make_backend
 from services.style.fewshot import FewShotError
 from services.style.prompting import PromptBuilder, PromptTemplateError

@@ -19,8 +19,8 @@ import threading
 import time
 from pathlib import Path
 
-from services.common.messages import SceneState
-from services.common.wire import StyleDecision, StyleStatus, WeightUpdate
+from services.common.contract.scene import SceneState
+from services.common.contract.style import StyleDecision, StyleStatus, WeightUpdate
 from services.style.answer import Decision, Rejection, answer_schema, parse_answer
 from services.style.backends import Backend, BackendError, redact_url
 from services.style.facts import facts_from_scene

@@ -5,7 +5,7 @@ paths; :func:`default_blueprint` is the layout it sends with every recording.
 
 Entity paths
 ------------
-Top-down world view (world frame of :mod:`services.common.messages`, metres; highway-env's
+Top-down world view (world frame of :mod:`services.common.contract`, metres; highway-env's
 ``y`` grows downwards, as in a rerun 2-D view, so the picture matches highway-env's own)::
 
     world/lanes/centerlines   LineStrips2D   one strip per lane centreline

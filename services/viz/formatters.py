@@ -1,7 +1,7 @@
 """What each message looks like in a recording: the geometry to draw and the text to show.
 
 Pure functions of the messages (no zenoh, no rerun): world-frame outlines and trajectories
-(world frame of :mod:`services.common.messages`, metres), the colours of the candidates, and
+(world frame of :mod:`services.common.contract`, metres), the colours of the candidates, and
 the text of the style log, the current-style document and the episode log.
 :class:`services.viz.recording.Recorder` turns their results into rerun archetypes.
 """
@@ -14,9 +14,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from services.common import geometry
-from services.common.messages import EgoState, SceneState
+from services.common.contract.scene import EgoState, EpisodeSummary, SceneState
 from services.common.weights import Adjustment
-from services.common.wire import EpisodeSummary, StyleDecision
+from services.common.contract.style import StyleDecision
 
 #: Value of the ``metrics/style`` series per style; anything else (base weights) is 0.
 STYLE_VALUES: dict[str, float] = {"aggressive": 1.0, "conservative": -1.0}

@@ -21,8 +21,10 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from services.common.messages import EpisodeTracker, SceneState
-from services.common.wire import CameraFrame, EpisodeSummary, PlanMessage, StyleDecision
+from services.common.contract.scene import EpisodeSummary, EpisodeTracker, SceneState
+from services.common.contract.camera import CameraFrame
+from services.common.contract.plan import PlanMessage
+from services.common.contract.style import StyleDecision
 from services.viz.blueprint import (
     AGENTS, CAMERA, CANDIDATES, COST_PREFIX, CYCLE_LATENCY, EGO, EPISODE_LOG, LANE_CENTERLINES,
     LANE_EDGES, SELECTED, SPEED, STYLE_CURRENT, STYLE_LOG, STYLE_SCALAR, TARGET, VLM_LATENCY,

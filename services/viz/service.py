@@ -28,8 +28,8 @@ from typing import Any
 from services.common import bus as busmod
 from services.common import cpu
 from services.common.runs import new_run_dir
-from services.common.messages import SceneState
-from services.common.wire import PlanMessage
+from services.common.contract.scene import SceneState
+from services.common.contract.plan import PlanMessage
 from services.viz.recording import (
     DEFAULT_GRPC_URL, DEFAULT_SEGMENT_MB, DEFAULT_VIEWER_PORT, Pose2D, Recorder, RecorderError,
 )
@@ -47,7 +47,7 @@ FLUSH_EVERY_S = 1.0
 #: Scene poses kept to place plans (10 Hz scenes: 5 s).
 POSE_HISTORY = 50
 
-#: Queue sizes per topic (the camera carries ~50 kB JPEGs: keep few).
+#: Queue sizes per topic: few camera frames, the one large message (docs/design/bus.md, "Payload limits").
 QUEUE_SIZES = {
     "sim/scene": 256, "planner/plan": 256, "sim/camera": 8,
     "style/decision": 64, "sim/episode": 16,

@@ -16,8 +16,7 @@ from typing import Generic, TypeVar
 
 import msgspec
 
-from services.common import wire
-from services.common.messages import SCHEMA_VERSION
+from services.common.contract import SCHEMA_VERSION, camera
 
 log = logging.getLogger(__name__)
 
@@ -60,9 +59,9 @@ def encode(msg: msgspec.Struct) -> tuple[bytes, str]:
 
 #: Largest payload accepted for a message type, checked before decoding (kind "oversize").
 #: Messages carrying a JPEG get the image limit plus room for their other fields; every other
-#: message is small (a dense scene with lane geometry is ~60 kB).
+#: message must stay far below the general limit (docs/design/bus.md, "Payload limits").
 MAX_PAYLOAD_BYTES = 1024 * 1024
-IMAGE_PAYLOAD_BYTES = wire.MAX_IMAGE_BYTES + 64 * 1024
+IMAGE_PAYLOAD_BYTES = camera.MAX_IMAGE_BYTES + 64 * 1024
 
 
 class PayloadTooLarge(ValueError):

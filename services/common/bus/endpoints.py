@@ -35,7 +35,7 @@ from services.common.bus.codec import (
     payload_limit,
 )
 from services.common.bus.config import _one_line
-from services.common.messages import SCHEMA_VERSION
+from services.common.contract import SCHEMA_VERSION
 
 log = logging.getLogger(__name__)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
+from services.common.contract.scene import AgentState, EgoState, LaneGeometry, SceneState
 
 
 def demo_scene(n_agents: int = 10, n_lanes: int = 4, step: int = 0) -> SceneState:

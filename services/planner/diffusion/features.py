@@ -1,6 +1,6 @@
 """Condition features C for the diffusion planner, all in the CURRENT ego frame.
 
-``featurize(scene, history)`` turns one :class:`~services.common.messages.SceneState` plus the
+``featurize(scene, history)`` turns one :class:`~services.common.contract.scene.SceneState` plus the
 previous selected plans into a dict of fixed-size float32 arrays (shapes in :class:`FeatureSpec`).
 The planner service calls it once per cycle; the data collector calls it once per recorded step
 and stacks the dicts (:func:`stack_features`) into the ``.npz`` dataset (see ``train.py``).
@@ -47,7 +47,7 @@ from services.common.geometry import (
     world_to_ego,
     wrap_angle,
 )
-from services.common.messages import SceneState
+from services.common.contract.scene import SceneState
 
 AGENT_FEATURES = (
     "x_m", "y_m", "vx_mps", "vy_mps", "cos_heading", "sin_heading", "length_m", "width_m", "present",

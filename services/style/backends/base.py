@@ -8,7 +8,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import msgspec
 
-from services.common.wire import check_image_size
+from services.common.contract.camera import check_image_size
 
 DEFAULT_OLLAMA_MODEL = "llama3.2-vision:11b"
 DEFAULT_OLLAMA_PORT = 11434

@@ -1,26 +1,14 @@
-"""Message types shared by every service: the wire contract of ComDrive.
+"""The sim's loop on the bus: the scene of each step, the control that answers it, and the
+summary at the end of an episode (frames and units: :mod:`services.common.contract`).
 
-All types are ``msgspec.Struct`` s. They are encoded as msgpack on the bus (see
-``services.common.bus``) and validated on decode: every float must be finite (the
-:data:`Finite` constraint, or a ``__post_init__`` check), and the ``__post_init__`` checks
-below reject shapes that would otherwise surface as a traceback deep inside a consumer. A
-struct that decoded is trusted from then on. The scene, decoded at 10 Hz by every service,
-keeps its per-agent and per-lane work in C: its agents, ego and lanes are ``array_like``
-(fields by position) with constrained floats, and lane points are packed bytes.
-
-Frames and units
-----------------
-* World frame: highway-env's road frame, metres. highway-env's ``y`` grows towards the
-  higher lane indices (downwards on its rendering); headings are ``atan2(vy, vx)`` in that
-  same frame, so all rotations below are ordinary right-handed maths in (x, y).
-* Ego frame: origin at the ego's centre, ``x`` along its heading, ``y`` rotated +90°
-  from it (towards higher lane indices on a straight highway).
-* Time: ``sim_time_s`` is simulation time; trajectories are sampled every ``dt_s``.
+The scene, decoded at 10 Hz by every service, keeps its per-agent and per-lane work in C: its
+agents, ego and lanes are ``array_like`` (fields by position) with constrained floats, and lane
+points are packed bytes (docs/design/bus.md, "Scene payload"). Each scene names its episode; a
+consumer asks :class:`EpisodeTracker` whether a new one began (docs/design/bus.md, "Episodes").
 """
 
 from __future__ import annotations
 
-import itertools
 import math
 import secrets
 import sys
@@ -29,15 +17,7 @@ from typing import Annotated
 import msgspec
 import numpy as np
 
-#: Version tag of this message contract; carried by the bus in every encoding tag.
-#: v2: lane centrelines packed as float64 bytes (``LaneGeometry.centerline_xy``); agents, the
-#: ego and lanes encoded as arrays of their fields in declaration order (``array_like``), not maps.
-#: v3: every agent carries its yaw rate (``AgentState.yaw_rate_radps``). A v2 peer would drop the
-#: field without a word (array_like ignores trailing fields); the tag makes it refuse the sample.
-#: v4: every scene carries the id of its episode (``SceneState.episode_id``); a consumer asks it,
-#: through :class:`EpisodeTracker`, whether a new episode began, instead of guessing from the step
-#: or the sim time starting over.
-SCHEMA_VERSION = 4
+from services.common.contract.checks import Finite, NonNegative, Positive, check_finite
 
 #: Bytes of one packed (x, y) float64 point.
 _POINT_BYTES = 16
@@ -50,36 +30,11 @@ def _packed_floats(data: bytes):
     return np.frombuffer(data, dtype="<f8").tolist()
 
 
-def _check_finite(name: str, *values: float) -> None:
-    if math.isfinite(sum(values)):  # a NaN or an infinity makes the sum non-finite (see below)
-        return
-    for value in values:
-        if not math.isfinite(value):
-            raise ValueError(f"{name} must be finite, got {value!r}")
-
-
-def _check_points(name: str, points: list[tuple[float, float]]) -> None:
-    # A NaN or an infinity makes the sum non-finite, so a finite sum proves every coordinate
-    # finite in one C-level pass (a scene's lanes hold ~160 points; checking them one by one was
-    # half of a SceneState's decode). Otherwise the point-wise check finds the culprit (or lets
-    # through finite values whose sum overflowed).
-    if math.isfinite(sum(itertools.chain.from_iterable(points))):
-        return
-    for point in points:
-        _check_finite(name, *point)
-
-
-#: A finite float, checked by msgspec's decoder in C (NaN and ±inf fail the bounds); the structs
-#: decoded by the dozen in every scene use these instead of a ``__post_init__`` (a Python call
-#: per agent was a third of a scene's decode on the bus hop).
-Finite = Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)]
-#: A finite float > 0 (a vehicle's size).
-Positive = Annotated[float, msgspec.Meta(gt=0.0, le=sys.float_info.max)]
-#: An index or count >= 0.
-NonNegative = Annotated[int, msgspec.Meta(ge=0)]
 #: A lane centreline: at least two packed (x, y) float64 points. That they are whole points and
 #: finite is checked by the scene that carries the lanes (:func:`_check_centrelines`), in one pass.
 PackedPoints = Annotated[bytes, msgspec.Meta(min_length=2 * _POINT_BYTES)]
+
+
 #: An episode's id: 1 to 64 ASCII letters, digits, ``.``, ``_`` or ``-`` (the sim draws 16 hex
 #: digits, :func:`new_episode_id`).
 EpisodeId = Annotated[str, msgspec.Meta(pattern=r"^[0-9A-Za-z._-]{1,64}\Z")]
@@ -107,7 +62,7 @@ def _check_centrelines(lanes: list[LaneGeometry]) -> None:
     if math.isfinite(total):  # a NaN or an infinity makes the sum non-finite
         return
     for lane in lanes:  # the culprit, or finite points whose sum overflowed
-        _check_finite(f"lane {lane.id!r} centreline", *_packed_floats(lane.centerline_xy))
+        check_finite(f"lane {lane.id!r} centreline", *_packed_floats(lane.centerline_xy))
 
 
 class AgentState(msgspec.Struct, frozen=True, array_like=True):
@@ -167,7 +122,7 @@ class LaneGeometry(msgspec.Struct, frozen=True, array_like=True):
             raise ValueError(f"lane {id!r}: centreline must be (M, 2) points, got shape {xy.shape}")
         if xy.shape[0] < 2:
             raise ValueError(f"lane {id!r}: centreline needs >= 2 points, got {xy.shape[0]}")
-        _check_finite(f"lane {id!r}", width_m, speed_limit_mps)
+        check_finite(f"lane {id!r}", width_m, speed_limit_mps)
         if width_m <= 0:
             raise ValueError(f"lane {id!r}: width must be positive, got {width_m}")
         lane = cls(id=id, centerline_xy=xy.tobytes(), width_m=width_m, speed_limit_mps=speed_limit_mps)
@@ -244,22 +199,6 @@ class EpisodeTracker:
         return new
 
 
-class Trajectory(msgspec.Struct, frozen=True):
-    """A planned path: ``points`` at ``dt_s``, ``dt_s``·2, … in the ego frame of ``step``."""
-
-    points: list[tuple[float, float]]  # (T, 2) ego frame, metres
-    dt_s: float = 0.5
-    step: int = 0
-
-    def __post_init__(self) -> None:
-        if not self.points:
-            raise ValueError("Trajectory needs at least one point")
-        _check_points("Trajectory", self.points)
-        _check_finite("Trajectory.dt_s", self.dt_s)
-        if self.dt_s <= 0:
-            raise ValueError("Trajectory.dt_s must be positive")
-
-
 class Control(msgspec.Struct, frozen=True):
     """Actuation for one sim step: answers the scene of ``step``.
 
@@ -277,4 +216,39 @@ class Control(msgspec.Struct, frozen=True):
     stale_plan: bool = False
 
     def __post_init__(self) -> None:
-        _check_finite("Control", self.accel_mps2, self.steering_rad, self.plan_age_s)
+        check_finite("Control", self.accel_mps2, self.steering_rad, self.plan_age_s)
+
+
+class EpisodeSummary(msgspec.Struct, frozen=True):
+    """Outcome of one closed-loop episode (sim, once at its end).
+
+    ``reason``: why it ended, e.g. ``"crashed"``, ``"time_limit"``, ``"offroad"``, ``"stopped"``.
+    ``control_age_ms``: per step whose control arrived, scene published → its control received
+    (wall clock, at the sim). ``plan_age_s``: per such step, the age of the plan that control
+    followed (``Control.plan_age_s``). ``stale_plans``: steps whose control braked along the
+    fallback for want of a fresh plan (``Control.stale_plan``). ``sim_overruns``: real time, steps
+    whose scene the sim itself published too late to leave the planner ``--answer-grace-s`` before
+    the tick (its own step, scene and camera took most of a period); it then waits that long.
+    ``refused``: what the sim turned away this episode, by reason: ``control_ahead`` (a control
+    for a step not yet published: no planner sends one), ``control_stale`` (an answer to an
+    earlier step, e.g. to a re-sent scene: normal), ``control_<drop kind>`` (failed to decode).
+    """
+
+    scenario: str
+    seed: int
+    steps: int
+    sim_time_s: float
+    crashed: bool
+    offroad: bool
+    deadline_misses: int
+    reason: str
+    control_age_ms: list[float] = msgspec.field(default_factory=list)
+    plan_age_s: list[float] = msgspec.field(default_factory=list)
+    stale_plans: int = 0
+    sim_overruns: int = 0
+    refused: dict[str, int] = msgspec.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        check_finite("EpisodeSummary.sim_time_s", self.sim_time_s, *self.control_age_ms, *self.plan_age_s)
+        if self.steps < 0 or self.deadline_misses < 0 or self.stale_plans < 0:
+            raise ValueError("EpisodeSummary counts must be non-negative")

@@ -1,0 +1,90 @@
+"""What the style service publishes: the weight updates the planner's gate applies, every
+decision (accepted or not) and the stream's counters.
+
+The planner validates every update again through :func:`services.common.weights.apply`, the
+single gate for weight semantics; these types check only what decoding can.
+"""
+
+from __future__ import annotations
+
+import msgspec
+
+from services.common.contract.checks import check_adjustment_factors, check_finite
+from services.common.weights import STYLES, Adjustment
+
+class WeightUpdate(msgspec.Struct, frozen=True):
+    """An accepted adjustment set for the scorer (style, every 5 s sim time).
+
+    Reset-then-adjust: the planner computes base × factors; ``seq`` grows by one per update.
+    ``source``: who produced it, e.g. ``"style/mock"`` or ``"manual"``.
+    """
+
+    seq: int
+    sim_time_s: float
+    style: str
+    adjustments: list[Adjustment]
+    source: str
+
+    def __post_init__(self) -> None:
+        check_finite("WeightUpdate.sim_time_s", self.sim_time_s)
+        if self.style not in STYLES:
+            raise ValueError(f"WeightUpdate.style {self.style!r} not one of {', '.join(STYLES)}")
+        check_adjustment_factors("WeightUpdate", self.adjustments)
+
+
+class StyleDecision(msgspec.Struct, frozen=True):
+    """Every style-stream answer, accepted or not (style, every 5 s sim time).
+
+    ``latency_s``: wall-clock time of the backend request. ``prompt_hash``: hash of the
+    rendered prompt (reproducibility). ``style`` is empty when the answer had none.
+    An accepted decision has a known style and an empty ``rejection_reason``.
+    """
+
+    seq: int
+    sim_time_s: float
+    style: str
+    adjustments: list[Adjustment]
+    rationale: str
+    backend: str
+    model: str
+    prompt_hash: str
+    latency_s: float
+    raw_answer: str
+    question: str
+    accepted: bool
+    rejection_reason: str = ""
+
+    def __post_init__(self) -> None:
+        check_finite("StyleDecision", self.sim_time_s, self.latency_s)
+        if self.latency_s < 0:
+            raise ValueError("StyleDecision.latency_s must be non-negative")
+        check_adjustment_factors("StyleDecision", self.adjustments)
+        if self.style and self.style not in STYLES:
+            raise ValueError(f"StyleDecision.style {self.style!r} not one of {', '.join(STYLES)}")
+        if self.accepted and (not self.style or self.rejection_reason):
+            raise ValueError("an accepted StyleDecision needs a style and no rejection_reason")
+
+
+class StyleStatus(msgspec.Struct, frozen=True):
+    """Counters of the style stream (style, every tick).
+
+    ``ticks``: periods elapsed; ``requests``: backend requests started; ``skipped``: ticks
+    that found a request still in flight; ``abandoned``: requests past their timeout;
+    ``accepted``/``rejected``: answers; ``rejections``: rejected answers by reason code.
+    """
+
+    sim_time_s: float
+    ticks: int
+    requests: int
+    skipped: int
+    abandoned: int
+    accepted: int
+    rejected: int
+    rejections: dict[str, int]
+    backend: str
+
+    def __post_init__(self) -> None:
+        check_finite("StyleStatus.sim_time_s", self.sim_time_s)
+        counts = (self.ticks, self.requests, self.skipped, self.abandoned, self.accepted, self.rejected)
+        if min(counts) < 0 or min(self.rejections.values(), default=0) < 0:
+            raise ValueError("StyleStatus counters must be non-negative")
