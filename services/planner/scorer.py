@@ -229,6 +229,47 @@ def _select(free: np.ndarray, total: np.ndarray, first: np.ndarray, clear: np.nd
     return int(np.argmin(np.where(most_clear, total, np.inf)))
 
 
+def _checked_weights(weights: Mapping[str, float] | None) -> dict[str, float]:
+    """``weights`` (base weights for None) as a dict; ValueError naming any missing weight."""
+    w = dict(BASE_WEIGHTS if weights is None else weights)
+    missing = set(WEIGHT_NAMES) - set(w)
+    if missing:
+        raise ValueError(f"weights missing {sorted(missing)}")
+    return w
+
+
+def _check_layout(points: np.ndarray, fallback_count: int, escape_count: int, variant_count: int) -> None:
+    """ValueError unless ``points`` is (N >= 1, T, 2) and the counts leave at least one own
+    candidate that is no pace variant (``candidates.candidate_kind`` tells the parts apart)."""
+    if points.ndim != 3 or points.shape[-1] != 2 or points.shape[0] == 0:
+        raise ValueError(f"candidates must have shape (N >= 1, T, 2), got {points.shape}")
+    n = len(points)
+    if not 0 <= fallback_count < n:
+        raise ValueError(f"fallback_count must be in [0, {n}), got {fallback_count}")
+    if not 0 <= escape_count < n - fallback_count:
+        raise ValueError(f"escape_count must be in [0, {n - fallback_count}), got {escape_count}")
+    if not 0 <= variant_count < n - fallback_count - escape_count:
+        raise ValueError(f"variant_count must be in [0, {n - fallback_count - escape_count}), got {variant_count}")
+
+
+def _escapes_in_play(points: np.ndarray, ctx: ScoringContext, sl: tuple[np.ndarray, np.ndarray],
+                     style: str | None, escape: np.ndarray, escape_side: int, free: np.ndarray,
+                     own: np.ndarray, selected: int) -> np.ndarray:
+    """(N,) bool: the collision-free escapes whose lane change the style's MOBIL gate wants, to
+    compete on C_total for the choice. A gate that decides by cost, with no escape under way and
+    none wanted for its gain, lets every safe escape compete with the choice itself (kept among
+    them when it is a free own candidate)."""
+    gate = style_costs.MOBIL_BY_STYLE.get(style, style_costs.MOBIL_BY_STYLE[None])
+    esc_sl = (sl[0][escape], sl[1][escape])
+    wanted = escape & free
+    wanted[escape] &= escapes_wanted(points[escape], ctx, esc_sl, escape_side, gate)
+    if gate.by_cost and not escape_side and not wanted.any():
+        wanted = escape & free
+        wanted[escape] &= escapes_wanted(points[escape], ctx, esc_sl, 0, gate._replace(min_gain_mps2=-np.inf))
+        wanted[selected] = bool(wanted.any()) and bool(free[selected] and own[selected])
+    return wanted
+
+
 def score(
     points: np.ndarray,
     ctx: ScoringContext,
@@ -266,19 +307,9 @@ def score(
     "Braking fallbacks").
     """
     points = np.asarray(points, dtype=float)
-    if points.ndim != 3 or points.shape[-1] != 2 or points.shape[0] == 0:
-        raise ValueError(f"candidates must have shape (N >= 1, T, 2), got {points.shape}")
-    w = dict(BASE_WEIGHTS if weights is None else weights)
-    missing = set(WEIGHT_NAMES) - set(w)
-    if missing:
-        raise ValueError(f"weights missing {sorted(missing)}")
+    _check_layout(points, fallback_count, escape_count, variant_count)
+    w = _checked_weights(weights)
     n = len(points)
-    if not 0 <= fallback_count < n:
-        raise ValueError(f"fallback_count must be in [0, {n}), got {fallback_count}")
-    if not 0 <= escape_count < n - fallback_count:
-        raise ValueError(f"escape_count must be in [0, {n - fallback_count}), got {escape_count}")
-    if not 0 <= variant_count < n - fallback_count - escape_count:
-        raise ValueError(f"variant_count must be in [0, {n - fallback_count - escape_count}), got {variant_count}")
     sl = frenet(points, ctx.reference)  # shared by the margin boxes and C_lat
     check = collision_check(points, ctx, dt_s, sl)
     coll = check.c_coll
@@ -313,15 +344,7 @@ def score(
         selected = _select(free, base_total, first, clear, proposed, ~escape & (proposed | ~own))
         selected, tier = _narrower_margin(points, ctx, dt_s, sl, check, proposed, base_total, selected)
     if escape_count and (escape & free).any() and (escape_side or not _changes_lane(sl[1][selected], ctx)):
-        gate = style_costs.MOBIL_BY_STYLE.get(style, style_costs.MOBIL_BY_STYLE[None])
-        esc_sl = (sl[0][escape], sl[1][escape])
-        wanted = escape & free
-        wanted[escape] &= escapes_wanted(points[escape], ctx, esc_sl, escape_side, gate)
-        if gate.by_cost and not escape_side and not wanted.any():
-            # no gain MOBIL counts: a safe escape still competes with the choice on C_total
-            wanted = escape & free
-            wanted[escape] &= escapes_wanted(points[escape], ctx, esc_sl, 0, gate._replace(min_gain_mps2=-np.inf))
-            wanted[selected] = bool(wanted.any()) and bool(free[selected] and own[selected])
+        wanted = _escapes_in_play(points, ctx, sl, style, escape, escape_side, free, own, selected)
         if wanted.any():
             chosen = int(np.argmin(np.where(wanted, total, np.inf)))
             selected, tier = chosen, (tier if chosen == selected else 0)
