@@ -1,5 +1,5 @@
 """Prompt templates that would build gigabytes or compute for minutes in one call in C: each is
-refused before the call runs (services/style/prompting.py, the sandbox).
+refused before the call runs (services/style/sandbox.py).
 
 "Before it runs" is shown without a clock, so that a loaded machine cannot change the verdict: the
 render's own time limit is lifted for the test, so only the sandbox's size predictions can refuse
