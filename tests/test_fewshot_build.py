@@ -17,9 +17,7 @@ from services.style.answer import Decision, parse_answer
 from services.style.facts import SceneFacts
 from services.style.fewshot import load_examples
 from services.eval.fewshot_build import (
-    KINDS,
     MANIFEST_NAME,
-    RECIPES,
     add_arguments,
     add_relabel_arguments,
     read_manifest,
@@ -28,6 +26,7 @@ from services.eval.fewshot_build import (
     run_check,
     run_relabel,
 )
+from services.eval.fewshot_recipes import KINDS, RECIPES
 from services.style.labelling import label, risk_terms
 
 REPO = Path(__file__).resolve().parents[1]

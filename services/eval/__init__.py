@@ -5,6 +5,7 @@
 * ``ablation``       ``comdrive ablate``: the paper's ablation tables
 * ``collect``        ``comdrive collect``: expert rollouts -> the diffusion planner's dataset
 * ``fewshot_build``  ``comdrive fewshot build|check``: render and label few-shot examples
+  (the scene kinds in ``fewshot_recipes``)
 * ``style_hook``     the style stream run synchronously inside an episode
 * ``style_authority``  does a style decision change how the car drives?
 * ``metrics``, ``report``  episode metrics; the evaluation table's columns and its JSON file
