@@ -106,6 +106,26 @@ class SimService:
         self.refused["control_ahead" if control.step > step else "control_stale"] += 1
         return False
 
+    def _control_by_tick(self, step: int, published: float, next_tick: float) -> tuple[Control | None, float, bool]:
+        """Real time: the newest control answering ``step`` by the tick at ``next_tick``
+        (monotonic), the time the first one arrived (NaN: none) and whether the sim overran.
+        The queue is read at least once and stale answers are skipped. A sim whose own step left
+        less than ``--answer-grace-s`` of the period (an overrun) waits that long after
+        publishing, so its own lateness is not counted as the planner's deadline miss."""
+        deadline = max(next_tick, published + self.args.answer_grace_s)
+        control, answered = None, math.nan
+        while True:
+            until = next_tick if control is not None else deadline
+            remaining = until - time.monotonic()
+            got = self.controls.get(timeout_s=max(remaining, 0.0))
+            if got is not None:
+                if self._answers(got, step):
+                    if control is None:
+                        answered = time.monotonic()
+                    control = got
+            elif remaining <= 0:
+                return control, answered, deadline > next_tick
+
     def run_episode(self, seed: int) -> EpisodeSummary:
         args = self.args
         scenario = get_scenario(args.scenario, **({"duration": args.duration} if args.duration else {}))
@@ -142,24 +162,8 @@ class SimService:
                     answered = time.monotonic()
                 else:
                     next_tick += period
-                    # the control is due at the next tick; a sim whose own step left less than
-                    # --answer-grace-s of it (an overrun, counted) waits that long after publishing,
-                    # so its own lateness is not counted as the planner's deadline miss
-                    deadline = max(next_tick, published + args.answer_grace_s)
-                    if deadline > next_tick:
-                        overruns += 1
-                    control = None
-                    while True:  # reads the queue at least once; stale answers are skipped
-                        until = next_tick if control is not None else deadline
-                        remaining = until - time.monotonic()
-                        got = self.controls.get(timeout_s=max(remaining, 0.0))
-                        if got is not None:
-                            if self._answers(got, scene.step):
-                                if control is None:
-                                    answered = time.monotonic()
-                                control = got
-                        elif remaining <= 0:
-                            break
+                    control, answered, overrun = self._control_by_tick(scene.step, published, next_tick)
+                    overruns += overrun
                     if next_tick < time.monotonic() - period:  # fell behind: do not burst
                         next_tick = time.monotonic()
                 if control is None:
@@ -185,19 +189,10 @@ class SimService:
         drops = collections.Counter(self.controls.dropped) - drops_before
         self.refused.update({f"control_{kind}": n for kind, n in drops.items() if kind != "overflow"})
         summary = EpisodeSummary(
-            scenario=scenario.name,
-            seed=seed,
-            steps=scene.step,
-            sim_time_s=scene.sim_time_s,
-            crashed=scene.crashed,
-            offroad=offroad,
-            deadline_misses=misses,
-            reason=reason,
-            control_age_ms=control_age_ms,
-            plan_age_s=plan_age_s,
-            stale_plans=stale,
-            sim_overruns=overruns,
-            refused=dict(self.refused),
+            scenario=scenario.name, seed=seed, steps=scene.step, sim_time_s=scene.sim_time_s,
+            crashed=scene.crashed, offroad=offroad, deadline_misses=misses, reason=reason,
+            control_age_ms=control_age_ms, plan_age_s=plan_age_s, stale_plans=stale,
+            sim_overruns=overruns, refused=dict(self.refused),
         )
         self.episode_pub.put(summary)
         log.info("episode end: %s seed %d, %d steps, %s, %d deadline misses, %d stale-plan controls, "
