@@ -93,6 +93,32 @@ class TrainConfig:
             raise ValueError(f"epochs and batch_size must be >= 1, got {self.epochs}, {self.batch_size}")
 
 
+def _train_epoch(model: DiffusionPlanner, ema: EMA, optimizer: torch.optim.Optimizer,
+                 scheduler: torch.optim.lr_scheduler.LRScheduler, data: dict[str, torch.Tensor],
+                 perm: torch.Tensor, training: TrainConfig, gen: torch.Generator, bar: tqdm,
+                 epoch: int) -> float:
+    """Epoch ``epoch``: one pass over ``data`` in the order ``perm``, a batch of
+    ``training.batch_size`` a step (augmented, then the loss, clipped gradients, optimiser,
+    schedule and EMA), each step shown on ``bar``. Returns the epoch's mean training loss."""
+    n, batch_size = len(perm), training.batch_size
+    running = 0.0
+    for start in range(0, n, batch_size):
+        idx = perm[start:start + batch_size]
+        batch = augment_batch({k: v[idx] for k, v in data.items()}, training.augment, gen)
+        loss = model.compute_loss(batch, generator=gen)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if training.grad_clip:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), training.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        ema.update(model)
+        running += loss.item() * len(idx)
+        bar.update(1)
+        bar.set_postfix(epoch=epoch + 1, loss=f"{loss.item():.4f}")
+    return running / n
+
+
 def train(
     dataset_arrays: dict[str, np.ndarray],
     config: PlannerConfig | None = None,
@@ -138,22 +164,7 @@ def train(
                dynamic_ncols=True)
     for epoch in range(epochs):
         perm = torch.randperm(n, generator=gen)
-        running = 0.0
-        for start in range(0, n, batch_size):
-            idx = perm[start:start + batch_size]
-            batch = augment_batch({k: v[idx] for k, v in data.items()}, aug, gen)
-            loss = model.compute_loss(batch, generator=gen)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if training.grad_clip:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), training.grad_clip)
-            optimizer.step()
-            scheduler.step()
-            ema.update(model)
-            running += loss.item() * len(idx)
-            bar.update(1)
-            bar.set_postfix(epoch=epoch + 1, loss=f"{loss.item():.4f}")
-        train_loss = running / n
+        train_loss = _train_epoch(model, ema, optimizer, scheduler, data, perm, training, gen, bar, epoch)
         metrics["train_loss"].append(train_loss)
         msg = f"epoch {epoch + 1}/{epochs}: train loss {train_loss:.4f}"
         if val_data is not None:
