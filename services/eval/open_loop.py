@@ -207,6 +207,41 @@ def _stored_targets(data: Path) -> dict[tuple[int, int, int], np.ndarray] | None
 
 
 # ----------------------------------------------------------------------------- runner
+def _proposer(planner: str, checkpoint: str | Path | None, n_anchors: int, mode: str,
+              noise_scale: float | None, noise_per: str | None, escapes: bool):
+    """The proposer ``planner`` runs open loop (the diffusion ones with these sampling options)."""
+    if noise_scale is not None and not 0.0 < noise_scale <= 2.0:
+        raise OpenLoopError(f"--noise-scale must be in (0, 2], got {noise_scale}")
+    if planner == "fts":
+        return make_proposer(planner)
+    from services.planner.diffusion_proposer import SamplingOptions
+
+    options = SamplingOptions().replace(n_anchors=n_anchors, mode=mode, noise_scale=noise_scale,
+                                        noise_per=noise_per or OPEN_LOOP_NOISE_PER, escape_candidates=escapes)
+    return make_proposer(planner, options, checkpoint=checkpoint)
+
+
+def _plan(proposer, planner: str, sample: ExpertSample) -> np.ndarray:
+    """The plan (6, 2) DATS executes for ``sample``: FTS proposes from the scene, a learned
+    proposer from the sample's features (the expert's history)."""
+    ctx = ScoringContext.from_scene(sample.scene)
+    if planner == "fts":
+        candidates = proposer.propose(sample.scene, ctx)
+    else:
+        candidates = proposer.propose_from_features(sample.features, sample.scene, ctx)
+    result = score(candidates, ctx, fallback_count=proposer.fallback_count, escape_count=proposer.escape_count)
+    return executed_plan(sample.scene, candidates, result.selected, planner == "diffusion-avg")[0]
+
+
+def _model_variant(proposer, n_anchors: int, mode: str) -> dict:
+    """What the report says of a learned proposer: checkpoint, sampler and model switches."""
+    info = getattr(proposer.model, "checkpoint_info", {})
+    return dict(checkpoint=str(proposer.checkpoint_path), n_anchors=n_anchors, sampler=mode,
+                noise_scale=proposer.noise_scale, noise_per=proposer.noise_per,
+                escapes=proposer.escape_count > 0, checkpoint_data_hash=info.get("data_hash", ""),
+                config={k: v for k, v in proposer.model.config.to_dict().items() if k.startswith("use_")})
+
+
 def run_open_loop(
     planner: str,
     data_dir: str | Path,
@@ -241,18 +276,8 @@ def run_open_loop(
                             f"got {mode!r}, {n_anchors}")
     data = Path(data_dir)
     scenarios, seeds = read_test_split(data)
-    if noise_scale is not None and not 0.0 < noise_scale <= 2.0:
-        raise OpenLoopError(f"--noise-scale must be in (0, 2], got {noise_scale}")
-    if planner == "fts":
-        proposer = make_proposer(planner)
-    else:
-        from services.planner.diffusion_proposer import SamplingOptions
-
-        options = SamplingOptions().replace(n_anchors=n_anchors, mode=mode, noise_scale=noise_scale,
-                                            noise_per=noise_per or OPEN_LOOP_NOISE_PER, escape_candidates=escapes)
-        proposer = make_proposer(planner, options, checkpoint=checkpoint)
+    proposer = _proposer(planner, checkpoint, n_anchors, mode, noise_scale, noise_per, escapes)
     stored = _stored_targets(data)
-    average = planner == "diffusion-avg"
 
     totals, cold, per_scenario = _Totals(), _Totals(), {s: _Totals() for s in scenarios}
     checked = mismatched = 0
@@ -270,14 +295,7 @@ def run_open_loop(
                 checked += 1
                 if ref is None or float(np.abs(ref - sample.target).max()) > REGEN_TOLERANCE_M:
                     mismatched += 1
-            ctx = ScoringContext.from_scene(sample.scene)
-            if planner == "fts":
-                candidates = proposer.propose(sample.scene, ctx)
-            else:
-                candidates = proposer.propose_from_features(sample.features, sample.scene, ctx)
-            result = score(candidates, ctx, fallback_count=proposer.fallback_count, escape_count=proposer.escape_count)
-            plan = executed_plan(sample.scene, candidates, result.selected, average)[0]
-            m = sample_metrics(plan, sample)
+            m = sample_metrics(_plan(proposer, planner, sample), sample)
             expert = sample_metrics(sample.target, sample)["collision"]
             if sample.step < warmup_steps:
                 cold.add(m, expert)
@@ -293,12 +311,7 @@ def run_open_loop(
     variant: dict = {"stride": stride, "warmup_steps": warmup_steps, "data_dir": str(data), "scenarios": scenarios,
                      "test_seeds": [seeds[0], seeds[-1]], "episodes": len(jobs)}
     if planner != "fts":
-        info = getattr(proposer.model, "checkpoint_info", {})
-        variant.update(checkpoint=str(proposer.checkpoint_path), n_anchors=n_anchors, sampler=mode,
-                       noise_scale=proposer.noise_scale, noise_per=proposer.noise_per,
-                       escapes=proposer.escape_count > 0, checkpoint_data_hash=info.get("data_hash", ""),
-                       config={k: v for k, v in proposer.model.config.to_dict().items()
-                               if k.startswith("use_")})
+        variant.update(_model_variant(proposer, n_anchors, mode))
     return {
         "mode": "open_loop",
         "planner": planner,
