@@ -90,95 +90,33 @@ def _stats_ms(seconds: list[float]) -> tuple[float, float]:
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
-def run_planner_bench(n_iters: int = 300, threads: int = 1, verbose: bool = False,
-                      checkpoint=None, scenes: list | None = None) -> dict:
-    """Time every variant ``n_iters`` times, interleaved; returns the figures (flat keys).
+def _time_interleaved(cases: dict[str, Callable[[int], object]], cycles: list, n_scenes: int,
+                      n_iters: int) -> tuple[dict[str, list[float]], dict[str, list[float]]]:
+    """Wall and CPU seconds of ``n_iters`` calls of each case, by name: call ``it`` of every case
+    runs scene ``it % n_scenes``, the cases in an order rotated by one each time (no variant
+    always runs first), and the ``cycles`` restart with the scenes (an episode's history)."""
+    names = list(cases)
+    wall: dict[str, list[float]] = {k: [] for k in names}
+    cpu: dict[str, list[float]] = {k: [] for k in names}
+    for it in range(n_iters):
+        i = it % n_scenes
+        if i == 0:
+            for cycle in cycles:
+                cycle.reset()
+        shift = it % len(names)
+        for name in names[shift:] + names[:shift]:
+            c0, w0 = time.process_time(), time.perf_counter()
+            cases[name](i)
+            wall[name].append(time.perf_counter() - w0)
+            cpu[name].append(time.process_time() - c0)
+    return wall, cpu
 
-    ``checkpoint``: a path or a loaded ``DiffusionPlanner`` (default: see :func:`_bench_model`);
-    ``scenes``: the SceneStates to replay (default: :func:`recorded_scenes`)."""
-    import torch
 
-    from services.planner.core import FixedTrajectorySet, PlanningCycle
-    from services.planner.diffusion.features import featurize
-    from services.planner.diffusion_proposer import DiffusionProposer, SamplingOptions
-    from services.planner.context import ScoringContext
-    from services.planner.scorer import score
-
-    if n_iters < 1:
-        raise ValueError(f"n_iters must be >= 1, got {n_iters}")
-    if threads < 1:
-        raise ValueError(f"threads must be >= 1, got {threads}")
-    prev_threads = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        described = f"{len(scenes)} given scenes" if scenes is not None else None
-        scenes = list(scenes) if scenes is not None else recorded_scenes()
-        described = described or f"{SCENARIO} seed {SEED}, {len(scenes)} expert steps"
-        model, source = _bench_model(checkpoint)
-        cfg = model.config
-        n_a = cfg.n_anchors
-
-        def diffusion(mode: str, reference: bool = False) -> PlanningCycle:
-            proposer = DiffusionProposer(model, SamplingOptions(n_anchors=n_a, mode=mode), threads=None,
-                                         reference=reference)
-            return PlanningCycle(proposer)
-
-        cycles: dict[str, PlanningCycle] = {
-            "ddim10": diffusion("ddim"),
-            "truncated2": diffusion("truncated"),
-            "eager_reference": diffusion("ddim", reference=True),
-            "eager_reference_truncated": diffusion("truncated", reference=True),
-            "fts_cycle": PlanningCycle(FixedTrajectorySet()),
-        }
-        # the scorer alone, on the candidates the fast DDIM cycle made for each scene, and the
-        # network alone, on the features that cycle made (its history slots filled as it drove)
-        recorder = diffusion("ddim")
-        spec = cfg.feature_spec()
-        features, candidates = [], []
-        for s in scenes:
-            features.append(featurize(s, recorder.proposer.history_for(s), spec))
-            candidates.append(recorder.run(s).candidates)
-        history = cycles["ddim10"].proposer.history_for  # featurize with realistic history slots
-        networks = {"network_ddim10": "ddim", "network_truncated2": "truncated"}
-        noise = torch.Generator().manual_seed(0)
-
-        def make_case(name: str) -> Callable[[int], object]:
-            if name in cycles:
-                return lambda i: cycles[name].run(scenes[i])
-            if name in networks:
-                return lambda i: model.predict(features[i], n_anchors=n_a, mode=networks[name], generator=noise)
-            if name == "scorer":
-                return lambda i: score(candidates[i], ScoringContext.from_scene(scenes[i]))
-            return lambda i: featurize(scenes[i], history(scenes[i]), spec)
-
-        names = [*cycles, *networks, "scorer", "featurize"]
-        cases = {name: make_case(name) for name in names}
-        for name, fn in cases.items():
-            for i in range(WARMUP):
-                fn(i % len(scenes))
-        for cycle in cycles.values():
-            cycle.reset()
-
-        wall: dict[str, list[float]] = {k: [] for k in names}
-        cpu: dict[str, list[float]] = {k: [] for k in names}
-        load_before = os.getloadavg()
-        t0 = time.perf_counter()
-        for it in range(n_iters):
-            i = it % len(scenes)
-            if i == 0:
-                for cycle in cycles.values():
-                    cycle.reset()
-            shift = it % len(names)
-            for name in names[shift:] + names[:shift]:  # rotate: no variant always runs first
-                c0, w0 = time.process_time(), time.perf_counter()
-                cases[name](i)
-                wall[name].append(time.perf_counter() - w0)
-                cpu[name].append(time.process_time() - c0)
-        seconds = time.perf_counter() - t0
-        load_after = os.getloadavg()
-    finally:
-        torch.set_num_threads(prev_threads)
-
+def _figures(wall: dict[str, list[float]], cpu: dict[str, list[float]], info: dict) -> dict:
+    """The bench's figures: p50 and p99 wall milliseconds of each variant as flat keys (what the
+    results files keep), the speed-ups, and under ``planner_bench`` ``info`` with every
+    variant's wall and CPU figures."""
+    names = list(wall)
     stats = {name: _stats_ms(wall[name]) for name in names}
     cpu_p50 = {name: _stats_ms(cpu[name])[0] for name in names}
     out = {
@@ -201,21 +139,109 @@ def run_planner_bench(n_iters: int = 300, threads: int = 1, verbose: bool = Fals
         "fts_cycle_p99_ms": stats["fts_cycle"][1],
         "featurize_p50_ms": stats["featurize"][0],
         "planner_bench": {
-            "model": source,
-            "ddim_steps": cfg.ddim_steps,
-            "truncated_steps": cfg.truncated_steps,
-            "n_anchors": n_a,
-            "params": int(sum(p.numel() for p in model.parameters())),
-            "iters": n_iters,
-            "threads": threads,
-            "scenes": described,
-            "seconds": seconds,
-            "loadavg_before": load_before[0],
-            "loadavg_after": load_after[0],
+            **info,
             "wall_ms": {name: {"p50": stats[name][0], "p99": stats[name][1]} for name in names},
             "cpu_p50_ms": cpu_p50,
         },
     }
+    return out
+
+
+def _cases(model, scenes: list) -> tuple[dict[str, Callable[[int], object]], dict[str, object]]:
+    """The timed variants, by name, each a call on scene ``i``: the planning cycles (fast and
+    eager diffusion, FTS), the network alone, the scorer alone and ``featurize``; and the cycles,
+    which keep an episode's history."""
+    import torch
+
+    from services.planner.context import ScoringContext
+    from services.planner.core import FixedTrajectorySet, PlanningCycle
+    from services.planner.diffusion.features import featurize
+    from services.planner.diffusion_proposer import DiffusionProposer, SamplingOptions
+    from services.planner.scorer import score
+
+    cfg = model.config
+    n_a = cfg.n_anchors
+
+    def diffusion(mode: str, reference: bool = False) -> PlanningCycle:
+        proposer = DiffusionProposer(model, SamplingOptions(n_anchors=n_a, mode=mode), threads=None,
+                                     reference=reference)
+        return PlanningCycle(proposer)
+
+    cycles: dict[str, PlanningCycle] = {
+        "ddim10": diffusion("ddim"),
+        "truncated2": diffusion("truncated"),
+        "eager_reference": diffusion("ddim", reference=True),
+        "eager_reference_truncated": diffusion("truncated", reference=True),
+        "fts_cycle": PlanningCycle(FixedTrajectorySet()),
+    }
+    # the scorer alone, on the candidates the fast DDIM cycle made for each scene, and the
+    # network alone, on the features that cycle made (its history slots filled as it drove)
+    recorder = diffusion("ddim")
+    spec = cfg.feature_spec()
+    features, candidates = [], []
+    for s in scenes:
+        features.append(featurize(s, recorder.proposer.history_for(s), spec))
+        candidates.append(recorder.run(s).candidates)
+    history = cycles["ddim10"].proposer.history_for  # featurize with realistic history slots
+    networks = {"network_ddim10": "ddim", "network_truncated2": "truncated"}
+    noise = torch.Generator().manual_seed(0)
+
+    def make_case(name: str) -> Callable[[int], object]:
+        if name in cycles:
+            return lambda i: cycles[name].run(scenes[i])
+        if name in networks:
+            return lambda i: model.predict(features[i], n_anchors=n_a, mode=networks[name], generator=noise)
+        if name == "scorer":
+            return lambda i: score(candidates[i], ScoringContext.from_scene(scenes[i]))
+        return lambda i: featurize(scenes[i], history(scenes[i]), spec)
+
+    names = [*cycles, *networks, "scorer", "featurize"]
+    cases = {name: make_case(name) for name in names}
+    return cases, cycles
+
+
+def run_planner_bench(n_iters: int = 300, threads: int = 1, verbose: bool = False,
+                      checkpoint=None, scenes: list | None = None) -> dict:
+    """Time every variant ``n_iters`` times, interleaved; returns the figures (flat keys).
+
+    ``checkpoint``: a path or a loaded ``DiffusionPlanner`` (default: see :func:`_bench_model`);
+    ``scenes``: the SceneStates to replay (default: :func:`recorded_scenes`)."""
+    import torch
+
+    if n_iters < 1:
+        raise ValueError(f"n_iters must be >= 1, got {n_iters}")
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    prev_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        described = f"{len(scenes)} given scenes" if scenes is not None else None
+        scenes = list(scenes) if scenes is not None else recorded_scenes()
+        described = described or f"{SCENARIO} seed {SEED}, {len(scenes)} expert steps"
+        model, source = _bench_model(checkpoint)
+        cfg = model.config
+
+        cases, cycles = _cases(model, scenes)
+        for name, fn in cases.items():
+            for i in range(WARMUP):
+                fn(i % len(scenes))
+        for cycle in cycles.values():
+            cycle.reset()
+
+        load_before = os.getloadavg()
+        t0 = time.perf_counter()
+        wall, cpu = _time_interleaved(cases, list(cycles.values()), len(scenes), n_iters)
+        seconds = time.perf_counter() - t0
+        load_after = os.getloadavg()
+    finally:
+        torch.set_num_threads(prev_threads)
+
+    out = _figures(wall, cpu, {
+        "model": source, "ddim_steps": cfg.ddim_steps, "truncated_steps": cfg.truncated_steps,
+        "n_anchors": cfg.n_anchors, "params": int(sum(p.numel() for p in model.parameters())), "iters": n_iters,
+        "threads": threads, "scenes": described, "seconds": seconds,
+        "loadavg_before": load_before[0], "loadavg_after": load_after[0],
+    })
     if verbose:
         print_report(out)
     return out
