@@ -142,6 +142,55 @@ class _EpisodeTally:
         self.bus.close()
 
 
+def _up_argv(mode: str, duration_s: float, episode_s: float, vehicle: str, endpoint: str, run_dir: Path,
+             no_viz: bool, planner: str | None, stack: str | None) -> list[str]:
+    """The ``comdrive up`` command line of a soak: enough episodes for the whole run (lockstep runs
+    far faster than real time: they must never run out), its bus on ``endpoint``, its files in
+    ``run_dir``."""
+    episodes = int(duration_s / (episode_s / 50.0)) + 2
+    argv = [sys.executable, "-m", "services.cli", "up", "--no-reference", "--mode", mode,
+            "--episodes", str(episodes), "--duration", str(episode_s), "--vehicle", vehicle,
+            "--zenoh-listen", endpoint, "--run-dir", str(run_dir / "run"),
+            "--summary", str(run_dir / "summary.json")]
+    if no_viz:
+        argv.append("--no-viz")
+    if planner:
+        argv += ["--planner", planner]
+    if stack:
+        argv += ["--stack", stack]
+    return argv
+
+
+def _wait_for_sim(proc: subprocess.Popen, up_log: Path, timeout_s: float = 180.0) -> None:
+    """Return once the stack's sim runs (it starts last, once every other service is alive);
+    RuntimeError naming ``up_log`` if the launcher exits first or ``timeout_s`` passes."""
+    deadline = time.monotonic() + timeout_s
+    while "sim" not in sample(proc.pid):
+        if proc.poll() is not None:
+            raise RuntimeError(f"comdrive up exited with {proc.returncode} before the sim started; see {up_log}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the stack did not start in {timeout_s:g} s; see {up_log}")
+        time.sleep(0.2)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """Stop the launcher as Ctrl-C does (it stops every service); kill it after 60 s."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def _recording_figures(recording: Path) -> dict:
+    """The size (MiB, None without a file) and the number of segments of the run's recording."""
+    segments = segment_files(recording)
+    return {"recording_mb": round(sum(p.stat().st_size for p in segments) / 2**20, 1) if segments else None,
+            "recording_segments": len(segments)}
+
+
 def run_soak(
     duration_min: float = 10.0,
     realtime: bool = False,
@@ -169,18 +218,7 @@ def run_soak(
     mode = "realtime" if realtime else "lockstep"
     endpoint = _free_endpoint()
     run_dir = Path(run_dir) if run_dir else Path(tempfile.mkdtemp(prefix=f"comdrive-soak-{mode}-"))
-    # lockstep runs far faster than real time: never let the episodes run out
-    episodes = int(duration_s / (episode_s / 50.0)) + 2
-    argv = [sys.executable, "-m", "services.cli", "up", "--no-reference", "--mode", mode,
-            "--episodes", str(episodes), "--duration", str(episode_s), "--vehicle", vehicle,
-            "--zenoh-listen", endpoint, "--run-dir", str(run_dir / "run"),
-            "--summary", str(run_dir / "summary.json")]
-    if no_viz:
-        argv.append("--no-viz")
-    if planner:
-        argv += ["--planner", planner]
-    if stack:
-        argv += ["--stack", stack]
+    argv = _up_argv(mode, duration_s, episode_s, vehicle, endpoint, run_dir, no_viz, planner, stack)
     run_dir.mkdir(parents=True, exist_ok=True)
     out_log = open(run_dir / "up.log", "wb")
     proc = subprocess.Popen(argv, cwd=REPO, stdout=out_log, stderr=subprocess.STDOUT)
@@ -190,15 +228,7 @@ def run_soak(
     failed: str | None = None
     bar = None
     try:
-        # the sim starts last, once every other service is alive
-        deadline = time.monotonic() + 180.0
-        while "sim" not in sample(proc.pid):
-            if proc.poll() is not None:
-                raise RuntimeError(f"comdrive up exited with {proc.returncode} before the sim started; "
-                                   f"see {run_dir / 'up.log'}")
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"the stack did not start in 180 s; see {run_dir / 'up.log'}")
-            time.sleep(0.2)
+        _wait_for_sim(proc, run_dir / "up.log")
         tally = _EpisodeTally(endpoint, vehicle, run_dir / "run" / "bus" / "monitor.json5")
         t0 = time.monotonic()
         if progress:
@@ -227,23 +257,14 @@ def run_soak(
     finally:
         if bar is not None:
             bar.close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)  # as Ctrl-C: the launcher stops every service
-            try:
-                proc.wait(60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        _stop(proc)
         time.sleep(0.2)
         done = tally.snapshot() if tally is not None else []
         if tally is not None:
             tally.close()
         out_log.close()
     report = summarise(samples, done, warmup_s=warmup_s)
-    recording = run_dir / "run" / "recording.rrd"
-    segments = segment_files(recording)
-    report["recording_mb"] = round(sum(p.stat().st_size for p in segments) / 2**20, 1) if segments else None
-    report["recording_segments"] = len(segments)
+    report.update(_recording_figures(run_dir / "run" / "recording.rrd"))
     report.update({
         "mode": mode, "minutes": duration_min, "wall_s": round(wall_s, 1), "sample_s": sample_s,
         "warmup_s": warmup_s, "episode_s": episode_s, "run_dir": str(run_dir),
