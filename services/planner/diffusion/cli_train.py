@@ -84,6 +84,42 @@ def _meta(data: Path) -> dict:
         return {}
 
 
+def _provenance(data: Path, n_total: int, tiny: bool) -> dict:
+    """What the checkpoint records of its data: the directory, its size, the collector's hashes
+    and scenarios (from ``meta.json``), and when it was trained."""
+    meta = _meta(data)
+    return dict(
+        data_dir=str(data.resolve()),
+        data_samples_total=n_total,
+        tiny=tiny,
+        collect_sha256_train=str(meta.get("splits", {}).get("train", {}).get("sha256", "")),
+        collect_sha256_val=str(meta.get("splits", {}).get("val", {}).get("sha256", "")),
+        scenarios=",".join(meta.get("scenarios", [])),
+        trained_at_unix_s=time.time(),
+    )
+
+
+def _print_result(metrics: dict, params: int, out: Path) -> None:
+    """The training's figures as a one-row table, and the checkpoint written."""
+    from services.common.table import table
+
+    row = {
+        "epochs": metrics["epochs"],
+        "samples": metrics["train_samples"],
+        "val_samples": metrics["val_samples"],
+        "final_val_loss": metrics.get("final_val_loss", float("nan")),
+        "best_val_loss": metrics.get("best_val_loss", float("nan")),
+        "seconds": metrics["seconds"],
+        "params": params,
+        "size_kib": out.stat().st_size / 1024,
+    }
+    print(table([row], [("epochs", "epochs", "d"), ("samples", "samples", "d"),
+                        ("val_samples", "val samples", "d"), ("final_val_loss", "final val loss", ".4f"),
+                        ("best_val_loss", "best val loss", ".4f"), ("seconds", "seconds", ".1f"),
+                        ("params", "params", "d"), ("size_kib", "file KiB", ".0f")]))
+    print(f"wrote {out}")
+
+
 def run(args: argparse.Namespace) -> int:
     if args.epochs is not None and args.epochs < 1:
         raise _fail(f"--epochs must be >= 1, got {args.epochs}")
@@ -146,40 +182,14 @@ def run(args: argparse.Namespace) -> int:
     training = TrainConfig(epochs=epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
                            augment=Augment.off() if args.no_augment else history_scaled(args.history_noise))
     model, metrics = train(train_arrays, config, training, val_arrays=val_arrays, progress=not args.no_progress)
-    meta = _meta(data)
     params = sum(p.numel() for p in model.parameters())
-    metrics.update(
-        params=params,
-        data_dir=str(data.resolve()),
-        data_samples_total=n_total,
-        tiny=bool(args.tiny),
-        collect_sha256_train=str(meta.get("splits", {}).get("train", {}).get("sha256", "")),
-        collect_sha256_val=str(meta.get("splits", {}).get("val", {}).get("sha256", "")),
-        scenarios=",".join(meta.get("scenarios", [])),
-        trained_at_unix_s=time.time(),
-    )
+    metrics.update(params=params, **_provenance(data, n_total, bool(args.tiny)))
     try:
         save_checkpoint(out, model, data_hash=dataset_hash(train_arrays), metrics=metrics)
     except OSError as exc:
         raise _fail(f"cannot write {out}: {exc}") from None
 
-    from services.common.table import table
-
-    row = {
-        "epochs": metrics["epochs"],
-        "samples": metrics["train_samples"],
-        "val_samples": metrics["val_samples"],
-        "final_val_loss": metrics.get("final_val_loss", float("nan")),
-        "best_val_loss": metrics.get("best_val_loss", float("nan")),
-        "seconds": metrics["seconds"],
-        "params": params,
-        "size_kib": out.stat().st_size / 1024,
-    }
-    print(table([row], [("epochs", "epochs", "d"), ("samples", "samples", "d"),
-                        ("val_samples", "val samples", "d"), ("final_val_loss", "final val loss", ".4f"),
-                        ("best_val_loss", "best val loss", ".4f"), ("seconds", "seconds", ".1f"),
-                        ("params", "params", "d"), ("size_kib", "file KiB", ".0f")]))
-    print(f"wrote {out}")
+    _print_result(metrics, params, out)
     return 0
 
 
