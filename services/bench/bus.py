@@ -5,7 +5,7 @@
    CLOCK_MONOTONIC (system-wide on Linux, so comparable across processes on one machine),
    carried in the message's ``sim_time_s``. The hop starts at ``Publisher.put``: each message
    is stamped just before it, and the time the bench takes to build the stamped copy (a
-   ``msgspec.structs.replace`` of the recorded scene, ~40 us on a cold core) is measured per
+   ``msgspec.structs.replace`` of the recorded scene, not negligible on a cold core) is measured per
    message and taken off. The receiver takes the scenes the two ways the services do:
    * **hop**: through an inline subscription (``Bus.inline``), the handler called on the
      subscription's callback thread as the scene is decoded: the real-time planner's path;

@@ -214,8 +214,8 @@ def drop_straight_points(polylines: list, max_turn_rad: float = STRAIGHT_TURN_RA
     if not len(polylines):
         return []
     counts = np.array([len(q) for q in polylines])
-    # one concatenate: a scene's lanes arrive as (M, 2) arrays, and walking their rows in Python cost
-    # ~55 us a planning cycle
+    # one concatenate: a scene's lanes arrive as (M, 2) arrays, and walking their rows in Python
+    # would run every planning cycle
     pts = np.concatenate([np.asarray(q, dtype=float).reshape(-1, 2) for q in polylines])
     lane = np.repeat(np.arange(len(counts)), counts)
     first = np.ones(len(pts), dtype=bool)

@@ -193,7 +193,8 @@ class Subscription(Generic[T]):
         try:
             payload = sample.payload
             size = len(payload)
-            # A DELETE carries no payload: its kind is only looked up then (it costs ~10 us a sample)
+            # A DELETE carries no payload: its kind is only looked up then, reading it being dear
+            # (docs/design/bus.md, "Threading inside a process")
             if not size and sample.kind != zenoh.SampleKind.PUT:
                 raise DecodeFailure("delete", "DELETE sample")
             if size > self._codec.max_bytes:  # before copying it out of zenoh
@@ -382,7 +383,7 @@ class CallbackSubscription(Queue[T]):
 class InlineSubscription(Subscription[T]):
     """Calls ``handler(msg)`` on the subscription's zenoh callback thread, as each message is
     decoded: no hand-off to a thread of ours, for a real-time path whose handler is short
-    (the planner's real-time control answer, ~1 ms a scene at 10 Hz).
+    (the planner's real-time control answer: docs/design/bus.md, "Threading inside a process").
 
     The thread is zenoh-python's Python thread for this subscription (not zenoh's network
     thread): while the handler runs, this subscription's next samples wait in zenoh's channel,

@@ -7,8 +7,8 @@ what this module does instead:
 * FiLM: ``Linear(Mish([e(k); C]))`` in each of the 10 residual blocks each step -> the time part
   of every block for every (known) step is tabulated when the sampler is built; the condition
   part of all blocks is ONE matrix product per cycle (see ``ConditionalUnet1D.film_parts``);
-* convolutions: on a 6-step horizon oneDNN's Conv1d costs ~70-90 µs a call on this CPU whatever
-  the channel count. The trunk is exported (:class:`GemmUnet`) to channels-last activation rows
+* convolutions: on a 6-step horizon oneDNN's Conv1d costs about the same whatever the channel
+  count, far more than its arithmetic (docs/design/diffusion.md, "What it costs"). The trunk is exported (:class:`GemmUnet`) to channels-last activation rows
   (B·T, C): each convolution is one row gather (im2col through precomputed indices, the padding
   taps reading a zero row kept at the end of every scratch buffer) and one ``addmm``; the
   ConvTranspose upsampler is one ``addmm`` on width-3 windows whose weights are read off the
