@@ -30,7 +30,7 @@ Frames and units
 #: v3: every agent carries its yaw rate (``AgentState.yaw_rate_radps``). A v2 peer would drop the
 #: field without a word (array_like ignores trailing fields); the tag makes it refuse the sample.
 #: v4: every scene carries the id of its episode (``SceneState.episode_id``); a consumer asks it,
-#: through :class:`EpisodeTracker`, whether a new episode began, instead of guessing from the step
+#: through :class:`~.scene.EpisodeTracker`, whether a new episode began, instead of guessing from the step
 #: or the sim time starting over.
 SCHEMA_VERSION = 4
 
