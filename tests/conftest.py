@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
+from services.common.contract.scene import AgentState, EgoState, LaneGeometry, SceneState
 
 # highway-env's pygame renderer wants an XDG runtime dir; never set SDL_VIDEODRIVER=dummy
 # (every frame would come back as one flat colour).
@@ -129,7 +129,7 @@ def make_scene(ego: EgoState | None = None, agents: Sequence[AgentState] = (),
     200 m ahead in its lane, speed band 20-30 m/s. ``fields`` override any other field."""
     ego = ego if ego is not None else EgoState(x_m=0.0, y_m=0.0, heading_rad=0.0, speed_mps=20.0)
     values: dict[str, Any] = dict(
-        scenario="highway-v0", seed=1, sim_time_s=step / 10, dt_s=0.1, ego_lane=0,
+        scenario="highway-v0", seed=1, episode_id="test", sim_time_s=step / 10, dt_s=0.1, ego_lane=0,
         target_x_m=ego.x_m + 200.0, target_y_m=ego.y_m, speed_min_mps=20.0, speed_max_mps=30.0)
     values.update(fields)
     return SceneState(step=step, ego=ego, agents=list(agents),
@@ -150,7 +150,8 @@ def straight(speed: float, accel: float = 0.0, y: float = 0.0) -> np.ndarray:
 def road_ctx(agents=(), lanes=(-4.0, 0.0, 4.0), target=(90.0, 0.0), ego_speed=0.0):
     """A scorer context: a straight road of lanes centred at the given y, the ego at the origin
     heading +x; agents (x, y, vx) keep their lanes at constant speed."""
-    from services.planner import scorer as S
+    from services.planner import context
+    from services.planner import scorer
 
     xs = np.linspace(-50, 200, 60)
     lane_lines = [np.stack([xs, np.full_like(xs, y)], -1) for y in lanes]
@@ -160,7 +161,7 @@ def road_ctx(agents=(), lanes=(-4.0, 0.0, 4.0), target=(90.0, 0.0), ego_speed=0.
         head.append(0.0)
         length.append(5.0)
         width.append(2.0)
-    return S.ScoringContext(
+    return context.ScoringContext(
         target=np.array(target),
         reference=lane_lines[list(lanes).index(0.0)] if 0.0 in lanes else lane_lines[0],
         lanes=lane_lines,

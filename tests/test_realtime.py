@@ -11,11 +11,12 @@ import msgspec
 import numpy as np
 import pytest
 
-from services.common.messages import EgoState
+from services.common.contract.scene import EgoState
 from services.planner import fts
 from services.planner import realtime as rt
 from services.planner.core import FixedTrajectorySet, PlanningCycle
 from services.planner.diffusion.demo import demo_scene
+from services.common.keyexprs import PLANNER_CONTROL, PLANNER_PLAN, SIM_EPISODE, SIM_SCENE
 from tests.conftest import LOCKSTEP_DEADLINE_S, free_endpoint, make_scene, straight_lanes, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
@@ -75,7 +76,7 @@ def test_no_plan_yet_eases_off_and_a_stale_plan_brakes_both_flagged():
     assert fresh.control.plan_age_s == pytest.approx(0.3) and not fresh.control.stale_plan
     stale = rt.realtime_control(_later(scene, 0.8, 20.0), held, max_age_s=0.5)
     assert stale.stale and not stale.missing and stale.control.stale_plan
-    other_episode = msgspec.structs.replace(_later(scene, 0.1, 2.5), seed=scene.seed + 1)
+    other_episode = msgspec.structs.replace(_later(scene, 0.1, 2.5), episode_id="another")
     assert rt.realtime_control(other_episode, held).missing  # a plan of another episode is none
 
 
@@ -195,8 +196,8 @@ def test_realtime_planner_brakes_on_every_stale_plan_while_degraded(tmp_path):
     after the first plan brakes at the stale profile's deceleration, flagged, the sim counts each
     one, and the ego slows down accordingly."""
     from services.common import bus as busmod
-    from services.common.messages import Control, SceneState
-    from services.common.wire import EpisodeSummary, PlanMessage
+    from services.common.contract.scene import Control, EpisodeSummary, SceneState
+    from services.common.contract.plan import PlanMessage
     from tests.procs import spawn, stop
 
     endpoint = free_endpoint()
@@ -205,10 +206,10 @@ def test_realtime_planner_brakes_on_every_stale_plan_while_degraded(tmp_path):
     controls: dict[int, Control] = {}
     plans: list[PlanMessage] = []
     episodes: list[EpisodeSummary] = []
-    bus.subscribe(bus.topic_key("sim/scene"), SceneState, lambda sc: scenes.setdefault(sc.step, sc), maxsize=4096)
-    bus.subscribe(bus.topic_key("planner/control"), Control, lambda c: controls.setdefault(c.step, c), maxsize=4096)
-    bus.subscribe(bus.topic_key("planner/plan"), PlanMessage, plans.append, maxsize=4096)
-    bus.subscribe(bus.topic_key("sim/episode"), EpisodeSummary, episodes.append)
+    bus.subscribe(SIM_SCENE, lambda sc: scenes.setdefault(sc.step, sc), maxsize=4096)
+    bus.subscribe(PLANNER_CONTROL, lambda c: controls.setdefault(c.step, c), maxsize=4096)
+    bus.subscribe(PLANNER_PLAN, plans.append, maxsize=4096)
+    bus.subscribe(SIM_EPISODE, episodes.append)
     planner = spawn("planner", endpoint, "--planner", "diffusion", "--mode", "realtime", "--cycle-budget-ms", "0.5",
                     "--max-plan-age-s", "0.05", log_path=tmp_path / "planner.log")
     sim = None
@@ -242,8 +243,7 @@ def test_lockstep_stack_with_diffusion_still_reproduces_the_in_process_run(tmp_p
     """The real-time machinery must leave lockstep alone: the planner service with the diffusion
     planner (lockstep, the default) drives the same trajectory as the in-process runner."""
     from services.common import bus as busmod
-    from services.common.messages import SceneState
-    from services.common.wire import EpisodeSummary
+    from services.common.contract.scene import EpisodeSummary, SceneState
     from services.eval.closed_loop import run_episode
     from services.sim.scenarios import get_scenario
     from tests.procs import spawn, stop
@@ -253,8 +253,8 @@ def test_lockstep_stack_with_diffusion_still_reproduces_the_in_process_run(tmp_p
     bus = busmod.open_session(listen=endpoint, connect=[])
     scenes: dict[int, SceneState] = {}
     episodes: list[EpisodeSummary] = []
-    bus.subscribe(bus.topic_key("sim/scene"), SceneState, lambda sc: scenes.setdefault(sc.step, sc), maxsize=4096)
-    bus.subscribe(bus.topic_key("sim/episode"), EpisodeSummary, episodes.append)
+    bus.subscribe(SIM_SCENE, lambda sc: scenes.setdefault(sc.step, sc), maxsize=4096)
+    bus.subscribe(SIM_EPISODE, episodes.append)
 
     planner = spawn("planner", endpoint, "--planner", "diffusion", log_path=tmp_path / "planner.log")
     sim = None

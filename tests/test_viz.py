@@ -27,9 +27,12 @@ from rerun_bindings import check_for_rrd_footer
 
 from services.common import bus as busmod
 from services.common.bus import open_session
-from services.common.messages import AgentState, EgoState, LaneGeometry, SceneState
+from services.common.keyexprs import Topic
+from services.common.contract.scene import AgentState, EgoState, EpisodeSummary, LaneGeometry, SceneState
 from services.common.weights import Adjustment, base_weights
-from services.common.wire import CameraFrame, EpisodeSummary, PlanMessage, StyleDecision
+from services.common.contract.camera import CameraFrame
+from services.common.contract.plan import PlanMessage
+from services.common.contract.style import StyleDecision
 from services.viz import blueprint as bp
 from services.viz import formatters as fmt
 from services.viz import recording as rec
@@ -47,7 +50,7 @@ COST_TERMS = ("c_coll", "c_dis", "c_dev", "c_speed", "c_lat", "c_lon", "c_cent",
 def make_scene(step: int, n_agents: int = 2) -> SceneState:
     x = 10.0 + 2.5 * step
     return SceneState(
-        scenario="highway-v0", seed=1001, step=step, sim_time_s=step * 0.1, dt_s=0.1,
+        scenario="highway-v0", seed=1001, episode_id="test", step=step, sim_time_s=step * 0.1, dt_s=0.1,
         ego=EgoState(x_m=x, y_m=4.0, heading_rad=0.1, speed_mps=25.0),
         agents=[
             AgentState(id=i + 1, x_m=x + 20.0 * (i + 1), y_m=4.0 * (i % 2), heading_rad=0.0,
@@ -358,7 +361,7 @@ def test_service_records_the_bus(tmp_path: Path, children: list[Child], stop_by:
         assert not missing, child.log
         assert child.wait_line("recording to", 1.0), child.log
         pubs = {
-            name: bus.publisher(bus.topic_key(name), msg_type)
+            name: bus.publisher(bus.topic_key(name), msg_type=msg_type)
             for name, msg_type in [("sim/scene", SceneState), ("planner/plan", PlanMessage),
                                    ("sim/camera", CameraFrame), ("style/decision", StyleDecision),
                                    ("sim/episode", EpisodeSummary)]
@@ -413,8 +416,8 @@ class _FakeBus:
     def topic_key(self, name: str) -> str:
         return name
 
-    def queue(self, key: str, _msg_type: type, maxsize: int = 64) -> _FakeQueue:
-        return self.queues.setdefault(key, _FakeQueue())
+    def queue(self, topic: Topic, maxsize: int = 64) -> _FakeQueue:
+        return self.queues.setdefault(topic.name, _FakeQueue())
 
     def dropped(self) -> dict[str, dict[str, int]]:
         return {}

@@ -12,7 +12,7 @@ from __future__ import annotations
 import sys
 import time
 
-from services.eval import style_authority as SA
+from services.eval import style_authority
 from services.common.executors import ExecutorError
 from services.eval.closed_loop import PLANNERS, cycle_builder, episode_executor, evaluate
 from services.sim.scenarios import SCENARIOS
@@ -35,7 +35,7 @@ def run_style_authority(planners: list[str], scenarios: list[str], regimes: list
     if seeds < 1 or workers < 1:
         raise SystemExit("comdrive bench style-authority: --seeds and --workers must be >= 1")
     try:
-        hooks = {regime: SA.hook_factory(regime) for regime in regimes}
+        hooks = {regime: style_authority.hook_factory(regime) for regime in regimes}
     except ValueError as err:
         raise SystemExit(f"comdrive bench style-authority: {err}") from None
     seed_list = list(range(seed_start, seed_start + seeds))
@@ -54,7 +54,7 @@ def run_style_authority(planners: list[str], scenarios: list[str], regimes: list
                                       cycle_factory=cycle, pool=pool)
                     report["regime"] = regime
                     reports.append(report)
-                    rows.append(SA.row(planner, scenario, regime, report))
+                    rows.append(style_authority.row(planner, scenario, regime, report))
                     print(f"[{time.monotonic() - t0:6.0f} s] {planner} {scenario} {regime}: "
                           f"speed {rows[-1]['mean_speed_mps']:.2f} m/s, "
                           f"headway {rows[-1]['time_headway_s_mean']:.2f} s, comfort "
@@ -63,15 +63,15 @@ def run_style_authority(planners: list[str], scenarios: list[str], regimes: list
     finally:
         if pool is not None:
             pool.shutdown()
-    return {"seeds": seed_list, "rows": rows, "paired": SA.against_base(reports), "ratios": SA.ratios(rows),
-            "reports": reports}
+    return {"seeds": seed_list, "rows": rows, "paired": style_authority.against_base(reports),
+            "ratios": style_authority.ratios(rows), "reports": reports}
 
 
 def print_report(result: dict) -> None:
-    print(SA.format_table(result["rows"]))
+    print(style_authority.format_table(result["rows"]))
     if result.get("paired"):
         print("\nEach regime − base on the same seeds, 95 % bootstrap intervals:")
-        print(SA.format_paired(result["paired"]))
+        print(style_authority.format_paired(result["paired"]))
     for r in result["ratios"]:
         line = (f"{r['planner']} {r['scenario']}: aggressive/conservative speed "
                 f"{r['speed_ratio_aggressive_over_conservative']:.3f}x, conservative headway "

@@ -5,7 +5,7 @@
    CLOCK_MONOTONIC (system-wide on Linux, so comparable across processes on one machine),
    carried in the message's ``sim_time_s``. The hop starts at ``Publisher.put``: each message
    is stamped just before it, and the time the bench takes to build the stamped copy (a
-   ``msgspec.structs.replace`` of the recorded scene, ~40 us on a cold core) is measured per
+   ``msgspec.structs.replace`` of the recorded scene, not negligible on a cold core) is measured per
    message and taken off. The receiver takes the scenes the two ways the services do:
    * **hop**: through an inline subscription (``Bus.inline``), the handler called on the
      subscription's callback thread as the scene is decoded: the real-time planner's path;
@@ -40,6 +40,7 @@ from pathlib import Path
 
 import msgspec
 import numpy as np
+from services.common.keyexprs import SIM_SCENE
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -90,7 +91,7 @@ def _receiver(bus_endpoint: str, raw_endpoint: str, count: int, out: str, vehicl
     import zenoh
 
     from services.common import bus as busmod
-    from services.common.messages import SceneState
+    from services.common.contract.scene import SceneState
 
     raw_latencies: list[float] = []
     inline: list[tuple[float, int]] = []  # (latency ms, step), as for the queued path
@@ -115,8 +116,8 @@ def _receiver(bus_endpoint: str, raw_endpoint: str, count: int, out: str, vehicl
     bus = busmod.open_session(config_path, connect=[bus_endpoint], vehicle=vehicle)
     try:
         raw_sub = raw.declare_subscriber(RAW_KEY, on_raw)
-        bus.inline(bus.topic_key("sim/scene"), SceneState, on_scene)
-        queue = bus.queue(bus.key(*QUEUED_TOPIC), SceneState, maxsize=count + 100)
+        bus.inline(SIM_SCENE, on_scene)
+        queue = bus.queue(bus.key(*QUEUED_TOPIC), maxsize=count + 100, msg_type=SceneState)
         bus.declare_alive("planner")
         deadline = time.monotonic() + 120
         while len(queued) < count and time.monotonic() < deadline:
@@ -174,8 +175,8 @@ def _round(scenes: list, raw_payload: bytes, n: int, rate_hz: float, tmp: Path,
         if bus.wait_alive(["planner"], READY_TIMEOUT_S):
             raise RuntimeError("bench receiver did not come up")
         msg_type = type(scenes[0])
-        pubs = {"inline": bus.publisher(bus.topic_key("sim/scene"), msg_type, block=True),
-                "queued": bus.publisher(bus.key(*QUEUED_TOPIC), msg_type, block=True)}
+        pubs = {"inline": bus.publisher(SIM_SCENE, block=True),
+                "queued": bus.publisher(bus.key(*QUEUED_TOPIC), block=True, msg_type=msg_type)}
         raw_pub = raw.declare_publisher(RAW_KEY, congestion_control=zenoh.CongestionControl.BLOCK)
         deadline = time.monotonic() + READY_TIMEOUT_S
         while not (all(p.matched for p in pubs.values()) and raw_pub.matching_status.matching):

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from services.viz.segments import segment_files
+from services.common.keyexprs import SIM_EPISODE
 
 log = logging.getLogger(__name__)
 
@@ -116,7 +117,6 @@ class _EpisodeTally:
         """``monitor_config``: the run's read-only identity (``<run dir>/bus/monitor.json5``, written
         by `comdrive up` on an authenticated bus); without it, a plain session on ``endpoint``."""
         from services.common import bus as busmod
-        from services.common.wire import EpisodeSummary
 
         self._lock = threading.Lock()
         self.episodes: list[dict] = []
@@ -124,7 +124,7 @@ class _EpisodeTally:
             self.bus = busmod.open_session(str(monitor_config), vehicle=vehicle)
         else:
             self.bus = busmod.open_session(connect=[endpoint], vehicle=vehicle)
-        self.bus.subscribe(self.bus.topic_key("sim/episode"), EpisodeSummary, self._on_episode)
+        self.bus.subscribe(SIM_EPISODE, self._on_episode)
 
     def _on_episode(self, summary) -> None:
         with self._lock:
@@ -140,76 +140,12 @@ class _EpisodeTally:
         self.bus.close()
 
 
-def run_soak(
-    duration_min: float = 10.0,
-    realtime: bool = False,
-    *,
-    sample_s: float = 10.0,
-    warmup_s: float | None = None,
-    episode_s: float = EPISODE_S,
-    no_viz: bool = False,
-    stack: str | None = None,
-    run_dir: str | Path | None = None,
-    vehicle: str = "soak",
-    progress: bool = True,
-    planner: str | None = None,
-) -> dict:
-    """Run the stack for ``duration_min`` minutes of wall time and sample it; see the module doc.
-
-    ``warmup_s`` (default :data:`WARMUP_S`, at least ``sample_s``): the "start" figures are
-    the first sample taken at least this long after the sim started. Returns the report as a
-    dict (with every sample).
-    """
-    if duration_min <= 0 or sample_s <= 0:
-        raise ValueError("duration_min and sample_s must be positive")
-    warmup_s = max(WARMUP_S, sample_s) if warmup_s is None else warmup_s
-    duration_s = duration_min * 60.0
-    mode = "realtime" if realtime else "lockstep"
-    endpoint = _free_endpoint()
-    run_dir = Path(run_dir) if run_dir else Path(tempfile.mkdtemp(prefix=f"comdrive-soak-{mode}-"))
-    # lockstep runs far faster than real time: never let the episodes run out
-    episodes = int(duration_s / (episode_s / 50.0)) + 2
-    argv = _up_argv(mode, episodes, episode_s, vehicle, endpoint, run_dir, no_viz, planner, stack)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    out_log = open(run_dir / "up.log", "wb")
-    proc = subprocess.Popen(argv, cwd=REPO, stdout=out_log, stderr=subprocess.STDOUT)
-    log.info("soak (%s, %.1f min): %s", mode, duration_min, " ".join(argv[3:]))
-    tally: _EpisodeTally | None = None
-    samples: list[dict] = []
-    bar = None
-    try:
-        _wait_for_the_sim(proc, run_dir)
-        tally = _EpisodeTally(endpoint, vehicle, run_dir / "run" / "bus" / "monitor.json5")
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=round(duration_s), desc=f"soak {mode}", unit="s", file=sys.stderr)
-        failed, wall_s = _sample_until(proc, duration_s, sample_s, samples, tally, bar)
-    finally:
-        if bar is not None:
-            bar.close()
-        _interrupt(proc)
-        time.sleep(0.2)
-        done = tally.snapshot() if tally is not None else []
-        if tally is not None:
-            tally.close()
-        out_log.close()
-    report = summarise(samples, done, warmup_s=warmup_s)
-    recording = run_dir / "run" / "recording.rrd"
-    segments = segment_files(recording)
-    report["recording_mb"] = round(sum(p.stat().st_size for p in segments) / 2**20, 1) if segments else None
-    report["recording_segments"] = len(segments)
-    report.update({
-        "mode": mode, "minutes": duration_min, "wall_s": round(wall_s, 1), "sample_s": sample_s,
-        "warmup_s": warmup_s, "episode_s": episode_s, "run_dir": str(run_dir),
-        "launcher_exit": proc.returncode, "failed": failed, "samples": samples,
-    })
-    return report
-
-
-def _up_argv(mode: str, episodes: int, episode_s: float, vehicle: str, endpoint: str, run_dir: Path,
+def _up_argv(mode: str, duration_s: float, episode_s: float, vehicle: str, endpoint: str, run_dir: Path,
              no_viz: bool, planner: str | None, stack: str | None) -> list[str]:
-    """The `comdrive up` command line of a soak run."""
+    """The ``comdrive up`` command line of a soak: enough episodes for the whole run (lockstep runs
+    far faster than real time: they must never run out), its bus on ``endpoint``, its files in
+    ``run_dir``."""
+    episodes = int(duration_s / (episode_s / 50.0)) + 2
     argv = [sys.executable, "-m", "services.cli", "up", "--no-reference", "--mode", mode,
             "--episodes", str(episodes), "--duration", str(episode_s), "--vehicle", vehicle,
             "--zenoh-listen", endpoint, "--run-dir", str(run_dir / "run"),
@@ -223,16 +159,15 @@ def _up_argv(mode: str, episodes: int, episode_s: float, vehicle: str, endpoint:
     return argv
 
 
-def _wait_for_the_sim(proc: subprocess.Popen, run_dir: Path, timeout_s: float = 180.0) -> None:
-    """Until the sim runs (it starts last, once every other service is alive); RuntimeError
-    where the launcher exits first or the stack takes longer than ``timeout_s``."""
+def _wait_for_sim(proc: subprocess.Popen, up_log: Path, timeout_s: float = 180.0) -> None:
+    """Return once the stack's sim runs (it starts last, once every other service is alive);
+    RuntimeError naming ``up_log`` if the launcher exits first or ``timeout_s`` passes."""
     deadline = time.monotonic() + timeout_s
     while "sim" not in sample(proc.pid):
         if proc.poll() is not None:
-            raise RuntimeError(f"comdrive up exited with {proc.returncode} before the sim started; "
-                               f"see {run_dir / 'up.log'}")
+            raise RuntimeError(f"comdrive up exited with {proc.returncode} before the sim started; see {up_log}")
         if time.monotonic() > deadline:
-            raise RuntimeError(f"the stack did not start in {timeout_s:.0f} s; see {run_dir / 'up.log'}")
+            raise RuntimeError(f"the stack did not start in {timeout_s:g} s; see {up_log}")
         time.sleep(0.2)
 
 
@@ -263,7 +198,7 @@ def _sample_until(proc: subprocess.Popen, duration_s: float, sample_s: float, sa
     return failed, time.monotonic() - t0
 
 
-def _interrupt(proc: subprocess.Popen) -> None:
+def _stop(proc: subprocess.Popen) -> None:
     """Stop the launcher as Ctrl-C does (it stops every service); kill it after 60 s."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
@@ -272,6 +207,75 @@ def _interrupt(proc: subprocess.Popen) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+def _recording_figures(recording: Path) -> dict:
+    """The size (MiB, None without a file) and the number of segments of the run's recording."""
+    segments = segment_files(recording)
+    return {"recording_mb": round(sum(p.stat().st_size for p in segments) / 2**20, 1) if segments else None,
+            "recording_segments": len(segments)}
+
+
+def run_soak(
+    duration_min: float = 10.0,
+    realtime: bool = False,
+    *,
+    sample_s: float = 10.0,
+    warmup_s: float | None = None,
+    episode_s: float = EPISODE_S,
+    no_viz: bool = False,
+    stack: str | None = None,
+    run_dir: str | Path | None = None,
+    vehicle: str = "soak",
+    progress: bool = True,
+    planner: str | None = None,
+) -> dict:
+    """Run the stack for ``duration_min`` minutes of wall time and sample it; see the module doc.
+
+    ``warmup_s`` (default :data:`WARMUP_S`, at least ``sample_s``): the "start" figures are
+    the first sample taken at least this long after the sim started. Returns the report as a
+    dict (with every sample).
+    """
+    if duration_min <= 0 or sample_s <= 0:
+        raise ValueError("duration_min and sample_s must be positive")
+    warmup_s = max(WARMUP_S, sample_s) if warmup_s is None else warmup_s
+    duration_s = duration_min * 60.0
+    mode = "realtime" if realtime else "lockstep"
+    endpoint = _free_endpoint()
+    run_dir = Path(run_dir) if run_dir else Path(tempfile.mkdtemp(prefix=f"comdrive-soak-{mode}-"))
+    argv = _up_argv(mode, duration_s, episode_s, vehicle, endpoint, run_dir, no_viz, planner, stack)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    out_log = open(run_dir / "up.log", "wb")
+    proc = subprocess.Popen(argv, cwd=REPO, stdout=out_log, stderr=subprocess.STDOUT)
+    log.info("soak (%s, %.1f min): %s", mode, duration_min, " ".join(argv[3:]))
+    tally: _EpisodeTally | None = None
+    samples: list[dict] = []
+    bar = None
+    try:
+        _wait_for_sim(proc, run_dir / "up.log")
+        tally = _EpisodeTally(endpoint, vehicle, run_dir / "run" / "bus" / "monitor.json5")
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=round(duration_s), desc=f"soak {mode}", unit="s", file=sys.stderr)
+        failed, wall_s = _sample_until(proc, duration_s, sample_s, samples, tally, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+        _stop(proc)
+        time.sleep(0.2)
+        done = tally.snapshot() if tally is not None else []
+        if tally is not None:
+            tally.close()
+        out_log.close()
+    report = summarise(samples, done, warmup_s=warmup_s)
+    report.update(_recording_figures(run_dir / "run" / "recording.rrd"))
+    report.update({
+        "mode": mode, "minutes": duration_min, "wall_s": round(wall_s, 1), "sample_s": sample_s,
+        "warmup_s": warmup_s, "episode_s": episode_s, "run_dir": str(run_dir),
+        "launcher_exit": proc.returncode, "failed": failed, "samples": samples,
+    })
+    return report
 
 
 def summarise(samples: list[dict], episodes: list[dict], warmup_s: float) -> dict:

@@ -52,12 +52,13 @@ from pathlib import Path
 import numpy as np
 
 from services.common import geometry as geo
-from services.eval import metrics as M
+from services.eval import metrics
 from services.eval.collect import SCENARIO_NAMES, ExpertSample, expert_samples
 from services.planner.diffusion.features import HISTORY_OFFSETS_STEPS
 from services.planner.core import executed_plan, make_proposer
 from services.planner.collision import ego_boxes
-from services.planner.scorer import ScoringContext, score
+from services.planner.context import ScoringContext
+from services.planner.scorer import score
 
 log = logging.getLogger(__name__)
 
@@ -114,7 +115,7 @@ def collisions_at_horizons(
 
 def plan_comfort_metric(plan: np.ndarray, target: np.ndarray, dt_s: float = 0.5) -> float:
     """The paper's comfort metric of a plan's kinematics against the expert target's."""
-    return M.comfort_metric(M.kinematics_from_waypoints(plan, dt_s), M.kinematics_from_waypoints(target, dt_s))
+    return metrics.comfort_metric(metrics.kinematics_from_waypoints(plan, dt_s), metrics.kinematics_from_waypoints(target, dt_s))
 
 
 def sample_metrics(plan: np.ndarray, sample: ExpertSample) -> dict:
@@ -204,6 +205,54 @@ def _stored_targets(data: Path) -> dict[tuple[int, int, int], np.ndarray] | None
 
 
 # ----------------------------------------------------------------------------- runner
+def _check(planner: str, stride: int, warmup_steps: int, mode: str, n_anchors: int) -> None:
+    """:class:`OpenLoopError` for an option out of range, naming the flag."""
+    if planner not in PLANNERS:
+        raise OpenLoopError(f"open loop: unknown planner {planner!r}; valid: {', '.join(PLANNERS)}")
+    if stride < 1:
+        raise OpenLoopError(f"--stride must be >= 1, got {stride}")
+    if warmup_steps < 0:
+        raise OpenLoopError(f"--warmup-steps must be >= 0, got {warmup_steps}")
+    if planner != "fts" and (mode not in ("ddim", "truncated") or n_anchors < 1):
+        raise OpenLoopError(f"--sampler must be ddim or truncated and --n-anchors >= 1, "
+                            f"got {mode!r}, {n_anchors}")
+
+
+def _proposer(planner: str, checkpoint: str | Path | None, n_anchors: int, mode: str,
+              noise_scale: float | None, noise_per: str | None, escapes: bool):
+    """The proposer ``planner`` runs open loop (the diffusion ones with these sampling options)."""
+    if noise_scale is not None and not 0.0 < noise_scale <= 2.0:
+        raise OpenLoopError(f"--noise-scale must be in (0, 2], got {noise_scale}")
+    if planner == "fts":
+        return make_proposer(planner)
+    from services.planner.diffusion_proposer import SamplingOptions
+
+    options = SamplingOptions().replace(n_anchors=n_anchors, mode=mode, noise_scale=noise_scale,
+                                        noise_per=noise_per or OPEN_LOOP_NOISE_PER, escape_candidates=escapes)
+    return make_proposer(planner, options, checkpoint=checkpoint)
+
+
+def _plan(proposer, planner: str, sample: ExpertSample) -> np.ndarray:
+    """The plan (6, 2) DATS executes for ``sample``: FTS proposes from the scene, a learned
+    proposer from the sample's features (the expert's history)."""
+    ctx = ScoringContext.from_scene(sample.scene)
+    if planner == "fts":
+        candidates = proposer.propose(sample.scene, ctx)
+    else:
+        candidates = proposer.propose_from_features(sample.features, sample.scene, ctx)
+    result = score(candidates, ctx, fallback_count=proposer.fallback_count, escape_count=proposer.escape_count)
+    return executed_plan(sample.scene, candidates, result.selected, planner == "diffusion-avg")[0]
+
+
+def _model_variant(proposer, n_anchors: int, mode: str) -> dict:
+    """What the report says of a learned proposer: checkpoint, sampler and model switches."""
+    info = getattr(proposer.model, "checkpoint_info", {})
+    return dict(checkpoint=str(proposer.checkpoint_path), n_anchors=n_anchors, sampler=mode,
+                noise_scale=proposer.noise_scale, noise_per=proposer.noise_per,
+                escapes=proposer.escape_count > 0, checkpoint_data_hash=info.get("data_hash", ""),
+                config={k: v for k, v in proposer.model.config.to_dict().items() if k.startswith("use_")})
+
+
 def run_open_loop(
     planner: str,
     data_dir: str | Path,
@@ -232,7 +281,6 @@ def run_open_loop(
     scenarios, seeds = read_test_split(data)
     proposer = _proposer(planner, checkpoint, n_anchors, mode, noise_scale, noise_per, escapes)
     stored = _stored_targets(data)
-    average = planner == "diffusion-avg"
 
     totals, cold, per_scenario = _Totals(), _Totals(), {s: _Totals() for s in scenarios}
     checked = mismatched = 0
@@ -250,14 +298,7 @@ def run_open_loop(
                 checked += 1
                 if ref is None or float(np.abs(ref - sample.target).max()) > REGEN_TOLERANCE_M:
                     mismatched += 1
-            ctx = ScoringContext.from_scene(sample.scene)
-            if planner == "fts":
-                candidates = proposer.propose(sample.scene, ctx)
-            else:
-                candidates = proposer.propose_from_features(sample.features, sample.scene, ctx)
-            result = score(candidates, ctx, fallback_count=proposer.fallback_count, escape_count=proposer.escape_count)
-            plan = executed_plan(sample.scene, candidates, result.selected, average)[0]
-            m = sample_metrics(plan, sample)
+            m = sample_metrics(_plan(proposer, planner, sample), sample)
             expert = sample_metrics(sample.target, sample)["collision"]
             if sample.step < warmup_steps:
                 cold.add(m, expert)
@@ -273,7 +314,7 @@ def run_open_loop(
     variant: dict = {"stride": stride, "warmup_steps": warmup_steps, "data_dir": str(data), "scenarios": scenarios,
                      "test_seeds": [seeds[0], seeds[-1]], "episodes": len(jobs)}
     if planner != "fts":
-        variant.update(_diffusion_variant(proposer, n_anchors, mode))
+        variant.update(_model_variant(proposer, n_anchors, mode))
     return {
         "mode": "open_loop",
         "planner": planner,
@@ -284,43 +325,6 @@ def run_open_loop(
         "regenerated_check": {"checked": checked, "mismatched": mismatched},
         "seconds": time.perf_counter() - t0,
     }
-
-
-def _check(planner: str, stride: int, warmup_steps: int, mode: str, n_anchors: int) -> None:
-    """:class:`OpenLoopError` for an option out of range, naming the flag."""
-    if planner not in PLANNERS:
-        raise OpenLoopError(f"open loop: unknown planner {planner!r}; valid: {', '.join(PLANNERS)}")
-    if stride < 1:
-        raise OpenLoopError(f"--stride must be >= 1, got {stride}")
-    if warmup_steps < 0:
-        raise OpenLoopError(f"--warmup-steps must be >= 0, got {warmup_steps}")
-    if planner != "fts" and (mode not in ("ddim", "truncated") or n_anchors < 1):
-        raise OpenLoopError(f"--sampler must be ddim or truncated and --n-anchors >= 1, "
-                            f"got {mode!r}, {n_anchors}")
-
-
-def _proposer(planner: str, checkpoint, n_anchors: int, mode: str, noise_scale: float | None,
-              noise_per: str | None, escapes: bool):
-    """The proposer of ``planner``; the diffusion planners draw their start noise per sample
-    unless ``noise_per`` says otherwise (module doc)."""
-    if noise_scale is not None and not 0.0 < noise_scale <= 2.0:
-        raise OpenLoopError(f"--noise-scale must be in (0, 2], got {noise_scale}")
-    if planner == "fts":
-        return make_proposer(planner)
-    from services.planner.diffusion_proposer import SamplingOptions
-
-    options = SamplingOptions().replace(n_anchors=n_anchors, mode=mode, noise_scale=noise_scale,
-                                        noise_per=noise_per or OPEN_LOOP_NOISE_PER, escape_candidates=escapes)
-    return make_proposer(planner, options, checkpoint=checkpoint)
-
-
-def _diffusion_variant(proposer, n_anchors: int, mode: str) -> dict:
-    """What a report records of a diffusion proposer: its checkpoint and how it sampled."""
-    info = getattr(proposer.model, "checkpoint_info", {})
-    return dict(checkpoint=str(proposer.checkpoint_path), n_anchors=n_anchors, sampler=mode,
-                noise_scale=proposer.noise_scale, noise_per=proposer.noise_per,
-                escapes=proposer.escape_count > 0, checkpoint_data_hash=info.get("data_hash", ""),
-                config={k: v for k, v in proposer.model.config.to_dict().items() if k.startswith("use_")})
 
 
 # ----------------------------------------------------------------------------- output

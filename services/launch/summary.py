@@ -10,9 +10,11 @@ from pathlib import Path
 
 import numpy as np
 
-from services.common.wire import EpisodeSummary, PlanMessage, StyleDecision, StyleStatus
-from services.common.messages import SceneState
+from services.common.contract.plan import PlanMessage
+from services.common.contract.scene import EpisodeSummary, SceneState
+from services.common.contract.style import StyleDecision, StyleStatus
 from services.launch import secure_run
+from services.planner.candidates import selected_kind
 from services.viz.segments import segment_files
 
 
@@ -56,8 +58,8 @@ def episode_report(
     record.plans = [np.asarray(p.candidates[p.selected], dtype=float) for p in plans]
     record.latencies_ms = [p.cycle_latency_ms for p in plans]
     record.styles = [p.style or None for p in plans]
-    record.fallbacks = sum(p.fallback for p in plans)
-    record.escapes = sum(p.escape for p in plans)
+    record.fallbacks = sum(selected_kind(p) == "fallback" for p in plans)
+    record.escapes = sum(selected_kind(p) == "escape" for p in plans)
     ref = None
     if reference:  # the expert on the same seed, for as long as this episode ran
         from services.sim.scenarios import get_scenario

@@ -31,12 +31,13 @@ import time
 
 from services.common import bus as busmod
 from services.common import cpu
-from services.common.messages import Control, SceneState
-from services.common.wire import PlanMessage, WeightsInForce, WeightUpdate
-from services.planner import realtime as rt
+from services.common.contract.scene import Control, EpisodeTracker, SceneState
+from services.common.contract.plan import PlanMessage, WeightsInForce
+from services.planner import realtime
 from services.planner.core import CycleResult, PlanningCycle, make_proposer
 from services.planner.sampling_args import add_diffusion_arguments, sampling_options
 from services.planner.style_gate import DEFAULT_TTL_S, StyleGate
+from services.common.keyexprs import PLANNER_CONTROL, PLANNER_PLAN, PLANNER_WEIGHTS, SIM_SCENE, STYLE_WEIGHTS
 
 log = logging.getLogger(__name__)
 
@@ -45,8 +46,8 @@ PLANNERS = ("fts", "diffusion", "diffusion-avg")
 
 class PlannerService:
     def __init__(self, bus: busmod.Bus, cycle: PlanningCycle, planner_name: str, ttl_s: float,
-                 mode: str = "lockstep", max_plan_age_s: float = rt.DEFAULT_MAX_PLAN_AGE_S,
-                 degrader: rt.Degrader | None = None, worker_nice: int = 0) -> None:
+                 mode: str = "lockstep", max_plan_age_s: float = realtime.DEFAULT_MAX_PLAN_AGE_S,
+                 degrader: realtime.Degrader | None = None, worker_nice: int = 0) -> None:
         self.bus = bus
         self.cycle = cycle
         self.planner_name = planner_name
@@ -54,20 +55,21 @@ class PlannerService:
         self.max_plan_age_s = max_plan_age_s
         self.degrader = degrader
         self.worker_nice = worker_nice
-        self._held: rt.HeldPlan | None = None  # newest finished plan (real time)
+        self._held: realtime.HeldPlan | None = None  # newest finished plan (real time)
         self._held_lock = threading.Lock()
         self._work = threading.Condition(threading.Lock())
         self._newest: SceneState | None = None  # newest scene not yet planned (real time)
         self.stale_controls = 0
         self.gate = StyleGate(ttl_s)
         self._gate_lock = threading.Lock()
-        self.updates = bus.queue(bus.topic_key("style/weights"), WeightUpdate, maxsize=16)
-        self.control_pub = bus.publisher(bus.topic_key("planner/control"), Control)
-        self.plan_pub = bus.publisher(bus.topic_key("planner/plan"), PlanMessage)
-        self.weights_q = bus.queryable(bus.topic_key("planner/weights"), self._weights_in_force)
+        self.updates = bus.queue(STYLE_WEIGHTS, maxsize=16)
+        self.control_pub = bus.publisher(PLANNER_CONTROL)
+        self.plan_pub = bus.publisher(PLANNER_PLAN)
+        self.weights_q = bus.queryable(PLANNER_WEIGHTS, self._weights_in_force)
         self.stop = threading.Event()
-        self._now_s = 0.0
-        self._last: tuple[int, float, Control] | None = None  # (step, sim time, control)
+        self._now_s = 0.0  # sim time of the newest scene; written and read under the gate lock
+        self._last: tuple[str, int, float, Control] | None = None  # (episode, step, sim time, control)
+        self.episodes = EpisodeTracker()  # of the scenes answered
         self.cycles = 0
         # Lockstep: run() reads the newest scene. Real time: each scene is answered on its
         # subscription's callback thread as it is decoded, with no hand-off to the main thread
@@ -75,9 +77,9 @@ class PlannerService:
         self.scenes: busmod.Latest[SceneState] | None = None
         self.scene_handler: busmod.InlineSubscription[SceneState] | None = None
         if mode == "realtime":
-            self.scene_handler = bus.inline(bus.topic_key("sim/scene"), SceneState, self.handle)
+            self.scene_handler = bus.inline(SIM_SCENE, self.handle)
         else:
-            self.scenes = bus.latest(bus.topic_key("sim/scene"), SceneState)
+            self.scenes = bus.latest(SIM_SCENE)
 
     def _weights_in_force(self) -> WeightsInForce:
         with self._gate_lock:
@@ -88,26 +90,32 @@ class PlannerService:
                 age_s=self.gate.age_s(self._now_s),
             )
 
-    def _apply_updates(self, now_s: float) -> None:
-        with self._gate_lock:  # in real time two threads call this: updates stay in order
+    def _apply_updates(self) -> None:
+        """The queued weight updates, at the newest scene's sim time. In real time two threads
+        call this; the gate lock keeps the updates in order and each one after any reset of the
+        scene it is timed by."""
+        with self._gate_lock:
             for update in self.updates.drain():
-                self.gate.apply(update, now_s)
+                self.gate.apply(update, self._now_s)
 
     def handle(self, scene: SceneState) -> None:
         start = time.perf_counter()
-        if self._last is not None and scene.step == self._last[0] and scene.sim_time_s == self._last[1]:
-            self.control_pub.put(self._last[2])  # a re-sent scene: answer again, plan once
+        last = self._last
+        if last is not None and (scene.episode_id, scene.step, scene.sim_time_s) == last[:3]:
+            self.control_pub.put(last[3])  # a re-sent scene: answer again, plan once
             return
-        if scene.step == 0 or (self._last is not None and scene.sim_time_s < self._last[1]):
+        new_episode = self.episodes.is_new(scene)
+        if new_episode:
             if self.mode == "realtime":  # the worker resets the cycle itself, between two of its runs
                 with self._held_lock:
                     self._held = None
             else:
-                self.cycle.reset()  # new episode
-            with self._gate_lock:
+                self.cycle.reset()
+        with self._gate_lock:
+            if new_episode:
                 self.gate.reset()
-        self._now_s = scene.sim_time_s
-        self._apply_updates(scene.sim_time_s)
+            self._now_s = scene.sim_time_s
+        self._apply_updates()
         with self._gate_lock:
             self.gate.tick(scene.sim_time_s)
             weights, style = dict(self.gate.weights), self.gate.style
@@ -117,7 +125,7 @@ class PlannerService:
         result = self.cycle.run(scene, weights, style)
         self.control_pub.put(result.control)
         latency_ms = (time.perf_counter() - start) * 1000.0
-        self._last = (scene.step, scene.sim_time_s, result.control)
+        self._last = (scene.episode_id, scene.step, scene.sim_time_s, result.control)
         self.cycles += 1
         self._publish_plan(scene, result, weights, style, latency_ms)
 
@@ -139,7 +147,7 @@ class PlannerService:
                 fallback_count=int(proposer.fallback_count),
                 escape_count=int(proposer.escape_count),
                 back_off=result.back_off,
-                sampler=rt.level_name(mode, proposer.n_anchors) if mode else "",
+                sampler=realtime.level_name(mode, proposer.n_anchors) if mode else "",
                 degraded=self.degrader is not None and self.degrader.degraded,
                 target_speed_mps=result.result.target_speed_mps,
                 refused=self.refused(),
@@ -166,9 +174,9 @@ class PlannerService:
             self._work.notify()
         with self._held_lock:
             held = self._held
-        answer = rt.realtime_control(scene, held, self.max_plan_age_s, self.cycle.tracker)
+        answer = realtime.realtime_control(scene, held, self.max_plan_age_s, self.cycle.tracker)
         self.control_pub.put(answer.control)
-        self._last = (scene.step, scene.sim_time_s, answer.control)
+        self._last = (scene.episode_id, scene.step, scene.sim_time_s, answer.control)
         if answer.stale:
             self.stale_controls += 1
             if not answer.missing and self.stale_controls == 1:
@@ -185,16 +193,15 @@ class PlannerService:
                 os.setpriority(os.PRIO_PROCESS, tid, min(os.getpriority(os.PRIO_PROCESS, tid) + self.worker_nice, 19))
             except OSError as exc:
                 log.warning("could not lower the planning worker's priority: %s", exc)
-        last: SceneState | None = None
+        episodes = EpisodeTracker()  # of the scenes this worker planned
         while not self.stop.is_set():
             with self._work:
                 self._work.wait_for(lambda: self._newest is not None or self.stop.is_set(), 0.1)
                 scene, self._newest = self._newest, None
             if scene is None:
                 continue
-            if last is None or scene.step == 0 or scene.seed != last.seed or scene.sim_time_s < last.sim_time_s:
-                self.cycle.reset()  # a new episode: no history from the last one
-            last = scene
+            if episodes.is_new(scene):
+                self.cycle.reset()  # no history from the last episode
             with self._gate_lock:
                 weights, style = dict(self.gate.weights), self.gate.style
             start = time.perf_counter()
@@ -202,7 +209,7 @@ class PlannerService:
             latency_ms = (time.perf_counter() - start) * 1000.0
             sampler = self.degrader.name if self.degrader is not None else ""
             with self._held_lock:
-                self._held = rt.HeldPlan.from_cycle(scene, result.plan, result.back_off, sampler)
+                self._held = realtime.HeldPlan.from_cycle(scene, result.plan, result.back_off, sampler)
             self.cycles += 1
             self._publish_plan(scene, result, weights, style, latency_ms)
             if self.degrader is not None:
@@ -226,11 +233,11 @@ class PlannerService:
             while not self.stop.is_set():
                 if self.scenes is None:  # real time: the scenes are answered as they arrive
                     self.stop.wait(0.1)
-                    self._apply_updates(self._now_s)
+                    self._apply_updates()
                     continue
                 scene = self.scenes.wait(timeout_s=0.1)
                 if scene is None:
-                    self._apply_updates(self._now_s)
+                    self._apply_updates()
                     continue
                 self.handle(scene)
         finally:
@@ -254,7 +261,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the sim shares the CPU)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                         help="realtime: control at once from the latest plan, planning in a worker")
-    parser.add_argument("--max-plan-age-s", type=float, default=rt.DEFAULT_MAX_PLAN_AGE_S,
+    parser.add_argument("--max-plan-age-s", type=float, default=realtime.DEFAULT_MAX_PLAN_AGE_S,
                         help="real time: a plan older than this is a fault (brake along the lane)")
     parser.add_argument("--cycle-budget-ms", type=float, default=80.0,
                         help="real time: median cycle above this steps the diffusion sampler down")
@@ -291,8 +298,8 @@ def run(args: argparse.Namespace) -> int:
     degrader = None
     proposer = cycle.proposer
     if args.mode == "realtime" and not args.no_degrade and hasattr(proposer, "mode"):
-        levels = rt.degrade_levels(proposer.mode, proposer.n_anchors, bool(proposer.model.anchors_fitted))
-        degrader = rt.Degrader(levels, budget_ms=args.cycle_budget_ms)
+        levels = realtime.degrade_levels(proposer.mode, proposer.n_anchors, bool(proposer.model.anchors_fitted))
+        degrader = realtime.Degrader(levels, budget_ms=args.cycle_budget_ms)
     return busmod.run_service(
         args, "planner", lambda bus: PlannerService(bus, cycle, args.planner, args.weights_ttl_s, mode=args.mode,
                                                     max_plan_age_s=args.max_plan_age_s, degrader=degrader,

@@ -9,7 +9,8 @@ Only the next few updates in sequence are taken: ``seq`` must lie in (last accep
 last accepted + :data:`MAX_SEQ_STEP`]. A replayed or out-of-order update is rejected
 (``stale_seq``) and does not renew the TTL; a jump further ahead is rejected (``seq_jump``),
 so one forged update with a huge ``seq`` cannot lock the real stream out. The last accepted
-``seq`` outlives a reset to base weights (TTL, new episode); while the weights are at base, a
+``seq`` outlives a reset to base weights (TTL, or :meth:`StyleGate.reset` by the planner when
+its :class:`~services.common.contract.scene.EpisodeTracker` sees a new episode); while the weights are at base, a
 small ``seq`` (a restarted style service counts from 1) and two updates in a row after a
 refused one (a stream that lost more than the step, or a planner joining a running one) are
 taken too. The bus lets only the style service publish ``style/weights``
@@ -25,15 +26,15 @@ import collections
 import logging
 import time
 
-from services.common import weights as W
-from services.common.wire import WeightUpdate
+from services.common import weights
+from services.common.contract.style import WeightUpdate
 
 log = logging.getLogger(__name__)
 
 DEFAULT_TTL_S = 15.0  # three 5 s style periods
 
 #: Why the gate refused an update: the weights contract's codes plus its own.
-REJECTION_CODES: tuple[str, ...] = ("stale_seq", "seq_jump", "unknown_style", *W.UPDATE_ERROR_CODES)
+REJECTION_CODES: tuple[str, ...] = ("stale_seq", "seq_jump", "unknown_style", *weights.UPDATE_ERROR_CODES)
 #: How far past the last accepted ``seq`` an update may be (updates the planner never got).
 MAX_SEQ_STEP = 64
 #: A rejection code already logged is logged again at most this often (wall clock, seconds).
@@ -45,7 +46,7 @@ class StyleGate:
         if ttl_s <= 0:
             raise ValueError(f"ttl_s must be positive, got {ttl_s}")
         self.ttl_s = ttl_s
-        self.weights: dict[str, float] = W.base_weights()
+        self.weights: dict[str, float] = weights.base_weights()
         self.style: str | None = None
         self.seq = -1
         self.last_seq = -1  # the last accepted seq; survives reset()
@@ -59,7 +60,7 @@ class StyleGate:
 
     def reset(self) -> None:
         """Back to base weights (new episode, or TTL)."""
-        self.weights = W.base_weights()
+        self.weights = weights.base_weights()
         self.style = None
         self.seq = -1
         self.updated_at_s = None
@@ -71,12 +72,12 @@ class StyleGate:
             seq = update.seq
             if isinstance(seq, bool) or not isinstance(seq, int):
                 reason = f"seq {seq!r} is not an integer"
-            elif not isinstance(update.style, str) or update.style not in W.STYLES:
+            elif not isinstance(update.style, str) or update.style not in weights.STYLES:
                 code, reason = "unknown_style", f"unknown style {update.style!r}"
             else:
                 try:
-                    new = W.apply(W.BASE_WEIGHTS, update.adjustments)
-                except W.WeightUpdateError as err:
+                    new = weights.apply(weights.BASE_WEIGHTS, update.adjustments)
+                except weights.WeightUpdateError as err:
                     code, reason = err.code, err.reason
                 else:
                     order = self._order(seq)
@@ -120,14 +121,14 @@ class StyleGate:
         log.warning("weight update %r rejected (%s): %s%s", seq, code, reason[:200], more)
 
     def tick(self, now_s: float) -> None:
-        """Expire the update after ``ttl_s``; a clock going backwards (new episode) resets."""
+        """Expire the update after ``ttl_s`` (sim time ``now_s`` of the same episode: a new one is
+        the planner's to tell, with :meth:`reset`)."""
         if self.updated_at_s is None:
             return
         age = now_s - self.updated_at_s
-        if age < 0 or age > self.ttl_s:
-            if age > self.ttl_s:
-                self.expired += 1
-                log.info("no style update for %.1f s: back to base weights", age)
+        if age > self.ttl_s:
+            self.expired += 1
+            log.info("no style update for %.1f s: back to base weights", age)
             self.reset()
 
     def age_s(self, now_s: float) -> float | None:

@@ -21,8 +21,10 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from services.common.messages import SceneState
-from services.common.wire import CameraFrame, EpisodeSummary, PlanMessage, StyleDecision
+from services.common.contract.scene import EpisodeSummary, EpisodeTracker, SceneState
+from services.common.contract.camera import CameraFrame
+from services.common.contract.plan import PlanMessage
+from services.common.contract.style import StyleDecision
 from services.viz.blueprint import (
     AGENTS, CAMERA, CANDIDATES, COST_PREFIX, CYCLE_LATENCY, EGO, EPISODE_LOG, LANE_CENTERLINES,
     LANE_EDGES, SELECTED, SPEED, STYLE_CURRENT, STYLE_LOG, STYLE_SCALAR, TARGET, VLM_LATENCY,
@@ -43,15 +45,14 @@ APPLICATION_ID = "comdrive"
 DEFAULT_GRPC_URL = "rerun+http://127.0.0.1:9876/proxy"
 
 #: Default size of one recording segment file (see :meth:`Recorder.maybe_rotate`); 0: the
-#: whole run in one file (no rotation: each new stream keeps ~2-3 MB that rerun 0.41 never
-#: gives back, and without the file's index (WRITE_FOOTER) one stream no longer grows).
+#: whole run in one file (no rotation: each new stream keeps memory that rerun 0.41 never
+#: gives back, and without the file's index (WRITE_FOOTER) one stream no longer grows; (docs/design/bus.md, "The recorder's memory")).
 DEFAULT_SEGMENT_MB = 0.0
 
 #: Whether a recording file ends with rerun's index of its chunks (the .rrd footer; ``comdrive
-#: viz --index`` asks for it). rerun 0.41
-#: builds that index in memory as it writes and keeps it until the file is closed: ~2.2 kB for
-#: each of the viz's chunks, 4,944 chunks (~11 MB, the viz's whole growth) in a 10-minute
-#: lockstep soak of 15,000 steps, and more the longer the run (upstream: rerun-io/rerun#12623).
+#: viz --index`` asks for it). rerun 0.41 builds that index in memory as it writes and keeps it
+#: until the file is closed, a cost that grows with the run (upstream: rerun-io/rerun#12623;
+#: (docs/design/bus.md, "The recorder's memory")).
 #: Without it the file is a valid .rrd that rerun reads from start to end, the way a file still
 #: being written is read, but ``rerun rrd verify`` fails it ("Missing RRD footer") and rerun's
 #: readers call it legacy; so once the file is closed (a run's end, SIGTERM) the viz has rerun's
@@ -63,9 +64,9 @@ WRITE_FOOTER = False
 #: BATCH_FLUSH_S, or once an entity has BATCH_FLUSH_ROWS rows waiting (10 s of the sim's 10
 #: Hz). Few large chunks make a smaller file that reads faster than rerun's default batching (a
 #: chunk per entity every 200 ms, and at every explicit flush); a recording is then written
-#: every BATCH_FLUSH_S. A row waiting in a batch costs ~1 kB, hence the row cap: by time alone
-#: a lockstep run at 30 steps/s held 300 rows an entity, and a burst of 2,000 steps (queues
-#: drained after a stall) held 215 MB, kept after the flush; capped, the same burst costs 2 MB.
+#: every BATCH_FLUSH_S. A row waiting in a batch holds memory, hence the row cap: by time alone
+#: a burst of fast lockstep steps (queues drained after a stall) raised the memory for good
+#: (docs/design/bus.md, "The recorder's memory").
 #: That freed rows also leave the process is the purge delay set in :mod:`services.viz`. With a
 #: live viewer the default batching stays (data shows as it comes).
 def add_index(path: Path, timeout_s: float = INDEX_AT_CLOSE_TIMEOUT_S) -> bool:
@@ -155,6 +156,7 @@ class Recorder:
         #: how often the owner should call :meth:`flush` (see BATCH_FLUSH_S)
         self.flush_every_s = LIVE_FLUSH_EVERY_S if connect_url is not None else FILE_FLUSH_EVERY_S
         self._last_time: tuple[int, float, float] | None = None  # (step, sim_time_s, dt_s)
+        self._episodes = EpisodeTracker()  # of the scenes logged
         self._crashed = False
         self._offroad = False
 
@@ -236,8 +238,8 @@ class Recorder:
         """Go on in a new segment file once the current one holds ``segment_bytes``.
 
         For file size only: memory is held flat by the batching (BATCH_FLUSH_ROWS) and the file
-        without an index (WRITE_FOOTER), and each new stream costs ~2-3 MB that rerun 0.41
-        keeps. Segments are ``recording.rrd``, ``recording.1.rrd``, … with one recording id,
+        without an index (WRITE_FOOTER), and each new stream costs memory that rerun 0.41
+        keeps (docs/design/bus.md, "The recorder's memory"). Segments are ``recording.rrd``, ``recording.1.rrd``, … with one recording id,
         so ``rerun runs/<dir>/recording*.rrd`` shows them as one recording.
         """
         if not self.segment_bytes or not self.segment_paths or self._closed:
@@ -275,10 +277,7 @@ class Recorder:
     # -- messages
     def log_scene(self, scene: SceneState) -> None:
         """Lanes, agents, ego, target and the ego speed of one sim step."""
-        new_episode = self._last_time is not None and (
-            scene.step == 0 or scene.sim_time_s < self._last_time[1]
-        )
-        if new_episode:
+        if self._episodes.is_new(scene):
             self._crashed = self._offroad = False
         self._last_time = (scene.step, scene.sim_time_s, scene.dt_s)
         self._at(scene.sim_time_s, scene.step)

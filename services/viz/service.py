@@ -28,11 +28,12 @@ from typing import Any
 from services.common import bus as busmod
 from services.common import cpu
 from services.common.runs import new_run_dir
-from services.common.messages import SceneState
-from services.common.wire import CameraFrame, EpisodeSummary, PlanMessage, StyleDecision
+from services.common.contract.scene import SceneState
+from services.common.contract.plan import PlanMessage
 from services.viz.recording import (
     DEFAULT_GRPC_URL, DEFAULT_SEGMENT_MB, DEFAULT_VIEWER_PORT, Pose2D, Recorder, RecorderError,
 )
+from services.common.keyexprs import PLANNER_PLAN, SIM_CAMERA, SIM_EPISODE, SIM_SCENE, STYLE_DECISION, Topic
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +47,7 @@ FLUSH_EVERY_S = 1.0
 #: Scene poses kept to place plans (10 Hz scenes: 5 s).
 POSE_HISTORY = 50
 
-#: Queue sizes per topic (the camera carries ~50 kB JPEGs: keep few).
+#: Queue sizes per topic: few camera frames, the one large message (docs/design/bus.md, "Payload limits").
 QUEUE_SIZES = {
     "sim/scene": 256, "planner/plan": 256, "sim/camera": 8,
     "style/decision": 64, "sim/episode": 16,
@@ -108,14 +109,14 @@ class VizService:
         self.errors: collections.Counter[str] = collections.Counter()
         self._held: list[PlanMessage] = []  # plans waiting one round for their scene
 
-        def q(name: str, msg_type: type) -> busmod.Queue:
-            return bus.queue(bus.topic_key(name), msg_type, maxsize=QUEUE_SIZES[name])
+        def q(topic: Topic) -> busmod.Queue:
+            return bus.queue(topic, maxsize=QUEUE_SIZES[topic.name])
 
-        self.scenes = q("sim/scene", SceneState)
-        self.plans = q("planner/plan", PlanMessage)
-        self.cameras = q("sim/camera", CameraFrame)
-        self.decisions = q("style/decision", StyleDecision)
-        self.episodes = q("sim/episode", EpisodeSummary)
+        self.scenes = q(SIM_SCENE)
+        self.plans = q(PLANNER_PLAN)
+        self.cameras = q(SIM_CAMERA)
+        self.decisions = q(STYLE_DECISION)
+        self.episodes = q(SIM_EPISODE)
 
     def _safely(self, kind: str, fn: Callable[..., Any], *args: Any) -> None:
         """One bad message (or a rerun hiccup) is logged once per kind, never fatal."""

@@ -8,7 +8,9 @@ Import the names below from ``services.common.bus``; each role lives in its own 
   drop counting (no zenoh)
 * :mod:`~services.common.bus.config`    :class:`BusConfig`, the shared ``--zenoh-*`` options,
   the one-line errors of a bad configuration
-* :mod:`~services.common.bus.endpoints` publishers, subscribers, queryables, liveliness
+* :mod:`~services.common.bus.endpoints` publishers and subscribers
+* :mod:`~services.common.bus.queryable` queryables
+* :mod:`~services.common.bus.liveliness` liveliness tokens and watches
 * :mod:`~services.common.bus.session`   :class:`Bus` and :func:`open_session`
 * :mod:`~services.common.bus.lifecycle` :func:`run_service`: signals, parent watch, close
 * :mod:`~services.common.bus.trust`     who may talk: per-run certificates (mutual TLS) and the
@@ -21,16 +23,12 @@ from services.common.bus.codec import (
     DROP_KINDS,
     IMAGE_PAYLOAD_BYTES,
     MAX_PAYLOAD_BYTES,
-    MIME,
-    Codec,
     DecodeFailure,
-    DropCounter,
     PayloadTooLarge,
     decode,
     encode,
     encode_checked,
     encoding_tag,
-    payload_limit,
 )
 from services.common.bus.config import (
     DEFAULT_ENDPOINT,
@@ -42,36 +40,26 @@ from services.common.bus.config import (
     add_bus_arguments,
 )
 from services.common.bus.endpoints import (
-    AliveEvent,
-    AliveToken,
-    AliveWatch,
     CallbackSubscription,
     InlineSubscription,
     Latest,
     Publisher,
-    Queryable,
     Queue,
     Subscription,
 )
 from services.common.bus.lifecycle import (
     ENV_PARENT_PID,
-    PARENT_POLL_S,
     install_signal_handlers,
     open_from_args,
     run_service,
-    watch_parent,
 )
 from services.common.bus.session import Bus, open_session
 
 __all__ = [
-    "DROP_KINDS", "IMAGE_PAYLOAD_BYTES", "MAX_PAYLOAD_BYTES", "MIME", "Codec", "DecodeFailure",
-    "DropCounter", "PayloadTooLarge", "decode", "encode", "encode_checked", "encoding_tag",
-    "payload_limit",
-    "DEFAULT_ENDPOINT", "ENV_CONFIG", "ZENOH_RX_MAX_MESSAGE_BYTES", "BusConfig", "BusConfigError",
-    "BusError", "add_bus_arguments",
-    "AliveEvent", "AliveToken", "AliveWatch", "CallbackSubscription", "InlineSubscription", "Latest", "Publisher",
-    "Queryable", "Queue", "Subscription",
-    "ENV_PARENT_PID", "PARENT_POLL_S", "install_signal_handlers", "open_from_args", "run_service",
-    "watch_parent",
-    "Bus", "open_session",
+    "DROP_KINDS", "IMAGE_PAYLOAD_BYTES", "MAX_PAYLOAD_BYTES", "DecodeFailure", "PayloadTooLarge",
+    "decode", "encode", "encode_checked", "encoding_tag", "DEFAULT_ENDPOINT", "ENV_CONFIG",
+    "ZENOH_RX_MAX_MESSAGE_BYTES", "BusConfig", "BusConfigError", "BusError", "add_bus_arguments",
+    "CallbackSubscription", "InlineSubscription", "Latest", "Publisher", "Queue", "Subscription",
+    "ENV_PARENT_PID", "install_signal_handlers", "open_from_args", "run_service", "Bus",
+    "open_session",
 ]

@@ -21,7 +21,7 @@ body): a server that trickles bytes is cut off at it, and so is a request the ca
 Secrets: an API key is read only from the environment variable named by ``api_key_env``
 (default ``OPENAI_API_KEY``); a key or credentials in the URL are refused, and no key appears
 in a log line, an error message or a repr. Images: one JPEG of at most
-``wire.MAX_IMAGE_BYTES`` and ``wire.MAX_IMAGE_SIDE_PX`` a side, else ``BackendError("image")``.
+``contract.camera.MAX_IMAGE_BYTES`` and ``MAX_IMAGE_SIDE_PX`` a side, else ``BackendError("image")``.
 
 The modules, one role each (import the names below from ``services.style.backends``):
 
@@ -32,21 +32,13 @@ The modules, one role each (import the names below from ``services.style.backend
 * :mod:`~services.style.backends.urls`    URL parsing (:func:`make_backend`), secrets, redaction
 """
 
-from services.style.backends.base import (
-    DEFAULT_OLLAMA_MODEL,
-    DEFAULT_OLLAMA_PORT,
-    VALID_FORMS,
-    Backend,
-    BackendAnswer,
-    BackendError,
-)
-from services.style.backends.frames import FrameScene, analyse_frame, mock_decision
+from services.style.backends.base import Backend, BackendAnswer, BackendError
+from services.style.backends.frames import analyse_frame
 from services.style.backends.http import MAX_RESPONSE_BYTES, OllamaBackend, OpenAIBackend
-from services.style.backends.mock import MockBackend, OracleBackend
+from services.style.backends.mock import MockBackend
 from services.style.backends.urls import make_backend, redact_url
 
 __all__ = [
-    "DEFAULT_OLLAMA_MODEL", "DEFAULT_OLLAMA_PORT", "VALID_FORMS", "Backend", "BackendAnswer",
-    "BackendError", "FrameScene", "analyse_frame", "mock_decision", "MAX_RESPONSE_BYTES",
-    "OllamaBackend", "OpenAIBackend", "MockBackend", "OracleBackend", "make_backend", "redact_url",
+    "Backend", "BackendAnswer", "BackendError", "analyse_frame", "MAX_RESPONSE_BYTES",
+    "OllamaBackend", "OpenAIBackend", "MockBackend", "make_backend", "redact_url",
 ]
