@@ -1,18 +1,21 @@
 """A new episode is the scene's episode id changing, and nothing else: the tracker, and each
-consumer that keeps state across scenes (planner, its style gate, style service, recorder),
-resets on a new id and keeps its state when only step, sim time or seed go back or change.
+consumer that keeps state across scenes (planner, its style gate, style service, recorder, the
+launcher's collector), resets on a new id and keeps its state when only step, sim time or seed
+go back or change.
 The diffusion proposer's history is checked in ``test_diffusion_proposer.py``, the real-time
 held plan in ``test_realtime.py``."""
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import msgspec
 import pytest
 
-from services.common.contract.scene import EpisodeTracker, SceneState
-from services.common.weights import Adjustment
+from services.common.contract.plan import PlanMessage
+from services.common.contract.scene import EpisodeSummary, EpisodeTracker, SceneState
+from services.common.weights import BASE_WEIGHTS, Adjustment
 from services.common.contract.style import WeightUpdate
 from services.planner.core import PlanningCycle, make_proposer
 from services.planner.service import PlannerService
@@ -177,3 +180,44 @@ def test_the_recorder_logs_a_crash_once_per_episode_id() -> None:
     recorder.log_scene(_same_episode_going_back(crashed))  # still the crashed episode
     recorder.log_scene(_next_episode(crashed))
     assert [t.split(" (")[0] for t in stream.texts] == ["crashed at step 5", "crashed at step 5"]
+
+
+# ----------------------------------------------------------------- the launcher's collector
+class _Subscription:
+    dropped: dict[str, int] = {}
+
+
+class _SubscribingBus:
+    def subscribe(self, _topic, _callback, **_options) -> _Subscription:
+        return _Subscription()
+
+
+def _plan(step: int) -> PlanMessage:
+    return PlanMessage(step=step, sim_time_s=step / 10, candidates=[[(1.0, 0.0)]], costs={"C_total": [0.0]},
+                       selected=0, weights=dict(BASE_WEIGHTS), style="", cycle_latency_ms=1.0, planner="fts")
+
+
+def _summary(seed: int, steps: int) -> EpisodeSummary:
+    return EpisodeSummary(scenario="highway-v0", seed=seed, steps=steps, sim_time_s=steps / 10, crashed=False,
+                          offroad=False, deadline_misses=0, reason="time_limit")
+
+
+def test_the_launchers_collector_tells_episodes_by_id_not_seed() -> None:
+    """Two episodes of one seed, each from step 0: the n-th summary takes the n-th episode's
+    scenes and plans, and only those."""
+    from services.launch.collector import Collector
+
+    collector = Collector(_SubscribingBus())  # type: ignore[arg-type]
+    for episode, steps in (("first", 3), ("second", 2)):
+        for step in range(steps):
+            collector._on_scene(make_scene(step=step, episode_id=episode))
+            collector._on_plan(_plan(step))
+        collector._on_episode(_summary(1, steps))
+    second_scenes, second_plans, second_wall = collector.take_episode(1)
+    first_scenes, first_plans, first_wall = collector.take_episode(0)
+    assert [(s.episode_id, s.step) for s in first_scenes] == [("first", 0), ("first", 1), ("first", 2)]
+    assert [s.episode_id for s in second_scenes] == ["second", "second"]
+    assert [p.step for p in first_plans] == [0, 1, 2] and [p.step for p in second_plans] == [0, 1]
+    assert first_wall >= 0.0 and second_wall >= 0.0
+    scenes, plans, wall = collector.take_episode(2)  # not begun: nothing
+    assert scenes == [] and plans == [] and math.isnan(wall)

@@ -1,15 +1,21 @@
 """What `comdrive up` hears on the bus while it runs: every scene, plan, style decision and
-episode summary (deduplicated by step), for the summary; and the one-line live status."""
+episode summary (deduplicated by step), for the summary; and the one-line live status.
+
+Episodes are told apart by the scenes' episode ids, through :class:`EpisodeTracker`
+(docs/design/bus.md, "Episodes"); the sim ends them in the order it began them, so the n-th
+summary closes the n-th episode seen.
+"""
 
 from __future__ import annotations
 
 import collections
+import math
 import threading
 import time
 
 from services.common import bus as busmod
 from services.common.contract.plan import PlanMessage
-from services.common.contract.scene import EpisodeSummary, SceneState
+from services.common.contract.scene import EpisodeSummary, EpisodeTracker, SceneState
 from services.common.contract.style import StyleDecision, StyleStatus
 from services.common.keyexprs import PLANNER_PLAN, SIM_EPISODE, SIM_SCENE, STYLE_DECISION, STYLE_STATUS
 from services.common.weights import BASE_WEIGHTS
@@ -19,8 +25,8 @@ class Collector:
     """Everything the summary needs, gathered from the bus (deduplicated by step)."""
 
     def __init__(self, bus: busmod.Bus) -> None:
-        self.scenes: dict[tuple[int, int], SceneState] = {}  # (seed, step)
-        self.plans: dict[tuple[int, int], PlanMessage] = {}
+        self.scenes: dict[tuple[str, int], SceneState] = {}  # (episode id, step)
+        self.plans: dict[tuple[str, int], PlanMessage] = {}  # (episode id of the newest scene, step)
         self.decisions: list[StyleDecision] = []
         self.episodes: list[EpisodeSummary] = []
         self._lock = threading.Lock()
@@ -38,10 +44,13 @@ class Collector:
             bus.subscribe(STYLE_STATUS, self._on_status),
         ]
         self.style_status: StyleStatus | None = None
-        self.first_scene_wall: dict[int, float] = {}
-        self.episode_wall: dict[int, float] = {}
+        self._episodes = EpisodeTracker()  # of the scenes heard
+        #: episode id -> wall time of its first scene, in the order the episodes began
+        self.first_scene_wall: dict[str, float] = {}
+        self.summary_wall: list[float] = []  # wall time each summary came, as ``episodes``
         self.started_wall = time.monotonic()
         self.lost: dict[str, dict] = {}  # optional services that exited, by name
+        self._lost_episode: dict[str, str | None] = {}  # the episode each one was lost in
 
     def note_lost(self, name: str, exit_code: int) -> dict:
         """An optional service exited: when (wall time since the launcher started, and sim
@@ -60,6 +69,7 @@ class Collector:
                 entry["base_weights_from_sim_time_s"] = None
                 entry["base_weights_after_s"] = None
             self.lost[name] = entry
+            self._lost_episode[name] = scene.episode_id if scene is not None else None
             return entry
 
     def _note_base_weights(self, plan: PlanMessage) -> None:
@@ -68,21 +78,22 @@ class Collector:
         if entry is None or entry["base_weights_from_sim_time_s"] is not None or entry["sim_time_s"] is None:
             return
         scene = self.latest_scene
-        same_episode = scene is not None and scene.seed == entry["seed"]
+        same_episode = scene is not None and scene.episode_id == self._lost_episode.get("style")
         if same_episode and plan.style == "" and plan.weights == BASE_WEIGHTS and plan.sim_time_s >= entry["sim_time_s"]:
             entry["base_weights_from_sim_time_s"] = plan.sim_time_s
             entry["base_weights_after_s"] = round(plan.sim_time_s - entry["sim_time_s"], 3)
 
     def _on_scene(self, scene: SceneState) -> None:
         with self._lock:
-            self.first_scene_wall.setdefault(scene.seed, time.monotonic())
-            self.scenes.setdefault((scene.seed, scene.step), scene)
+            if self._episodes.is_new(scene):
+                self.first_scene_wall.setdefault(scene.episode_id, time.monotonic())
+            self.scenes.setdefault((scene.episode_id, scene.step), scene)
             self.latest_scene = scene
 
     def _on_plan(self, plan: PlanMessage) -> None:
         with self._lock:
-            seed = self.latest_scene.seed if self.latest_scene is not None else -1
-            self.plans.setdefault((seed, plan.step), plan)
+            episode = self.latest_scene.episode_id if self.latest_scene is not None else ""
+            self.plans.setdefault((episode, plan.step), plan)
             self.plan_times.append(time.monotonic())
             self.latest_style = plan.style
             self.latest_target_speed = plan.target_speed_mps
@@ -100,15 +111,21 @@ class Collector:
 
     def _on_episode(self, summary: EpisodeSummary) -> None:
         with self._lock:
-            self.episode_wall[summary.seed] = time.monotonic() - self.first_scene_wall.get(summary.seed, time.monotonic())
+            self.summary_wall.append(time.monotonic())
             self.episodes.append(summary)
 
-    def take_episode(self, seed: int) -> tuple[list[SceneState], list[PlanMessage]]:
-        """The scenes and plans of the episode of ``seed`` (removed from the collector)."""
+    def take_episode(self, index: int) -> tuple[list[SceneState], list[PlanMessage], float]:
+        """The scenes and plans of the ``index``-th episode (0: the first begun; removed from the
+        collector) and its wall seconds, first scene to summary (NaN before both came)."""
         with self._lock:
-            scenes = [self.scenes.pop(k) for k in sorted(k for k in self.scenes if k[0] == seed)]
-            plans = [self.plans.pop(k) for k in sorted(k for k in self.plans if k[0] == seed)]
-        return scenes, plans
+            began = list(self.first_scene_wall)
+            if index >= len(began):
+                return [], [], math.nan
+            episode = began[index]
+            scenes = [self.scenes.pop(k) for k in sorted(k for k in self.scenes if k[0] == episode)]
+            plans = [self.plans.pop(k) for k in sorted(k for k in self.plans if k[0] == episode)]
+            ended = self.summary_wall[index] if index < len(self.summary_wall) else math.nan
+        return scenes, plans, ended - self.first_scene_wall[episode]
 
     def planner_hz(self) -> float:
         with self._lock:

@@ -273,9 +273,11 @@ def _collect_episodes(collector: Collector, done: int, options: UpOptions, outco
     while len(collector.episodes) > done and done < options.episodes:
         summary = collector.episodes[done]
         time.sleep(settle_s)  # let the last plan and scene arrive
-        scenes, plans = collector.take_episode(summary.seed)
+        scenes, plans, wall = collector.take_episode(done)
+        if scenes and scenes[0].seed != summary.seed:
+            log.warning("episode %d: its scenes are of seed %d, its summary of seed %d",
+                        done + 1, scenes[0].seed, summary.seed)
         report = episode_report(scenes, plans, summary, reference=not options.no_reference)
-        wall = collector.episode_wall.get(summary.seed, math.nan)
         report["wall_s"] = wall
         report["steps_per_s"] = summary.steps / wall if wall and wall > 0 else math.nan
         outcome.reports.append(report)
