@@ -6,10 +6,12 @@
 * ``services.common`` imports no other ``services`` package.
 * Only ``service.py`` files and the bus modules of ``common`` know zenoh (and the bus
   benchmark, whose baseline is plain zenoh with no project code on the path).
-* No file in ``services/`` is over :data:`MAX_LINES` lines.
+* No import circles among ``services`` modules (``TYPE_CHECKING`` imports included).
+* No file in ``services/`` is over :data:`MAX_LINES` lines, no function over
+  :data:`MAX_FUNCTION_LINES`.
 
-Imports are read with :mod:`ast` (nothing is imported), so a lazy import inside a function
-counts like one at the top of the module.
+Imports and functions are read with :mod:`ast` (nothing is imported), so a lazy import inside a
+function counts like one at the top of the module.
 """
 
 from __future__ import annotations
@@ -23,7 +25,9 @@ ROOT = Path(__file__).resolve().parents[1]
 SERVICES = ROOT / "services"
 SERVICE_PACKAGES = ("sim", "planner", "style", "viz")
 TOOL_PACKAGES = ("eval", "bench", "launch", "report")
-MAX_LINES = 600
+MAX_LINES = 450
+#: a function's lines, from its ``def`` to its last line (decorators excluded)
+MAX_FUNCTION_LINES = 80
 #: the modules of services/common that know zenoh (the transport lives behind them); the
 #: codec (services/common/bus/codec.py) and the process lifecycle do not
 COMMON_ZENOH = ("services/common/bus/config.py", "services/common/bus/endpoints.py",
@@ -224,3 +228,30 @@ def test_no_import_circles_among_services_modules() -> None:
         for members in _circles(graph)
     ]
     assert not circles, "import circles among services/ modules (move the shared part out):\n" + "\n".join(circles)
+
+
+def _long_functions(path: Path, source: str | None = None) -> list[str]:
+    """``path:line name: N lines`` for each function of ``path`` (or of ``source``) over
+    :data:`MAX_FUNCTION_LINES`, counted from its ``def`` to its last line, decorators excluded."""
+    source = path.read_text() if source is None else source
+    return [
+        f"{path.relative_to(ROOT)}:{node.lineno} {node.name}: {node.end_lineno - node.lineno + 1} lines"
+        for node in ast.walk(ast.parse(source, str(path)))
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+        and node.end_lineno - node.lineno + 1 > MAX_FUNCTION_LINES
+    ]
+
+
+def test_the_function_count_starts_at_def_and_ends_at_the_last_line() -> None:
+    probe = SERVICES / "planner" / "probe.py"  # not on disk: the source is given
+    body = "    x = 1\n" * (MAX_FUNCTION_LINES - 1)
+    assert not _long_functions(probe, "@decorator\n@another\ndef f():\n" + body)
+    assert _long_functions(probe, "def f():\n" + body + "    return x\n") == [
+        f"services/planner/probe.py:1 f: {MAX_FUNCTION_LINES + 1} lines"]
+    method = "class C:\n    async def g(self):\n" + "        x = 1\n" * MAX_FUNCTION_LINES
+    assert _long_functions(probe, method) == [f"services/planner/probe.py:2 g: {MAX_FUNCTION_LINES + 1} lines"]
+
+
+def test_no_function_over_the_size_limit() -> None:
+    long = [entry for path in _modules() for entry in _long_functions(path)]
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines (name their steps):\n" + "\n".join(long)
