@@ -140,10 +140,10 @@ def _run_realtime(args: argparse.Namespace) -> dict:
     from services.bench.realtime_lockstep import print_report, run_realtime_bench
 
     _positive("--seeds", args.seeds, "realtime")
-    rt = run_realtime_bench(tuple(args.scenarios.split(",")), seeds=args.seeds, duration_s=args.duration,
-                            no_viz=args.no_viz)
-    print_report(rt)
-    return rt
+    result = run_realtime_bench(tuple(args.scenarios.split(",")), seeds=args.seeds, duration_s=args.duration,
+                                no_viz=args.no_viz)
+    print_report(result)
+    return result
 
 
 def _add_authority(p: argparse.ArgumentParser) -> None:
