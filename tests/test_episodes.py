@@ -7,21 +7,31 @@ held plan in ``test_realtime.py``."""
 
 from __future__ import annotations
 
+import collections
+import json
 import math
+import subprocess
+import sys
+from pathlib import Path
 from typing import Any
 
 import msgspec
 import pytest
 
 from services.common.contract.plan import PlanMessage
-from services.common.contract.scene import EpisodeSummary, EpisodeTracker, SceneState
+from services.common.contract.scene import Control, EpisodeSummary, EpisodeTracker, SceneState
 from services.common.weights import BASE_WEIGHTS, Adjustment
 from services.common.contract.style import WeightUpdate
 from services.planner.core import PlanningCycle, make_proposer
 from services.planner.service import PlannerService
+from services.launch import secure_run
 from services.planner.style_gate import DEFAULT_TTL_S
+from services.sim.service import SimService
 from services.viz.recording import Recorder
-from tests.conftest import make_scene
+from tests.conftest import free_port, make_scene
+from tests.procs import clean_up
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def _same_episode_going_back(scene: SceneState) -> SceneState:
@@ -221,3 +231,63 @@ def test_the_launchers_collector_tells_episodes_by_id_not_seed() -> None:
     assert first_wall >= 0.0 and second_wall >= 0.0
     scenes, plans, wall = collector.take_episode(2)  # not begun: nothing
     assert scenes == [] and plans == [] and math.isnan(wall)
+
+
+# ----------------------------------------------------------------- controls name their episode
+def test_a_control_with_an_invalid_episode_id_is_refused_at_decode() -> None:
+    raw = msgspec.msgpack.decode(msgspec.msgpack.encode(Control(step=3, accel_mps2=0.0, steering_rad=0.0)))
+    assert msgspec.msgpack.decode(msgspec.msgpack.encode(raw), type=Control).episode_id == ""  # none stated
+    for bad in ("a b", "x" * 65, "id\n", 7):
+        with pytest.raises(msgspec.ValidationError, match="episode_id"):
+            msgspec.msgpack.decode(msgspec.msgpack.encode({**raw, "episode_id": bad}), type=Control)
+
+
+def test_the_planners_controls_carry_the_episode_of_the_scene_they_answer() -> None:
+    bus = _FakeBus()
+    service = PlannerService(bus, PlanningCycle(make_proposer("fts")), "fts", DEFAULT_TTL_S)  # type: ignore[arg-type]
+    scene = make_scene(step=0)
+    service.handle(scene)
+    service.handle(scene)  # re-sent: the same stamped answer
+    service.handle(_next_episode(scene))
+    assert [c.episode_id for c in bus.topics["planner/control"].items] == ["test", "test", "next"]
+
+
+def test_the_sim_sets_a_late_answer_to_the_previous_episode_aside_and_reports_a_forged_one() -> None:
+    sim = SimService.__new__(SimService)  # only its control check: no bus, no highway-env
+    sim.refused, sim._previous_episode_id = collections.Counter(), "ended"
+    scene = msgspec.structs.replace(make_scene(step=0), episode_id="current")
+
+    def control(step: int, episode_id: str) -> Control:
+        return Control(step=step, accel_mps2=0.0, steering_rad=0.0, episode_id=episode_id)
+
+    assert sim._answers(control(0, "current"), scene) and sim._answers(control(0, ""), scene)
+    assert not sim._answers(control(299, "ended"), scene)  # the previous episode's last step
+    assert not sim._answers(control(0, "invented"), scene)  # no episode this sim ran
+    assert not sim._answers(control(4, "current"), scene)  # a step this episode has not reached
+    assert not sim._answers(control(4, ""), scene)
+    assert sim.refused == {"control_previous_episode": 1, "control_unknown_episode": 1, "control_ahead": 2}
+    trust_report = secure_run.refusals([{"refused": dict(sim.refused)}], {}, {})
+    assert trust_report["tampered"]
+    assert set(trust_report["tamper_evidence"]) == {"sim control_unknown_episode", "sim control_ahead"}
+
+
+@pytest.mark.slow
+def test_a_run_of_several_episodes_is_not_taken_for_tampering(tmp_path) -> None:
+    """The planner answers each episode's last scene, which the sim does not wait on: that late
+    answer reaches the next episode and is set aside, not reported as tampering."""
+    run_dir = tmp_path / "run"
+    argv = [sys.executable, "-m", "services.cli", "up", "--scenario", "highway-4-2.0", "--planner", "fts",
+            "--episodes", "3", "--duration", "2", "--no-viz", "--no-reference", "--run-dir", str(run_dir),
+            "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"]
+    proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        _, err = proc.communicate(timeout=240)
+    finally:
+        clean_up(proc, run_dir)
+    assert proc.returncode == 0, err[-3000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["complete"] and summary["episodes"] == 3
+    assert not summary["tampered"], summary["tamper_evidence"]
+    assert summary["success_rate"] == 1.0
+    assert summary["refused"]["sim"].get("control_previous_episode", 0) >= 1  # the late answers came

@@ -11,8 +11,9 @@ from services.common.bus import trust
 
 
 #: What a sim may turn away in a run nobody tampered with: an answer to an earlier step (a
-#: re-sent scene answered twice).
-BENIGN_REFUSALS = frozenset({"control_stale"})
+#: re-sent scene answered twice) or to the previous episode's last scene (which the sim publishes
+#: and does not wait on).
+BENIGN_REFUSALS = frozenset({"control_stale", "control_previous_episode"})
 
 
 def refusals(reports: list[dict], planner: dict[str, int], launcher: dict[str, dict[str, int]]) -> dict:

@@ -29,6 +29,8 @@ import sys
 import threading
 import time
 
+import msgspec
+
 from services.common import bus as busmod
 from services.common import cpu
 from services.common.contract.scene import Control, EpisodeTracker, SceneState
@@ -42,6 +44,11 @@ from services.common.keyexprs import PLANNER_CONTROL, PLANNER_PLAN, PLANNER_WEIG
 log = logging.getLogger(__name__)
 
 PLANNERS = ("fts", "diffusion", "diffusion-avg")
+
+
+def _answering(control: Control, scene: SceneState) -> Control:
+    """``control`` stamped with the episode of the scene it answers."""
+    return msgspec.structs.replace(control, episode_id=scene.episode_id)
 
 
 class PlannerService:
@@ -123,9 +130,10 @@ class PlannerService:
             self._answer_now(scene)
             return
         result = self.cycle.run(scene, weights, style)
-        self.control_pub.put(result.control)
+        control = _answering(result.control, scene)
+        self.control_pub.put(control)
         latency_ms = (time.perf_counter() - start) * 1000.0
-        self._last = (scene.episode_id, scene.step, scene.sim_time_s, result.control)
+        self._last = (scene.episode_id, scene.step, scene.sim_time_s, control)
         self.cycles += 1
         self._publish_plan(scene, result, weights, style, latency_ms)
 
@@ -175,8 +183,9 @@ class PlannerService:
         with self._held_lock:
             held = self._held
         answer = realtime.realtime_control(scene, held, self.max_plan_age_s, self.cycle.tracker)
-        self.control_pub.put(answer.control)
-        self._last = (scene.episode_id, scene.step, scene.sim_time_s, answer.control)
+        control = _answering(answer.control, scene)
+        self.control_pub.put(control)
+        self._last = (scene.episode_id, scene.step, scene.sim_time_s, control)
         if answer.stale:
             self.stale_controls += 1
             if not answer.missing and self.stale_controls == 1:

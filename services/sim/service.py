@@ -67,6 +67,7 @@ class SimService:
         self.camera_q = bus.queryable(SIM_CAMERA_LATEST, self._camera_latest)
         self.stop = threading.Event()
         self.refused: collections.Counter[str] = collections.Counter()  # this episode's, by reason
+        self._previous_episode_id = ""  # the episode before this one, whose last scene may still be answered
 
     def _camera_latest(self) -> CameraFrame | None:
         with self._frame_lock:
@@ -80,8 +81,8 @@ class SimService:
             self._latest_frame = frame
         self.camera_pub.put(frame)
 
-    def _wait_control(self, step: int, deadline: float, scene: SceneState) -> Control | None:
-        """The control answering ``step``, re-publishing the scene until the deadline."""
+    def _wait_control(self, scene: SceneState, deadline: float) -> Control | None:
+        """The control answering ``scene``, re-publishing it until the deadline."""
         resend_at = time.monotonic() + self.args.resend_s
         while not self.stop.is_set():
             now = time.monotonic()
@@ -89,7 +90,7 @@ class SimService:
                 return None
             control = self.controls.get(timeout_s=min(deadline, resend_at) - now)
             if control is not None:
-                if self._answers(control, step):
+                if self._answers(control, scene):
                     return control
                 continue
             if time.monotonic() >= resend_at:
@@ -97,17 +98,25 @@ class SimService:
                 resend_at = time.monotonic() + self.args.resend_s
         return None
 
-    def _answers(self, control: Control, step: int) -> bool:
-        """Whether ``control`` answers ``step``; a control for another step is counted and
-        ignored. Only the planner may publish controls (the run's access rules,
-        :mod:`services.common.bus.trust`); this is the sim's own check behind them."""
-        if control.step == step:
+    def _answers(self, control: Control, scene: SceneState) -> bool:
+        """Whether ``control`` answers ``scene``; any other is counted and ignored. An answer to
+        the previous episode (the planner answers an episode's last scene, which the sim
+        publishes and does not wait on) or to an earlier step is late; one for an episode this
+        sim never ran, or for a step this episode has not reached, is forged. Only the planner
+        may publish controls (the run's access rules, :mod:`services.common.bus.trust`); this is
+        the sim's own check behind them."""
+        if control.episode_id and control.episode_id != scene.episode_id:
+            late = control.episode_id == self._previous_episode_id
+            self.refused["control_previous_episode" if late else "control_unknown_episode"] += 1
+            return False
+        if control.step == scene.step:
             return True
-        self.refused["control_ahead" if control.step > step else "control_stale"] += 1
+        self.refused["control_ahead" if control.step > scene.step else "control_stale"] += 1
         return False
 
-    def _control_by_tick(self, step: int, published: float, next_tick: float) -> tuple[Control | None, float, bool]:
-        """Real time: the newest control answering ``step`` by the tick at ``next_tick``
+    def _control_by_tick(self, scene: SceneState, published: float,
+                         next_tick: float) -> tuple[Control | None, float, bool]:
+        """Real time: the newest control answering ``scene`` by the tick at ``next_tick``
         (monotonic), the time the first one arrived (NaN: none) and whether the sim overran.
         The queue is read at least once and stale answers are skipped. A sim whose own step left
         less than ``--answer-grace-s`` of the period (an overrun) waits that long after
@@ -119,7 +128,7 @@ class SimService:
             remaining = until - time.monotonic()
             got = self.controls.get(timeout_s=max(remaining, 0.0))
             if got is not None:
-                if self._answers(got, step):
+                if self._answers(got, scene):
                     if control is None:
                         answered = time.monotonic()
                     control = got
@@ -158,11 +167,11 @@ class SimService:
                     deadline = time.monotonic() + (
                         args.first_deadline_s if scene.step == 0 else args.deadline_s
                     )
-                    control = self._wait_control(scene.step, deadline, scene)
+                    control = self._wait_control(scene, deadline)
                     answered = time.monotonic()
                 else:
                     next_tick += period
-                    control, answered, overrun = self._control_by_tick(scene.step, published, next_tick)
+                    control, answered, overrun = self._control_by_tick(scene, published, next_tick)
                     overruns += overrun
                     if next_tick < time.monotonic() - period:  # fell behind: do not burst
                         next_tick = time.monotonic()
@@ -195,6 +204,7 @@ class SimService:
             sim_overruns=overruns, refused=dict(self.refused),
         )
         self.episode_pub.put(summary)
+        self._previous_episode_id = scene.episode_id
         log.info("episode end: %s seed %d, %d steps, %s, %d deadline misses, %d stale-plan controls, "
                  "%d sim overruns", summary.scenario, seed, summary.steps, summary.reason, misses, stale, overruns)
         return summary

@@ -31,6 +31,7 @@ Frames and units
 #: field without a word (array_like ignores trailing fields); the tag makes it refuse the sample.
 #: v4: every scene carries the id of its episode (``SceneState.episode_id``); a consumer asks it,
 #: through :class:`~.scene.EpisodeTracker`, whether a new episode began, instead of guessing from the step
-#: or the sim time starting over.
+#: or the sim time starting over; every control names the episode of the scene it answers
+#: (``Control.episode_id``).
 SCHEMA_VERSION = 4
 

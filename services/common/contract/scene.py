@@ -38,6 +38,8 @@ PackedPoints = Annotated[bytes, msgspec.Meta(min_length=2 * _POINT_BYTES)]
 #: An episode's id: 1 to 64 ASCII letters, digits, ``.``, ``_`` or ``-`` (the sim draws 16 hex
 #: digits, :func:`new_episode_id`).
 EpisodeId = Annotated[str, msgspec.Meta(pattern=r"^[0-9A-Za-z._-]{1,64}\Z")]
+#: An episode id, or "" where none is stated.
+OptionalEpisodeId = Annotated[str, msgspec.Meta(pattern=r"^[0-9A-Za-z._-]{0,64}\Z")]
 
 
 def new_episode_id() -> str:
@@ -205,7 +207,9 @@ class Control(msgspec.Struct, frozen=True):
     ``plan_age_s``: in real-time mode, the age (sim s) of the plan the tracker followed, made for
     an earlier scene and shifted to this one (0 in lockstep: the plan of this very scene).
     ``stale_plan``: the planner had no plan of this episode yet, or only one older than its bound
-    (a fault), and brakes along the lane instead (``planner.realtime``).
+    (a fault), and brakes along the lane instead (``planner.realtime``). ``episode_id``: the
+    episode of the scene it answers (the planner service stamps it), so that a late answer to an
+    episode's last scene is told from a control for a step the sim has not reached.
     """
 
     step: int
@@ -214,6 +218,7 @@ class Control(msgspec.Struct, frozen=True):
     fallback: bool = False  # True when produced by a safety fallback, not the planner
     plan_age_s: float = 0.0
     stale_plan: bool = False
+    episode_id: OptionalEpisodeId = ""  # the answered scene's; "" where none is stated (in process)
 
     def __post_init__(self) -> None:
         check_finite("Control", self.accel_mps2, self.steering_rad, self.plan_age_s)
