@@ -84,3 +84,20 @@ BAD_LEVELS: list[Any] = ["IV", "i", "", "I ", "1", "II.", "iii", None, 1, 2.0, [
 
 BAD_STYLES: list[Any] = ["", "Aggressive", "sporty", "conservative ", "CONSERVATIVE", None, 1,
                          ["aggressive"], {"style": "aggressive"}, True]
+
+
+def bit_mutate(rng: random.Random, data: bytes) -> bytes:
+    """``data`` with one to four random edits: a bit flipped, bytes inserted or deleted, a cut."""
+    buf = bytearray(data)
+    for _ in range(rng.randint(1, 4)):
+        op = rng.randrange(4)
+        pos = rng.randrange(len(buf)) if buf else 0
+        if op == 0 and buf:
+            buf[pos] ^= 1 << rng.randrange(8)
+        elif op == 1:
+            buf[pos:pos] = rng.randbytes(rng.randint(1, 8))
+        elif op == 2 and buf:
+            del buf[pos : pos + rng.randint(1, 8)]
+        else:
+            buf = buf[: rng.randrange(len(buf) + 1)]
+    return bytes(buf)

@@ -35,6 +35,7 @@ from services.common.weights import Adjustment, base_weights
 from services.planner.candidates import selected_kind
 from services.common.keyexprs import PLANNER_CONTROL, SIM_SCENE
 from tests.conftest import bus_pair, free_port, wait_until
+from tests.fuzzing import bit_mutate
 
 REPO = Path(__file__).resolve().parents[1]
 VEHICLE = "t"
@@ -359,21 +360,6 @@ def test_fuzz_never_raises_and_counts_everything(pair: tuple[Bus, Bus]) -> None:
     tags = [tag, tag, tag, "application/msgpack;SceneState/v99", "application/msgpack;Control/v0",
             "text/plain", "", "application/msgpack;", "zenoh/bytes"]
 
-    def mutate(data: bytes) -> bytes:
-        buf = bytearray(data)
-        for _ in range(rng.randint(1, 4)):
-            op = rng.randrange(4)
-            pos = rng.randrange(len(buf)) if buf else 0
-            if op == 0 and buf:
-                buf[pos] ^= 1 << rng.randrange(8)
-            elif op == 1:
-                buf[pos:pos] = os.urandom(rng.randint(1, 8))
-            elif op == 2 and buf:
-                del buf[pos:pos + rng.randint(1, 8)]
-            else:
-                buf = buf[: rng.randrange(len(buf) + 1)]
-        return bytes(buf)
-
     n_payloads = 2400
     for i in range(n_payloads):
         r = rng.random()
@@ -382,7 +368,7 @@ def test_fuzz_never_raises_and_counts_everything(pair: tuple[Bus, Bus]) -> None:
         elif r < 0.25:
             payload, enc = os.urandom(rng.randint(0, 300)), rng.choice(tags)
         else:
-            payload, enc = mutate(rng.choice(seeds)), rng.choice(tags)
+            payload, enc = bit_mutate(rng, rng.choice(seeds)), rng.choice(tags)
         a.put_raw(key, payload, enc)
     assert wait_until(lambda: sub.received == n_payloads, timeout_s=20.0), sub.received
     dropped = sub.dropped

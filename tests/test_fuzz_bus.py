@@ -38,7 +38,7 @@ from services.common.contract.plan import PlanMessage, WeightsInForce
 from services.common.contract.style import StyleDecision, StyleStatus, WeightUpdate
 from services.common.keyexprs import PLANNER_PLAN
 from tests.conftest import bus_pair, free_endpoint, jpeg_claiming, tiny_jpeg, wait_until
-from tests.fuzzing import VEHICLE, random_text, report
+from tests.fuzzing import VEHICLE, bit_mutate, random_text, report
 
 
 pytestmark = pytest.mark.slow  # fuzzing: tens of thousands of inputs, real zenoh sessions
@@ -163,22 +163,6 @@ def random_msgpack_value(rng: random.Random, depth: int = 0) -> Any:
         return [random_msgpack_value(rng, depth + 1) for _ in range(rng.randint(0, 4))]
     return {random_text(rng, 3): random_msgpack_value(rng, depth + 1)
             for _ in range(rng.randint(0, 4))}
-
-
-def bit_mutate(rng: random.Random, data: bytes) -> bytes:
-    buf = bytearray(data)
-    for _ in range(rng.randint(1, 4)):
-        op = rng.randrange(4)
-        pos = rng.randrange(len(buf)) if buf else 0
-        if op == 0 and buf:
-            buf[pos] ^= 1 << rng.randrange(8)
-        elif op == 1:
-            buf[pos:pos] = rng.randbytes(rng.randint(1, 8))
-        elif op == 2 and buf:
-            del buf[pos : pos + rng.randint(1, 8)]
-        else:
-            buf = buf[: rng.randrange(len(buf) + 1)]
-    return bytes(buf)
 
 
 class Plan:
