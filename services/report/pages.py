@@ -36,15 +36,16 @@ _10EP = ("Measured with the 10-epoch checkpoint that was shipped before d1bf4f9 
 
 PAGES: tuple[Page, ...] = (
     Page("closed-loop.md", "Closed loop", (
-        "In-process closed-loop evaluation (`comdrive eval`, no bus), 30 s episodes, seeds 1000–1009. "
-        "Success = no collision in the episode; comfort exec / plans = share of the executed motion / "
+        "In-process closed-loop evaluation (`comdrive eval`, no bus), 30 s episodes, seeds from 1000 (50 for the "
+        "shipped planner, 10 for the other tables). Success = no collision in the episode and on the road throughout; comfort exec / plans = share of the executed motion / "
         "of the selected plans inside nuPlan's comfort bounds; comfort metric = the paper's metric of the "
         "executed motion against the expert's on the same seed (lower is better); consistency = mean distance "
         "between consecutive plans over their overlap; fallback / escape / start / back-off = share of the "
         "cycles that took a braking fallback, a lane-change escape, the start member, the back-off; latency = one "
         "planner cycle."), (
         Section("closed_loop_diffusion.json", "Diffusion planner (shipped checkpoint) and the expert", "eval",
-                "comdrive eval --scenario all --planner expert,diffusion --seeds 10 --out results/closed_loop_diffusion.json",
+                "comdrive eval --scenario all --planner expert,diffusion --seeds 50 --workers 2 "
+                "--out results/closed_loop_diffusion.json",
                 "DDIM-10 × 8 at noise scale 0.5, one start noise per episode, history held 5 cycles, escapes, "
                 "3 braking fallbacks, back-off."),
         Section("closed_loop_fts.json", "Fixed trajectory set (FTS + DATS) and the expert", "eval",
@@ -102,13 +103,14 @@ PAGES: tuple[Page, ...] = (
                 "Each row's commit is in `measured_at`."),
     ), images=("ablation.png",)),
     Page("style.md", "Style stream and style authority", (
-        "The same seeds (1000–1009) under each style regime: `base` (base weights, no style), the forced extreme "
+        "The same seeds (1000–1049 for the diffusion planner, 1000–1009 for FTS) under each style regime: `base` "
+        "(base weights, no style: for the diffusion planner the closed-loop table's runs), the forced extreme "
         "updates `aggressive` / `conservative`, or the style stream with a backend URL. THW = time headway to "
         "the leader; lane ch./km = lane changes per km; RMS of the executed longitudinal acceleration and jerk."), (
-        Section("style_authority_diffusion_base.json", "Diffusion planner at base weights", "style-authority"),
         Section("style_authority_diffusion.json", "Diffusion planner under the forced extremes", "style-authority",
-                baseline="style_authority_diffusion_base.json"),
-        Section("style_authority_fts.json", "FTS under each regime", "style-authority"),
+                baseline="closed_loop_diffusion.json"),
+        Section("style_authority_fts.json", "FTS under each regime", "style-authority",
+                note="10 seeds, at e38738a: before the rule that an episode off the road is no success."),
         Section("style_stream_diffusion.json", "Diffusion planner with the style stream (mock, oracle)", "style-stream",
                 baseline="closed_loop_diffusion.json"),
         Section("set_speed.json", "Does the planned speed follow the set-speed condition?", "set-speed"),
@@ -125,8 +127,19 @@ PAGES: tuple[Page, ...] = (
                 "comdrive bench all --out results/bench.json"),
         Section("bench_bus_raw_baseline.json", "Scene hop against raw zenoh", "bench",
                 "comdrive bench bus --rounds 3 --hop-only --out results/bench_bus_raw_baseline.json"),
+        Section("bench_bus_tls.json", "Scene hop over plain TCP and over mutual TLS with the access rules", "bench",
+                "comdrive bench bus --hop-only --rounds 4 --messages 1000 --out results/bench_bus_tls.json",
+                "Paired rounds: each round measures the plain transport, then every session (the raw ones too) over "
+                "mutual TLS as `comdrive up` runs them; `tls_*` are the TLS figures, `tls_hop_vs_raw_p50` the bus "
+                "against raw zenoh on the same TLS config. Measured on a loaded machine (see its load average)."),
         Section("bench_style.json", "Style decision end to end (mock backend)", "bench",
                 "comdrive bench style --out results/bench_style.json"),
+        Section("bench_sim.json", "Traffic step: highway-env's own against ours", "sim-bench",
+                "comdrive bench sim --planners expert,fts --seeds 20 --out results/bench_sim.json",
+                "Steps per CPU second; 'identical': the episodes whose every vehicle state matched after every "
+                "step (docs/design/evaluation.md, \"A fast traffic step\")."),
+        Section("bench_episode_profile.json", "Where a diffusion episode's time goes", "episode-profile",
+                "comdrive bench episode-profile --scenarios highway-4-2.0 --seeds 2 --out results/bench_episode_profile.json"),
         Section("bench_realtime.json", "Real time against lockstep", "realtime",
                 "comdrive bench realtime --seeds 3 --out results/bench_realtime.json"),
         Section("bench_realtime_repeat.json", "Real time against lockstep, repeated at a higher load", "realtime",
