@@ -447,8 +447,10 @@ def test_peers_reconnect_when_the_listener_restarts(tmp_path):
     (eclipse-zenoh 1.x peers): the sim and the planner had meshed directly through gossip, so
     the lockstep run goes on while the listener is away (no deadline miss), and both
     re-connect to the configured endpoint when it is back (zenoh retries connect endpoints):
-    the new session sees the scenes, the plans and the episode's end."""
-    gap_s, duration = 2.0, 30.0
+    the new session sees the scenes, the plans and the episodes' ends.
+    The sim plays short episodes one after another until the test has seen, on the new
+    session, an episode begin and end: no machine is too fast for the run to outlast the gap."""
+    gap_s, duration = 2.0, 5.0
     endpoint = free_endpoint()
     bus = busmod.open_session(listen=endpoint, connect=[])
     tap = Tap(bus)
@@ -457,42 +459,43 @@ def test_peers_reconnect_when_the_listener_restarts(tmp_path):
     bus2 = None
     try:
         assert not bus.wait_alive(["planner"], 60), log_tail(tmp_path / "planner.log")
-        # long enough to outlast the gap: lockstep runs at 20-40 steps/s here
-        sim = spawn("sim", endpoint, "--duration", str(duration), "--camera-hz", "0", log_path=tmp_path / "sim.log")
+        sim = spawn("sim", endpoint, "--episodes", "1000", "--duration", str(duration), "--camera-hz", "0",
+                    log_path=tmp_path / "sim.log")
         wait_until(lambda: tap.sim_time_s() >= 3.0, 120, "t = 3 s")
-        closed_step = tap.latest.step
+        closed = tap.latest
         bus.close()
         time.sleep(gap_s)
         bus2 = busmod.open_session(listen=endpoint, connect=[])
         reopened = time.monotonic()
         tap2 = Tap(bus2)
-        first_scene = threading.Event()
-        bus2.subscribe(SIM_SCENE, lambda _s: first_scene.set())
-        reconnected = first_scene.wait(15.0)
+        first_scene: list[SceneState] = []
+        bus2.subscribe(SIM_SCENE, lambda scene: first_scene or first_scene.append(scene))
+        reconnected = wait_until(lambda: bool(first_scene), 15.0)
         reconnect_s = time.monotonic() - reopened
         watch = bus2.watch_alive()
         alive_after = watch.wait_for(["planner", "sim"], 5.0)
-        assert sim.wait(120) == 0, log_tail(tmp_path / "sim.log")
-        time.sleep(0.5)  # the summary is published just before the sim exits
+        # an episode that began after the new session saw its first scene, and ended
+        wait_until(lambda: len(tap2.episodes) >= 2, 240, "two episode ends on the new session")
     finally:
-        if sim is not None:
-            stop(sim)
+        sim_code = stop(sim) if sim is not None else None
         planner_code = stop(planner)
         bus.close()
         if bus2 is not None:
             bus2.close()
-    assert planner_code == 0
-    assert tap2.episodes, f"no episode summary on the new session; scenes seen {len(tap2.scenes)}"
-    summary = tap2.episodes[0]
-    first_step = min(tap2.scenes) if tap2.scenes else None
+    assert planner_code == 0 and sim_code == 0, log_tail(tmp_path / "sim.log")
+    first = first_scene[0]
     print(
-        f"\n[listener restart] closed at step {closed_step}, reopened after {gap_s:.0f} s; scenes again after "
-        f"{reconnect_s:.2f} s (first step seen {first_step}: the run went on meanwhile); liveliness "
-        f"missing after reconnect: {sorted(alive_after) or 'none'}; deadline misses {summary.deadline_misses}; "
-        f"end: {summary.reason} at step {summary.steps}"
+        f"\n[listener restart] closed at step {closed.step}, reopened after {gap_s:.0f} s; scenes again after "
+        f"{reconnect_s:.2f} s (first scene seen: step {first.step}, "
+        f"{'the same' if first.episode_id == closed.episode_id else 'a later'} episode); liveliness missing "
+        f"after reconnect: {sorted(alive_after) or 'none'}; episode ends seen {len(tap2.episodes)}, "
+        f"deadline misses {[e.deadline_misses for e in tap2.episodes]}"
     )
     assert reconnected and reconnect_s <= 10.0
-    assert first_step is not None and first_step > closed_step + 10
+    # the run went on while the listener was away
+    assert first.episode_id != closed.episode_id or first.step > closed.step + 10
     assert not alive_after
-    assert summary.deadline_misses == 0 and summary.reason == "time_limit"
-    assert summary.steps == int(duration * 10) and max(tap2.plans) >= summary.steps - 1
+    assert all(e.deadline_misses == 0 for e in tap2.episodes)
+    summary = tap2.episodes[1]
+    assert summary.reason == "time_limit" and summary.steps == int(duration * 10)
+    assert max(tap2.plans) >= summary.steps - 1

@@ -24,6 +24,7 @@ import dataclasses
 import logging
 import math
 import os
+import socket
 import sys
 import threading
 import time
@@ -134,7 +135,7 @@ def open_run(options: UpOptions) -> Launch:
         stack = stack.without("style")
     os.umask(0o077)  # every file of the run (logs, summary, recording, keys) is the user's only
     run_dir = _claim_run_dir(options)
-    endpoint = options.zenoh_listen or stack.listen
+    endpoint = options.zenoh_listen or free_if_taken(stack.listen)
     recording = run_dir / "recording.rrd" if stack.get("viz") else None
     stop = threading.Event()
     busmod.install_signal_handlers(stop)
@@ -156,6 +157,31 @@ def open_run(options: UpOptions) -> Launch:
     if options.zenoh_config:
         extra_bus += ["--zenoh-config", options.zenoh_config]
     return Launch(stack, run_dir, recording, bus, endpoint, extra_bus, configs, secure, stop, Collector(bus))
+
+
+def free_if_taken(endpoint: str) -> str:
+    """``endpoint``, or the same host on a free port where that port is taken (another stack
+    on this machine): the stack's default is a default, not a requirement; an endpoint given
+    with ``--zenoh-listen`` is kept as it is. Endpoints that are not ``proto/host:port`` are kept."""
+    proto, sep, address = endpoint.partition("/")
+    host, colon, port = address.rpartition(":")
+    if not (sep and colon and port.isdigit()):
+        return endpoint
+    host = host.strip("[]")
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        try:
+            probe.bind((host, int(port)))
+            return endpoint
+        except OSError:
+            pass
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        probe.bind((host, 0))
+        free = probe.getsockname()[1]
+    shown_host = f"[{host}]" if family == socket.AF_INET6 else host
+    chosen = f"{proto}/{shown_host}:{free}"
+    log.warning("%s is taken (another stack on this machine?): this run listens on %s", endpoint, chosen)
+    return chosen
 
 
 def start(launch: Launch, options: UpOptions) -> None:
@@ -363,7 +389,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="skip the expert reference run (comfort_metric then empty)")
     parser.add_argument("--vehicle", default="ego")
     parser.add_argument("--zenoh-config", default=None, help="zenoh JSON5 config for every service")
-    parser.add_argument("--zenoh-listen", default=None, help="launcher endpoint (default: the stack's)")
+    parser.add_argument("--zenoh-listen", default=None,
+                        help="launcher endpoint (default: the stack's, or a free port beside it where that one is taken)")
     parser.add_argument("--plain-bus", action="store_true",
                         help="plain TCP, no identities or access rules (default: mutual TLS with per-run "
                              "certificates and each service allowed only its own keys)")
