@@ -449,7 +449,7 @@ def test_peers_reconnect_when_the_listener_restarts(tmp_path):
     re-connect to the configured endpoint when it is back (zenoh retries connect endpoints):
     the new session sees the scenes, the plans and the episodes' ends.
     The sim plays short episodes one after another until the test has seen, on the new
-    session, an episode begin and end: no machine is too fast for the run to outlast the gap."""
+    session, an episode begin and end: the test does not depend on how fast the machine is."""
     gap_s, duration = 2.0, 5.0
     endpoint = free_endpoint()
     bus = busmod.open_session(listen=endpoint, connect=[])
