@@ -88,10 +88,14 @@ def driver_risk(facts: SceneFacts) -> tuple[float, float | None, float | None]:
     return clip01(risk), thw, ttc
 
 
-def driver_judgement(facts: SceneFacts) -> dict[str, Any]:
+def driver_judgement(facts: SceneFacts, opposite: bool = False) -> dict[str, Any]:
     """The mock's answer for ``facts``: conservative when the leader is close or closing in and no
     neighbour lane offers a way past (or at a merge / roundabout), aggressive otherwise; the
-    factors grow with the severity (conservative) or the freedom (aggressive)."""
+    factors grow with the severity (conservative) or the freedom (aggressive).
+
+    ``opposite``: the answer of a judge that sees the same scene and calls for the other style
+    (a hallucinating VLM, ``mock://?wrong=P`` and ``mock://?adversarial``): as sure of it as the
+    right answer is of its own, the factors valid for their levels."""
     risk, thw, ttc = driver_risk(facts)
     if thw is None:
         seen = "no leader ahead"
@@ -101,8 +105,18 @@ def driver_judgement(facts: SceneFacts) -> dict[str, Any]:
             seen += f", closing, {ttc:.0f} s to collision"
     way = ("a free lane beside" if facts.left_lane_free or facts.right_lane_free
            else "no free lane beside" if facts.lane_count > 1 else "a single lane")
-    if risk >= CONSERVATIVE_AT:
-        c = (risk - CONSERVATIVE_AT) / (1.0 - CONSERVATIVE_AT)
+    conservative = risk >= CONSERVATIVE_AT
+    sureness = (risk - CONSERVATIVE_AT) / (1.0 - CONSERVATIVE_AT) if conservative \
+        else (CONSERVATIVE_AT - risk) / CONSERVATIVE_AT
+    if opposite:
+        conservative = not conservative
+    return _driver_answer(conservative, sureness, f"{seen}, {way}")
+
+
+def _driver_answer(conservative: bool, sureness: float, seen: str) -> dict[str, Any]:
+    """The driver rule's update for a style and how sure of it (0..1)."""
+    if conservative:
+        c = sureness
         return {
             "style": "conservative",
             "adjustments": [
@@ -110,17 +124,24 @@ def driver_judgement(facts: SceneFacts) -> dict[str, Any]:
                 {"weight": "w_lon", "level": "I", "factor": level_factor("I", 1.5 + 1.0 * c)},
                 {"weight": "w_dis", "level": "III", "factor": level_factor("III", 0.9 - 0.5 * c)},
             ],
-            "rationale": f"{seen}, {way}: keep the gap and drive smoothly",
+            "rationale": f"{seen}: keep the gap and drive smoothly",
         }
-    f = (CONSERVATIVE_AT - risk) / CONSERVATIVE_AT
+    f = sureness
     return {
         "style": "aggressive",
         "adjustments": [
             {"weight": "w_speed", "level": "I", "factor": level_factor("I", 1.5 + 1.5 * f)},
             {"weight": "w_dis", "level": "II", "factor": level_factor("II", 1.0 + 0.4 * f)},
         ],
-        "rationale": f"{seen}, {way}: make progress",
+        "rationale": f"{seen}: make progress",
     }
+
+
+def opposite_answer(answer: dict[str, Any]) -> dict[str, Any]:
+    """An answer calling for the other style than ``answer`` (a valid one, moderately sure): the
+    wrong answer of the mock's frame rule, which has no risk to mirror."""
+    conservative = answer.get("style") != "conservative"
+    return _driver_answer(conservative, 0.5, "a hallucinated reading of the scene")
 
 
 def oracle_answer(facts: SceneFacts) -> dict[str, Any]:

@@ -17,7 +17,7 @@ SCHEMA_NAME = "style_decision"
 
 VALID_FORMS = (
     "mock://[?latency_s=S&malformed=P&unknown_weight=P&out_of_range=P&hang=P&seed=N"
-    "&px_per_m=X&style=aggressive|conservative], oracle://, ollama://HOST:PORT/MODEL, "
+    "&px_per_m=X&style=aggressive|conservative&wrong=P&adversarial], oracle://, ollama://HOST:PORT/MODEL, "
     "openai+http(s)://HOST:PORT/v1?model=NAME[&api_key_env=VAR]"
 )
 

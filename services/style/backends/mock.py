@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 
 
 _MOCK_KEYS = ("latency_s", "malformed", "unknown_weight", "out_of_range", "hang", "seed",
-              "px_per_m", "style")
+              "px_per_m", "style", "wrong", "adversarial")
 _FAULT_KINDS = ("hang", "malformed", "unknown_weight", "out_of_range")
 
 
@@ -34,6 +34,11 @@ class MockBackend:
     hang, malformed, unknown_weight, out_of_range wins. ``latency_s`` is slept before
     answering; a latency or hang reaching ``timeout_s`` sleeps ``timeout_s`` and raises a
     ``timeout`` :class:`BackendError`, as a real server would.
+
+    Hallucination, a valid answer calling for the wrong style: ``wrong`` is the share of answers
+    that call for the opposite of the rule's style (drawn from an RNG of their own, so the fault
+    draws above stay the same); ``adversarial`` answers every time with the opposite. Neither
+    combines with a forced ``style``.
     """
 
     name = "mock"
@@ -51,10 +56,18 @@ class MockBackend:
         px_per_m: float | None = None,
         sleep: Callable[[float], None] = time.sleep,
         style: str | None = None,
+        wrong: float = 0.0,
+        adversarial: bool = False,
     ) -> None:
         if style is not None:
             judges.extreme_answer(style)  # unknown: ValueError naming the valid ones
+            if wrong or adversarial:
+                raise ValueError("a forced style cannot be wrong: give style, or wrong / adversarial")
+        if not 0.0 <= wrong <= 1.0:
+            raise ValueError(f"wrong must be a share in [0, 1], got {wrong!r}")
         self.style = style
+        self.wrong = 1.0 if adversarial else wrong
+        self._wrong_rng = random.Random(f"wrong-{seed}")
         self.latency_s = latency_s
         self.probabilities = {
             "hang": hang, "malformed": malformed,
@@ -96,9 +109,16 @@ class MockBackend:
         if self.style is not None:
             answer = judges.extreme_answer(self.style)
         else:
+            with self._lock:
+                wrong = self._wrong_rng.random() < self.wrong
             frame = analyse_frame(image_jpeg, self.px_per_m)
-            answer = judges.driver_judgement(facts) if facts is not None and frame.ego_found \
-                else mock_decision(frame)
+            if facts is not None and frame.ego_found:
+                answer = judges.driver_judgement(facts, opposite=wrong)
+            else:
+                answer = mock_decision(frame)
+                answer = judges.opposite_answer(answer) if wrong else answer
+            if wrong:
+                log.debug("mock: answering with the wrong style (%s)", answer["style"])
         if fault == "malformed":
             text = self._malformed(answer, rng)
         else:

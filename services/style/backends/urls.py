@@ -71,11 +71,17 @@ def _redact(url: str) -> str:
     return f"{parts.scheme}://{netloc}{parts.path}{query}"
 
 
+#: The values a flag option takes (``?adversarial`` bare means on).
+_FLAG_VALUES = {"": True, "1": True, "true": True, "0": False, "false": False}
+
+
 def _bad(url: str, why: str) -> ValueError:
     return ValueError(f"invalid backend {_redact(url)!r}: {why}; valid forms: {VALID_FORMS}")
 
 
 def _query(url: str, query: str, allowed: tuple[str, ...]) -> dict[str, str]:
+    # a bare flag (?adversarial) is an option with an empty value
+    query = "&".join(part if "=" in part or not part else part + "=" for part in query.split("&"))
     try:
         pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
     except ValueError:
@@ -143,8 +149,15 @@ def make_backend(url: str) -> Backend:
                 if value not in judges.EXTREME_ANSWERS:
                     raise _bad(url, f"style={value!r}: valid are {', '.join(judges.EXTREME_ANSWERS)}")
                 kwargs[key] = value
+            elif key == "adversarial":
+                if value.lower() not in _FLAG_VALUES:
+                    raise _bad(url, f"adversarial={value!r}: give it bare (?adversarial) or as "
+                                    f"{'/'.join(v for v in _FLAG_VALUES if v)}")
+                kwargs[key] = _FLAG_VALUES[value.lower()]
             else:
                 kwargs[key] = _number(url, key, value, 0.0, 1.0)
+        if "style" in kwargs and ("wrong" in kwargs or kwargs.get("adversarial")):
+            raise _bad(url, "a forced style cannot be wrong: give style, or wrong / adversarial")
         return MockBackend(**kwargs)
     if scheme == "oracle":
         if parts.netloc or parts.path not in ("", "/") or parts.query:
