@@ -10,16 +10,17 @@ from services.common.contract.scene import EpisodeTracker, SceneState
 from services.planner.style_gate import DEFAULT_TTL_S, StyleGate
 from services.sim.adapter import HighwaySim
 from services.style.backends import make_backend
-from services.style.stream import StyleStream, load_default_examples
+from services.style.stream import DEFAULT_SWITCH_AFTER, StyleStream, load_default_examples
 
 
 class InProcessStyle:
     """A closed_loop StyleHook: every ``period_s`` of sim time ask the backend and wait."""
 
-    def __init__(self, backend_url: str, period_s: float = 5.0, shots: int = 3, ttl_s: float = DEFAULT_TTL_S) -> None:
+    def __init__(self, backend_url: str, period_s: float = 5.0, shots: int = 3, ttl_s: float = DEFAULT_TTL_S,
+                 switch_after: int = DEFAULT_SWITCH_AFTER) -> None:
         self.stream = StyleStream(
             make_backend(backend_url), backend_url, period_s=period_s, shots=shots,
-            examples=load_default_examples(None),
+            examples=load_default_examples(None), switch_after=switch_after,
         )
         self.gate = StyleGate(ttl_s)
         self.episodes = EpisodeTracker()
@@ -50,6 +51,8 @@ class InProcessStyle:
             "style_rejections": dict(self.stream.rejections),
             "style_styles": dict(self.styles),
             "style_ticks_skipped": self.stream.skipped,
+            "style_held": self.stream.held,
+            "style_switches": self.stream.switches,
         }
 
 

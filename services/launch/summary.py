@@ -97,6 +97,7 @@ def style_summary(decisions: list[StyleDecision]) -> dict:
                 "sim_time_s": d.sim_time_s,
                 "style": d.style,
                 "accepted": d.accepted,
+                "held": d.held,
                 "adjustments": [{"weight": a.weight, "level": a.level, "factor": a.factor} for a in d.adjustments],
                 "rejection_reason": d.rejection_reason,
                 "latency_s": d.latency_s,
@@ -104,6 +105,7 @@ def style_summary(decisions: list[StyleDecision]) -> dict:
             for d in decisions
         ],
         "style_accepted": sum(d.accepted for d in decisions),
+        "style_held": sum(d.held for d in decisions),
         "style_styles": dict(styles),
         "style_rejections": dict(rejections),
     }
@@ -114,6 +116,8 @@ def style_table(summary: dict) -> str:
     for d in summary["style_decisions"]:
         adj = ", ".join(f"{a['weight']}×{a['factor']:g}({a['level']})" for a in d["adjustments"])
         verdict = d["style"] + (f"  [{adj}]" if adj else "") if d["accepted"] else f"REJECTED: {d['rejection_reason']}"
+        if d.get("held"):
+            verdict += "  (held: the style in force stays until the next answer confirms the switch)"
         lines.append(f"  t={d['sim_time_s']:5.1f}s  {verdict}")
     if "style_ticks_skipped" in summary:
         lines.append(f"  ticks skipped (request in flight): {summary['style_ticks_skipped']}")

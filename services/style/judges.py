@@ -15,6 +15,7 @@ import copy
 from typing import Any
 
 from services.style.facts import SceneFacts
+from services.style.labelling import CONSERVATIVE_AT as LABEL_CONSERVATIVE_AT
 from services.style.labelling import clip01, label, level_factor
 
 #: The most aggressive and the most conservative update the levels allow: the top of level I / II on
@@ -60,6 +61,19 @@ BOXED_IN = 0.25
 #: ... merges and roundabouts bring conflicts the leader does not show.
 KIND_RISK: dict[str, float] = {"highway": 0.0, "merge": 0.25, "roundabout": 0.5}
 CONSERVATIVE_AT = 0.5
+#: Hysteresis of both judges: with a style in force, the risk must cross the threshold by this much
+#: to call for the other one. The judgement feeds back into the scene (an aggressive car closes on
+#: its leader, a conservative one drops back), so without it the judge and the gap make a cycle.
+HYSTERESIS = 0.2
+
+
+def conservative_at(in_force: str | None, threshold: float = CONSERVATIVE_AT) -> float:
+    """The risk from which the answer is conservative, given the style in force (None: none)."""
+    if in_force == "aggressive":
+        return threshold + HYSTERESIS
+    if in_force == "conservative":
+        return threshold - HYSTERESIS
+    return threshold
 
 
 def extreme_answer(style: str) -> dict[str, Any]:
@@ -88,10 +102,11 @@ def driver_risk(facts: SceneFacts) -> tuple[float, float | None, float | None]:
     return clip01(risk), thw, ttc
 
 
-def driver_judgement(facts: SceneFacts, opposite: bool = False) -> dict[str, Any]:
+def driver_judgement(facts: SceneFacts, opposite: bool = False, in_force: str | None = None) -> dict[str, Any]:
     """The mock's answer for ``facts``: conservative when the leader is close or closing in and no
     neighbour lane offers a way past (or at a merge / roundabout), aggressive otherwise; the
-    factors grow with the severity (conservative) or the freedom (aggressive).
+    factors grow with the severity (conservative) or the freedom (aggressive). ``in_force``: the
+    style in force, kept unless the risk clears its threshold by :data:`HYSTERESIS`.
 
     ``opposite``: the answer of a judge that sees the same scene and calls for the other style
     (a hallucinating VLM, ``mock://?wrong=P`` and ``mock://?adversarial``): as sure of it as the
@@ -105,9 +120,9 @@ def driver_judgement(facts: SceneFacts, opposite: bool = False) -> dict[str, Any
             seen += f", closing, {ttc:.0f} s to collision"
     way = ("a free lane beside" if facts.left_lane_free or facts.right_lane_free
            else "no free lane beside" if facts.lane_count > 1 else "a single lane")
-    conservative = risk >= CONSERVATIVE_AT
-    sureness = (risk - CONSERVATIVE_AT) / (1.0 - CONSERVATIVE_AT) if conservative \
-        else (CONSERVATIVE_AT - risk) / CONSERVATIVE_AT
+    at = conservative_at(in_force)
+    conservative = risk >= at
+    sureness = (risk - at) / (1.0 - at) if conservative else (at - risk) / at
     if opposite:
         conservative = not conservative
     return _driver_answer(conservative, sureness, f"{seen}, {way}")
@@ -144,6 +159,7 @@ def opposite_answer(answer: dict[str, Any]) -> dict[str, Any]:
     return _driver_answer(conservative, 0.5, "a hallucinated reading of the scene")
 
 
-def oracle_answer(facts: SceneFacts) -> dict[str, Any]:
-    """The few-shot labelling rule's answer for ``facts``."""
-    return label(facts)
+def oracle_answer(facts: SceneFacts, in_force: str | None = None) -> dict[str, Any]:
+    """The few-shot labelling rule's answer for ``facts``, with the hysteresis of
+    :func:`conservative_at` around the style ``in_force``."""
+    return label(facts, conservative_at(in_force, LABEL_CONSERVATIVE_AT))

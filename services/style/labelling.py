@@ -134,11 +134,15 @@ def _rationale(facts: SceneFacts, terms: Risk, conservative: bool, overtake: boo
     return sentence[0].upper() + sentence[1:]
 
 
-def label(facts: SceneFacts) -> dict[str, Any]:
+def label(facts: SceneFacts, conservative_at: float = CONSERVATIVE_AT) -> dict[str, Any]:
     """The labelled answer for ``facts``: deterministic, valid for ``parse_answer``.
 
-    See the module docstring (and ``fewshot_dataset/README.md``) for the rule.
+    See the module docstring (and ``fewshot_dataset/README.md``) for the rule. ``conservative_at``:
+    the risk from which the answer is conservative (the oracle moves it away from the style in
+    force, ``judges.conservative_at``); severity and freedom are measured from it.
     """
+    if not 0.0 < conservative_at < 1.0:
+        raise ValueError(f"conservative_at must lie in (0, 1), got {conservative_at!r}")
     terms = risk_terms(facts)
     risk = terms.risk
     boxed = terms.boxed_in > 0
@@ -148,9 +152,9 @@ def label(facts: SceneFacts) -> dict[str, Any]:
         adjustments.append({"weight": weight, "level": level, "factor": level_factor(level, value)})
 
     overtake = False
-    if risk >= CONSERVATIVE_AT:
+    if risk >= conservative_at:
         style = "conservative"
-        c = (risk - CONSERVATIVE_AT) / (1.0 - CONSERVATIVE_AT)
+        c = (risk - conservative_at) / (1.0 - conservative_at)
         adjust("w_coll", "I", 1.5 + 1.5 * c)
         adjust("w_lon", "I", 1.5 + 1.0 * c)
         adjust("w_dis", "III", 0.9 - 0.5 * c)
@@ -160,7 +164,7 @@ def label(facts: SceneFacts) -> dict[str, Any]:
             adjust("w_cent", "I", 1.5 + 1.0 * c)
     else:
         style = "aggressive"
-        f = (CONSERVATIVE_AT - risk) / CONSERVATIVE_AT
+        f = (conservative_at - risk) / conservative_at
         adjust("w_speed", "I", 1.5 + 1.5 * f)
         adjust("w_dis", "II", 1.0 + 0.4 * f)
         overtake = facts.nearest_ahead_gap_m is not None and (

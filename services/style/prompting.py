@@ -5,8 +5,9 @@ Templates live in a directory (default: the repository's ``prompts/``) and are r
 
 * ``system.md.j2`` — the role, the weights (names, base values, meaning), the level ranges and
   the answer format. Rendered with :func:`template_context`.
-* ``question.md.j2`` — one scene: the context plus ``facts`` (a :class:`SceneFacts` dict) and
-  ``has_image`` (``True`` only for the current scene, whose camera frame the backend attaches).
+* ``question.md.j2`` — one scene: the context plus ``facts`` (a :class:`SceneFacts` dict),
+  ``has_image`` (``True`` only for the current scene, whose camera frame the backend attaches) and
+  ``style_in_force`` (the style the car drives with now, or none).
 
 Weight names, base weights, level ranges and styles are read from
 :mod:`services.common.weights` at render time, never typed into a template.
@@ -217,13 +218,15 @@ class PromptBuilder:
         """The rendered system prompt."""
         return self._render(SYSTEM_TEMPLATE, template_context())
 
-    def render_question(self, facts: SceneFacts, has_image: bool) -> str:
-        """The rendered question for one scene."""
+    def render_question(self, facts: SceneFacts, has_image: bool, style_in_force: str | None = None) -> str:
+        """The rendered question for one scene; ``style_in_force``: the style the car drives with
+        now (None in the examples, and before the first update of an episode)."""
         context = template_context()
-        context.update(facts=facts.to_dict(), has_image=has_image)
+        context.update(facts=facts.to_dict(), has_image=has_image, style_in_force=style_in_force)
         return self._render(QUESTION_TEMPLATE, context)
 
-    def build(self, facts: SceneFacts, examples: Sequence[Example] = ()) -> Prompt:
+    def build(self, facts: SceneFacts, examples: Sequence[Example] = (),
+              style_in_force: str | None = None) -> Prompt:
         """Chat messages for the current scene with few-shot ``examples`` (nearest first)."""
         system = self.render_system()
         messages: list[dict[str, str]] = [{"role": "system", "content": system}]
@@ -232,7 +235,8 @@ class PromptBuilder:
                 {"role": "user", "content": self.render_question(example.facts, has_image=False)}
             )
             messages.append({"role": "assistant", "content": example.answer_json})
-        messages.append({"role": "user", "content": self.render_question(facts, has_image=True)})
+        messages.append({"role": "user", "content": self.render_question(
+            facts, has_image=True, style_in_force=style_in_force)})
         joined = "".join(f"<|{m['role']}|>\n{m['content']}" for m in messages)
         prompt = Prompt(
             messages=messages,

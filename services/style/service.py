@@ -26,6 +26,7 @@ from services.style.prompting import PromptBuilder, PromptTemplateError
 from services.style.stream import (
     DEFAULT_PERIOD_S,
     DEFAULT_SHOTS,
+    DEFAULT_SWITCH_AFTER,
     DEFAULT_TIMEOUT_S,
     StyleStream,
     load_default_examples,
@@ -109,6 +110,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--period-s", type=float, default=DEFAULT_PERIOD_S)
     parser.add_argument("--timeout-s", type=float, default=DEFAULT_TIMEOUT_S, help="abandon a request after this")
     parser.add_argument("--shots", type=int, default=DEFAULT_SHOTS, help="few-shot examples per prompt")
+    parser.add_argument("--switch-after", type=int, default=DEFAULT_SWITCH_AFTER,
+                        help="answers in a row that must call for another style before switching to it "
+                             "(1: switch on every answer)")
     parser.add_argument("--examples", default=None, help="few-shot example dir (default: fewshot_dataset/curated)")
     parser.add_argument("--templates", default=None, help="prompt template dir (default: prompts/)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
@@ -127,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
         templates = PromptBuilder(args.templates)
         stream = StyleStream(
             backend, args.backend, period_s=args.period_s, timeout_s=args.timeout_s,
-            shots=args.shots, examples=examples, templates=templates,
+            shots=args.shots, examples=examples, templates=templates, switch_after=args.switch_after,
         )
     except (ValueError, FewShotError, PromptTemplateError) as exc:
         raise SystemExit(f"comdrive style: {exc}") from None

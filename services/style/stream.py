@@ -8,6 +8,14 @@ late answer, if any, is discarded; an HTTP backend's connection is cut) and coun
 prompt is rendered in that worker thread as well (bounded in size and time by
 :mod:`services.style.prompting`), so a slow template never holds up the service's loop; a
 template that fails is a ``prompt`` rejection.
+
+A steady judgement: the style in force (that of the last update sent) goes to the backend with
+every request, in the prompt (``style_in_force``) and to a backend that judges from the facts, so a
+judge can keep it unless the scene calls for the other one. An accepted answer calling for another
+style is held back (a decision with ``held``, no update) until ``switch_after`` answers in a row
+call for it; the update in force stays until then. A driver does not change character on one
+look: the judgement feeds back into the scene (an aggressive car closes on its leader), and taken
+at once it makes a cycle of switches.
 """
 
 from __future__ import annotations
@@ -32,6 +40,8 @@ log = logging.getLogger(__name__)
 DEFAULT_PERIOD_S = 5.0
 DEFAULT_TIMEOUT_S = 10.0
 DEFAULT_SHOTS = 3
+#: Answers in a row that must call for another style before the stream switches to it.
+DEFAULT_SWITCH_AFTER = 2
 DEFAULT_EXAMPLES = Path(__file__).resolve().parents[2] / "fewshot_dataset" / "curated"
 
 
@@ -57,9 +67,12 @@ class StyleStream:
         shots: int = DEFAULT_SHOTS,
         examples: list[Example] | None = None,
         templates: PromptBuilder | None = None,
+        switch_after: int = DEFAULT_SWITCH_AFTER,
     ) -> None:
         if period_s <= 0 or timeout_s <= 0 or shots < 0:
             raise ValueError("period_s and timeout_s must be positive, shots >= 0")
+        if isinstance(switch_after, bool) or not isinstance(switch_after, int) or switch_after < 1:
+            raise ValueError(f"switch_after must be a whole number >= 1, got {switch_after!r}")
         self.backend = backend
         self.backend_url = redact_url(backend_url)  # published on the bus: never a credential
         self.period_s = period_s
@@ -75,11 +88,17 @@ class StyleStream:
         self.ticks = self.requests = self.skipped = self.abandoned = 0
         self.accepted = self.rejected = 0
         self.rejections: collections.Counter[str] = collections.Counter()
+        self.switch_after = switch_after
+        self.in_force: str | None = None  # the style of the last update sent, this episode
+        self._calls_for_switch = 0  # accepted answers in a row calling for another style
+        self.held = self.switches = 0
 
     # -------------------------------------------------------------------- clock
     def reset_clock(self) -> None:
-        """A new episode: tick again at its start."""
+        """A new episode: tick again at its start, with no style in force."""
         self.next_tick_s = None
+        self.in_force = None
+        self._calls_for_switch = 0
 
     def due(self, now_s: float) -> bool:
         if self.next_tick_s is None or now_s + 1e-9 < self.next_tick_s - self.period_s:
@@ -108,17 +127,18 @@ class StyleStream:
             prompt_hash="",
             thread=None,  # type: ignore[arg-type]
         )
+        in_force = self.in_force
 
         def work() -> None:  # the prompt is rendered here too: never on the caller's loop
             try:
                 facts = facts_from_scene(scene)
                 shots = select_examples(self.examples, facts, self.shots) if self.shots and self.examples else []
-                prompt = self.prompts.build(facts, shots)
+                prompt = self.prompts.build(facts, shots, style_in_force=in_force)
                 request.question = prompt.messages[-1]["content"]
                 request.prompt_hash = prompt.prompt_hash
                 # a backend that judges from the facts themselves (mock, oracle) gets them as data;
                 # a VLM reads them in the prompt
-                extra = {"facts": facts} if getattr(self.backend, "reads_facts", False) else {}
+                extra = {"facts": facts, "in_force": in_force} if getattr(self.backend, "reads_facts", False) else {}
                 request.result = self.backend.ask(jpeg, prompt.messages, self.schema, self.timeout_s, **extra)
             except PromptTemplateError as err:
                 log.error("style prompt failed: %s", err)
@@ -195,13 +215,26 @@ class StyleStream:
 
     def _accept(
         self, request: _Request, decision: Decision, raw: str, latency_s: float, model: str
-    ) -> tuple[StyleDecision, WeightUpdate]:
+    ) -> tuple[StyleDecision, WeightUpdate | None]:
         self.accepted += 1
-        self.update_seq += 1
+        switch = self.in_force is not None and decision.style != self.in_force
+        self._calls_for_switch = self._calls_for_switch + 1 if switch else 0
+        held = switch and self._calls_for_switch < self.switch_after
         message = self._message(
             request, raw, latency_s, model, style=decision.style,
             adjustments=list(decision.adjustments), rationale=decision.rationale, accepted=True,
+            held=held,
         )
+        if held:
+            self.held += 1
+            log.info("style answer %d (%s) held: %d of %d answers in a row to switch from %s",
+                     request.seq, decision.style, self._calls_for_switch, self.switch_after, self.in_force)
+            return message, None
+        if switch:
+            self.switches += 1
+            self._calls_for_switch = 0
+        self.in_force = decision.style
+        self.update_seq += 1
         update = WeightUpdate(
             seq=self.update_seq,
             sim_time_s=request.sim_time_s,
@@ -222,6 +255,8 @@ class StyleStream:
             rejected=self.rejected,
             rejections=dict(self.rejections),
             backend=self.backend_url,
+            held=self.held,
+            switches=self.switches,
         )
 
 

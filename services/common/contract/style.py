@@ -37,7 +37,9 @@ class StyleDecision(msgspec.Struct, frozen=True):
 
     ``latency_s``: wall-clock time of the backend request. ``prompt_hash``: hash of the
     rendered prompt (reproducibility). ``style`` is empty when the answer had none.
-    An accepted decision has a known style and an empty ``rejection_reason``.
+    An accepted decision has a known style and an empty ``rejection_reason``. ``held``: an
+    accepted answer calling for another style than the one in force, not yet confirmed by the
+    answers after it (the stream's ``switch_after``), so no weight update was sent for it.
     """
 
     seq: int
@@ -53,6 +55,7 @@ class StyleDecision(msgspec.Struct, frozen=True):
     question: str
     accepted: bool
     rejection_reason: str = ""
+    held: bool = False
 
     def __post_init__(self) -> None:
         check_finite("StyleDecision", self.sim_time_s, self.latency_s)
@@ -63,6 +66,8 @@ class StyleDecision(msgspec.Struct, frozen=True):
             raise ValueError(f"StyleDecision.style {self.style!r} not one of {', '.join(STYLES)}")
         if self.accepted and (not self.style or self.rejection_reason):
             raise ValueError("an accepted StyleDecision needs a style and no rejection_reason")
+        if self.held and not self.accepted:
+            raise ValueError("a held StyleDecision must be an accepted one")
 
 
 class StyleStatus(msgspec.Struct, frozen=True):
@@ -70,7 +75,9 @@ class StyleStatus(msgspec.Struct, frozen=True):
 
     ``ticks``: periods elapsed; ``requests``: backend requests started; ``skipped``: ticks
     that found a request still in flight; ``abandoned``: requests past their timeout;
-    ``accepted``/``rejected``: answers; ``rejections``: rejected answers by reason code.
+    ``accepted``/``rejected``: answers; ``rejections``: rejected answers by reason code;
+    ``held``: accepted answers held back until the next ones confirm their style switch;
+    ``switches``: weight updates that changed the style in force.
     """
 
     sim_time_s: float
@@ -82,9 +89,12 @@ class StyleStatus(msgspec.Struct, frozen=True):
     rejected: int
     rejections: dict[str, int]
     backend: str
+    held: int = 0
+    switches: int = 0
 
     def __post_init__(self) -> None:
         check_finite("StyleStatus.sim_time_s", self.sim_time_s)
-        counts = (self.ticks, self.requests, self.skipped, self.abandoned, self.accepted, self.rejected)
+        counts = (self.ticks, self.requests, self.skipped, self.abandoned, self.accepted, self.rejected,
+                  self.held, self.switches)
         if min(counts) < 0 or min(self.rejections.values(), default=0) < 0:
             raise ValueError("StyleStatus counters must be non-negative")

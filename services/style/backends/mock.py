@@ -93,10 +93,11 @@ class MockBackend:
         return None, sub
 
     def ask(self, image_jpeg: bytes, messages: list[dict], schema: dict,
-            timeout_s: float, facts: SceneFacts | None = None) -> BackendAnswer:
+            timeout_s: float, facts: SceneFacts | None = None, in_force: str | None = None) -> BackendAnswer:
         """See :meth:`Backend.ask`; the messages and schema are checked but not read. The answer:
         the fixed extreme update with ``style``; else, given ``facts`` and an ego found in the frame,
-        the driver rule (``judges.driver_judgement``); else the frame rule (:func:`mock_decision`)."""
+        the driver rule (``judges.driver_judgement``, with its hysteresis around the style
+        ``in_force``); else the frame rule (:func:`mock_decision`)."""
         _check_request(image_jpeg, messages, timeout_s)
         t0 = time.perf_counter()
         fault, rng = self._draw()
@@ -113,7 +114,7 @@ class MockBackend:
                 wrong = self._wrong_rng.random() < self.wrong
             frame = analyse_frame(image_jpeg, self.px_per_m)
             if facts is not None and frame.ego_found:
-                answer = judges.driver_judgement(facts, opposite=wrong)
+                answer = judges.driver_judgement(facts, opposite=wrong, in_force=in_force)
             else:
                 answer = mock_decision(frame)
                 answer = judges.opposite_answer(answer) if wrong else answer
@@ -167,12 +168,13 @@ class OracleBackend:
         """Nothing to release."""
 
     def ask(self, image_jpeg: bytes, messages: list[dict], schema: dict,
-            timeout_s: float, facts: SceneFacts | None = None) -> BackendAnswer:
-        """See :meth:`Backend.ask`; answers from ``facts`` (required), the image is checked only."""
+            timeout_s: float, facts: SceneFacts | None = None, in_force: str | None = None) -> BackendAnswer:
+        """See :meth:`Backend.ask`; answers from ``facts`` (required, with the hysteresis around the
+        style ``in_force``), the image is checked only."""
         _check_request(image_jpeg, messages, timeout_s)
         if facts is None:
             raise BackendError("facts", "oracle:// answers from the scene facts, and none were given")
         t0 = time.perf_counter()
-        text = json.dumps(judges.oracle_answer(facts))
+        text = json.dumps(judges.oracle_answer(facts, in_force))
         return BackendAnswer(text=text, latency_s=time.perf_counter() - t0, prompt_tokens=None,
                              completion_tokens=None, model=self.model, backend=self.name)
