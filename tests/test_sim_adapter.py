@@ -8,7 +8,8 @@ from services.sim.scenarios import SCENARIOS, ScenarioError, get_scenario
 
 
 def test_presets_exist_with_benchmark_settings():
-    assert set(SCENARIOS) == {"highway-4-2.0", "highway-5-2.5", "highway-5-3.0", "merge", "roundabout"}
+    assert set(SCENARIOS) == {"highway-4-2.0", "highway-5-2.5", "highway-5-3.0", "merge", "roundabout",
+                              "highway-commute"}
     cfg = get_scenario("highway-5-3.0").env_config()
     assert cfg["lanes_count"] == 5 and cfg["vehicles_density"] == 3.0
     assert cfg["duration"] == 30 and cfg["ego_spacing"] == 4 and cfg["policy_frequency"] == 10

@@ -64,7 +64,10 @@ def run_style_authority(planners: list[str], scenarios: list[str], regimes: list
         if pool is not None:
             pool.shutdown()
     return {"seeds": seed_list, "rows": rows, "paired": style_authority.against_base(reports),
-            "ratios": style_authority.ratios(rows), "reports": reports}
+            "ratios": style_authority.ratios(rows), "contexts": style_authority.context_rows(reports),
+            "switching": [{"planner": r["planner"], "scenario": r["scenario"], "regime": r["regime"],
+                           **r["switching"]} for r in reports if r.get("switching")],
+            "reports": reports}
 
 
 def print_report(result: dict) -> None:
@@ -72,6 +75,14 @@ def print_report(result: dict) -> None:
     if result.get("paired"):
         print("\nEach regime − base on the same seeds, 95 % bootstrap intervals:")
         print(style_authority.format_paired(result["paired"]))
+    if result.get("contexts"):
+        print("\nPer part of the road (context), 95 % intervals:")
+        print(style_authority.format_contexts(result["contexts"]))
+    for s in result.get("switching", []):
+        print(f"{s['planner']} {s['scenario']} {s['regime']}: {s['switches_per_30s']:.2f} style switches per 30 s "
+              f"({s['style_switches']} in {s['episodes']} episodes); RMS jerk over the 2 s after a switch "
+              f"{s['rms_jerk_after_switch_mps3']:.2f} vs {s['rms_jerk_rest_mps3']:.2f} m/s³ the rest "
+              f"({s['after_switch_over_rest']:.2f}x)")
     for r in result["ratios"]:
         line = (f"{r['planner']} {r['scenario']}: aggressive/conservative speed "
                 f"{r['speed_ratio_aggressive_over_conservative']:.3f}x, conservative headway "

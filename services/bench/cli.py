@@ -194,9 +194,9 @@ def _run_sim(args: argparse.Namespace) -> dict:
     from tqdm import tqdm
 
     from services.bench.sim import print_report, run_sim_bench
-    from services.sim.scenarios import SCENARIOS, ScenarioError, get_scenario
+    from services.sim.scenarios import BENCHMARK_SCENARIOS, ScenarioError, get_scenario
 
-    scenarios = list(SCENARIOS) if args.scenarios == "all" else args.scenarios.split(",")
+    scenarios = list(BENCHMARK_SCENARIOS) if args.scenarios == "all" else args.scenarios.split(",")
     try:
         for name in scenarios:
             get_scenario(name)

@@ -69,9 +69,9 @@ def run_eval(args: argparse.Namespace) -> int:
 def _scenarios_and_planners(scenario: str, planner: str) -> tuple[list[str], list[str]]:
     """``--scenario`` and ``--planner`` as lists, each name checked (one line for a bad one)."""
     from services.eval.closed_loop import PLANNERS
-    from services.sim.scenarios import SCENARIOS, ScenarioError, get_scenario
+    from services.sim.scenarios import BENCHMARK_SCENARIOS, ScenarioError, get_scenario
 
-    scenarios = list(SCENARIOS) if scenario == "all" else scenario.split(",")
+    scenarios = list(BENCHMARK_SCENARIOS) if scenario == "all" else scenario.split(",")
     planners = planner.split(",")
     try:
         for name in scenarios:
@@ -155,6 +155,16 @@ def _print_eval(reports: list[dict], out: str | None, meta: dict) -> None:
     if compared:
         print("\nPaired differences on the same seeds (planner − vs), 95 % bootstrap intervals:")
         print(table(*interval_rows(compared, COMPARISON_COLUMNS)))
+    if any("per_context" in r for r in reports):  # a road with parts (highway-commute)
+        from services.eval.style_authority import context_rows, format_contexts
+
+        print("\nPer part of the road (context), 95 % intervals:")
+        print(format_contexts(context_rows(reports)))
+    for r in reports:
+        if r.get("switching"):
+            s = r["switching"]
+            print(f"{r['scenario']} {r['planner']}: {s['switches_per_30s']:.2f} style switches per 30 s; RMS jerk "
+                  f"over the 2 s after a switch {s['after_switch_over_rest']:.2f}x the rest")
     if out:
         print(f"wrote {write_reports(reports, out, {**meta, 'comparisons': compared} if compared else meta)}")
 

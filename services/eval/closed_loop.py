@@ -20,7 +20,7 @@ import numpy as np
 from services.common.executors import open_executor
 from services.common.contract.scene import SceneState
 from services.common.workers import exit_with_parent
-from services.eval import metrics
+from services.eval import contexts, metrics
 from services.eval.report import intervals as report_intervals
 from services.planner.core import PlanningCycle, make_proposer
 from services.sim.adapter import ExpertParams, HighwaySim
@@ -67,6 +67,8 @@ class EpisodeRecord:
     #: Time headway to the leader in the ego's lane (s) per step, nan without one within 100 m.
     headways_s: list[float] = dataclasses.field(default_factory=list)
     lane_indices: list[int] = dataclasses.field(default_factory=list)
+    #: The part of the road the ego drove in per step (``HighwaySim.context``), "" without parts.
+    contexts: list[str] = dataclasses.field(default_factory=list)
 
     def add_scene(self, scene: SceneState) -> None:
         """Record the ego's state of one step."""
@@ -83,8 +85,7 @@ class EpisodeRecord:
         return metrics.kinematics_from_states(np.array(self.speeds), np.array(self.headings), self.dt_s)
 
     def progress_m(self) -> float:
-        xy = np.stack([self.xs, self.ys], axis=1)
-        return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
+        return float(_step_lengths(self).sum())
 
 
 def time_headway_s(scene: SceneState) -> float:
@@ -187,6 +188,7 @@ def run_episode(
     try:
         while True:
             record.add_scene(scene)
+            record.contexts.append(sim.context())
             if on_step is not None:
                 on_step(scene)
             if sim.done:
@@ -249,8 +251,17 @@ def summarise_episode(record: EpisodeRecord, reference: EpisodeRecord | None) ->
            for kind, count in CYCLE_KINDS},
         "planner_latency_ms": lat,
         **driving_style_figures(record),
-        **({"style_effect": style_effect(record)} if any(record.styles) else {}),
+        **({"style_effect": style_effect(record),
+            "switching": contexts.switch_figures(record.styles, k.j_t, record.dt_s)} if any(record.styles) else {}),
+        **({"per_context": contexts.context_figures(record.contexts, record.speeds, record.headways_s, k.a_t, k.j_t,
+                                                    _step_lengths(record))} if any(record.contexts) else {}),
     }
+
+
+def _step_lengths(record: EpisodeRecord) -> np.ndarray:
+    """The distance the ego drove in each step (m); the first step's is 0."""
+    xy = np.stack([record.xs, record.ys], axis=1)
+    return np.concatenate([[0.0], np.linalg.norm(np.diff(xy, axis=0), axis=1)]) if len(xy) else np.zeros(0)
 
 
 def _nanmean(values: list[float]) -> float:
@@ -279,6 +290,8 @@ def aggregate(scenario: str, planner: str, episodes: list[dict], latencies: list
         **{f"{kind}_rate": _nanmean([e.get(f"{kind}_rate", math.nan) for e in episodes]) for kind, _ in CYCLE_KINDS},
         **{key: _nanmean([e.get(key, math.nan) for e in episodes]) for key in STYLE_FIGURES},
         "planner_latency_ms": metrics.percentiles(latencies),
+        **({"switching": contexts.pool_switches(episodes)} if any("switching" in e for e in episodes) else {}),
+        **({"per_context": contexts.pool_contexts(episodes)} if any("per_context" in e for e in episodes) else {}),
         "intervals": report_intervals(episodes),
         "per_episode": episodes,
     }

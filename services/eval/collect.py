@@ -50,11 +50,11 @@ from services.planner.diffusion.features import (
     stack_features,
 )
 from services.sim.adapter import ExpertParams, HighwaySim
-from services.sim.scenarios import SCENARIOS, Scenario, get_scenario
+from services.sim.scenarios import BENCHMARK_SCENARIOS, SCENARIOS, Scenario, get_scenario
 
 log = logging.getLogger(__name__)
 
-SCENARIO_NAMES: tuple[str, ...] = tuple(SCENARIOS)
+SCENARIO_NAMES: tuple[str, ...] = BENCHMARK_SCENARIOS
 SPLITS: dict[str, range] = {"train": range(0, 800), "val": range(800, 900), "test": range(900, 1000)}
 HORIZON = 6
 WAYPOINT_STEPS = 5  # 0.5 s at 10 Hz

@@ -72,8 +72,25 @@ COMPARISON_COLUMNS: tuple[Column, ...] = (
 
 
 def _value(episode: dict, figure: str):
-    """One episode's value of a report figure: the flag behind a rate, else the figure itself."""
-    return episode.get(RATE_FLAGS.get(figure, figure))
+    """One episode's value of a report figure: the flag behind a rate, else the figure itself; a
+    dotted name reaches into the episode (``per_context.dense.mean_speed_mps``)."""
+    if figure in RATE_FLAGS or "." not in figure:
+        return episode.get(RATE_FLAGS.get(figure, figure))
+    value = episode
+    for part in figure.split("."):
+        if not isinstance(value, dict) or part not in value:
+            return None
+        value = value[part]
+    return value
+
+
+def context_keys(episodes: Sequence[dict]) -> list[str]:
+    """The dotted names of the per-context figures the episodes record
+    (``per_context.<label>.<figure>``, :data:`services.eval.contexts.CONTEXT_FIGURES`)."""
+    from services.eval.contexts import CONTEXT_FIGURES
+
+    labels = dict.fromkeys(label for e in episodes for label in e.get("per_context", {}))
+    return [f"per_context.{label}.{figure}" for label in labels for figure in CONTEXT_FIGURES]
 
 
 def intervals(episodes: Sequence[dict]) -> dict[str, dict]:
@@ -86,6 +103,8 @@ def intervals(episodes: Sequence[dict]) -> dict[str, dict]:
     for figure in MEAN_FIGURES:
         if any(figure in e for e in episodes):
             out[figure] = stats.bootstrap_mean([e.get(figure) for e in episodes]).as_dict()
+    for figure in context_keys(episodes):
+        out[figure] = stats.bootstrap_mean([_value(e, figure) for e in episodes]).as_dict()
     return out
 
 

@@ -155,6 +155,54 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+#: The figures of each part of a road with parts (``contexts.CONTEXT_FIGURES``) in the context table.
+CONTEXT_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("mean_speed_mps", "speed m/s", ".2f"), ("time_headway_s_mean", "THW mean s", ".2f"),
+    ("headway_under_1s_share", "<1 s share", ".3f"), ("rms_jerk_mps3", "RMS jerk", ".2f"),
+    ("hard_braking_per_km", "hard brakes/km", ".2f"),
+)
+
+
+def context_rows(reports: list[dict]) -> list[dict]:
+    """Per report of a road with parts and per part (context label): the figures of
+    :data:`CONTEXT_COLUMNS` with their intervals, and against base on the same seeds (``vs_base``,
+    paired differences) for the regimes other than base."""
+    base = {(r["planner"], r["scenario"]): r for r in reports if regime(r) == "base"}
+    out = []
+    for report in reports:
+        for label, figures in report.get("per_context", {}).items():
+            keys = [(f"per_context.{label}.{key}", head, fmt) for key, head, fmt in CONTEXT_COLUMNS]
+            item = {"planner": report["planner"], "scenario": report["scenario"], "regime": regime(report),
+                    "context": label, "episodes": figures["episodes"], "share": figures["share"],
+                    **{key: figures[key] for key, _, _ in CONTEXT_COLUMNS},
+                    "intervals": {key: report["intervals"][dotted] for (key, _, _), (dotted, _, _)
+                                  in zip(CONTEXT_COLUMNS, keys) if dotted in report.get("intervals", {})}}
+            b = base.get((report["planner"], report["scenario"]))
+            if b is not None and b is not report:
+                diff = paired(b, report, keys)
+                item["vs_base"] = {"seeds": diff["seeds"], **{key: diff[dotted] for (key, _, _), (dotted, _, _)
+                                                              in zip(CONTEXT_COLUMNS, keys) if dotted in diff}}
+            out.append(item)
+    return out
+
+
+def format_contexts(items: list[dict]) -> str:
+    """The per-part table (markdown): each figure ``value [lo, hi]``, then each regime − base."""
+    from services.common.table import table
+
+    head = [("planner", "planner", "s"), ("scenario", "scenario", "s"), ("regime", "regime", "s"),
+            ("context", "part", "s"), ("share", "share", ".2f")]
+    text = table(*interval_rows(items, [*head, *CONTEXT_COLUMNS]), markdown=True)
+    diffs = [{**{k: i[k] for k in ("planner", "scenario", "regime", "context")}, **i["vs_base"]}
+             for i in items if "vs_base" in i]
+    if diffs:
+        columns = [*head[:4], ("seeds", "seeds", "d"),
+                   *((key, f"Δ {name}", "+" + fmt) for key, name, fmt in CONTEXT_COLUMNS)]
+        text += "\n\nEach regime − base per part, on the same seeds:\n" + table(*interval_rows(diffs, columns),
+                                                                                markdown=True)
+    return text
+
+
 def ratios(rows: list[dict]) -> list[dict]:
     """Per planner and scenario with both forced regimes (and base): aggressive / conservative
     mean speed, conservative − aggressive mean headway, conservative − base executed comfort."""

@@ -24,7 +24,7 @@ from services.common.geometry import point_along_polyline
 from services.common.contract.scene import (
     AgentState, Control, EgoState, LaneGeometry, SceneState, new_episode_id,
 )
-from services.sim import traffic
+from services.sim import traffic, zones
 from services.sim.scenarios import Scenario, get_scenario
 
 log = logging.getLogger(__name__)
@@ -126,11 +126,13 @@ class HighwaySim:
         #: Every vehicle's yaw rate (rad/s) over the last step, the ego's too, by ``id(vehicle)``.
         self._yaw_rates: dict[int, float] = {}
         self._last_control = Control(step=0, accel_mps2=0.0, steering_rad=0.0)
+        self._zone: zones.ActiveZone | None = None
 
     # ------------------------------------------------------------------ lifecycle
     def reset(self) -> SceneState:
         self.env.reset(seed=self.seed)
         self._skip_observation()
+        self._zone = zones.populate(self.unwrapped, self.scenario.zone, self.seed) if self.scenario.zone else None
         if not self.reference_sim:
             traffic.install(self.unwrapped.road)
         self.step_index = 0
@@ -168,6 +170,11 @@ class HighwaySim:
     @property
     def sim_time_s(self) -> float:
         return self.step_index * self.dt_s
+
+    def context(self) -> str:
+        """The part of the road the ego is in now (``free`` / ``dense`` on a road with a slow zone,
+        :mod:`services.sim.zones`), "" on a road without parts."""
+        return zones.context(self._zone, self.ego_vehicle)
 
     def _install_expert(self) -> None:
         env = self.unwrapped
@@ -214,6 +221,8 @@ class HighwaySim:
         if control is not None:
             self._last_control = control
         action = self.control_to_action(self._last_control)
+        if self._zone is not None:
+            zones.pace(self.unwrapped.road, self.ego_vehicle, self._zone)
         headings = {id(v): float(v.heading) for v in self.unwrapped.road.vehicles}
         _, _, terminated, truncated, _ = self.env.step(action)
         self._yaw_rates = {

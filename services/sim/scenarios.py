@@ -23,6 +23,18 @@ class ScenarioError(ValueError):
 
 
 @dataclasses.dataclass(frozen=True)
+class SlowZone:
+    """A stretch of the road, from ``start_m`` to ``end_m`` ahead of the ego's start, where the
+    traffic drives at ``speed_mps``, with a queue on every lane every ``spacing_m`` when the episode
+    starts (:mod:`services.sim.zones`)."""
+
+    start_m: float
+    end_m: float
+    speed_mps: float
+    spacing_m: float
+
+
+@dataclasses.dataclass(frozen=True)
 class Scenario:
     """One benchmark scenario."""
 
@@ -32,6 +44,7 @@ class Scenario:
     overrides: dict[str, Any]
     speed_band_mps: tuple[float, float]  # (v_min, v_max) for the style speed cost
     destination: str | None = None  # route goal node, where the road has one
+    zone: SlowZone | None = None  # a part of the road whose traffic differs (highway-commute)
 
     def env_config(self) -> dict[str, Any]:
         config: dict[str, Any] = {
@@ -74,6 +87,17 @@ SCENARIOS: dict[str, Scenario] = {
         _highway(4, 2.0),
         _highway(5, 2.5),
         _highway(5, 3.0),
+        # free road, a queue of slow cars on every lane, free road again: the right style changes
+        # within the episode (docs/design/evaluation.md, "Changing traffic")
+        Scenario(
+            name="highway-commute",
+            env_id="highway-v0",
+            kind="highway",
+            overrides={"lanes_count": 4, "vehicles_density": 1.0, "vehicles_count": 12, "duration": 45,
+                       "ego_spacing": 4},
+            speed_band_mps=(20.0, 30.0),
+            zone=SlowZone(start_m=150.0, end_m=260.0, speed_mps=8.0, spacing_m=20.0),
+        ),
         Scenario(
             name="merge",
             env_id="merge-v0",
@@ -91,6 +115,11 @@ SCENARIOS: dict[str, Scenario] = {
         ),
     )
 }
+
+#: What ``--scenario all`` runs (and expert data is collected on): the roads of one character each.
+BENCHMARK_SCENARIOS: tuple[str, ...] = ("highway-4-2.0", "highway-5-2.5", "highway-5-3.0", "merge", "roundabout")
+#: The roads whose traffic changes within an episode (a :class:`SlowZone`), run by name.
+CHANGING_SCENARIOS: tuple[str, ...] = tuple(name for name, s in SCENARIOS.items() if s.zone is not None)
 
 #: Validated config keys a user may override (name -> (type, minimum, maximum)).
 TUNABLE: dict[str, tuple[type, float, float]] = {
