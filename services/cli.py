@@ -45,6 +45,7 @@ COMMANDS: dict[str, Command | Group] = {
     "planner": Command("services.planner.service", "planner service: diffusion/FTS + DATS scorer + tracker, 10 Hz"),
     "style": Command("services.style.service", "style service: VLM every 5 s -> scorer weight updates"),
     "viz": Command("services.viz.service", "viz service: rerun recording / live viewer"),
+    "prefer": Command("services.style.prefer", 'tell a running stack the passenger\'s preference ("relaxed", "in a hurry")'),
     "eval": Command("services.eval.cli", "closed-loop evaluation of a planner (in-process, no bus)",
                     "add_eval_arguments", "run_eval", sim=True),
     "open-loop": Command("services.eval.cli", "open-loop metrics of a planner on the test split of a dataset",

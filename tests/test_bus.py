@@ -30,7 +30,7 @@ from services.common.contract import SCHEMA_VERSION
 from services.common.contract.scene import AgentState, Control, EgoState, EpisodeSummary, LaneGeometry, SceneState
 from services.common.contract.camera import CameraFrame
 from services.common.contract.plan import PlanMessage, WeightsInForce
-from services.common.contract.style import StyleDecision, StyleStatus, WeightUpdate
+from services.common.contract.style import Preference, StyleDecision, StyleStatus, WeightUpdate
 from services.common.weights import Adjustment, base_weights
 from services.planner.candidates import selected_kind
 from services.common.keyexprs import PLANNER_CONTROL, SIM_SCENE
@@ -91,6 +91,7 @@ SAMPLES: dict[str, msgspec.Struct] = {
                                      age_s=1.5),
     "StyleStatus": StyleStatus(sim_time_s=20.0, ticks=5, requests=4, skipped=1, abandoned=0,
                                accepted=3, rejected=1, rejections={"out_of_range": 1}, backend="mock://"),
+    "Preference": Preference(seq=2, text="in a hurry"),
 }
 TYPES = {name: type(msg) for name, msg in SAMPLES.items()}
 

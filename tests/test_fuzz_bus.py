@@ -35,7 +35,7 @@ from services.common.contract.scene import (
 from services.common.weights import Adjustment
 from services.common.contract.camera import MAX_IMAGE_BYTES, CameraFrame
 from services.common.contract.plan import PlanMessage, WeightsInForce
-from services.common.contract.style import StyleDecision, StyleStatus, WeightUpdate
+from services.common.contract.style import Preference, StyleDecision, StyleStatus, WeightUpdate
 from services.common.keyexprs import PLANNER_PLAN
 from tests.conftest import bus_pair, free_endpoint, jpeg_claiming, tiny_jpeg, wait_until
 from tests.fuzzing import VEHICLE, bit_mutate, random_text, report
@@ -98,6 +98,7 @@ TYPES: dict[type[msgspec.Struct], tuple[str, str, Callable[[int], msgspec.Struct
         rejections={"schema": 1}, backend="mock://"), "ticks"),
     WeightsInForce: ("planner/weights", "queue", lambda m: WeightsInForce(
         weights=W.base_weights(), style="conservative", seq=m, age_s=1.5), "seq"),
+    Preference: ("passenger/preference", "callback", lambda m: Preference(seq=m, text="relaxed"), "seq"),  # style
 }
 
 #: Fields whose negative value is invalid by contract (counts, indices).

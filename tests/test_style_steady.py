@@ -47,9 +47,11 @@ class Scripted:
     def __init__(self, styles: str) -> None:
         self.styles = iter(styles)
         self.told: list[str | None] = []
+        self.preferences: list[str | None] = []
 
-    def ask(self, image_jpeg, messages, schema, timeout_s, facts=None, in_force=None):
+    def ask(self, image_jpeg, messages, schema, timeout_s, facts=None, in_force=None, preference=None):
         self.told.append(in_force)
+        self.preferences.append(preference)
         style = {"a": "aggressive", "c": "conservative"}[next(self.styles)]
         answer = judges.extreme_answer(style)
         return BackendAnswer(json.dumps(answer), 0.0, None, None, "scripted", "scripted")
@@ -101,3 +103,44 @@ def test_the_style_in_force_reaches_the_rendered_prompt():
     told = builder.build(f, style_in_force="aggressive").messages[-1]["content"]
     assert "style in force: aggressive" in told
     assert "style in force" not in builder.build(f).messages[-1]["content"]
+
+
+def test_the_preference_reaches_the_prompt_and_the_backend_and_a_bad_one_is_refused(scene):
+    s, jpeg = scene
+    backend = Scripted("aa")
+    stream = StyleStream(backend, "scripted://", shots=0)
+    stream.set_preference("  in a hurry ")
+    assert stream.tick(0.0, s, jpeg)
+    decision, _ = wait_result(stream)
+    assert '- the passenger\'s preference: "in a hurry"' in decision.question
+    assert backend.preferences == ["in a hurry"] and stream.status(0.0).preference == "in a hurry"
+    stream.set_preference("")  # cleared
+    assert stream.tick(5.0, s, jpeg)
+    decision, _ = wait_result(stream)
+    assert "preference" not in decision.question and backend.preferences[-1] is None
+    for bad in ("x" * 201, "relaxed\x1b[2J", 3):
+        with pytest.raises(ValueError, match="preference"):
+            stream.set_preference(bad)
+    assert stream.preference is None  # nothing half-applied
+
+
+def test_relaxed_leans_one_step_towards_conservative_and_hurry_the_other_way_within_the_levels():
+    from services.common import weights
+    from services.style.answer import Decision, parse_answer
+    from services.style.preference import lean
+
+    assert (lean("relaxed"), lean("I am NOT in a hurry"), lean("in a hurry"), lean("sing a song")) == (-1, -1, 1, 0)
+    rng, moved = random.Random(5), {"relaxed": 0, "in a hurry": 0}
+    for _ in range(400):
+        f = _random_facts(rng)
+        plain = judges.oracle_answer(f)["style"]
+        for preference, towards in (("relaxed", "conservative"), ("in a hurry", "aggressive")):
+            for answer in (judges.oracle_answer(f, preference=preference),
+                           judges.driver_judgement(f, preference=preference)):
+                decision = parse_answer(json.dumps(answer))
+                assert isinstance(decision, Decision)  # factors inside their level ranges
+                weights.apply(weights.BASE_WEIGHTS, decision.adjustments)
+            leaned = judges.oracle_answer(f, preference=preference)["style"]
+            assert leaned == plain or leaned == towards  # never the other way
+            moved[preference] += leaned != plain
+    assert moved["relaxed"] > 0 and moved["in a hurry"] > 0

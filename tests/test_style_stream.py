@@ -188,13 +188,13 @@ def test_the_prompt_is_rendered_off_the_callers_loop(scene):
     release, rendered = threading.Event(), threading.Event()
 
     class SlowTemplates(PromptBuilder):
-        def build(self, facts, examples=(), style_in_force=None):
+        def build(self, facts, examples=(), **drive):
             release.wait(10.0)  # rendering stays blocked until the caller has its tick back
             rendered.set()
             return super().build(facts, examples)
 
     class BrokenTemplates(PromptBuilder):
-        def build(self, facts, examples=(), style_in_force=None):
+        def build(self, facts, examples=(), **drive):
             raise PromptTemplateError("question.md.j2", 3, "sandbox violation: too big")
 
     stream = StyleStream(FakeBackend(), "fake://", shots=0, templates=SlowTemplates())

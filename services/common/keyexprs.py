@@ -24,7 +24,7 @@ import msgspec
 from services.common.contract.scene import Control, EpisodeSummary, SceneState
 from services.common.contract.camera import CameraFrame
 from services.common.contract.plan import PlanMessage, WeightsInForce
-from services.common.contract.style import StyleDecision, StyleStatus, WeightUpdate
+from services.common.contract.style import Preference, StyleDecision, StyleStatus, WeightUpdate
 
 #: Root of the versioned key space; ``@v1`` changes only with a breaking wire change.
 ROOT = "comdrive/@v1"
@@ -162,8 +162,12 @@ STYLE_WEIGHTS = Topic("style", "weights", WeightUpdate, "0.2 Hz (every 5 s)", ("
 STYLE_STATUS = Topic("style", "status", StyleStatus, "every tick (5 s)", ("eval", "viz"),
     "Style-stream counters: ticks, requests, skipped ticks, abandoned requests.")
 
+PASSENGER_PREFERENCE = Topic("passenger", "preference", Preference, "on change", ("style",),
+    "The passenger's preference (\"relaxed\", \"in a hurry\"), into the style prompt.", event=True)
+
 _ENTRIES: tuple[Topic, ...] = (SIM_SCENE, SIM_CAMERA, SIM_CAMERA_LATEST, SIM_EPISODE, PLANNER_CONTROL,
-                               PLANNER_PLAN, PLANNER_WEIGHTS, STYLE_DECISION, STYLE_WEIGHTS, STYLE_STATUS)
+                               PLANNER_PLAN, PLANNER_WEIGHTS, STYLE_DECISION, STYLE_WEIGHTS, STYLE_STATUS,
+                               PASSENGER_PREFERENCE)
 
 #: Registry of every topic, by ``<service>/<topic>`` name.
 TOPICS: dict[str, Topic] = {t.name: t for t in _ENTRIES}

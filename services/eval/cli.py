@@ -31,7 +31,8 @@ def add_eval_arguments(p: argparse.ArgumentParser) -> None:
                         "(the report equals the serial one but for the latencies)")
     add_executor_arguments(p)
     p.add_argument("--style", metavar="BACKEND_URL", default=None,
-                   help="run the style stream in-process with this backend (e.g. mock://)")
+                   help="run the style stream in-process with this backend (e.g. mock://; "
+                        "mock://#relaxed with a passenger's preference)")
     p.add_argument("--checkpoint", default=None, help="diffusion checkpoint (default: the shipped one)")
     add_diffusion_arguments(p)
 
@@ -85,15 +86,14 @@ def _scenarios_and_planners(scenario: str, planner: str) -> tuple[list[str], lis
 
 
 def _style_factory(backend: str):
-    """An in-process style stream per episode, on ``backend`` (a bad URL is one line)."""
-    from services.eval.style_hook import InProcessStyle
-    from services.style.backends import make_backend
+    """An in-process style stream per episode, on ``backend`` (``URL#preference`` adds the
+    passenger's; a bad URL is one line)."""
+    from services.eval.style_authority import hook_factory
 
     try:
-        make_backend(backend).close()
+        return hook_factory(backend)
     except ValueError as exc:
         raise SystemExit(f"comdrive eval: {exc}") from None
-    return functools.partial(InProcessStyle, backend)
 
 
 def _cycle_factories(planners: list[str], checkpoint: str | None, args: argparse.Namespace) -> dict:

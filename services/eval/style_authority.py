@@ -7,7 +7,8 @@ Each regime runs the same planner on the same seeds, in-process (no bus):
   allow, forced for whole episodes (:data:`FORCED`), through the same reset-then-adjust gate as
   the planner's (``weights.apply``);
 * a backend URL (``mock://``, ``oracle://``, ``ollama://…``): the style stream on, every 5 s of
-  sim time, as ``comdrive eval --style URL`` runs it.
+  sim time, as ``comdrive eval --style URL`` runs it; ``URL#TEXT`` with the passenger's preference
+  TEXT (``oracle://#relaxed``, ``oracle://#in a hurry``).
 
 The report gives per regime: success, collisions, mean speed, time headway to the leader (mean and
 p10), the share of time under 1 s of headway, lane changes per km, the RMS of the executed
@@ -60,11 +61,15 @@ def hook_factory(regime: str) -> Callable | None:
     if regime in FORCED:
         return functools.partial(ForcedStyle, regime)
     if "://" in regime:
+        from services.common.contract.style import check_preference_text
         from services.eval.style_hook import InProcessStyle
         from services.style.backends import make_backend
 
-        make_backend(regime).close()  # a bad URL fails here, with its reason
-        return functools.partial(InProcessStyle, regime)
+        url, _, preference = regime.partition("#")
+        make_backend(url).close()  # a bad URL fails here, with its reason
+        if preference:
+            check_preference_text(preference)
+        return functools.partial(InProcessStyle, url, preference=preference or None)
     raise ValueError(f"unknown regime {regime!r}; valid: {', '.join(REGIME_NAMES)} or a backend URL (mock://)")
 
 

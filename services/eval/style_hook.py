@@ -17,11 +17,12 @@ class InProcessStyle:
     """A closed_loop StyleHook: every ``period_s`` of sim time ask the backend and wait."""
 
     def __init__(self, backend_url: str, period_s: float = 5.0, shots: int = 3, ttl_s: float = DEFAULT_TTL_S,
-                 switch_after: int = DEFAULT_SWITCH_AFTER) -> None:
+                 switch_after: int = DEFAULT_SWITCH_AFTER, preference: str | None = None) -> None:
         self.stream = StyleStream(
             make_backend(backend_url), backend_url, period_s=period_s, shots=shots,
             examples=load_default_examples(None), switch_after=switch_after,
         )
+        self.stream.set_preference(preference)
         self.gate = StyleGate(ttl_s)
         self.episodes = EpisodeTracker()
         self.decisions = 0

@@ -31,9 +31,10 @@ def refusals(reports: list[dict], planner: dict[str, int], launcher: dict[str, d
 def secure_bus(directory: Path, vehicle: str, services: list[str], endpoint: str) -> tuple[str, dict[str, Path]]:
     """Identities and zenoh configs of one run (:mod:`services.common.bus.trust`): the TLS
     endpoint the launcher listens on, and a config file per role (the services, ``launcher``,
-    and ``monitor`` for read-only tools), each under ``directory`` (0700, files 0600)."""
+    ``monitor`` for read-only tools and ``passenger`` for `comdrive prefer`), each under ``directory``
+    (0700, files 0600)."""
     endpoint = trust.tls_endpoint(endpoint)
-    roles = [*services, "launcher", "monitor"]
+    roles = [*services, "launcher", "monitor", "passenger"]
     identities = trust.make_identities(directory, vehicle, roles)
     configs = {}
     for role, identity in identities.items():

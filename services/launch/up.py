@@ -61,6 +61,8 @@ class UpOptions:
     mode: str | None = None  # lockstep | realtime
     planner: str | None = None
     backend: str | None = None
+    preference: str | None = None  # the passenger's, into the style prompt
+    switch_after: int | None = None  # answers in a row before the style switches
     summary: str | None = None  # default RUN_DIR/summary.json
     run_dir: str | None = None  # default runs/<time>/
     overwrite: bool = False
@@ -124,10 +126,16 @@ def open_run(options: UpOptions) -> Launch:
     (authenticated unless a zenoh config or ``--plain-bus`` says otherwise); nothing started yet."""
     from services.sim.scenarios import ScenarioError, get_scenario
 
+    from services.common.contract.style import check_preference_text
+
     try:
         get_scenario(options.scenario)
         stack = load(options.stack)
-    except (ScenarioError, StackError) as exc:
+        if options.preference is not None:
+            check_preference_text(options.preference)
+        if options.switch_after is not None and options.switch_after < 1:
+            raise ValueError(f"--switch-after must be >= 1, got {options.switch_after}")
+    except (ScenarioError, StackError, ValueError) as exc:
         raise SystemExit(f"comdrive up: {exc}") from None
     if options.no_viz:
         stack = stack.without("viz")
@@ -348,6 +356,8 @@ def _service_args(name: str, base: list[str], options: UpOptions, recording: Pat
     elif name == "style":
         override("--backend", options.backend)
         override("--mode", options.mode)
+        override("--preference", options.preference)
+        override("--switch-after", options.switch_after)
     elif name == "viz" and recording is not None:
         override("--save", recording)
     return out
@@ -380,6 +390,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default=None)
     parser.add_argument("--planner", default=None, help="override the stack's planner")
     parser.add_argument("--backend", default=None, help="style backend URL (default: the stack's, mock://)")
+    parser.add_argument("--preference", default=None,
+                        help='the passenger\'s preference, e.g. "relaxed" or "in a hurry" (into the style prompt; '
+                             "`comdrive prefer` changes it while the stack runs)")
+    parser.add_argument("--switch-after", type=int, default=None,
+                        help="style answers in a row that must call for another style before it is taken")
     parser.add_argument("--summary", default=None, help="summary JSON (default: RUN_DIR/summary.json)")
     parser.add_argument("--run-dir", default=None, help="default: runs/<time>/ (a new one)")
     parser.add_argument("--overwrite", action="store_true", help="reuse a --run-dir that is not empty")

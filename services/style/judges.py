@@ -17,6 +17,7 @@ from typing import Any
 from services.style.facts import SceneFacts
 from services.style.labelling import CONSERVATIVE_AT as LABEL_CONSERVATIVE_AT
 from services.style.labelling import clip01, label, level_factor
+from services.style.preference import RISK_SHIFT, lean
 
 #: The most aggressive and the most conservative update the levels allow: the top of level I / II on
 #: the weights that push a style, the bottom of level III on those that hold it back.
@@ -67,13 +68,17 @@ CONSERVATIVE_AT = 0.5
 HYSTERESIS = 0.2
 
 
-def conservative_at(in_force: str | None, threshold: float = CONSERVATIVE_AT) -> float:
-    """The risk from which the answer is conservative, given the style in force (None: none)."""
+def conservative_at(in_force: str | None, threshold: float = CONSERVATIVE_AT,
+                    preference: str | None = None) -> float:
+    """The risk from which the answer is conservative, given the style in force (None: none) and
+    the passenger's preference (``preference.lean``: one :data:`~services.style.preference.RISK_SHIFT`
+    per step, towards the style it asks for)."""
     if in_force == "aggressive":
-        return threshold + HYSTERESIS
-    if in_force == "conservative":
-        return threshold - HYSTERESIS
-    return threshold
+        threshold += HYSTERESIS
+    elif in_force == "conservative":
+        threshold -= HYSTERESIS
+    threshold += RISK_SHIFT * lean(preference)
+    return min(max(threshold, 0.05), 0.95)
 
 
 def extreme_answer(style: str) -> dict[str, Any]:
@@ -102,11 +107,13 @@ def driver_risk(facts: SceneFacts) -> tuple[float, float | None, float | None]:
     return clip01(risk), thw, ttc
 
 
-def driver_judgement(facts: SceneFacts, opposite: bool = False, in_force: str | None = None) -> dict[str, Any]:
+def driver_judgement(facts: SceneFacts, opposite: bool = False, in_force: str | None = None,
+                     preference: str | None = None) -> dict[str, Any]:
     """The mock's answer for ``facts``: conservative when the leader is close or closing in and no
     neighbour lane offers a way past (or at a merge / roundabout), aggressive otherwise; the
     factors grow with the severity (conservative) or the freedom (aggressive). ``in_force``: the
-    style in force, kept unless the risk clears its threshold by :data:`HYSTERESIS`.
+    style in force, kept unless the risk clears its threshold by :data:`HYSTERESIS`; ``preference``:
+    the passenger's, which moves the threshold (:func:`conservative_at`).
 
     ``opposite``: the answer of a judge that sees the same scene and calls for the other style
     (a hallucinating VLM, ``mock://?wrong=P`` and ``mock://?adversarial``): as sure of it as the
@@ -120,7 +127,7 @@ def driver_judgement(facts: SceneFacts, opposite: bool = False, in_force: str | 
             seen += f", closing, {ttc:.0f} s to collision"
     way = ("a free lane beside" if facts.left_lane_free or facts.right_lane_free
            else "no free lane beside" if facts.lane_count > 1 else "a single lane")
-    at = conservative_at(in_force)
+    at = conservative_at(in_force, preference=preference)
     conservative = risk >= at
     sureness = (risk - at) / (1.0 - at) if conservative else (at - risk) / at
     if opposite:
@@ -159,7 +166,7 @@ def opposite_answer(answer: dict[str, Any]) -> dict[str, Any]:
     return _driver_answer(conservative, 0.5, "a hallucinated reading of the scene")
 
 
-def oracle_answer(facts: SceneFacts, in_force: str | None = None) -> dict[str, Any]:
+def oracle_answer(facts: SceneFacts, in_force: str | None = None, preference: str | None = None) -> dict[str, Any]:
     """The few-shot labelling rule's answer for ``facts``, with the hysteresis of
-    :func:`conservative_at` around the style ``in_force``."""
-    return label(facts, conservative_at(in_force, LABEL_CONSERVATIVE_AT))
+    :func:`conservative_at` around the style ``in_force`` and the passenger's ``preference``."""
+    return label(facts, conservative_at(in_force, LABEL_CONSERVATIVE_AT, preference))

@@ -7,7 +7,8 @@ Templates live in a directory (default: the repository's ``prompts/``) and are r
   the answer format. Rendered with :func:`template_context`.
 * ``question.md.j2`` — one scene: the context plus ``facts`` (a :class:`SceneFacts` dict),
   ``has_image`` (``True`` only for the current scene, whose camera frame the backend attaches) and
-  ``style_in_force`` (the style the car drives with now, or none).
+  ``style_in_force`` (the style the car drives with now, or none) and ``preference`` (the
+  passenger's, e.g. "relaxed", or none).
 
 Weight names, base weights, level ranges and styles are read from
 :mod:`services.common.weights` at render time, never typed into a template.
@@ -218,15 +219,18 @@ class PromptBuilder:
         """The rendered system prompt."""
         return self._render(SYSTEM_TEMPLATE, template_context())
 
-    def render_question(self, facts: SceneFacts, has_image: bool, style_in_force: str | None = None) -> str:
+    def render_question(self, facts: SceneFacts, has_image: bool, style_in_force: str | None = None,
+                        preference: str | None = None) -> str:
         """The rendered question for one scene; ``style_in_force``: the style the car drives with
-        now (None in the examples, and before the first update of an episode)."""
+        now, ``preference``: the passenger's (both None in the examples; the style also before the
+        first update of an episode)."""
         context = template_context()
-        context.update(facts=facts.to_dict(), has_image=has_image, style_in_force=style_in_force)
+        context.update(facts=facts.to_dict(), has_image=has_image, style_in_force=style_in_force,
+                       preference=preference)
         return self._render(QUESTION_TEMPLATE, context)
 
     def build(self, facts: SceneFacts, examples: Sequence[Example] = (),
-              style_in_force: str | None = None) -> Prompt:
+              style_in_force: str | None = None, preference: str | None = None) -> Prompt:
         """Chat messages for the current scene with few-shot ``examples`` (nearest first)."""
         system = self.render_system()
         messages: list[dict[str, str]] = [{"role": "system", "content": system}]
@@ -236,7 +240,7 @@ class PromptBuilder:
             )
             messages.append({"role": "assistant", "content": example.answer_json})
         messages.append({"role": "user", "content": self.render_question(
-            facts, has_image=True, style_in_force=style_in_force)})
+            facts, has_image=True, style_in_force=style_in_force, preference=preference)})
         joined = "".join(f"<|{m['role']}|>\n{m['content']}" for m in messages)
         prompt = Prompt(
             messages=messages,

@@ -31,7 +31,10 @@ from services.style.stream import (
     StyleStream,
     load_default_examples,
 )
-from services.common.keyexprs import SIM_CAMERA, SIM_CAMERA_LATEST, SIM_SCENE, STYLE_DECISION, STYLE_STATUS, STYLE_WEIGHTS
+from services.common.contract.style import Preference
+from services.common.keyexprs import (
+    PASSENGER_PREFERENCE, SIM_CAMERA, SIM_CAMERA_LATEST, SIM_SCENE, STYLE_DECISION, STYLE_STATUS, STYLE_WEIGHTS,
+)
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +54,18 @@ class StyleService:
         self._scene: SceneState | None = None
         self.episodes = EpisodeTracker()
         self._wall0 = time.monotonic()
+        self._preference_seq = -1
+        self.preferences = bus.subscribe(PASSENGER_PREFERENCE, self.on_preference)
+
+    def on_preference(self, message: Preference) -> None:
+        """The passenger's new preference (checked on decoding), from the next request on; a
+        replayed or older ``seq`` is ignored."""
+        if message.seq <= self._preference_seq:
+            log.warning("preference %d ignored: not after %d", message.seq, self._preference_seq)
+            return
+        self._preference_seq = message.seq
+        self.stream.set_preference(message.text)
+        self.status_pub.put(self.stream.status(self._now_s()))  # what `comdrive prefer` waits for
 
     def _now_s(self) -> float:
         if self.mode == "realtime":
@@ -113,6 +128,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--switch-after", type=int, default=DEFAULT_SWITCH_AFTER,
                         help="answers in a row that must call for another style before switching to it "
                              "(1: switch on every answer)")
+    parser.add_argument("--preference", default=None,
+                        help='the passenger\'s preference, e.g. "relaxed" or "in a hurry" (a prompt variable; '
+                             "`comdrive prefer` changes it while the stack runs)")
     parser.add_argument("--examples", default=None, help="few-shot example dir (default: fewshot_dataset/curated)")
     parser.add_argument("--templates", default=None, help="prompt template dir (default: prompts/)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
@@ -133,6 +151,8 @@ def run(args: argparse.Namespace) -> int:
             backend, args.backend, period_s=args.period_s, timeout_s=args.timeout_s,
             shots=args.shots, examples=examples, templates=templates, switch_after=args.switch_after,
         )
+        if args.preference is not None:
+            stream.set_preference(args.preference)
     except (ValueError, FewShotError, PromptTemplateError) as exc:
         raise SystemExit(f"comdrive style: {exc}") from None
     try:

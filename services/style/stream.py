@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 from services.common.contract.scene import SceneState
-from services.common.contract.style import StyleDecision, StyleStatus, WeightUpdate
+from services.common.contract.style import StyleDecision, StyleStatus, WeightUpdate, check_preference_text
 from services.style.answer import Decision, Rejection, answer_schema, parse_answer
 from services.style.backends import Backend, BackendError, redact_url
 from services.style.facts import facts_from_scene
@@ -92,6 +92,13 @@ class StyleStream:
         self.in_force: str | None = None  # the style of the last update sent, this episode
         self._calls_for_switch = 0  # accepted answers in a row calling for another style
         self.held = self.switches = 0
+        #: The passenger's preference (``services.style.preference``), None without one.
+        self.preference: str | None = None
+
+    def set_preference(self, text: str | None) -> None:
+        """The passenger's preference from the next request on (checked; "" or None clears it)."""
+        self.preference = check_preference_text(text) or None if text is not None else None
+        log.info("passenger preference: %s", repr(self.preference) if self.preference else "none")
 
     # -------------------------------------------------------------------- clock
     def reset_clock(self) -> None:
@@ -127,18 +134,19 @@ class StyleStream:
             prompt_hash="",
             thread=None,  # type: ignore[arg-type]
         )
-        in_force = self.in_force
+        in_force, preference = self.in_force, self.preference
 
         def work() -> None:  # the prompt is rendered here too: never on the caller's loop
             try:
                 facts = facts_from_scene(scene)
                 shots = select_examples(self.examples, facts, self.shots) if self.shots and self.examples else []
-                prompt = self.prompts.build(facts, shots, style_in_force=in_force)
+                prompt = self.prompts.build(facts, shots, style_in_force=in_force, preference=preference)
                 request.question = prompt.messages[-1]["content"]
                 request.prompt_hash = prompt.prompt_hash
                 # a backend that judges from the facts themselves (mock, oracle) gets them as data;
                 # a VLM reads them in the prompt
-                extra = {"facts": facts, "in_force": in_force} if getattr(self.backend, "reads_facts", False) else {}
+                extra = ({"facts": facts, "in_force": in_force, "preference": preference}
+                         if getattr(self.backend, "reads_facts", False) else {})
                 request.result = self.backend.ask(jpeg, prompt.messages, self.schema, self.timeout_s, **extra)
             except PromptTemplateError as err:
                 log.error("style prompt failed: %s", err)
@@ -257,6 +265,7 @@ class StyleStream:
             backend=self.backend_url,
             held=self.held,
             switches=self.switches,
+            preference=self.preference or "",
         )
 
 

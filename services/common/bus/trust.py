@@ -33,6 +33,7 @@ PUBLISHES: dict[str, tuple[str, ...]] = {
     "planner": ("planner/control", "planner/plan", "planner/weights"),
     "style": ("style/decision", "style/weights", "style/status"),
     "viz": (),
+    "passenger": ("passenger/preference",),  # `comdrive prefer`, with the run's passenger identity
     "launcher": (),
     "monitor": (),  # read-only tools that watch a run (benchmarks, a soak's tally)
 }

@@ -77,7 +77,8 @@ class StyleStatus(msgspec.Struct, frozen=True):
     that found a request still in flight; ``abandoned``: requests past their timeout;
     ``accepted``/``rejected``: answers; ``rejections``: rejected answers by reason code;
     ``held``: accepted answers held back until the next ones confirm their style switch;
-    ``switches``: weight updates that changed the style in force.
+    ``switches``: weight updates that changed the style in force; ``preference``: the passenger's
+    preference in force ("" for none).
     """
 
     sim_time_s: float
@@ -91,6 +92,7 @@ class StyleStatus(msgspec.Struct, frozen=True):
     backend: str
     held: int = 0
     switches: int = 0
+    preference: str = ""
 
     def __post_init__(self) -> None:
         check_finite("StyleStatus.sim_time_s", self.sim_time_s)
@@ -98,3 +100,36 @@ class StyleStatus(msgspec.Struct, frozen=True):
                   self.held, self.switches)
         if min(counts) < 0 or min(self.rejections.values(), default=0) < 0:
             raise ValueError("StyleStatus counters must be non-negative")
+
+
+class Preference(msgspec.Struct, frozen=True):
+    """A passenger's preference for how the car drives (``passenger/preference``), e.g.
+    "relaxed" or "in a hurry"; an empty ``text`` clears it. ``seq`` grows by one per message.
+    The style service takes it into the prompt from its next request on
+    (:mod:`services.style.preference`)."""
+
+    seq: int
+    text: str
+
+    def __post_init__(self) -> None:
+        try:
+            check_preference_text(self.text)
+        except ValueError as err:
+            raise ValueError(f"Preference.text: {err}") from None
+
+
+#: The longest preference text taken (characters).
+MAX_PREFERENCE_CHARS = 200
+
+
+def check_preference_text(text: object) -> str:
+    """``text`` stripped, or a ValueError saying why not: a string of at most
+    :data:`MAX_PREFERENCE_CHARS` printable characters (an empty one clears the preference)."""
+    if not isinstance(text, str):
+        raise ValueError(f"a preference is a text, got {type(text).__name__}")
+    text = text.strip()
+    if len(text) > MAX_PREFERENCE_CHARS:
+        raise ValueError(f"a preference has at most {MAX_PREFERENCE_CHARS} characters, got {len(text)}")
+    if not text.isprintable():
+        raise ValueError("a preference may not hold control characters")
+    return text

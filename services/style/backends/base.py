@@ -46,7 +46,13 @@ class BackendError(Exception):
 
 @runtime_checkable
 class Backend(Protocol):
-    """A VQA backend: one image + chat messages + answer JSON schema -> text."""
+    """A VQA backend: one image + chat messages + answer JSON schema -> text.
+
+    A backend that judges from the scene facts rather than the image (``reads_facts = True``: the
+    mock, the oracle) is asked with three more keywords: ``facts`` (the
+    :class:`~services.style.facts.SceneFacts` the prompt states), ``in_force`` (the style in force,
+    or None) and ``preference`` (the passenger's, or None); a VLM reads all three in the prompt.
+    """
 
     name: str
 

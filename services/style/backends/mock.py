@@ -93,11 +93,12 @@ class MockBackend:
         return None, sub
 
     def ask(self, image_jpeg: bytes, messages: list[dict], schema: dict,
-            timeout_s: float, facts: SceneFacts | None = None, in_force: str | None = None) -> BackendAnswer:
+            timeout_s: float, facts: SceneFacts | None = None, in_force: str | None = None,
+            preference: str | None = None) -> BackendAnswer:
         """See :meth:`Backend.ask`; the messages and schema are checked but not read. The answer:
         the fixed extreme update with ``style``; else, given ``facts`` and an ego found in the frame,
         the driver rule (``judges.driver_judgement``, with its hysteresis around the style
-        ``in_force``); else the frame rule (:func:`mock_decision`)."""
+        ``in_force`` and the passenger's ``preference``); else the frame rule (:func:`mock_decision`)."""
         _check_request(image_jpeg, messages, timeout_s)
         t0 = time.perf_counter()
         fault, rng = self._draw()
@@ -114,7 +115,7 @@ class MockBackend:
                 wrong = self._wrong_rng.random() < self.wrong
             frame = analyse_frame(image_jpeg, self.px_per_m)
             if facts is not None and frame.ego_found:
-                answer = judges.driver_judgement(facts, opposite=wrong, in_force=in_force)
+                answer = judges.driver_judgement(facts, opposite=wrong, in_force=in_force, preference=preference)
             else:
                 answer = mock_decision(frame)
                 answer = judges.opposite_answer(answer) if wrong else answer
@@ -168,13 +169,14 @@ class OracleBackend:
         """Nothing to release."""
 
     def ask(self, image_jpeg: bytes, messages: list[dict], schema: dict,
-            timeout_s: float, facts: SceneFacts | None = None, in_force: str | None = None) -> BackendAnswer:
+            timeout_s: float, facts: SceneFacts | None = None, in_force: str | None = None,
+            preference: str | None = None) -> BackendAnswer:
         """See :meth:`Backend.ask`; answers from ``facts`` (required, with the hysteresis around the
-        style ``in_force``), the image is checked only."""
+        style ``in_force`` and the passenger's ``preference``), the image is checked only."""
         _check_request(image_jpeg, messages, timeout_s)
         if facts is None:
             raise BackendError("facts", "oracle:// answers from the scene facts, and none were given")
         t0 = time.perf_counter()
-        text = json.dumps(judges.oracle_answer(facts, in_force))
+        text = json.dumps(judges.oracle_answer(facts, in_force, preference))
         return BackendAnswer(text=text, latency_s=time.perf_counter() - t0, prompt_tokens=None,
                              completion_tokens=None, model=self.model, backend=self.name)
