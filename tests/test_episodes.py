@@ -103,7 +103,7 @@ class _FakeBus:
     def _sink(self, topic, *_args, **_kwargs) -> _Sink:
         return self.topics.setdefault(topic.name, _Sink())
 
-    queue = publisher = latest = inline = _sink
+    queue = publisher = latest = inline = subscribe = _sink
 
     def queryable(self, topic, _handler) -> None:
         return None

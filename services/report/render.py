@@ -180,6 +180,25 @@ def style_authority(data: dict) -> str:
             ("speed_ratio_aggressive_over_conservative", "speed aggressive / conservative", ".3f"),
             ("headway_gain_conservative_s", "headway conservative − aggressive s", ".2f"),
         ])
+    return out + _parts_and_switches(block)
+
+
+def _parts_and_switches(block: dict) -> str:
+    """A style-authority block's per-part table (a road with parts) and its switch figures."""
+    from services.eval.style_authority import context_rows, format_contexts
+
+    out = ""
+    reports = block.get("reports", [])
+    if any("per_context" in r for r in reports):
+        out += "\n\nPer part of the road (context), 95 % intervals:\n\n" + format_contexts(context_rows(reports))
+    if block.get("switching"):
+        out += "\n\n" + md(block["switching"], [
+            ("planner", "planner", "s"), ("scenario", "scenario", "s"), ("regime", "regime", "s"),
+            ("switches_per_30s", "style switches per 30 s", ".2f"),
+            ("rms_jerk_after_switch_mps3", "RMS jerk 2 s after a switch", ".2f"),
+            ("rms_jerk_rest_mps3", "RMS jerk the rest", ".2f"),
+            ("after_switch_over_rest", "after / rest", ".2f"),
+        ])
     return out
 
 

@@ -71,7 +71,8 @@ def _redact(url: str) -> str:
     return f"{parts.scheme}://{netloc}{parts.path}{query}"
 
 
-#: The values a flag option takes (``?adversarial`` bare means on).
+#: The options that may be given bare (``?adversarial``), and the values a flag option takes.
+_FLAG_OPTIONS = ("adversarial",)
 _FLAG_VALUES = {"": True, "1": True, "true": True, "0": False, "false": False}
 
 
@@ -80,8 +81,9 @@ def _bad(url: str, why: str) -> ValueError:
 
 
 def _query(url: str, query: str, allowed: tuple[str, ...]) -> dict[str, str]:
-    # a bare flag (?adversarial) is an option with an empty value
-    query = "&".join(part if "=" in part or not part else part + "=" for part in query.split("&"))
+    # a bare flag (?adversarial) is that option with an empty value; any other bare word (a key
+    # pasted in, say) stays unparseable and is never echoed
+    query = "&".join(part + "=" if part in _FLAG_OPTIONS and part in allowed else part for part in query.split("&"))
     try:
         pairs = parse_qsl(query, keep_blank_values=True, strict_parsing=bool(query))
     except ValueError:
