@@ -13,7 +13,7 @@ from services.eval import contexts
 from services.eval.report import intervals, paired
 from services.sim.adapter import HighwaySim
 from services.sim.scenarios import BENCHMARK_SCENARIOS, CHANGING_SCENARIOS, SCENARIOS
-from services.sim.zones import FREE_SPEED_MPS
+from services.sim.zones import CLEAR_BEFORE_M, FREE_SPEED_MPS
 
 
 def test_the_commute_fills_its_zone_on_every_lane_and_paces_the_cars_by_where_they_are():
@@ -24,18 +24,18 @@ def test_the_commute_fills_its_zone_on_every_lane_and_paces_the_cars_by_where_th
         assert zone.start_x > ego.position[0]
         inside = [v for v in road.vehicles if zone.contains(v.position[0])]
         assert {v.lane_index[2] for v in inside} == {0, 1, 2, 3}
-        assert len(inside) >= 4 * (zone.end_x - zone.start_x) / SCENARIOS["highway-commute"].zone.spacing_m * 0.6
+        assert len(inside) >= 4 * (zone.end_x - zone.start_x) / SCENARIOS["highway-commute"].zone.spacing_m * 0.8
+        # only the queue is in the zone and just before it: highway-env's faster cars would run into it
+        near = [v for v in road.vehicles if v is not ego and zone.start_x - CLEAR_BEFORE_M <= v.position[0]]
+        queue = [v for v in near if v.position[0] <= zone.end_x]
+        assert queue and all(v.speed == zone.speed_mps for v in queue)
+        assert all(FREE_SPEED_MPS[0] <= zone.free_speeds[id(v)] <= FREE_SPEED_MPS[1] for v in queue)
+        assert all(id(v) in zone.free_speeds for v in road.vehicles)
         sim.step(None)
         for v in road.vehicles:
-            if v is ego:
-                continue
-            if zone.contains(v.position[0]):
-                assert v.target_speed == zone.speed_mps
-            elif id(v) in zone.free_speeds and v.target_speed != zone.speed_mps:
-                assert v.target_speed == zone.free_speeds[id(v)]
-        assert all(id(v) in zone.free_speeds for v in road.vehicles)
-        queue = road.vehicles[1 + SCENARIOS["highway-commute"].overrides["vehicles_count"]:]  # after highway-env's
-        assert queue and all(FREE_SPEED_MPS[0] <= zone.free_speeds[id(v)] <= FREE_SPEED_MPS[1] for v in queue)
+            if v is not ego:
+                expected = zone.speed_mps if zone.contains(v.position[0]) else zone.free_speeds[id(v)]
+                assert v.target_speed == expected
     finally:
         sim.close()
 
@@ -98,3 +98,15 @@ def test_per_context_figures_get_intervals_and_paired_differences():
     diff = paired({"per_episode": eps}, {"per_episode": other},
                   [("per_context.dense.mean_speed_mps", "", "")])
     assert diff["seeds"] == 8 and diff["per_context.dense.mean_speed_mps"]["value"] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("seed", [1005, 1008, 1012])  # seeds whose queue once spawned in front of faster cars
+def test_no_car_of_the_commute_runs_into_the_queue(seed: int):
+    sim = HighwaySim("highway-commute", seed, expert=True, render=False)
+    try:
+        sim.reset()
+        while not sim.done:
+            sim.step(None)
+        assert not any(v.crashed for v in sim.unwrapped.road.vehicles)
+    finally:
+        sim.close()

@@ -2,7 +2,7 @@
 
 A :class:`~services.sim.scenarios.SlowZone` is a stretch ahead of the ego's start where the traffic
 drives at the zone's speed. :func:`populate` fills it with a queue on every lane when the episode
-starts (from its own RNG, seeded by the episode's seed: highway-env's own draws stay as they were);
+starts, in place of highway-env's cars there (from its own RNG, seeded by the episode's seed: highway-env's own draws stay as they were);
 :func:`pace` sets each car's IDM target speed every step, the zone's inside it and the car's own
 outside, so the queue crawls through the zone and speeds off at its end. The ego's context
 (:func:`context`) is ``dense`` inside the zone, ``free`` elsewhere.
@@ -17,8 +17,9 @@ from highway_env.vehicle.behavior import IDMVehicle
 
 #: The speed a car of the queue takes once it leaves the zone, drawn per car (m/s).
 FREE_SPEED_MPS = (23.0, 28.0)
-#: No car of the queue is placed closer than this to a car already on its lane (m).
-MIN_SPAWN_GAP_M = 12.0
+#: highway-env's own cars this far before the zone, or in it, are taken off the road when the queue
+#: is placed (m): at their speed they would run into it.
+CLEAR_BEFORE_M = 60.0
 
 
 @dataclasses.dataclass
@@ -41,17 +42,17 @@ def populate(env, zone, seed: int) -> ActiveZone:
     x0 = float(ego.position[0])
     active = ActiveZone(x0 + zone.start_m, x0 + zone.end_m, zone.speed_mps,
                         {id(v): float(getattr(v, "target_speed", v.speed)) for v in road.vehicles})
-    lanes = road.network.graph["0"]["1"]
-    for lane_id, lane in enumerate(lanes):
-        taken = [float(lane.local_coordinates(v.position)[0]) for v in road.vehicles
-                 if v.lane_index == ("0", "1", lane_id)]
+    # highway-env's own cars in the zone or just before it would run into the queue at their
+    # speed: they leave the road, the queue takes their place
+    road.vehicles[:] = [v for v in road.vehicles
+                        if v is ego or not active.start_x - CLEAR_BEFORE_M <= v.position[0] <= active.end_x]
+    for lane in road.network.graph["0"]["1"]:
         s = active.start_x + rng.uniform(0.0, zone.spacing_m)
         while s < active.end_x:
-            if all(abs(s - t) >= MIN_SPAWN_GAP_M for t in taken):
-                car = IDMVehicle(road, lane.position(s, 0.0), heading=lane.heading_at(s), speed=zone.speed_mps,
-                                 target_speed=zone.speed_mps)
-                road.vehicles.append(car)
-                active.free_speeds[id(car)] = float(rng.uniform(*FREE_SPEED_MPS))
+            car = IDMVehicle(road, lane.position(s, 0.0), heading=lane.heading_at(s), speed=zone.speed_mps,
+                             target_speed=zone.speed_mps)
+            road.vehicles.append(car)
+            active.free_speeds[id(car)] = float(rng.uniform(*FREE_SPEED_MPS))
             s += zone.spacing_m * rng.uniform(0.8, 1.2)
     return active
 
