@@ -121,6 +121,8 @@ def style_table(summary: dict) -> str:
         lines.append(f"  t={d['sim_time_s']:5.1f}s  {verdict}")
     if "style_ticks_skipped" in summary:
         lines.append(f"  ticks skipped (request in flight): {summary['style_ticks_skipped']}")
+    if summary.get("style_preference"):
+        lines.append(f"  passenger's preference: {summary['style_preference']!r}")
     effect = summary.get("style_effect") or {}
     if effect:
         lines.append("what each style in force drove like (share of the time, mean speed, mean headway):")
@@ -166,6 +168,8 @@ def summarise(outcome: Outcome, scenario: str, planner: str, episodes: int, reco
         summary["style_ticks"] = outcome.style_status.ticks
         summary["style_ticks_skipped"] = outcome.style_status.skipped
         summary["style_requests_abandoned"] = outcome.style_status.abandoned
+        summary["style_switches"] = outcome.style_status.switches
+        summary["style_preference"] = outcome.style_status.preference
     return summary
 
 
