@@ -110,3 +110,14 @@ def test_no_car_of_the_commute_runs_into_the_queue(seed: int):
         assert not any(v.crashed for v in sim.unwrapped.road.vehicles)
     finally:
         sim.close()
+
+
+def test_context_lags_time_the_style_after_each_change_of_context():
+    contexts_ = ["free"] * 10 + ["dense"] * 10 + ["free"] * 10
+    styles = [None] * 2 + ["aggressive"] * 13 + ["conservative"] * 15
+    # free -> dense at 10, the style follows at 15 (0.5 s); dense -> free at 20, never followed
+    assert contexts.context_lags(contexts_, styles, 0.1) == [pytest.approx(0.5), None]
+    pooled = contexts.pool_switches([{"switching": contexts.switch_figures(styles, np.zeros(30), 0.1),
+                                      "context_lags_s": [0.5, None]}])
+    assert pooled["context_changes"] == 2 and pooled["style_follows_within_10s"] == 0.5
+    assert pooled["context_lag_s_median"] == pytest.approx(0.5)

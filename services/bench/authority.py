@@ -83,6 +83,9 @@ def print_report(result: dict) -> None:
               f"({s['style_switches']} in {s['episodes']} episodes); RMS jerk over the 2 s after a switch "
               f"{s['rms_jerk_after_switch_mps3']:.2f} vs {s['rms_jerk_rest_mps3']:.2f} m/s³ the rest "
               f"({s['after_switch_over_rest']:.2f}x)")
+        if "context_changes" in s:
+            print(f"  the style followed {100 * s['style_follows_within_10s']:.0f} % of the {s['context_changes']} changes "
+                  f"of context within 10 s (median {s['context_lag_s_median']:.1f} s)")
     for r in result["ratios"]:
         line = (f"{r['planner']} {r['scenario']}: aggressive/conservative speed "
                 f"{r['speed_ratio_aggressive_over_conservative']:.3f}x, conservative headway "

@@ -255,6 +255,8 @@ def summarise_episode(record: EpisodeRecord, reference: EpisodeRecord | None) ->
             "switching": contexts.switch_figures(record.styles, k.j_t, record.dt_s)} if any(record.styles) else {}),
         **({"per_context": contexts.context_figures(record.contexts, record.speeds, record.headways_s, k.a_t, k.j_t,
                                                     _step_lengths(record))} if any(record.contexts) else {}),
+        **({"context_lags_s": contexts.context_lags(record.contexts, record.styles, record.dt_s)}
+           if any(record.contexts) and any(record.styles) else {}),
     }
 
 

@@ -39,19 +39,43 @@ def switch_figures(styles: list[str | None], j_t: np.ndarray, dt_s: float) -> di
             "rest_sq": float((j[~after] ** 2).sum()), "rest_n": int((~after).sum())}
 
 
+def context_lags(contexts: list[str], styles: list[str | None], dt_s: float) -> list[float | None]:
+    """For each change of context after the first step (free → dense, dense → free), the time until
+    the style in force next changes (s), or None if it does not before the next change of context
+    or the episode's end."""
+    n = min(len(contexts), len(styles))
+    changes = [i for i in range(1, n) if contexts[i] != contexts[i - 1]]
+    switches = [i for i in range(1, n) if styles[i] != styles[i - 1] and styles[i] is not None]
+    lags: list[float | None] = []
+    for k, i in enumerate(changes):
+        until = changes[k + 1] if k + 1 < len(changes) else n
+        after = [j for j in switches if i <= j < until]
+        lags.append((after[0] - i) * dt_s if after else None)
+    return lags
+
+
 def pool_switches(episodes: list[dict]) -> dict:
     """:func:`switch_figures` pooled over episodes: switches per 30 s of driving, the RMS jerk after
-    a switch and over the rest, and their ratio."""
+    a switch and over the rest, and their ratio; on a road with parts (episodes with
+    ``context_lags_s``, :func:`context_lags`) also the share of the changes of context that the
+    style followed within 10 s and the median time it took."""
     parts = [e["switching"] for e in episodes if "switching" in e]
     if not parts:
         return {}
     total = {k: sum(p[k] for p in parts) for k in parts[0]}
     after = math.sqrt(total["after_switch_sq"] / total["after_switch_n"]) if total["after_switch_n"] else math.nan
     rest = math.sqrt(total["rest_sq"] / total["rest_n"]) if total["rest_n"] else math.nan
-    return {"episodes": len(parts), "style_switches": total["style_switches"],
-            "switches_per_30s": 30.0 * total["style_switches"] / total["drive_s"] if total["drive_s"] else math.nan,
-            "rms_jerk_after_switch_mps3": after, "rms_jerk_rest_mps3": rest,
-            "after_switch_over_rest": after / rest if rest else math.nan}
+    out = {"episodes": len(parts), "style_switches": total["style_switches"],
+           "switches_per_30s": 30.0 * total["style_switches"] / total["drive_s"] if total["drive_s"] else math.nan,
+           "rms_jerk_after_switch_mps3": after, "rms_jerk_rest_mps3": rest,
+           "after_switch_over_rest": after / rest if rest else math.nan}
+    lags = [lag for e in episodes for lag in e.get("context_lags_s", [])]
+    if lags:
+        known = [lag for lag in lags if lag is not None]
+        out.update({"context_changes": len(lags),
+                    "style_follows_within_10s": sum(lag <= 10.0 for lag in known) / len(lags),
+                    "context_lag_s_median": float(np.median(known)) if known else math.nan})
+    return out
 
 
 def context_figures(contexts: list[str], speeds: list[float], headways_s: list[float], a_t: np.ndarray,

@@ -198,6 +198,9 @@ def _parts_and_switches(block: dict) -> str:
             ("rms_jerk_after_switch_mps3", "RMS jerk 2 s after a switch", ".2f"),
             ("rms_jerk_rest_mps3", "RMS jerk the rest", ".2f"),
             ("after_switch_over_rest", "after / rest", ".2f"),
+            *([("style_follows_within_10s", "context changes followed within 10 s", ".2f"),
+               ("context_lag_s_median", "median lag s", ".1f")]
+              if any("context_changes" in s for s in block["switching"]) else []),
         ])
     return out
 
