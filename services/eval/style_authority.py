@@ -118,14 +118,17 @@ def regime(report: dict) -> str:
 def against_base(reports: list[dict], bases: list[dict] = ()) -> list[dict]:
     """Each regime's report against the base report of its planner and scenario: the paired
     differences regime − base over the seeds both ran (``report.paired``). ``bases``: more
-    reports to find base in, from a run on the same commit (a results file of base weights)."""
+    reports to find base in, from a run on the same commit (a results file of base weights).
+    Where no base ran, the first regime listed is the baseline (``baseline`` names it)."""
     base = {(r["planner"], r["scenario"]): r for r in [*bases, *reports] if regime(r) == "base"}
+    for r in reports:  # no base ran: each regime against the first one listed (e.g. two preferences)
+        base.setdefault((r["planner"], r["scenario"]), r)
     out = []
     for report in reports:
         b = base.get((report["planner"], report["scenario"]))
-        if regime(report) != "base" and b is not None:
+        if b is not None and b is not report and regime(report) != "base":
             out.append({"planner": report["planner"], "scenario": report["scenario"], "regime": regime(report),
-                        "baseline": "base", **paired(b, report, PAIRED_COLUMNS)})
+                        "baseline": regime(b), **paired(b, report, PAIRED_COLUMNS)})
     return out
 
 

@@ -89,7 +89,8 @@ def regimes_against_base(data: dict, baseline: dict | None = None) -> str:
         return ""
     columns: Columns = [("planner", "planner", "s"), ("scenario", "scenario", "s"), ("regime", "regime", "s"),
                         ("baseline", "vs", "s"), ("seeds", "seeds", "d"), *PAIRED_COLUMNS]
-    return PAIRED_HEAD.format(what="regime − base") + md(*report.interval_rows(paired, present(paired, columns)))
+    what = "regime − base" if all(p["baseline"] == "base" for p in paired) else "regime − the one under vs"
+    return PAIRED_HEAD.format(what=what) + md(*report.interval_rows(paired, present(paired, columns)))
 
 
 def _scalar_rows(data: dict, prefix: str = "", skip: tuple[str, ...] = ()) -> list[dict]:
