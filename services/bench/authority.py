@@ -73,7 +73,7 @@ def run_style_authority(planners: list[str], scenarios: list[str], regimes: list
 def print_report(result: dict) -> None:
     print(style_authority.format_table(result["rows"]))
     if result.get("paired"):
-        print("\nEach regime − base on the same seeds, 95 % bootstrap intervals:")
+        print("\nEach regime − its baseline (base, else the first regime listed) on the same seeds, 95 % bootstrap intervals:")
         print(style_authority.format_paired(result["paired"]))
     if result.get("contexts"):
         print("\nPer part of the road (context), 95 % intervals:")

@@ -117,6 +117,8 @@ PAGES: tuple[Page, ...] = (
         Section("style_commute_diffusion.json",
                 "highway-commute: base, the forced extremes and the steady stream, per part of the road",
                 "style-authority"),
+        Section("style_preference_diffusion.json", "A passenger's preference: \"relaxed\" and \"in a hurry\" (oracle)",
+                "style-authority"),
         Section("style_stream_steady_diffusion.json",
                 "The steady stream (hysteresis, a switch after two answers in a row) on the five scenarios",
                 "style-authority"),
