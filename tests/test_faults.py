@@ -91,7 +91,8 @@ def test_style_killed_planner_misses_no_cycle_and_returns_to_base_weights(tmp_pa
     bus = busmod.open_session(listen=endpoint, connect=[])
     tap = Tap(bus)
     planner = spawn("planner", endpoint, "--weights-ttl-s", str(ttl), log_path=tmp_path / "planner.log")
-    style = spawn("style", endpoint, "--backend", "mock://", log_path=tmp_path / "style.log")
+    # every answer applied at once (the paper's stream): the test follows each decision to the planner
+    style = spawn("style", endpoint, "--backend", "mock://", "--switch-after", "1", log_path=tmp_path / "style.log")
     sim = None
     killed_at = None
     try:

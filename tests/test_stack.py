@@ -187,7 +187,8 @@ def test_style_decisions_reach_the_planner_and_expire_when_style_dies(tmp_path):
     bus.subscribe(STYLE_DECISION, decisions.append)
     bus.subscribe(SIM_SCENE, lambda s: latest.append(s), maxsize=4096)
     planner = spawn("planner", endpoint, "--weights-ttl-s", str(ttl), log_path=tmp_path / "planner.log")
-    style = spawn("style", endpoint, "--backend", "mock://", log_path=tmp_path / "style.log")
+    # every answer applied at once (the paper's stream): the test follows each decision to the planner
+    style = spawn("style", endpoint, "--backend", "mock://", "--switch-after", "1", log_path=tmp_path / "style.log")
     sim = None
     killed_at = None
     try:
@@ -263,8 +264,8 @@ def test_faulty_backend_never_applies_an_invalid_update(tmp_path):
     assert len(decisions) >= 15 and rejected and accepted
     codes = {d.rejection_reason.split(":")[0] for d in rejected}
     assert codes <= {"malformed_json", "unknown_weight", "out_of_range", "schema"} and len(codes) >= 2
-    allowed = [W.BASE_WEIGHTS] + [W.apply(W.BASE_WEIGHTS, d.adjustments) for d in accepted]
-    for plan in plans:  # every set of weights ever in force was an accepted one (or base)
+    allowed = [W.BASE_WEIGHTS] + [W.apply(W.BASE_WEIGHTS, d.adjustments) for d in accepted if not d.held]
+    for plan in plans:  # every set of weights ever in force was an accepted, applied one (or base)
         assert plan.weights in allowed
         assert plan.weights["w_coll"] >= W.BASE_WEIGHTS["w_coll"]
     assert "rejections" in (tmp_path / "style.log").read_text()
