@@ -117,6 +117,8 @@ PAGES: tuple[Page, ...] = (
         Section("style_commute_diffusion.json",
                 "highway-commute: base, the forced extremes and the steady stream, per part of the road",
                 "style-authority"),
+        Section("style_hallucination_diffusion.json", "A wrong VLM: mock://?wrong=0.2 and mock://?adversarial against base",
+                "style-authority"),
         Section("style_preference_diffusion.json", "A passenger's preference: \"relaxed\" and \"in a hurry\" (oracle)",
                 "style-authority"),
         Section("style_stream_steady_diffusion.json",
