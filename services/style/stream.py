@@ -98,7 +98,10 @@ class StyleStream:
     def set_preference(self, text: str | None) -> None:
         """The passenger's preference from the next request on (checked; "" or None clears it)."""
         self.preference = check_preference_text(text) or None if text is not None else None
-        log.info("passenger preference: %s", repr(self.preference) if self.preference else "none")
+        if self.preference:
+            log.info("passenger preference: %r", self.preference)
+        else:
+            log.debug("no passenger preference")
 
     # -------------------------------------------------------------------- clock
     def reset_clock(self) -> None:
