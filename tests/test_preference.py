@@ -14,21 +14,11 @@ from services.common.contract.style import Preference, StyleDecision
 from services.common.keyexprs import PASSENGER_PREFERENCE, STYLE_DECISION
 from tests.conftest import free_port, wait_until
 from tests.procs import clean_up, monitor_bus
+from tests.test_trust import STACK as TRUST_STACK
 
 REPO = Path(__file__).resolve().parents[1]
-STACK = """
-[[service]]
-name = "planner"
-args = ["--planner", "fts", "--threads", "1"]
-
-[[service]]
-name = "style"
-args = ["--backend", "mock://"]
-
-[[service]]
-name = "sim"
-args = ["--camera-hz", "1"]
-"""
+STACK = TRUST_STACK.replace('"mock://?hang=1"', '"mock://"')  # a style that answers
+assert STACK != TRUST_STACK
 
 
 def _told(decision: StyleDecision) -> str | None:

@@ -13,7 +13,8 @@ from collections.abc import Sequence
 Column = tuple[str, str, str]  # (dotted key, title, format spec)
 
 
-def _get(row: dict, dotted: str):
+def lookup(row: dict, dotted: str):
+    """``row``'s value under a dotted key (``planner_latency_ms.p50``), None where a part is missing."""
     value = row
     for part in dotted.split("."):
         if not isinstance(value, dict) or part not in value:
@@ -35,7 +36,7 @@ def _fmt(value, fmt: str) -> str:
 def table(rows: Sequence[dict], columns: Sequence[Column], markdown: bool = False) -> str:
     """Render rows as an aligned text table (or a Markdown table)."""
     header = [title for _, title, _ in columns]
-    body = [[_fmt(_get(row, key), fmt) for key, _, fmt in columns] for row in rows]
+    body = [[_fmt(lookup(row, key), fmt) for key, _, fmt in columns] for row in rows]
     if markdown:
         lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
         lines += ["| " + " | ".join(r) + " |" for r in body]

@@ -14,8 +14,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from services.common import jsonio
-from services.common.table import Column
+from services.common.table import Column, lookup
 from services.eval import stats
+from services.eval.contexts import CONTEXT_FIGURES
 
 EVAL_COLUMNS: tuple[Column, ...] = (
     ("scenario", "scenario", "s"),
@@ -74,21 +75,14 @@ COMPARISON_COLUMNS: tuple[Column, ...] = (
 def _value(episode: dict, figure: str):
     """One episode's value of a report figure: the flag behind a rate, else the figure itself; a
     dotted name reaches into the episode (``per_context.dense.mean_speed_mps``)."""
-    if figure in RATE_FLAGS or "." not in figure:
-        return episode.get(RATE_FLAGS.get(figure, figure))
-    value = episode
-    for part in figure.split("."):
-        if not isinstance(value, dict) or part not in value:
-            return None
-        value = value[part]
-    return value
+    if figure in RATE_FLAGS:
+        return episode.get(RATE_FLAGS[figure])
+    return lookup(episode, figure)
 
 
 def context_keys(episodes: Sequence[dict]) -> list[str]:
     """The dotted names of the per-context figures the episodes record
     (``per_context.<label>.<figure>``, :data:`services.eval.contexts.CONTEXT_FIGURES`)."""
-    from services.eval.contexts import CONTEXT_FIGURES
-
     labels = dict.fromkeys(label for e in episodes for label in e.get("per_context", {}))
     return [f"per_context.{label}.{figure}" for label in labels for figure in CONTEXT_FIGURES]
 

@@ -178,18 +178,17 @@ def context_rows(reports: list[dict]) -> list[dict]:
     base = {(r["planner"], r["scenario"]): r for r in reports if regime(r) == "base"}
     out = []
     for report in reports:
+        b = base.get((report["planner"], report["scenario"]))
         for label, figures in report.get("per_context", {}).items():
-            keys = [(f"per_context.{label}.{key}", head, fmt) for key, head, fmt in CONTEXT_COLUMNS]
+            dotted = {key: f"per_context.{label}.{key}" for key, _, _ in CONTEXT_COLUMNS}
+            every = report.get("intervals", {})
             item = {"planner": report["planner"], "scenario": report["scenario"], "regime": regime(report),
                     "context": label, "episodes": figures["episodes"], "share": figures["share"],
-                    **{key: figures[key] for key, _, _ in CONTEXT_COLUMNS},
-                    "intervals": {key: report["intervals"][dotted] for (key, _, _), (dotted, _, _)
-                                  in zip(CONTEXT_COLUMNS, keys) if dotted in report.get("intervals", {})}}
-            b = base.get((report["planner"], report["scenario"]))
+                    **{key: figures[key] for key in dotted},
+                    "intervals": {key: every[d] for key, d in dotted.items() if d in every}}
             if b is not None and b is not report:
-                diff = paired(b, report, keys)
-                item["vs_base"] = {"seeds": diff["seeds"], **{key: diff[dotted] for (key, _, _), (dotted, _, _)
-                                                              in zip(CONTEXT_COLUMNS, keys) if dotted in diff}}
+                diff = paired(b, report, [(d, "", "") for d in dotted.values()])
+                item["vs_base"] = {"seeds": diff["seeds"], **{key: diff[d] for key, d in dotted.items() if d in diff}}
             out.append(item)
     return out
 

@@ -97,7 +97,7 @@ class StyleStream:
 
     def set_preference(self, text: str | None) -> None:
         """The passenger's preference from the next request on (checked; "" or None clears it)."""
-        self.preference = check_preference_text(text) or None if text is not None else None
+        self.preference = None if text is None else check_preference_text(text) or None
         if self.preference:
             log.info("passenger preference: %r", self.preference)
         else:
