@@ -37,7 +37,8 @@ from services.viz import blueprint as bp
 from services.viz import formatters as fmt
 from services.viz import recording as rec
 from services.viz.recording import Pose2D, Recorder, RecorderError
-from services.viz.segments import segment_files
+from services.launch.processes import GRACE_S
+from services.viz.segments import INDEX_AT_CLOSE_TIMEOUT_S, segment_files
 from services.viz.service import PoseBook
 from tests.conftest import free_endpoint, wait_until
 
@@ -378,7 +379,10 @@ def test_service_records_the_bus(tmp_path: Path, children: list[Child], stop_by:
         assert child.wait_line("episode ended", 10.0), child.log
         if stop_by == "sigterm":
             child.proc.send_signal(signal.SIGTERM)
-        assert child.proc.wait(timeout=15) == 0, child.log
+        try:  # as long as `comdrive up` gives the viz to stop: it indexes its file on the way out
+            assert child.proc.wait(timeout=GRACE_S + INDEX_AT_CLOSE_TIMEOUT_S) == 0, child.log
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"the viz did not stop within {GRACE_S + INDEX_AT_CLOSE_TIMEOUT_S:.0f} s:\n{child.log}")
     assert child.wait_line("recording saved", 2.0), child.log
     import rerun_cli  # the recording a stopped viz leaves passes rerun's own check (SIGTERM too)
 

@@ -14,6 +14,7 @@ import datetime
 import logging
 import os
 import subprocess
+import time
 import uuid
 from pathlib import Path
 
@@ -78,6 +79,7 @@ def add_index(path: Path, timeout_s: float = INDEX_AT_CLOSE_TIMEOUT_S) -> bool:
 
     cli = Path(rerun_cli.__file__).parent / "rerun"
     tmp = path.with_name(f".{path.name}.indexed.tmp")
+    started = time.monotonic()
     try:
         done = subprocess.run([str(cli), "rrd", "optimize", "--max-rows", str(BATCH_FLUSH_ROWS), str(path),
                                "-o", str(tmp)],  # chunks as the viz cut them: merged up to one batch
@@ -87,6 +89,7 @@ def add_index(path: Path, timeout_s: float = INDEX_AT_CLOSE_TIMEOUT_S) -> bool:
             log.warning("could not add the index to %s (exit %d): %s", path, done.returncode, tail[0][:200])
             return False
         os.replace(tmp, path)
+        log.info("index added to %s in %.1f s", path.name, time.monotonic() - started)
         return True
     except (OSError, subprocess.TimeoutExpired) as err:
         log.warning("could not add the index to %s: %s", path, " ".join(str(err).split())[:200])

@@ -255,11 +255,14 @@ def run(args: argparse.Namespace) -> int:
             bus.declare_alive("viz")  # after the subscriptions: alive means listening
             return service.run()
         finally:
+            started = time.monotonic()
             bus.close()
+            log.info("bus closed in %.1f s", time.monotonic() - started)
     finally:
+        started = time.monotonic()
         recorder.close()
         if recorder.save_path is not None:
-            log.info("recording saved: %s", recorder.save_path.resolve())
+            log.info("recording saved in %.1f s: %s", time.monotonic() - started, recorder.save_path.resolve())
 
 
 if __name__ == "__main__":
