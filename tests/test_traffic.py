@@ -8,6 +8,7 @@ a fast step that misses a neighbour is caught by the same comparison.
 
 from __future__ import annotations
 
+import itertools
 import numpy as np
 import pytest
 from highway_env.road.road import Road
@@ -66,9 +67,10 @@ def test_every_neighbour_query_equals_highway_env(name):
         sim.close()
 
 
+@pytest.mark.parametrize("min_entities", [0, 10**6], ids=["arrays", "scan"])
 @pytest.mark.parametrize("name", ["highway-5-3.0", "merge", "roundabout"])
-def test_collisions_in_a_packed_crowd_equal_highway_env(name, monkeypatch):
-    monkeypatch.setattr(traffic, "MIN_ENTITIES", 0)  # the fast check on the small roads too
+def test_collisions_in_a_packed_crowd_equal_highway_env(name, min_entities, monkeypatch):
+    monkeypatch.setattr(traffic, "MIN_ENTITIES", min_entities)  # either pre-check on every road
     rng = np.random.default_rng(11)
     crashes = 0
     for trial in range(8):
@@ -101,10 +103,11 @@ def _episode_states(scenario, seed: int, planner: str, reference: bool) -> list[
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("min_entities", [0, traffic.MIN_ENTITIES], ids=["shared", "default"])
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
 @pytest.mark.parametrize("planner", ["expert", "fts"])
-def test_episodes_equal_highway_env_step_for_step(name, planner, monkeypatch):
-    monkeypatch.setattr(traffic, "MIN_ENTITIES", 0)  # the fast step on the small roads too
+def test_episodes_equal_highway_env_step_for_step(name, planner, min_entities, monkeypatch):
+    monkeypatch.setattr(traffic, "MIN_ENTITIES", min_entities)  # shared projections on the small roads too, or not
     scenario = get_scenario(name, duration=5.0)
     for seed in (1000, 1001):
         reference = _episode_states(scenario, seed, planner, reference=True)
@@ -153,11 +156,11 @@ def test_lane_samples_equal_lane_position(name):
     sim.close()
 
 
-@pytest.mark.parametrize("name", ["highway-4-2.0", "highway-5-3.0"])
+@pytest.mark.parametrize("name", ["highway-4-2.0", "highway-5-3.0", "merge", "roundabout"])
 def test_every_closest_lane_query_equals_highway_env(name):
-    """The closest-lane search and the lane coordinates on a network of straight lanes give
-    highway-env's for every position and heading: on and between lanes (exact ties halfway), past either end, headings
-    wrapped several turns, a NaN coordinate."""
+    """The closest-lane search and the lane coordinates (straight, sine and circular lanes) give
+    highway-env's for every position and heading: on and between lanes (exact ties halfway), past
+    either end, headings wrapped several turns, a NaN coordinate."""
     sim, ref_sim = (HighwaySim(name, 1000, render=False, reference_sim=r) for r in (False, True))
     sim.reset()
     ref_sim.reset()
@@ -180,12 +183,13 @@ def test_every_closest_lane_query_equals_highway_env(name):
         assert fast(position, heading) == reference(position, heading), (position, heading)
         for lane, fast_lane in zip(lanes, fast_lanes):
             assert "local_coordinates" in vars(fast_lane)
-            assert np.array_equal(fast_lane.local_coordinates(position), lane.local_coordinates(position),
-                                  equal_nan=True)
+            got, want = fast_lane.local_coordinates(position), lane.local_coordinates(position)
+            assert np.array_equal(got, want, equal_nan=True) and list(map(type, got)) == list(map(type, want))
+            assert fast_lane.heading_at(want[0]) == lane.heading_at(want[0]) or np.isnan(want[0])
         if heading is not None:
             d = sorted(lane.distance_with_heading(position, heading) for lane in lanes)
             ties += d[0] == d[1]
-    assert ties > 100  # the halfway points and zero headings did tie
+    assert ties > (100 if name.startswith("highway") else 10)  # the halfway points and zero headings did tie
     sim.close()
     ref_sim.close()
 
@@ -194,11 +198,65 @@ def test_a_closest_lane_search_that_answers_the_next_lane_is_caught(monkeypatch)
     """The episode comparison fails if the closest-lane search answers a neighbouring lane."""
     scenario = get_scenario("highway-4-2.0", duration=3.0)
     reference = _episode_states(scenario, 1000, "expert", reference=True)
-    closest = traffic._StraightLanes.closest
+    closest = traffic._ClosestLane.closest
 
     def off_by_a_lane(self, position, heading=None):
         index = closest(self, position, heading)
         return self.indexes[(self.indexes.index(index) + 1) % len(self.indexes)]
 
-    monkeypatch.setattr(traffic._StraightLanes, "closest", off_by_a_lane)
+    monkeypatch.setattr(traffic._ClosestLane, "closest", off_by_a_lane)
+    assert _episode_states(scenario, 1000, "expert", reference=False) != reference
+
+
+def _action_of(vehicle) -> tuple:
+    return (vehicle.action.get("steering"), vehicle.action.get("acceleration"),
+            getattr(vehicle, "target_lane_index", None), getattr(vehicle, "timer", None))
+
+
+@pytest.mark.parametrize("name", ["highway-5-3.0", "merge", "roundabout"])
+def test_idm_cars_act_and_move_as_highway_env(name):
+    """Every IDM car's action (steering, acceleration with MOBIL's lane choice) and its bicycle step
+    equal highway-env's own, in random crowds: backwards, stopped, off every lane."""
+    rng = np.random.default_rng(5)
+    compared = 0
+    for trial in range(6):
+        crowd_seed = int(rng.integers(1 << 30))
+        runs = []
+        for reference in (True, False):
+            sim = HighwaySim(name, 1000 + trial, render=False, reference_sim=reference)
+            sim.reset()
+            _crowd(sim, np.random.default_rng(crowd_seed))
+            road = sim.unwrapped.road
+            for v in road.vehicles:
+                v.timer = 0.95  # MOBIL decides on this step
+            road.act()
+            acted = [_action_of(v) for v in road.vehicles]
+            road.step(0.1)
+            runs.append((acted, [(tuple(v.position), v.heading, v.speed, v.lane_index) for v in road.vehicles],
+                         [type(v).__name__ for v in road.vehicles]))
+            sim.close()
+        assert runs[0] == runs[1]
+        compared += runs[0][2].count("IDMVehicle")
+    assert compared > 20
+
+
+def test_np_clip_of_one_number():
+    values = [-0.0, 0.0, 0, -1, 1, 0.5, -0.5, float("nan"), 2.0, -2.0, np.float64(-0.0), np.float64(1.5)]
+    checked = 0
+    for x, low, high in itertools.product(values, repeat=3):
+        if not low <= high:
+            continue
+        got, want = traffic._clip(x, low, high), np.clip(x, low, high)
+        assert type(got) is type(want), (x, low, high)
+        assert np.array_equal(got, want, equal_nan=True) and np.signbit(got) == np.signbit(want), (x, low, high)
+        checked += 1
+    assert checked > 500
+
+
+def test_an_idm_car_that_brakes_a_little_more_is_caught(monkeypatch):
+    """The episode comparison fails if the float IDM differs from highway-env's in the last digits."""
+    scenario = get_scenario("merge", duration=3.0)
+    reference = _episode_states(scenario, 1000, "expert", reference=True)
+    acceleration = traffic._acceleration
+    monkeypatch.setattr(traffic, "_acceleration", lambda *args: acceleration(*args) * (1 + 1e-12))
     assert _episode_states(scenario, 1000, "expert", reference=False) != reference

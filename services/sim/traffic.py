@@ -404,9 +404,12 @@ class _ClosestLane:
 
 
 def _clip(x, low, high) -> np.float64:
-    """``np.clip`` of one number: numpy's ``min(max(x, low), high)``, NaN kept, as a numpy float."""
-    x = x if x != x or x > low else low
-    return np.float64(x if x != x or x < high else high)
+    """``np.clip`` of one number, as a numpy float: a bound only where ``x`` is strictly beyond it
+    (so NaN, and a zero's sign at an equal bound, are kept); numpy's own for an integer ``x``."""
+    if isinstance(x, (int, np.integer)):
+        return np.clip(x, low, high)
+    x = low if x < low else x
+    return np.float64(high if x > high else x)
 
 
 def _power(base: float, exponent: float) -> float:
