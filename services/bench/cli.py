@@ -229,6 +229,39 @@ def _run_profile(args: argparse.Namespace) -> dict:
     return profile
 
 
+def _add_fallbacks(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenarios", default="all", help="comma-separated scenarios, or 'all'")
+    p.add_argument("--seeds", type=int, default=10, help="diffusion episodes per scenario")
+    p.add_argument("--seed-start", type=int, default=1000, help="the first seed")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (one torch thread each)")
+
+
+def _run_fallbacks(args: argparse.Namespace) -> dict:
+    from tqdm import tqdm
+
+    from services.bench.fallbacks import print_report, run_fallback_bench
+    from services.eval.closed_loop import episode_executor
+    from services.sim.scenarios import BENCHMARK_SCENARIOS, ScenarioError, get_scenario
+
+    scenarios = list(BENCHMARK_SCENARIOS) if args.scenarios == "all" else args.scenarios.split(",")
+    try:
+        for name in scenarios:
+            get_scenario(name)
+    except ScenarioError as exc:
+        raise SystemExit(f"comdrive bench fallbacks: {exc}") from None
+    _positive("--seeds", args.seeds, "fallbacks")
+    _positive("--workers", args.workers, "fallbacks")
+    pool = episode_executor(args.workers)
+    try:
+        with tqdm(total=len(scenarios) * args.seeds, desc="fallbacks", unit="ep") as bar:
+            figures = run_fallback_bench(scenarios, args.seeds, args.seed_start, pool, progress=lambda: bar.update(1))
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+    print_report(figures)
+    return figures
+
+
 #: name -> bench; from "soak" on: long, not in "all"
 BENCHES: dict[str, Bench] = {
     "bus": Bench("bus hop against raw zenoh; the lockstep stack against in-process", _add_bus, _run_bus),
@@ -244,6 +277,8 @@ BENCHES: dict[str, Bench] = {
     "sim": Bench("highway-env's own traffic step against ours: speed and whether every state matched",
                  _add_sim, _run_sim),
     "episode-profile": Bench("CPU time of each part of an episode", _add_profile, _run_profile),
+    "fallbacks": Bench("where and why the diffusion planner drives without a learned plan", _add_fallbacks,
+                       _run_fallbacks),
 }
 #: what a bare `comdrive bench` runs
 DEFAULT_BENCH = "all"

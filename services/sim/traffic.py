@@ -13,15 +13,26 @@ collisions are checked, so both can share work without changing a single result:
 - **Collisions.** :meth:`Road.step` calls ``handle_collisions`` only for the pairs that
   highway-env's own spherical pre-check could let through (with a micrometre of slack), in
   highway-env's pair order; for every other pair the call does nothing.
-- **Straight lanes.** After each move every vehicle asks the network for its closest lane
+- **Lanes.** After each move every vehicle asks the network for its closest lane
   (``RoadNetwork.get_closest_lane_index``, every lane's ``distance_with_heading``), and its
-  controllers ask lanes for its coordinates (``StraightLane.local_coordinates``). On a network of
-  straight lanes both run the same products and sums on floats kept per lane, in the same order,
-  and the closest lane is the one ``np.argmin`` picks of the same distances.
+  controllers ask lanes for its coordinates (``local_coordinates``). On straight, sine and circular
+  lanes both run highway-env's arithmetic on Python floats kept per lane, in the same order, and
+  the closest lane is the one ``np.argmin`` picks of the same distances.
+- **IDM cars.** Each ``IDMVehicle`` (that class exactly) acts and moves as highway-env's code
+  says, in its order, with its own road following and MOBIL decisions; the lane-keeping steering,
+  the IDM acceleration (MOBIL's too) and the bicycle step do their ``np.clip``, ``np.arcsin``,
+  ``np.power`` ... on Python floats, as highway-env's scalar calls compute them.
+- **Few entities** (under ``MIN_ENTITIES``: merge, the roundabout): neighbours are highway-env's
+  scan on the float coordinates, collisions its spherical pre-check on floats (with the slack).
 
-:func:`install` puts both on one road (each reset builds a new road, so the sim installs it after
-every reset). Anything this module does not cover (connected-lane search, queries outside
-``act``) runs highway-env's own code. ``COMDRIVE_REFERENCE_SIM=1`` (or ``--reference-sim``)
+Every shortcut is checked at import against numpy on this machine (``_VECTOR_PROJECTION``,
+``_SCALAR_MATH``: the C library's functions, no fused multiply-add); where a check fails, that
+part runs highway-env's code.
+
+:func:`install` puts all of it on one road (each reset builds a new road, so the sim installs it
+after every reset): methods on that road, its network, its lanes and its IDM cars, never on
+highway-env's classes, which are neither forked nor changed. Anything this module does not cover
+(connected-lane search, other vehicle classes, queries outside ``act``) runs highway-env's own code. ``COMDRIVE_REFERENCE_SIM=1`` (or ``--reference-sim``)
 keeps highway-env's code throughout, for comparison.
 """
 
