@@ -14,7 +14,7 @@ import pytest
 from highway_env.road.road import Road
 
 from services.eval.closed_loop import run_episode
-from services.sim import traffic
+from services.sim import floats, idm, lanes, traffic
 from services.sim.adapter import HighwaySim, _centreline
 from services.sim.scenarios import SCENARIOS, get_scenario
 
@@ -198,13 +198,13 @@ def test_a_closest_lane_search_that_answers_the_next_lane_is_caught(monkeypatch)
     """The episode comparison fails if the closest-lane search answers a neighbouring lane."""
     scenario = get_scenario("highway-4-2.0", duration=3.0)
     reference = _episode_states(scenario, 1000, "expert", reference=True)
-    closest = traffic._ClosestLane.closest
+    closest = lanes.ClosestLane.closest
 
     def off_by_a_lane(self, position, heading=None):
         index = closest(self, position, heading)
         return self.indexes[(self.indexes.index(index) + 1) % len(self.indexes)]
 
-    monkeypatch.setattr(traffic._ClosestLane, "closest", off_by_a_lane)
+    monkeypatch.setattr(lanes.ClosestLane, "closest", off_by_a_lane)
     assert _episode_states(scenario, 1000, "expert", reference=False) != reference
 
 
@@ -246,7 +246,7 @@ def test_np_clip_of_one_number():
     for x, low, high in itertools.product(values, repeat=3):
         if not low <= high:
             continue
-        got, want = traffic._clip(x, low, high), np.clip(x, low, high)
+        got, want = floats.clip(x, low, high), np.clip(x, low, high)
         assert type(got) is type(want), (x, low, high)
         assert np.array_equal(got, want, equal_nan=True) and np.signbit(got) == np.signbit(want), (x, low, high)
         checked += 1
@@ -257,6 +257,6 @@ def test_an_idm_car_that_brakes_a_little_more_is_caught(monkeypatch):
     """The episode comparison fails if the float IDM differs from highway-env's in the last digits."""
     scenario = get_scenario("merge", duration=3.0)
     reference = _episode_states(scenario, 1000, "expert", reference=True)
-    acceleration = traffic._acceleration
-    monkeypatch.setattr(traffic, "_acceleration", lambda *args: acceleration(*args) * (1 + 1e-12))
+    acceleration = idm._acceleration
+    monkeypatch.setattr(idm, "_acceleration", lambda *args: acceleration(*args) * (1 + 1e-12))
     assert _episode_states(scenario, 1000, "expert", reference=False) != reference
