@@ -56,7 +56,7 @@ def test_router_access_rules_are_the_codes_each_service_its_own_keys_of_its_own_
 
     router = zenoh.Config.from_file(str(DEPLOY / "zenoh-router-tls.json5"))
     acl = json.loads(router.get_json("access_control"))
-    expected = trust.access_control("ego", ("planner", "style", "sim", "viz", "monitor"))
+    expected = trust.access_control("ego", ("planner", "style", "sim", "viz", "monitor", "passenger"))
     def given(items: list[dict]) -> list[dict]:  # zenoh fills in the fields a file leaves out
         return [{k: v for k, v in item.items() if v is not None} for item in items]
 
