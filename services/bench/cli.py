@@ -183,6 +183,19 @@ def _run_set_speed(args: argparse.Namespace) -> dict:
     return {"set_speed": set_speed}
 
 
+def _scenarios(value: str, bench: str) -> list[str]:
+    """``--scenarios``: the benchmark scenarios for 'all', else the named ones, each known."""
+    from services.sim.scenarios import BENCHMARK_SCENARIOS, ScenarioError, get_scenario
+
+    scenarios = list(BENCHMARK_SCENARIOS) if value == "all" else value.split(",")
+    try:
+        for name in scenarios:
+            get_scenario(name)
+    except ScenarioError as exc:
+        raise SystemExit(f"comdrive bench {bench}: {exc}") from None
+    return scenarios
+
+
 def _add_sim(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenarios", default="all", help="comma-separated scenarios, or 'all'")
     p.add_argument("--planners", default="expert", help="comma-separated: expert, fts, diffusion")
@@ -194,14 +207,8 @@ def _run_sim(args: argparse.Namespace) -> dict:
     from tqdm import tqdm
 
     from services.bench.sim import print_report, run_sim_bench
-    from services.sim.scenarios import BENCHMARK_SCENARIOS, ScenarioError, get_scenario
 
-    scenarios = list(BENCHMARK_SCENARIOS) if args.scenarios == "all" else args.scenarios.split(",")
-    try:
-        for name in scenarios:
-            get_scenario(name)
-    except ScenarioError as exc:
-        raise SystemExit(f"comdrive bench sim: {exc}") from None
+    scenarios = _scenarios(args.scenarios, "sim")
     _positive("--seeds", args.seeds, "sim")
     planners = args.planners.split(",")
     for planner in planners:
@@ -241,14 +248,8 @@ def _run_fallbacks(args: argparse.Namespace) -> dict:
 
     from services.bench.fallbacks import print_report, run_fallback_bench
     from services.eval.closed_loop import episode_executor
-    from services.sim.scenarios import BENCHMARK_SCENARIOS, ScenarioError, get_scenario
 
-    scenarios = list(BENCHMARK_SCENARIOS) if args.scenarios == "all" else args.scenarios.split(",")
-    try:
-        for name in scenarios:
-            get_scenario(name)
-    except ScenarioError as exc:
-        raise SystemExit(f"comdrive bench fallbacks: {exc}") from None
+    scenarios = _scenarios(args.scenarios, "fallbacks")
     _positive("--seeds", args.seeds, "fallbacks")
     _positive("--workers", args.workers, "fallbacks")
     pool = episode_executor(args.workers)
