@@ -38,7 +38,7 @@ def test_only_the_model_candidates_are_judged_and_a_clear_road_is_none():
 def test_the_bench_counts_every_cycle_without_a_learned_plan():
     figures = run_fallback_bench(["merge"], seeds=1)["fallbacks"]
     episode = figures["per_episode"][0]
-    assert len(episode["bands"]) == episode["steps"] > 0
+    assert sum(n for *_, n in episode["bands"]) == episode["steps"] > 0
     assert len(episode["diagnoses"]) == episode["fallbacks"] + episode["starts"]
     row = figures["rows"][0]
     assert row == summarise("merge", [episode])

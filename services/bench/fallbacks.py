@@ -21,7 +21,8 @@ _CYCLE = None  # one diagnosed cycle per process: the model loads once
 
 
 def diagnose_episode(scenario: str, seed: int) -> dict:
-    """One diffusion episode: its cycles' bands and its diagnoses (picklable, for a worker)."""
+    """One diffusion episode: how many cycles fell in each (speed, headway, beside) band, and the
+    diagnosis of each cycle without a learned plan (picklable, for a worker)."""
     global _CYCLE
     from services.eval.closed_loop import run_episode
     from services.eval.fallbacks import DiagnosedCycle
@@ -31,8 +32,9 @@ def diagnose_episode(scenario: str, seed: int) -> dict:
         _CYCLE = DiagnosedCycle(make_proposer("diffusion"))
     _CYCLE.diagnoses, _CYCLE.bands = [], []
     record = run_episode(scenario, seed, "diffusion", cycle=_CYCLE)
+    counts = collections.Counter(_CYCLE.bands)
     return {"scenario": scenario, "seed": seed, "steps": record.steps, "fallbacks": record.fallbacks,
-            "starts": record.starts, "bands": [list(b) for b in _CYCLE.bands],
+            "starts": record.starts, "bands": [[*band, n] for band, n in sorted(counts.items(), key=str)],
             "diagnoses": [dataclasses.asdict(d) for d in _CYCLE.diagnoses]}
 
 
@@ -42,7 +44,7 @@ def _share(part: int, whole: int) -> float:
 
 def summarise(scenario: str, episodes: list[dict]) -> dict:
     """The figures of one scenario's episodes."""
-    cycles = sum(len(e["bands"]) for e in episodes)
+    cycles = sum(count for e in episodes for *_, count in e["bands"])
     diagnoses = [d for e in episodes for d in e["diagnoses"]]
     n = len(diagnoses)
     causes = collections.Counter(d["cause"] for d in diagnoses)
@@ -51,7 +53,10 @@ def summarise(scenario: str, episodes: list[dict]) -> dict:
     for field, index, names in (("speed_band", 0, [b for _, b in SPEED_BANDS]),
                                 ("headway_band", 1, [b for _, b in HEADWAY_BANDS]),
                                 ("car_beside", 2, [True, False])):
-        total = collections.Counter(b[index] for e in episodes for b in e["bands"])
+        total = collections.Counter()
+        for e in episodes:
+            for *band, count in e["bands"]:
+                total[band[index]] += count
         hit = collections.Counter(d[field] for d in diagnoses)
         by_band[field] = {str(name): {"cycles": total[name], "without_learned": hit[name],
                                       "rate": _share(hit[name], total[name])} for name in names}
@@ -120,19 +125,31 @@ CAUSE_COLUMNS = [
 ]
 
 
-def print_report(result: dict) -> None:
-    figures = result["fallbacks"]
-    seeds = figures["seeds"]
-    print(f"\nCycles without a learned plan, diffusion, seeds {seeds[0]}-{seeds[-1]}: which rule rejects the "
-          "model's candidates first (share of those cycles), and when the best of them first breaks one")
-    print(table(_cause_rows(figures["rows"]), CAUSE_COLUMNS))
-    band_rows = []
-    for row in figures["rows"]:
+BAND_COLUMNS = [("scenario", "scenario", "s"), ("scene", "scene", "s"), ("cycles", "cycles", "d"),
+                ("rate", "no learned plan", ".1%")]
+
+
+def cause_rows(result: dict) -> list[dict]:
+    """One row per scenario: the shares of cycles without a learned plan, their causes, the best miss."""
+    return _cause_rows(result["fallbacks"]["rows"])
+
+
+def band_rows(result: dict) -> list[dict]:
+    """One row per scenario and kind of scene that occurred: its cycles, and how often none was learned."""
+    rows = []
+    for row in result["fallbacks"]["rows"]:
         for field, bands in row["by_band"].items():
             for name, cell in bands.items():
                 if cell["cycles"]:
-                    band_rows.append({"scenario": row["scenario"], "scene": f"{field.replace('_', ' ')}: {name}",
-                                      "cycles": cell["cycles"], "rate": cell["rate"]})
+                    rows.append({"scenario": row["scenario"], "scene": f"{field.replace('_', ' ')}: {name}",
+                                 "cycles": cell["cycles"], "rate": cell["rate"]})
+    return rows
+
+
+def print_report(result: dict) -> None:
+    seeds = result["fallbacks"]["seeds"]
+    print(f"\nCycles without a learned plan, diffusion, seeds {seeds[0]}-{seeds[-1]}: which rule rejects the "
+          "model's candidates first (share of those cycles), and when the best of them first breaks one")
+    print(table(cause_rows(result), CAUSE_COLUMNS))
     print("\nHow often in each kind of scene (cycles without a learned plan / cycles in that scene)")
-    print(table(band_rows, [("scenario", "scenario", "s"), ("scene", "scene", "s"), ("cycles", "cycles", "d"),
-                            ("rate", "no learned plan", ".1%")]))
+    print(table(band_rows(result), BAND_COLUMNS))

@@ -83,6 +83,13 @@ PAGES: tuple[Page, ...] = (
         Section("closed_loop_diffusion_noise1.json", "Noise scale 1 (the trained prior)", "eval",
                 f"comdrive eval --scenario {_HW3} --planner diffusion --seeds 10 --noise-scale 1.0 "
                 f"--noise-per cycle --history-hold 1 --no-escapes", _10EP),
+        Section("bench_fallbacks.json", "Cycles without a learned plan: which rule, how close, which scenes",
+                "fallbacks", "comdrive bench fallbacks --seeds 10 --workers 2 --out results/bench_fallbacks.json",
+                note="no learned plan = a braking fallback or the start member drives; rule columns: the rule that "
+                     "rejects most of the model's 8 candidates first (none: most keep the hard rule, the start "
+                     "member was cheaper); best fails at: median time of the best candidate's first violation; "
+                     "best: margin: the agent margin is what the best breaks; >=0.5 s gap: of those, the share "
+                     "that would keep a margin with half the time gap or more (docs/design/diffusion.md)."),
         Section("closed_loop_steps.json", "Successive planner configurations (set speed, recovery, fallbacks)",
                 "closed-loop-steps", None,
                 "Variant planning cycles built in code (`services.eval.closed_loop.evaluate`); no single command "

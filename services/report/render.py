@@ -325,6 +325,14 @@ def episode_profile(data: dict) -> str:
     return head + md(prof["rows"], PROFILE_COLUMNS)
 
 
+def fallbacks(data: dict) -> str:
+    """`comdrive bench fallbacks`: the cycles without a learned plan, their causes and scenes."""
+    from services.bench.fallbacks import BAND_COLUMNS, CAUSE_COLUMNS, band_rows, cause_rows
+
+    return (md(cause_rows(data), CAUSE_COLUMNS) + "\n\nHow often in each kind of scene (cycles without a "
+            "learned plan / cycles in that scene):\n\n" + md(band_rows(data), BAND_COLUMNS))
+
+
 def soak(data: dict) -> str:
     """`comdrive bench soak`: memory and file descriptors per process after the warm-up."""
     block = data["soak"]
@@ -337,7 +345,7 @@ def soak(data: dict) -> str:
 
 
 RENDERERS: dict[str, Callable[[dict], str]] = {
-    "sim-bench": sim_bench, "episode-profile": episode_profile,
+    "sim-bench": sim_bench, "episode-profile": episode_profile, "fallbacks": fallbacks,
     "eval": eval_runs, "ablation-closed": ablation_closed, "open-loop": open_loop, "ablation-open": ablation_open,
     "style-authority": style_authority, "style-stream": style_stream, "prompts-eval": prompts_eval,
     "set-speed": set_speed, "closed-loop-steps": closed_loop_steps, "bench": bench, "realtime": realtime,
