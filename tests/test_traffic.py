@@ -209,7 +209,8 @@ def test_a_closest_lane_search_that_answers_the_next_lane_is_caught(monkeypatch)
 
 
 def _action_of(vehicle) -> tuple:
-    return (vehicle.action.get("steering"), vehicle.action.get("acceleration"),
+    steering, acceleration = vehicle.action.get("steering"), vehicle.action.get("acceleration")
+    return (steering, acceleration, type(steering), type(acceleration),
             getattr(vehicle, "target_lane_index", None), getattr(vehicle, "timer", None))
 
 
@@ -232,7 +233,8 @@ def test_idm_cars_act_and_move_as_highway_env(name):
             road.act()
             acted = [_action_of(v) for v in road.vehicles]
             road.step(0.1)
-            runs.append((acted, [(tuple(v.position), v.heading, v.speed, v.lane_index) for v in road.vehicles],
+            runs.append((acted, [(tuple(v.position), v.heading, v.speed, v.lane_index, type(v.heading), type(v.speed))
+                                 for v in road.vehicles],
                          [type(v).__name__ for v in road.vehicles]))
             sim.close()
         assert runs[0] == runs[1]

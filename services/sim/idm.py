@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import types
 
+import numpy as np
 from highway_env.utils import not_zero
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
@@ -123,7 +124,8 @@ def vehicle_step(vehicle: Vehicle, dt: float) -> None:
         vehicle.position += vehicle.impact
         vehicle.crashed = True
         vehicle.impact = None
-    vehicle.heading += vehicle.speed * math.sin(beta) / (vehicle.LENGTH / 2) * dt
+    # np.sin makes highway-env's heading a numpy float after the first step: the same type here
+    vehicle.heading += np.float64(vehicle.speed * math.sin(beta) / (vehicle.LENGTH / 2) * dt)
     vehicle.speed += vehicle.action["acceleration"] * dt
     vehicle.on_state_update()
 
