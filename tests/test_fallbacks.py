@@ -14,7 +14,7 @@ def test_a_slower_car_ahead_is_the_agent_margin_and_the_best_misses_by_its_time_
     # no box touches within 3 s; the plan that brakes hardest keeps a shorter gap
     ctx = road_ctx(agents=[(20.0, 0.0, 19.0)], ego_speed=20.0)
     plans = np.stack([straight(20.0, a) for a in (0.0, -0.5, -1.0, -2.0)])
-    d = diagnose(plans, 4, ctx, step=7, chosen="fallback")
+    d = diagnose(plans, 4, ctx, step=7, chosen="fallback", any_kept=False)
     assert d.cause == "margin" and d.first_rules == {"margin": 4}
     assert d.best_rule == "margin" and d.best_free_gap_s is not None and d.best_free_gap_s < 1.0
     assert d.best_first_violation_s >= 0.5
@@ -24,14 +24,14 @@ def test_a_slower_car_ahead_is_the_agent_margin_and_the_best_misses_by_its_time_
 def test_plans_off_the_road_are_named_so():
     ctx = road_ctx(ego_speed=10.0)
     plans = np.stack([straight(10.0, y=y) for y in (9.0, 10.0, 12.0)])  # beyond the last lane's edge
-    d = diagnose(plans, 3, ctx, step=0, chosen="fallback")
+    d = diagnose(plans, 3, ctx, step=0, chosen="fallback", any_kept=True)
     assert d.cause == "offroad" and d.best_free_gap_s is None
 
 
 def test_only_the_model_candidates_are_judged_and_a_clear_road_is_none():
     ctx = road_ctx(agents=[(3.0, 4.0, 10.0)], ego_speed=10.0)
     plans = np.stack([straight(10.0), straight(10.0), straight(10.0, y=30.0)])  # the last is not the model's
-    d = diagnose(plans, 2, ctx, step=0, chosen="start")
+    d = diagnose(plans, 2, ctx, step=0, chosen="start", any_kept=True)
     assert d.cause == "none" and d.first_rules == {"none": 2} and d.car_beside
 
 

@@ -72,6 +72,7 @@ def summarise(scenario: str, episodes: list[dict]) -> dict:
         "best_first_violation_s_median": statistics.median(d["best_first_violation_s"] for d in diagnoses)
         if diagnoses else None,
         "best_breaks_margin": _share(len(best_margin), n),
+        "none_kept": _share(sum(not d["any_kept"] for d in diagnoses), n),
         "best_free_gap_s": {str(gap): _share(sum(d["best_free_gap_s"] == gap for d in best_margin), len(best_margin))
                             for gap in GAPS_S[1:]},
         "by_band": by_band,
@@ -106,6 +107,7 @@ def _cause_rows(rows: list[dict]) -> list[dict]:
         flat = {"scenario": row["scenario"], "cycles": row["cycles"], "without": row["without_learned_rate"],
                 "fallback": row["fallback_rate"], "start": row["start_rate"],
                 "best_t": row["best_first_violation_s_median"], "best_margin": row["best_breaks_margin"],
+                "none_kept": row["none_kept"],
                 "gap_half": sum(v for k, v in row["best_free_gap_s"].items() if float(k) >= 0.5)}
         flat.update({f"cause_{rule}": share for rule, share in row["causes"].items()})
         out.append(flat)
@@ -122,6 +124,7 @@ CAUSE_COLUMNS = [
     ("best_t", "best fails at s", ".1f"),
     ("best_margin", "best: margin", ".0%"),
     ("gap_half", "of those >=0.5 s gap", ".0%"),
+    ("none_kept", "no plan kept it", ".0%"),
 ]
 
 

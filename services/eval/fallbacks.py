@@ -11,7 +11,8 @@ narrower one (``MARGIN_TIERS``). :func:`diagnose` says, from the same candidates
   cycle's cause: the kind that rejects most of them;
 * **how far the best one misses**: the model candidate with the latest first violation; its
   first violating time, and, where the agent margin is what it breaks, the largest time gap of
-  the margin (``GAPS_S``, 2 m standing gap kept) it would keep;
+  the margin (``GAPS_S``, 2 m standing gap kept) it would keep; and whether any candidate of the
+  cycle, the braking fallbacks too, kept the rule (where none did, the scene breaks it already);
 * **the scene**: the ego's speed band, the leader's time headway band in the ego's lane, and
   whether a car is beside the ego (within a car length, in a neighbouring lane).
 
@@ -52,6 +53,9 @@ class Diagnosis:
     best_first_violation_s: float  # the best model candidate's first violating waypoint time
     best_rule: str  # the rule it breaks there
     best_free_gap_s: float | None  # the widest GAPS_S margin it keeps towards the agents; None: not the margin
+    #: Whether any candidate of the cycle (the fallbacks too) kept the hard rule: False where the
+    #: scene itself breaks it (a car already inside the margin), whatever the plan.
+    any_kept: bool
     speed_band: str
     headway_band: str
     car_beside: bool
@@ -94,8 +98,9 @@ def _free_gap_s(points: np.ndarray, ctx: ScoringContext, dt_s: float) -> float |
 
 
 def diagnose(candidates: np.ndarray, n_model: int, ctx: ScoringContext, step: int, chosen: str,
-             dt_s: float = DT_S) -> Diagnosis:
-    """The :class:`Diagnosis` of a cycle whose first ``n_model`` candidates are the model's own."""
+             any_kept: bool, dt_s: float = DT_S) -> Diagnosis:
+    """The :class:`Diagnosis` of a cycle whose first ``n_model`` candidates are the model's own;
+    ``any_kept``: whether any of its candidates kept the hard rule (the scorer's ``c_coll``)."""
     model = np.asarray(candidates[:n_model], dtype=float)
     check = collision_check(model, ctx, dt_s, frenet(model, ctx.reference))
     kinds = np.stack([check.contact, check.margin_hit & ~check.contact, check.offroad, check.edge_hit,
@@ -117,7 +122,7 @@ def diagnose(candidates: np.ndarray, n_model: int, ctx: ScoringContext, step: in
     free_gap = _free_gap_s(model[best:best + 1], ctx, dt_s) if best_rule == "margin" else None
     return Diagnosis(step=step, chosen=chosen, cause=cause, first_rules=dict(first_rules),
                      best_first_violation_s=float(dt_s * (first_t[best] + 1)), best_rule=best_rule,
-                     best_free_gap_s=free_gap, **dict(zip(("speed_band", "headway_band", "car_beside"),
+                     best_free_gap_s=free_gap, any_kept=any_kept, **dict(zip(("speed_band", "headway_band", "car_beside"),
                                                           scene_bands(ctx))))
 
 
@@ -143,5 +148,6 @@ class DiagnosedCycle(PlanningCycle):
         if result.fallback or result.start:
             n_model = getattr(self.proposer, "n_anchors", 0)
             self.diagnoses.append(diagnose(result.candidates, n_model, ctx, scene.step,
-                                           "start" if result.start else "fallback"))
+                                           "start" if result.start else "fallback",
+                                           bool((result.result.costs["c_coll"] == 0).any())))
         return result
