@@ -5,7 +5,8 @@ After each move every vehicle asks the network for its closest lane
 controllers ask lanes for its coordinates (``local_coordinates``). For straight, sine and
 circular lanes, :class:`LaneMath` does highway-env's arithmetic on floats kept per lane, the
 same operations in the same order (:mod:`services.sim.floats`), and :class:`ClosestLane` picks
-the lane ``np.argmin`` would of the same distances (the first minimum, or the first NaN).
+the lane ``np.argmin`` would of the same distances (the first minimum, or the first NaN),
+skipping a straight lane whose lateral offset alone reaches the best distance so far.
 """
 
 from __future__ import annotations
@@ -109,14 +110,21 @@ class ClosestLane:
         if heading is None:
             return type(self.network).get_closest_lane_index(self.network, position, heading)
         px, py, heading = float(position[0]), float(position[1]), float(heading)
+        if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(heading)):  # NaN's order: highway-env's
+            return type(self.network).get_closest_lane_index(self.network, position, heading)
         best, best_distance = 0, math.inf
         for k, lane in enumerate(self.lanes):
             if type(lane) is tuple:
                 sx, sy, ux, uy, lx, ly, length, lane_heading = lane
                 dx, dy = px - sx, py - sy
-                s, r = dx * ux + dy * uy, dx * lx + dy * ly
+                r = dx * lx + dy * ly
+                if abs(r) >= best_distance:  # the distance is at least |r|: this lane cannot be the first minimum
+                    continue
+                s = dx * ux + dy * uy
                 angle = abs(((heading - lane_heading + PI) % TWO_PI) - PI)
-                distance = abs(r) + max(s - length, 0) + max(0 - s, 0) + 1.0 * angle
+                past, before = s - length, 0 - s
+                # max(x, 0) written out as Python's max decides it: 0 only where 0 > x (NaN, -0.0 kept)
+                distance = abs(r) + (0 if 0 > past else past) + (0 if 0 > before else before) + 1.0 * angle
             else:
                 distance = lane(px, py, heading)
             if distance != distance:  # np.argmin: the first NaN

@@ -109,11 +109,14 @@ def _act(road: Road) -> None:
     every vehicle's neighbour questions where the road holds enough entities."""
     if len(road.vehicles) + len(road.objects) >= MIN_ENTITIES:
         road._comdrive_phase = _ActPhase(road)
+    else:  # few: each entity's position as floats, once, for the scans
+        road._comdrive_scan = [(v, float(v.position[0]), float(v.position[1]))
+                               for v in road.vehicles + road.objects if not isinstance(v, Landmark)]
     try:
         for vehicle in road.vehicles:
             act_one(vehicle)
     finally:
-        road._comdrive_phase = None
+        road._comdrive_phase = road._comdrive_scan = None
 
 
 def _neighbour_vehicles(road: Road, vehicle, lane_index=None):
@@ -170,10 +173,14 @@ def _neighbours_by_scan(road: Road, vehicle, lane_index, lane):
     s = lane.local_coordinates(vehicle.position)[0]
     s_front = s_rear = None
     v_front = v_rear = None
-    for v in road.vehicles + road.objects:
-        if v is vehicle or isinstance(v, Landmark):
+    entities = getattr(road, "_comdrive_scan", None)
+    if entities is None:  # a query outside Road.act
+        entities = [(v, float(v.position[0]), float(v.position[1]))
+                    for v in road.vehicles + road.objects if not isinstance(v, Landmark)]
+    for v, x, y in entities:
+        if v is vehicle:
             continue
-        s_v, lat_v = local(float(v.position[0]), float(v.position[1]))
+        s_v, lat_v = local(x, y)
         if not (abs(lat_v) <= half_width and -vehicle_length <= s_v < length + vehicle_length):
             continue  # highway-env's on_lane with a 1 m margin
         if s <= s_v and (s_front is None or s_v <= s_front):
@@ -213,17 +220,54 @@ def _swept_gaps(entities: list, pairs: np.ndarray, dt: float) -> np.ndarray:
     return gap.max(axis=1)
 
 
+def _box(entity) -> tuple[float, ...]:
+    """(x, y, cos, sin, half length, half width, speed) of an entity, floats."""
+    heading = float(entity.heading)
+    return (float(entity.position[0]), float(entity.position[1]), math.cos(heading), math.sin(heading),
+            entity.LENGTH / 2.0, entity.WIDTH / 2.0, float(entity.speed))
+
+
+def _swept_gap(a: tuple[float, ...], b: tuple[float, ...], dt: float) -> float:
+    """:func:`_swept_gaps` of one pair of :func:`_box` tuples, on floats."""
+    ax, ay, ac, as_, al, aw, av = a
+    bx, by, bc, bs, bl, bw, bv = b
+    rx, ry = (av * ac - bv * bc) * dt, (av * as_ - bv * bs) * dt
+    gap = -math.inf
+    for ux, uy in ((ac, as_), (-as_, ac), (bc, bs), (-bs, bc)):
+        extent_a = al * abs(ux * ac + uy * as_) + aw * abs(ux * -as_ + uy * ac)
+        extent_b = bl * abs(ux * bc + uy * bs) + bw * abs(ux * -bs + uy * bc)
+        centre_a, centre_b = ux * ax + uy * ay, ux * bx + uy * by
+        min_a, max_a = centre_a - extent_a, centre_a + extent_a
+        min_b, max_b = centre_b - extent_b, centre_b + extent_b
+        sweep = ux * rx + uy * ry
+        if sweep < 0:
+            min_a += sweep
+        else:
+            max_a += sweep
+        axis_gap = min_b - max_a if min_a < min_b else min_a - max_b
+        if axis_gap != axis_gap:
+            return math.nan  # as numpy's max: the pair is kept
+        gap = axis_gap if axis_gap > gap else gap
+    return gap
+
+
 def _pairs_in_reach_few(entities: list, n: int, dt: float):
     """The (i, j) pairs of :func:`_step`, on a road of few entities: highway-env's spherical
-    pre-check on Python floats, with the slack (numpy's arrays cost more than they save here)."""
+    pre-check and box test on Python floats, with the slack (numpy's arrays cost more than they
+    save here)."""
     xy = [(float(e.position[0]), float(e.position[1])) for e in entities]
     half_diagonal = [e.diagonal / 2.0 for e in entities]
+    boxes: dict[int, tuple[float, ...]] = {}
     for i in range(n):
         xi, yi = xy[i]
         reach = half_diagonal[i] + entities[i].speed * dt + PREFILTER_SLACK_M
         for j in range(i + 1, len(entities)):
             dx, dy = xy[j][0] - xi, xy[j][1] - yi
-            if not math.sqrt(dx * dx + dy * dy) > reach + half_diagonal[j]:  # "not >": NaN is kept
+            if math.sqrt(dx * dx + dy * dy) > reach + half_diagonal[j]:  # "not >" keeps NaN
+                continue
+            box_i = boxes[i] if i in boxes else boxes.setdefault(i, _box(entities[i]))
+            box_j = boxes[j] if j in boxes else boxes.setdefault(j, _box(entities[j]))
+            if not _swept_gap(box_i, box_j, dt) > PREFILTER_SLACK_M:  # NaN is kept
                 yield i, j
 
 
@@ -275,4 +319,4 @@ def install(road: Road) -> None:
     road.act = types.MethodType(_act, road)
     road.step = types.MethodType(_step, road)
     road.neighbour_vehicles = types.MethodType(_neighbour_vehicles, road)
-    road._comdrive_phase = None
+    road._comdrive_phase = road._comdrive_scan = None
