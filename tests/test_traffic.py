@@ -262,3 +262,20 @@ def test_an_idm_car_that_brakes_a_little_more_is_caught(monkeypatch):
     acceleration = idm._acceleration
     monkeypatch.setattr(idm, "_acceleration", lambda *args: acceleration(*args) * (1 + 1e-12))
     assert _episode_states(scenario, 1000, "expert", reference=False) != reference
+
+
+def test_the_box_test_of_one_pair_is_the_vectorised_one():
+    sim = HighwaySim("highway-5-3.0", 1000, render=False)
+    sim.reset()
+    rng = np.random.default_rng(2)
+    gaps = []
+    for _ in range(20):
+        _crowd(sim, rng)
+        entities = sim.unwrapped.road.vehicles
+        pairs = np.array([(i, j) for i in range(len(entities)) for j in range(i + 1, len(entities))])
+        vectorised = traffic._swept_gaps(entities, pairs, 0.1)
+        one_by_one = [traffic._swept_gap(traffic._box(entities[i]), traffic._box(entities[j]), 0.1) for i, j in pairs]
+        assert np.allclose(one_by_one, vectorised, rtol=0, atol=1e-9)
+        gaps += one_by_one
+    sim.close()
+    assert min(gaps) < 0 < max(gaps)  # overlapping boxes and separated ones
