@@ -19,6 +19,17 @@ def test_a_slower_car_ahead_is_the_agent_margin_and_the_best_misses_by_its_time_
     assert d.best_rule == "margin" and d.best_free_gap_s is not None and d.best_free_gap_s < 1.0
     assert d.best_first_violation_s >= 0.5
     assert d.headway_band == "leader <1 s" and d.speed_band == "fast >=18 m/s" and not d.car_beside
+    assert d.slower_keeps_mps2 is None  # inside the margin from the first waypoint, whatever the pace
+
+
+def test_a_path_that_closes_too_fast_keeps_the_margin_driven_slower():
+    # 20 m/s towards a car 40 m ahead at 12 m/s: the plans break the margin after a second or so;
+    # along the same path, braking 2 to 4 m/s² more keeps it
+    ctx = road_ctx(agents=[(40.0, 0.0, 12.0)], ego_speed=20.0)
+    plans = np.stack([straight(20.0, a) for a in (0.0, -0.5, -1.0)])
+    d = diagnose(plans, 3, ctx, step=3, chosen="fallback", any_kept=True)
+    assert d.cause == "margin" and d.best_first_violation_s > 0.5
+    assert d.slower_keeps_mps2 in (1.0, 2.0, 4.0)
 
 
 def test_plans_off_the_road_are_named_so():
@@ -26,6 +37,7 @@ def test_plans_off_the_road_are_named_so():
     plans = np.stack([straight(10.0, y=y) for y in (9.0, 10.0, 12.0)])  # beyond the last lane's edge
     d = diagnose(plans, 3, ctx, step=0, chosen="fallback", any_kept=True)
     assert d.cause == "offroad" and d.best_free_gap_s is None
+    assert d.slower_keeps_mps2 is None  # slower along a path off the road is still off the road
 
 
 def test_only_the_model_candidates_are_judged_and_a_clear_road_is_none():

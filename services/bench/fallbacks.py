@@ -14,7 +14,7 @@ import dataclasses
 import statistics
 
 from services.common.table import table
-from services.eval.fallbacks import GAPS_S, HEADWAY_BANDS, RULES, SPEED_BANDS
+from services.eval.fallbacks import GAPS_S, HEADWAY_BANDS, RULES, SLOWER_MPS2, SPEED_BANDS
 
 SEED_START = 1000
 _CYCLE = None  # one diagnosed cycle per process: the model loads once
@@ -73,6 +73,7 @@ def summarise(scenario: str, episodes: list[dict]) -> dict:
         if diagnoses else None,
         "best_breaks_margin": _share(len(best_margin), n),
         "none_kept": _share(sum(not d["any_kept"] for d in diagnoses), n),
+        "slower_keeps": {str(a): _share(sum(d["slower_keeps_mps2"] == a for d in diagnoses), n) for a in SLOWER_MPS2},
         "best_free_gap_s": {str(gap): _share(sum(d["best_free_gap_s"] == gap for d in best_margin), len(best_margin))
                             for gap in GAPS_S[1:]},
         "by_band": by_band,
@@ -108,6 +109,8 @@ def _cause_rows(rows: list[dict]) -> list[dict]:
                 "fallback": row["fallback_rate"], "start": row["start_rate"],
                 "best_t": row["best_first_violation_s_median"], "best_margin": row["best_breaks_margin"],
                 "none_kept": row["none_kept"],
+                "slower_1": sum(v for k, v in row["slower_keeps"].items() if float(k) <= 1.0),
+                "slower_4": sum(row["slower_keeps"].values()),
                 "gap_half": sum(v for k, v in row["best_free_gap_s"].items() if float(k) >= 0.5)}
         flat.update({f"cause_{rule}": share for rule, share in row["causes"].items()})
         out.append(flat)
@@ -125,6 +128,8 @@ CAUSE_COLUMNS = [
     ("best_margin", "best: margin", ".0%"),
     ("gap_half", "of those >=0.5 s gap", ".0%"),
     ("none_kept", "no plan kept it", ".0%"),
+    ("slower_1", "a path 1 m/s² slower keeps it", ".0%"),
+    ("slower_4", "4 m/s² slower", ".0%"),
 ]
 
 

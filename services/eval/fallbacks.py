@@ -13,6 +13,8 @@ narrower one (``MARGIN_TIERS``). :func:`diagnose` says, from the same candidates
   first violating time, and, where the agent margin is what it breaks, the largest time gap of
   the margin (``GAPS_S``, 2 m standing gap kept) it would keep; and whether any candidate of the
   cycle, the braking fallbacks too, kept the rule (where none did, the scene breaks it already);
+  and the smallest extra deceleration at which one of the model's paths, driven slower along the
+  same geometry (``style_costs.pace_variants``), would keep it;
 * **the scene**: the ego's speed band, the leader's time headway band in the ego's lane, and
   whether a car is beside the ego (within a car length, in a neighbouring lane).
 
@@ -31,12 +33,15 @@ from services.planner.collision import MARGIN_TIERS, Margin, collision_check, la
 from services.planner.context import DT_S, ScoringContext
 from services.planner.core import CycleResult, PlanningCycle
 from services.planner.scorer import frenet
+from services.planner.style_costs import pace_variants
 
 #: The rules of the hard rule, in the order a tie at one waypoint is named (the bare contact first).
 RULES: tuple[str, ...] = ("contact", "margin", "offroad", "edge", "reverse", "tight_turn")
 #: Time gaps (s) of the agent margin tried for the best candidate, widest first (the full margin's is
 #: ``MARGIN_TIERS[0].time_gap_s``).
 GAPS_S: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25, 0.0)
+#: Extra decelerations (m/s²) at which the model's paths are tried at a slower pace, smallest first.
+SLOWER_MPS2: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
 SPEED_BANDS = ((1.0, "standstill <1 m/s"), (8.0, "slow 1-8 m/s"), (18.0, "medium 8-18 m/s"),
                (np.inf, "fast >=18 m/s"))
 HEADWAY_BANDS = ((1.0, "leader <1 s"), (2.0, "leader 1-2 s"), (np.inf, "leader >=2 s"))
@@ -56,6 +61,9 @@ class Diagnosis:
     #: Whether any candidate of the cycle (the fallbacks too) kept the hard rule: False where the
     #: scene itself breaks it (a car already inside the margin), whatever the plan.
     any_kept: bool
+    #: The smallest extra deceleration (SLOWER_MPS2, m/s²) at which one of the model's paths, driven
+    #: slower along the same geometry, keeps the hard rule at the full margin; None: none does.
+    slower_keeps_mps2: float | None
     speed_band: str
     headway_band: str
     car_beside: bool
@@ -97,6 +105,16 @@ def _free_gap_s(points: np.ndarray, ctx: ScoringContext, dt_s: float) -> float |
     return None
 
 
+def _slower_keeps_mps2(model: np.ndarray, ctx: ScoringContext, dt_s: float) -> float | None:
+    """The smallest of SLOWER_MPS2 at which a model path at that slower pace keeps the hard rule."""
+    cap = max(ctx.speed_max_mps, ctx.ego_speed_mps)
+    for slower in SLOWER_MPS2:
+        variants = pace_variants(model, cap, (-slower,), dt_s)
+        if (collision_check(variants, ctx, dt_s).c_coll == 0).any():
+            return slower
+    return None
+
+
 def diagnose(candidates: np.ndarray, n_model: int, ctx: ScoringContext, step: int, chosen: str,
              any_kept: bool, dt_s: float = DT_S) -> Diagnosis:
     """The :class:`Diagnosis` of a cycle whose first ``n_model`` candidates are the model's own;
@@ -122,7 +140,8 @@ def diagnose(candidates: np.ndarray, n_model: int, ctx: ScoringContext, step: in
     free_gap = _free_gap_s(model[best:best + 1], ctx, dt_s) if best_rule == "margin" else None
     return Diagnosis(step=step, chosen=chosen, cause=cause, first_rules=dict(first_rules),
                      best_first_violation_s=float(dt_s * (first_t[best] + 1)), best_rule=best_rule,
-                     best_free_gap_s=free_gap, any_kept=any_kept, **dict(zip(("speed_band", "headway_band", "car_beside"),
+                     best_free_gap_s=free_gap, any_kept=any_kept,
+                     slower_keeps_mps2=_slower_keeps_mps2(model, ctx, dt_s), **dict(zip(("speed_band", "headway_band", "car_beside"),
                                                           scene_bands(ctx))))
 
 

@@ -90,7 +90,9 @@ PAGES: tuple[Page, ...] = (
                      "member was cheaper); best fails at: median time of the best candidate's first violation; "
                      "best: margin: the agent margin is what the best breaks; >=0.5 s gap: of those, the share "
                      "that would keep a margin with half the time gap or more; no plan kept it: no candidate of the "
-                     "cycle, the braking fallbacks too, kept the rule (docs/design/diffusion.md)."),
+                     "cycle, the braking fallbacks too, kept the rule; a path N m/s² slower keeps it: one of the model's "
+                     "paths driven that much slower along the same geometry would keep the rule "
+                     "(docs/design/diffusion.md)."),
         Section("closed_loop_steps.json", "Successive planner configurations (set speed, recovery, fallbacks)",
                 "closed-loop-steps", None,
                 "Variant planning cycles built in code (`services.eval.closed_loop.evaluate`); no single command "
