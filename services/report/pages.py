@@ -132,6 +132,8 @@ PAGES: tuple[Page, ...] = (
                 note="The same episodes as the oracle and mock rows above on seeds 1000–1019, run again with the lag figure."),
         Section("style_hallucination_diffusion.json", "A wrong VLM: mock://?wrong=0.2 and mock://?adversarial against base",
                 "style-authority"),
+        Section("style_hallucination_more_diffusion.json",
+                "A wrong VLM on the other benchmark scenarios (highway-5-3.0, merge, roundabout)", "style-authority"),
         Section("style_preference_diffusion.json", "A passenger's preference: \"relaxed\" and \"in a hurry\" (oracle)",
                 "style-authority"),
         Section("style_stream_steady_diffusion.json",
