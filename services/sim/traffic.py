@@ -51,8 +51,8 @@ from services.sim.lanes import ClosestLane, lane_math
 REFERENCE_ENV = "COMDRIVE_REFERENCE_SIM"
 #: Slack of the collision pre-filter (m): far above float rounding, far below any vehicle size.
 PREFILTER_SLACK_M = 1e-6
-#: On a road with fewer entities (vehicles and objects) highway-env's own scans cost less than
-#: sharing them does, and run as they are.
+#: On a road with fewer entities (vehicles and objects) sharing the lane projections costs more
+#: than it saves: neighbours and collisions are scanned entity by entity on floats instead.
 MIN_ENTITIES = 12
 
 
