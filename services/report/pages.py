@@ -48,6 +48,10 @@ PAGES: tuple[Page, ...] = (
                 "--out results/closed_loop_diffusion.json",
                 "DDIM-10 × 8 at noise scale 0.5, one start noise per episode, history held 5 cycles, escapes, "
                 "3 braking fallbacks, back-off."),
+        Section("closed_loop_diffusion_repeat.json",
+                "Diffusion planner and the expert, the same evaluation repeated at a clean commit", "eval",
+                note="The table above was measured on a tree with uncommitted changes (its commit ends in -dirty); "
+                     "this one on a clean checkout. The style tables pair with the one above (the same tree)."),
         Section("closed_loop_fts.json", "Fixed trajectory set (FTS + DATS) and the expert", "eval",
                 "comdrive eval --scenario all --planner expert,fts --seeds 10 --out results/closed_loop_fts.json",
                 "Measured at f3e4280, before the turning-circle rule; the next table is FTS with it."),
