@@ -20,7 +20,7 @@ SEED_START = 1000
 _CYCLE = None  # one diagnosed cycle per process: the model loads once
 
 
-def diagnose_episode(scenario: str, seed: int) -> dict:
+def diagnose_episode(job: tuple[str, int]) -> dict:
     """One diffusion episode: how many cycles fell in each (speed, headway, beside) band, and the
     diagnosis of each cycle without a learned plan (picklable, for a worker)."""
     global _CYCLE
@@ -28,6 +28,7 @@ def diagnose_episode(scenario: str, seed: int) -> dict:
     from services.eval.fallbacks import DiagnosedCycle
     from services.planner.core import make_proposer
 
+    scenario, seed = job
     if _CYCLE is None:
         _CYCLE = DiagnosedCycle(make_proposer("diffusion"))
     _CYCLE.diagnoses, _CYCLE.bands = [], []
@@ -83,20 +84,10 @@ def summarise(scenario: str, episodes: list[dict]) -> dict:
 def run_fallback_bench(scenarios: list[str], seeds: int, seed_start: int = SEED_START, pool=None,
                        progress=None) -> dict:
     """``seeds`` diffusion episodes of each scenario, diagnosed; ``pool``: an executor or None."""
+    from services.eval.closed_loop import map_jobs
+
     jobs = [(s, seed) for s in scenarios for seed in range(seed_start, seed_start + seeds)]
-    if pool is None:
-        results = []
-        for job in jobs:
-            results.append(diagnose_episode(*job))
-            if progress is not None:
-                progress()
-    else:
-        futures = [pool.submit(diagnose_episode, *job) for job in jobs]
-        results = []
-        for future in futures:
-            results.append(future.result())
-            if progress is not None:
-                progress()
+    results = map_jobs(pool, diagnose_episode, jobs, progress)
     rows = [summarise(s, [r for r in results if r["scenario"] == s]) for s in scenarios]
     return {"fallbacks": {"seeds": list(range(seed_start, seed_start + seeds)), "rows": rows,
                           "per_episode": results}}

@@ -325,7 +325,7 @@ def evaluate(
     # the expert's episodes first, each once per process (several planners and regimes share them),
     # and every planner's job carries its reference instead of playing it again in its worker
     missing = [seed for seed in seeds if (scenario, seed) not in _REFERENCES]
-    for seed, record in zip(missing, _map(pool, _reference_job, [(scenario, seed) for seed in missing])):
+    for seed, record in zip(missing, map_jobs(pool, _reference_job, [(scenario, seed) for seed in missing])):
         _REFERENCES[(scenario, seed)] = record
     jobs = [(scenario, planner, seed, style_hook_factory, cycle_factory, _REFERENCES[(scenario, seed)])
             for seed in seeds]
@@ -358,12 +358,16 @@ def evaluate(
     return report
 
 
-def _map(pool: Executor | None, fn: Callable, jobs: list) -> list:
-    """``fn`` over ``jobs``, in ``pool`` where there is one, results in the jobs' order."""
-    if pool is None:
-        return [fn(job) for job in jobs]
-    futures = [pool.submit(fn, job) for job in jobs]
-    return [future.result() for future in futures]
+def map_jobs(pool: Executor | None, fn: Callable, jobs: list, progress: Callable[[], None] | None = None) -> list:
+    """``fn`` over ``jobs``, in ``pool`` where there is one, results in the jobs' order;
+    ``progress()`` after each result."""
+    results = (fn(job) for job in jobs) if pool is None else (f.result() for f in [pool.submit(fn, job) for job in jobs])
+    out = []
+    for result in results:
+        out.append(result)
+        if progress is not None:
+            progress()
+    return out
 
 
 def _reference_job(job: tuple[str, int]) -> EpisodeRecord:

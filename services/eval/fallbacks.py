@@ -162,7 +162,7 @@ class DiagnosedCycle(PlanningCycle):
 
     def run(self, scene, weights=None, style=None) -> CycleResult:
         result = super().run(scene, weights, style)
-        ctx = ScoringContext.from_scene(scene)
+        ctx = result.ctx
         self.bands.append(scene_bands(ctx))
         if result.fallback or result.start:
             n_model = getattr(self.proposer, "n_anchors", 0)

@@ -82,6 +82,7 @@ class CycleResult:
     back_off: bool = False  # the plan is a back-off (``backoff.back_off_plan``), not the selected candidate
     pace_variant: bool = False  # the selected candidate is a pace variant of an own one (a style in force)
     start: bool = False  # the selected candidate is the proposer's start member (``fts.start_members``)
+    ctx: ScoringContext | None = None  # what the cycle scored against (the scene in the ego frame)
 
 
 class PlanningCycle:
@@ -128,7 +129,7 @@ class PlanningCycle:
             index, len(candidates), self.proposer.escape_count, self.proposer.fallback_count)
         return CycleResult(candidates, result, plan, control, latency_ms, fallback=kind == "fallback",
                            escape=kind == "escape", back_off=backwards, pace_variant=kind == "own"
-                           and index >= n_own, start=starting)
+                           and index >= n_own, start=starting, ctx=ctx)
 
 
 def with_pace_variants(proposed: np.ndarray, ctx: ScoringContext, style: str | None, escape_count: int,
