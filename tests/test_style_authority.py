@@ -30,13 +30,13 @@ from tests.conftest import road_ctx
 # ----------------------------------------------------------------------------- scenes
 #: Scenes where the levers are measured: a free road, a slower leader 35 m ahead with a free lane
 #: beside, a slower leader 30 m ahead (1.25 s), a navigation target in the next lane behind a
-#: leader 45 m ahead (and behind a slower one 40 m ahead).
+#: leader 45 m ahead (and behind a slower one, 16 m/s, 40 m ahead).
 SCENES = {
     "free": dict(agents=[], ego_speed=20.0),
     "leader": dict(agents=[(35.0, 0.0, 17.0)], ego_speed=20.0),
     "close": dict(agents=[(30.0, 0.0, 15.0)], target=(60.0, 0.0), ego_speed=20.0),
     "target_left": dict(agents=[(45.0, 0.0, 18.0)], target=(60.0, -4.0), ego_speed=20.0),
-    "slow_target_left": dict(agents=[(40.0, 0.0, 15.0)], target=(60.0, -4.0), ego_speed=20.0),
+    "slow_target_left": dict(agents=[(40.0, 0.0, 16.0)], target=(60.0, -4.0), ego_speed=20.0),
 }
 
 
@@ -180,6 +180,36 @@ def test_target_speeds_by_style():
     assert sc.target_speed("conservative", 20.0, 30.0, 0.0) == sc.MIN_TARGET_SPEED_MPS
     with pytest.raises(ValueError, match="unknown style"):
         sc.target_speed("sporty", 20.0, 30.0, None)
+
+
+def test_the_aggressive_target_eases_off_towards_a_slow_leader_in_the_path():
+    t = context.DT_S * np.arange(1, 7)
+    plans = np.stack([np.stack([25.0 * t, np.zeros(6)], -1), np.stack([25.0 * t, np.full(6, 4.0)], -1)])
+    _, unit, _ = collision._ego_poses(*collision._segments(plans), context.DT_S)
+    queue = road_ctx(agents=[(80.0, 0.0, 8.0)], ego_speed=25.0)  # a car crawling 80 m ahead in the lane
+    leader = sc.path_leader(plans, unit, queue.agents_future, queue.agents_length, queue.ego_length_m)
+    v = sc.approach_speed(leader, 1.5)
+    # v_lead + √(2·b·(gap − τ·v_lead)) at the plan's end: the first plan must slow, the second, in the
+    # lane beside, has nobody in its path
+    gap = 80.0 + 8.0 * 3.0 - 75.0 - queue.ego_length_m
+    assert v[0] == pytest.approx(8.0 + np.sqrt(2.0 * sc.APPROACH_DECEL_MPS2 * (gap - 1.5 * 8.0)), abs=0.3)
+    assert v[0] < 25.0 and np.isinf(v[1])
+    assert np.all(sc.approach_speed(leader, 1.5, 4.0) > v[0])  # braking harder allows more speed
+    stopped = road_ctx(agents=[(80.0, 0.0, 0.0)], ego_speed=25.0)  # the plan ends at its bumper: stand
+    near = sc.path_leader(plans, unit, stopped.agents_future, stopped.agents_length, stopped.ego_length_m)
+    assert sc.approach_speed(near, 1.5)[0] == pytest.approx(0.0)
+
+
+def test_the_aggressive_choice_slows_for_a_queue_ahead_and_keeps_the_top_speed_where_it_is_free():
+    queue = road_ctx(agents=[(70.0, y, 8.0) for y in (-4.0, 0.0, 4.0)], ego_speed=25.0)  # every lane
+    free = road_ctx(agents=[], ego_speed=25.0)
+    aggressive = W.apply(W.BASE_WEIGHTS, list(FORCED["aggressive"][0]))
+    for ctx, slower in ((queue, True), (free, False)):
+        pts = spread(ctx)
+        result = scorer.score(pts, ctx, aggressive, "aggressive")
+        assert (result.target_speed_mps < 25.0) == slower
+        assert (end_speed(pts[result.selected]) < 25.0) == slower
+    assert scorer.score(spread(free), free, aggressive, "aggressive").target_speed_mps == free.speed_max_mps
 
 
 def test_pace_variants_keep_the_path_and_move_the_timing():
@@ -326,7 +356,13 @@ def test_the_mock_judges_by_the_leader_and_the_way_past_not_by_a_count():
     way_past = facts(nearest_ahead_gap_m=25.0, nearest_ahead_rel_speed_mps=-2.0, left_lane_free=True)
     assert judges.driver_judgement(way_past)["style"] == "aggressive"
     assert judges.driver_judgement(facts(kind="roundabout"))["style"] == "conservative"
-    for f in (crowded_but_free, boxed_close, closing_fast, way_past):
+    # a queue crawling at 8 m/s on a 20-30 m/s road, 18 m ahead at the same speed: a jam, not a gap
+    jam = facts(speed_mps=8.0, nearest_ahead_gap_m=18.0, nearest_ahead_rel_speed_mps=0.0)
+    assert judges.driver_judgement(jam)["style"] == "conservative"
+    assert judges.driver_risk(jam)[0] == pytest.approx(1.0)
+    flowing = facts(speed_mps=18.0, nearest_ahead_gap_m=40.0, nearest_ahead_rel_speed_mps=0.0)  # 2.2 s
+    assert judges.driver_judgement(flowing)["style"] == "aggressive"
+    for f in (crowded_but_free, boxed_close, closing_fast, way_past, jam):
         assert isinstance(parse_answer(json.dumps(judges.driver_judgement(f))), Decision)
 
 

@@ -84,7 +84,8 @@ class ScoreResult:
     #: Index in ``MARGIN_TIERS`` of the margin the selected candidate keeps where it is an own
     #: candidate taken at a narrower margin than the full one; 0 otherwise.
     margin_tier: int = 0
-    #: The style's target speed (m/s, ``style_costs.target_speed``); 0 without a style.
+    #: The selected candidate's target speed under the style in force (m/s, ``style_terms``); 0
+    #: without a style.
     target_speed_mps: float = 0.0
 
     def as_lists(self) -> dict[str, list[float]]:
@@ -328,7 +329,7 @@ def score(
         "c_lon": c_lon(points, dt_s),
         "c_cent": c_cent(points, dt_s),
     }
-    v_target = 0.0
+    v_target = np.zeros(n)
     base_costs = costs if style is None else dict(costs)  # the base terms, kept for the hard rule's choice
     if style is not None:
         styled, v_target = style_terms(points, ctx, style, coll, dt_s, check.poses)
@@ -349,30 +350,37 @@ def score(
             chosen = int(np.argmin(np.where(wanted, total, np.inf)))
             selected, tier = chosen, (tier if chosen == selected else 0)
     return ScoreResult(costs=costs, total=total, first_contact_s=first, selected=selected, weights=w,
-                       margin_tier=tier, target_speed_mps=v_target)
+                       margin_tier=tier, target_speed_mps=float(v_target[selected]))
 
 
 def style_terms(points: np.ndarray, ctx: ScoringContext, style: str, hard: np.ndarray,
                 dt_s: float, poses: tuple[np.ndarray, np.ndarray, np.ndarray]
-                ) -> tuple[dict[str, np.ndarray], float]:
-    """The terms a style in force replaces (``style_costs``), and its target speed (m/s): C_speed
-    and C_dis against that target, C_lon from the measured state, and C_coll = the hard rule
-    ``hard`` (N,) ∈ {0, 1} or, for a collision-free candidate, ``RISK_SHARE`` × its graded risk.
-    ``poses``: the ego's poses along the candidates (``CollisionCheck.poses``)."""
+                ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The terms a style in force replaces (``style_costs``), and each candidate's target speed
+    (m/s, (N,)): C_speed and C_dis against the style's target (aggressive: C_speed against what
+    each candidate's path allows of it, ``style_costs.approach_speed``), C_lon from the measured
+    state, and C_coll = the hard rule ``hard`` (N,) ∈ {0, 1} or, for a collision-free candidate,
+    ``RISK_SHARE`` × its graded risk. ``poses``: the ego's poses along the candidates
+    (``CollisionCheck.poses``)."""
     if style not in ("aggressive", "conservative"):
         raise ValueError(f"unknown style {style!r} (valid: aggressive, conservative, None)")
     lead = style_costs.leader_speed(ctx.agents_pos, ctx.agents_vel)
-    v_target = style_costs.target_speed(style, ctx.speed_min_mps, ctx.speed_max_mps, lead)
+    v_style = style_costs.target_speed(style, ctx.speed_min_mps, ctx.speed_max_mps, lead)
     horizon_s = dt_s * points.shape[1]
     _, unit, speed = poses
+    time_gap_s = style_costs.RISK_TIME_GAP_S[style]
+    leader = style_costs.path_leader(points, unit, ctx.agents_future, ctx.agents_length, ctx.ego_length_m, dt_s)
     risk = style_costs.c_risk(points, unit, speed, ctx.agents_future, ctx.agents_length, ctx.ego_length_m,
-                     style_costs.RISK_TIME_GAP_S[style], dt_s)
+                              time_gap_s, dt_s, leader)
+    v_path = None
+    if style == "aggressive":
+        v_path = np.clip(style_costs.approach_speed(leader, time_gap_s), style_costs.MIN_TARGET_SPEED_MPS, v_style)
     return {
         "c_coll": np.where(hard > 0, hard, style_costs.RISK_SHARE * risk),
-        "c_dis": style_costs.c_dis_style(points, ctx.target, v_target, ctx.speed_max_mps, horizon_s),
-        "c_speed": style_costs.c_speed_style(points, v_target, dt_s),
+        "c_dis": style_costs.c_dis_style(points, ctx.target, v_style, ctx.speed_max_mps, horizon_s),
+        "c_speed": style_costs.c_speed_style(points, v_style, dt_s, v_path),
         "c_lon": style_costs.c_lon_style(points, ctx.ego_speed_mps, ctx.ego_accel_mps2, dt_s),
-    }, v_target
+    }, np.full(len(points), v_style) if v_path is None else v_path
 
 
 def _changes_lane(lateral: np.ndarray, ctx: ScoringContext) -> bool:

@@ -11,7 +11,10 @@ the scorer is the paper's base DATS on the proposer's own set, unchanged. With a
   (``comdrive bench set-speed``; docs/design/style.md), so its start noise alone spans no speed
   choice; the variants keep the learned path and give the weights something to choose between.
 * **C_speed** is two-sided against the style's target speed (:func:`target_speed`): aggressive,
-  the road's top speed; conservative, ``CONSERVATIVE_SPEED_SHARE`` of the band's lower edge and
+  the road's top speed, for each plan at most the speed from which it still settles behind its
+  path's leader braking at ``APPROACH_DECEL_MPS2`` (:func:`approach_speed`: fast on a free road,
+  easing off early towards a slow queue instead of braking hard at it; what a path behind a slow
+  car loses against a free one still counts, so a free lane beside keeps its pull); conservative, ``CONSERVATIVE_SPEED_SHARE`` of the band's lower edge and
   at most the leader's speed. ``|v_end − v*| / v*``, at the speed the plan ends at.
 * **C_dis** is measured to the style's target point: on the way to the navigation target, as far
   as the target speed goes in the horizon, so progress beyond the conservative pace costs instead
@@ -56,6 +59,9 @@ RISK_TTC_S = 6.0
 RISK_SHARE = 1.0
 #: An agent is in the plan's path at a waypoint within this lateral distance of it (m).
 PATH_HALF_WIDTH_M = 2.0
+#: The aggressive target speed of a plan is at most what lets it settle behind its path's leader
+#: braking this hard (m/s², :func:`approach_speed`): fast where the road is free, never a late stop.
+APPROACH_DECEL_MPS2 = 1.0
 #: C_lon: acceleration normaliser (m/s²; about nuPlan's longitudinal deceleration bound, 4.05).
 A_LON_REF_MPS2 = 4.0
 
@@ -108,11 +114,20 @@ def target_speed(style: str, speed_min_mps: float, speed_max_mps: float, leader_
     raise ValueError(f"unknown style {style!r} (valid: aggressive, conservative)")
 
 
-def c_speed_style(points: np.ndarray, v_target: float, dt_s: float = DT_S) -> np.ndarray:
+def c_speed_style(points: np.ndarray, v_target: float, dt_s: float = DT_S,
+                  v_path: np.ndarray | None = None) -> np.ndarray:
     """|v_end − v*| / v* (N,): v_end the speed over the plan's last segment, the speed it leads to.
     (Within a 3 s horizon the mean speed of a plan that closes a large gap to the target moves by
-    half as much: too little to weigh against the acceleration it takes.)"""
-    return np.abs(geo.speeds(geo.with_origin(points), dt_s)[:, -1] - v_target) / v_target
+    half as much: too little to weigh against the acceleration it takes.)
+
+    ``v_path`` (N,): what each plan's path allows of the style's target (:func:`approach_speed`):
+    then |v_end − v_path| / v_path + (v* − v_path) / v*, so a plan matches its path's speed, and a
+    path that allows less than v* (behind a slow car) costs what it loses against a free one."""
+    v_end = geo.speeds(geo.with_origin(points), dt_s)[:, -1]
+    if v_path is None:
+        return np.abs(v_end - v_target) / v_target
+    v_path = np.minimum(v_path, v_target)
+    return np.abs(v_end - v_path) / v_path + (v_target - v_path) / v_target
 
 
 def c_dis_style(points: np.ndarray, target: np.ndarray, v_target: float, v_max: float,
@@ -141,23 +156,22 @@ def c_lon_style(points: np.ndarray, speed_mps: float, accel_mps2: float, dt_s: f
     return ((accel / A_LON_REF_MPS2) ** 2).mean(axis=1) + ((jerk / j_max) ** 2).mean(axis=1)
 
 
-def c_risk(points: np.ndarray, unit: np.ndarray, speed: np.ndarray, agents_future: np.ndarray,
-           agents_length: np.ndarray, ego_length_m: float, time_gap_s: float, dt_s: float = DT_S) -> np.ndarray:
-    """Graded risk (N,) in [0, 1] towards the nearest agent ahead in the plan's path
-    (``agents_future`` (A, T, 2) at the waypoint times): the larger of
+class PathLeader(NamedTuple):
+    """The nearest agent ahead in each plan's path at each waypoint: its bumper gap (m; inf
+    without one) and its speed along the ego's heading there (m/s), both (N, T)."""
 
-    * the time-gap intrusion ``((τ − THW)/τ)²`` where the plan ends (THW: bumper gap over the plan's
-      speed there; the headway the plan leads to, which a 3 s plan can change, unlike the headway
-      along the way), τ = ``time_gap_s`` (the style's, ``RISK_TIME_GAP_S``);
-    * the closing-in ``((TTC* − TTC)/TTC*)²`` at its worst waypoint (TTC: gap over closing speed),
-      TTC* = ``RISK_TTC_S``.
+    gap_m: np.ndarray
+    speed_mps: np.ndarray
 
-    Squared, so the headway a weight buys grows with the weight (the marginal gain shrinks towards τ).
-    ``unit`` (N, T, 2) and ``speed`` (N, T): the ego's heading and speed at each waypoint (the
-    ``collision._ego_poses``)."""
+
+def path_leader(points: np.ndarray, unit: np.ndarray, agents_future: np.ndarray, agents_length: np.ndarray,
+                ego_length_m: float, dt_s: float = DT_S) -> PathLeader:
+    """The :class:`PathLeader` of plans ``points`` (N, T, 2) among ``agents_future`` (A, T, 2) at the
+    waypoint times: within ``PATH_HALF_WIDTH_M`` of the plan sideways, ahead along ``unit`` (N, T, 2),
+    the ego's heading at each waypoint."""
     n, t = points.shape[:2]
     if not agents_future.shape[0]:
-        return np.zeros(n)
+        return PathLeader(np.full((n, t), np.inf), np.zeros((n, t)))
     rel = agents_future[None] - points[:, None]  # (N, A, T, 2)
     along = np.einsum("natk,ntk->nat", rel, unit)
     side = np.abs(rel[..., 0] * unit[:, None, :, 1] - rel[..., 1] * unit[:, None, :, 0])
@@ -169,12 +183,44 @@ def c_risk(points: np.ndarray, unit: np.ndarray, speed: np.ndarray, agents_futur
     nearest = np.argmin(gap, axis=1)  # (N, T)
     g = np.take_along_axis(gap, nearest[:, None], axis=1)[:, 0]  # (N, T)
     v_lead = np.take_along_axis(agent_along, nearest[:, None], axis=1)[:, 0]
+    return PathLeader(g, np.where(np.isfinite(g), v_lead, 0.0))
+
+
+def c_risk(points: np.ndarray, unit: np.ndarray, speed: np.ndarray, agents_future: np.ndarray,
+           agents_length: np.ndarray, ego_length_m: float, time_gap_s: float, dt_s: float = DT_S,
+           leader: PathLeader | None = None) -> np.ndarray:
+    """Graded risk (N,) in [0, 1] towards the nearest agent ahead in the plan's path
+    (``agents_future`` (A, T, 2) at the waypoint times; ``leader``: its :func:`path_leader`, when the
+    caller has it already): the larger of
+
+    * the time-gap intrusion ``((τ − THW)/τ)²`` where the plan ends (THW: bumper gap over the plan's
+      speed there; the headway the plan leads to, which a 3 s plan can change, unlike the headway
+      along the way), τ = ``time_gap_s`` (the style's, ``RISK_TIME_GAP_S``);
+    * the closing-in ``((TTC* − TTC)/TTC*)²`` at its worst waypoint (TTC: gap over closing speed),
+      TTC* = ``RISK_TTC_S``.
+
+    Squared, so the headway a weight buys grows with the weight (the marginal gain shrinks towards τ).
+    ``unit`` (N, T, 2) and ``speed`` (N, T): the ego's heading and speed at each waypoint (the
+    ``collision._ego_poses``)."""
+    n = points.shape[0]
+    if not agents_future.shape[0]:
+        return np.zeros(n)
+    g, v_lead = leader or path_leader(points, unit, agents_future, agents_length, ego_length_m, dt_s)
     thw_end = np.where(np.isfinite(g[:, -1]), g[:, -1] / np.maximum(speed[:, -1], 1.0), np.inf)
     intrusion = np.clip((time_gap_s - thw_end) / time_gap_s, 0.0, 1.0) ** 2
     closing = speed - v_lead
     ttc = np.where(np.isfinite(g) & (closing > 0.1), g / np.maximum(closing, 0.1), np.inf)
     closing_in = np.clip((RISK_TTC_S - ttc) / RISK_TTC_S, 0.0, 1.0).max(axis=1) ** 2
     return np.maximum(intrusion, closing_in)
+
+
+def approach_speed(leader: PathLeader, time_gap_s: float, decel_mps2: float = APPROACH_DECEL_MPS2) -> np.ndarray:
+    """The fastest speed (N,) at each plan's end from which it still settles ``time_gap_s`` behind
+    its path's leader there braking at ``decel_mps2``: v_lead + √(2·b·(gap − τ·v_lead)); inf without
+    a leader."""
+    g, v_lead = leader.gap_m[:, -1], np.maximum(leader.speed_mps[:, -1], 0.0)
+    room = np.maximum(np.where(np.isfinite(g), g, 0.0) - time_gap_s * v_lead, 0.0)
+    return np.where(np.isfinite(g), v_lead + np.sqrt(2.0 * decel_mps2 * room), np.inf)
 
 
 def pace_variants(points: np.ndarray, speed_cap_mps: float, offsets_mps2: tuple[float, ...] = PACE_OFFSETS_MPS2,

@@ -56,6 +56,10 @@ HEADWAY_SPAN_S = 1.5
 SAFE_TTC_S = 8.0
 TTC_SPAN_S = 6.0
 CLOSING_MIN_MPS = 0.5
+#: ... a leader crawling below this share of the road's lower speed is a jam ahead (risk 1 at
+#: ``JAM_FULL_SHARE`` and below): no pace to make, whatever the gap ...
+JAM_SHARE = 0.6
+JAM_FULL_SHARE = 0.4
 #: ... a free neighbour lane is a way past the leader (its risk scaled by this), none adds this ...
 WAY_PAST_SHARE = 0.6
 BOXED_IN = 0.25
@@ -99,6 +103,10 @@ def driver_risk(facts: SceneFacts) -> tuple[float, float | None, float | None]:
         if rel is not None and rel < -CLOSING_MIN_MPS:
             ttc = gap / -rel
             leader_risk = max(leader_risk, clip01((SAFE_TTC_S - ttc) / TTC_SPAN_S))
+        if rel is not None and facts.speed_min_mps > 0:
+            lead = facts.speed_mps + rel
+            jam = (JAM_SHARE * facts.speed_min_mps - lead) / ((JAM_SHARE - JAM_FULL_SHARE) * facts.speed_min_mps)
+            leader_risk = max(leader_risk, clip01(jam))
     way_past = facts.left_lane_free or facts.right_lane_free
     risk = leader_risk * (WAY_PAST_SHARE if way_past else 1.0)
     if not way_past and leader_risk > 0.0:
@@ -109,8 +117,8 @@ def driver_risk(facts: SceneFacts) -> tuple[float, float | None, float | None]:
 
 def driver_judgement(facts: SceneFacts, opposite: bool = False, in_force: str | None = None,
                      preference: str | None = None) -> dict[str, Any]:
-    """The mock's answer for ``facts``: conservative when the leader is close or closing in and no
-    neighbour lane offers a way past (or at a merge / roundabout), aggressive otherwise; the
+    """The mock's answer for ``facts``: conservative when the leader is close, closing in or crawling
+    in a jam (:data:`JAM_SHARE`) and no neighbour lane offers a way past (or at a merge / roundabout), aggressive otherwise; the
     factors grow with the severity (conservative) or the freedom (aggressive). ``in_force``: the
     style in force, kept unless the risk clears its threshold by :data:`HYSTERESIS`; ``preference``:
     the passenger's, which moves the threshold (:func:`conservative_at`).
