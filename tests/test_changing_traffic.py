@@ -117,6 +117,11 @@ def test_context_lags_time_the_style_after_each_change_of_context():
     styles = [None] * 2 + ["aggressive"] * 13 + ["conservative"] * 15
     # free -> dense at 10, the style follows at 15 (0.5 s); dense -> free at 20, never followed
     assert contexts.context_lags(contexts_, styles, 0.1) == [pytest.approx(0.5), None]
+    # conservative before the queue begins (a switch that saw it coming): no lag; back to
+    # aggressive 0.3 s after the road frees
+    early = [None] * 2 + ["aggressive"] * 6 + ["conservative"] * 15 + ["aggressive"] * 7
+    assert contexts.context_lags(contexts_, early, 0.1) == [0.0, pytest.approx(0.3)]
+    assert contexts.context_lags(contexts_, [None] * 30, 0.1) == [None, None]
     pooled = contexts.pool_switches([{"switching": contexts.switch_figures(styles, np.zeros(30), 0.1),
                                       "context_lags_s": [0.5, None]}])
     assert pooled["context_changes"] == 2 and pooled["style_follows_within_10s"] == 0.5

@@ -73,15 +73,16 @@ def _run(scene, script: str, switch_after: int):
     return stream, backend, out
 
 
-def test_a_switch_waits_for_answers_in_a_row_and_the_backend_is_told_the_style_in_force(scene):
-    stream, backend, out = _run(scene, "acaccca", switch_after=2)
-    assert out == [("a", False, "a"), ("c", True, None), ("a", False, "a"), ("c", True, None),
-                   ("c", False, "c"), ("c", False, "c"), ("a", True, None)]
-    assert backend.told == [None, "aggressive", "aggressive", "aggressive", "aggressive",
-                            "conservative", "conservative"]
-    assert (stream.held, stream.switches) == (3, 1)
-    status = stream.status(30.0)
-    assert (status.held, status.switches) == (3, 1)
+def test_a_bolder_switch_waits_for_answers_in_a_row_caution_does_not_and_the_backend_is_told(scene):
+    stream, backend, out = _run(scene, "acacaacaa", switch_after=2)
+    assert out == [("a", False, "a"), ("c", False, "c"), ("a", True, None), ("c", False, "c"),
+                   ("a", True, None), ("a", False, "a"), ("c", False, "c"), ("a", True, None),
+                   ("a", False, "a")]
+    assert backend.told == [None, "aggressive", "conservative", "conservative", "conservative",
+                            "conservative", "aggressive", "conservative", "conservative"]
+    assert (stream.held, stream.switches) == (3, 4)
+    status = stream.status(45.0)
+    assert (status.held, status.switches) == (3, 4)
     stream.reset_clock()  # a new episode starts with no style in force
     assert stream.in_force is None
 

@@ -39,18 +39,23 @@ def switch_figures(styles: list[str | None], j_t: np.ndarray, dt_s: float) -> di
             "rest_sq": float((j[~after] ** 2).sum()), "rest_n": int((~after).sum())}
 
 
+#: The style each part of the road calls for: what :func:`context_lags` waits for.
+CONTEXT_STYLE: dict[str, str] = {"free": "aggressive", "dense": "conservative"}
+
+
 def context_lags(contexts: list[str], styles: list[str | None], dt_s: float) -> list[float | None]:
     """For each change of context after the first step (free → dense, dense → free), the time until
-    the style in force next changes (s), or None if it does not before the next change of context
-    or the episode's end."""
+    the style in force is the one the new part calls for (:data:`CONTEXT_STYLE`; s, 0 where it
+    already is: a switch that saw the change coming), or None if it is not before the next change
+    of context or the episode's end."""
     n = min(len(contexts), len(styles))
     changes = [i for i in range(1, n) if contexts[i] != contexts[i - 1]]
-    switches = [i for i in range(1, n) if styles[i] != styles[i - 1] and styles[i] is not None]
     lags: list[float | None] = []
     for k, i in enumerate(changes):
         until = changes[k + 1] if k + 1 < len(changes) else n
-        after = [j for j in switches if i <= j < until]
-        lags.append((after[0] - i) * dt_s if after else None)
+        wanted = CONTEXT_STYLE.get(contexts[i])
+        right = [j for j in range(i, until) if styles[j] is not None and styles[j] == wanted]
+        lags.append((right[0] - i) * dt_s if right else None)
     return lags
 
 

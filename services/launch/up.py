@@ -394,7 +394,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='the passenger\'s preference, e.g. "relaxed" or "in a hurry" (into the style prompt; '
                              "`comdrive prefer` changes it while the stack runs)")
     parser.add_argument("--switch-after", type=int, default=None,
-                        help="style answers in a row that must call for another style before it is taken")
+                        help="style answers in a row that must call for the aggressive style before it is taken "
+                             "(a switch to conservative is taken at once)")
     parser.add_argument("--summary", default=None, help="summary JSON (default: RUN_DIR/summary.json)")
     parser.add_argument("--run-dir", default=None, help="default: runs/<time>/ (a new one)")
     parser.add_argument("--overwrite", action="store_true", help="reuse a --run-dir that is not empty")

@@ -126,8 +126,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout-s", type=float, default=DEFAULT_TIMEOUT_S, help="abandon a request after this")
     parser.add_argument("--shots", type=int, default=DEFAULT_SHOTS, help="few-shot examples per prompt")
     parser.add_argument("--switch-after", type=int, default=DEFAULT_SWITCH_AFTER,
-                        help="answers in a row that must call for another style before switching to it "
-                             "(1: switch on every answer)")
+                        help="answers in a row that must call for the aggressive style before switching to it; "
+                             "a switch to conservative is taken at once (1: switch on every answer)")
     parser.add_argument("--preference", default=None,
                         help='the passenger\'s preference, e.g. "relaxed" or "in a hurry" (a prompt variable; '
                              "`comdrive prefer` changes it while the stack runs)")

@@ -11,11 +11,13 @@ template that fails is a ``prompt`` rejection.
 
 A steady judgement: the style in force (that of the last update sent) goes to the backend with
 every request, in the prompt (``style_in_force``) and to a backend that judges from the facts, so a
-judge can keep it unless the scene calls for the other one. An accepted answer calling for another
-style is held back (a decision with ``held``, no update) until ``switch_after`` answers in a row
-call for it; the update in force stays until then. A driver does not change character on one
-look: the judgement feeds back into the scene (an aggressive car closes on its leader), and taken
-at once it makes a cycle of switches.
+judge can keep it unless the scene calls for the other one. An accepted answer calling for the
+bolder style (:data:`BOLDER`) than the one in force is held back (a decision with ``held``, no
+update) until ``switch_after`` answers in a row call for it; the update in force stays until then.
+A driver does not take to pushing on one look: the judgement feeds back into the scene (an
+aggressive car closes on its leader), and taken at once it makes a cycle of switches. Caution is
+never held: an answer calling for the conservative style switches at once, since a queue or a car
+closing in does not wait for the next look.
 """
 
 from __future__ import annotations
@@ -40,8 +42,11 @@ log = logging.getLogger(__name__)
 DEFAULT_PERIOD_S = 5.0
 DEFAULT_TIMEOUT_S = 10.0
 DEFAULT_SHOTS = 3
-#: Answers in a row that must call for another style before the stream switches to it.
+#: Answers in a row that must call for the bolder style before the stream switches to it.
 DEFAULT_SWITCH_AFTER = 2
+#: The style a switch to which waits for ``switch_after`` answers in a row; a switch to any other
+#: (the conservative style) is taken at once.
+BOLDER = "aggressive"
 DEFAULT_EXAMPLES = Path(__file__).resolve().parents[2] / "fewshot_dataset" / "curated"
 
 
@@ -230,7 +235,7 @@ class StyleStream:
         self.accepted += 1
         switch = self.in_force is not None and decision.style != self.in_force
         self._calls_for_switch = self._calls_for_switch + 1 if switch else 0
-        held = switch and self._calls_for_switch < self.switch_after
+        held = switch and decision.style == BOLDER and self._calls_for_switch < self.switch_after
         message = self._message(
             request, raw, latency_s, model, style=decision.style,
             adjustments=list(decision.adjustments), rationale=decision.rationale, accepted=True,

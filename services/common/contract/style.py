@@ -38,8 +38,9 @@ class StyleDecision(msgspec.Struct, frozen=True):
     ``latency_s``: wall-clock time of the backend request. ``prompt_hash``: hash of the
     rendered prompt (reproducibility). ``style`` is empty when the answer had none.
     An accepted decision has a known style and an empty ``rejection_reason``. ``held``: an
-    accepted answer calling for another style than the one in force, not yet confirmed by the
-    answers after it (the stream's ``switch_after``), so no weight update was sent for it.
+    accepted answer calling for the aggressive style while the conservative one is in force, not
+    yet confirmed by the answers after it (the stream's ``switch_after``), so no weight update was
+    sent for it.
     """
 
     seq: int
