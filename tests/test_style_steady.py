@@ -144,4 +144,12 @@ def test_relaxed_leans_one_step_towards_conservative_and_hurry_the_other_way_wit
             leaned = judges.oracle_answer(f, preference=preference)["style"]
             assert leaned == plain or leaned == towards  # never the other way
             moved[preference] += leaned != plain
+            for judge in (judges.oracle_answer, judges.driver_judgement):  # same style: surer factors
+                base, asked = judge(f), judge(f, preference=preference)
+                if base["style"] == asked["style"]:
+                    factor = {a["weight"]: a["factor"] for a in base["adjustments"]}
+                    for a in asked["adjustments"]:
+                        if a["weight"] in factor and a["level"] != "III":
+                            push = 1 if asked["style"] == towards else -1
+                            assert push * (a["factor"] - factor[a["weight"]]) >= 0, (preference, a)
     assert moved["relaxed"] > 0 and moved["in a hurry"] > 0

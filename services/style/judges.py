@@ -17,7 +17,7 @@ from typing import Any
 from services.style.facts import SceneFacts
 from services.style.labelling import CONSERVATIVE_AT as LABEL_CONSERVATIVE_AT
 from services.style.labelling import clip01, label, level_factor
-from services.style.preference import RISK_SHIFT, lean
+from services.style.preference import RISK_SHIFT, lean, sureness as leaned
 
 #: The most aggressive and the most conservative update the levels allow: the top of level I / II on
 #: the weights that push a style, the bottom of level III on those that hold it back.
@@ -137,7 +137,7 @@ def driver_judgement(facts: SceneFacts, opposite: bool = False, in_force: str | 
            else "no free lane beside" if facts.lane_count > 1 else "a single lane")
     at = conservative_at(in_force, preference=preference)
     conservative = risk >= at
-    sureness = (risk - at) / (1.0 - at) if conservative else (at - risk) / at
+    sureness = leaned((risk - at) / (1.0 - at) if conservative else (at - risk) / at, conservative, preference)
     if opposite:
         conservative = not conservative
     return _driver_answer(conservative, sureness, f"{seen}, {way}")
@@ -177,4 +177,5 @@ def opposite_answer(answer: dict[str, Any]) -> dict[str, Any]:
 def oracle_answer(facts: SceneFacts, in_force: str | None = None, preference: str | None = None) -> dict[str, Any]:
     """The few-shot labelling rule's answer for ``facts``, with the hysteresis of
     :func:`conservative_at` around the style ``in_force`` and the passenger's ``preference``."""
-    return label(facts, conservative_at(in_force, LABEL_CONSERVATIVE_AT, preference))
+    return label(facts, conservative_at(in_force, LABEL_CONSERVATIVE_AT, preference),
+                 lambda value, conservative: leaned(value, conservative, preference))

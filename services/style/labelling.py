@@ -32,6 +32,7 @@ aggressive         w_speed I 1.5 + 1.5 f; w_dis II 1.0 + 0.4 f;
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 from services.common import weights
@@ -134,12 +135,15 @@ def _rationale(facts: SceneFacts, terms: Risk, conservative: bool, overtake: boo
     return sentence[0].upper() + sentence[1:]
 
 
-def label(facts: SceneFacts, conservative_at: float = CONSERVATIVE_AT) -> dict[str, Any]:
+def label(facts: SceneFacts, conservative_at: float = CONSERVATIVE_AT,
+          lean: Callable[[float, bool], float] | None = None) -> dict[str, Any]:
     """The labelled answer for ``facts``: deterministic, valid for ``parse_answer``.
 
     See the module docstring (and ``fewshot_dataset/README.md``) for the rule. ``conservative_at``:
     the risk from which the answer is conservative (the oracle moves it away from the style in
-    force, ``judges.conservative_at``); severity and freedom are measured from it.
+    force, ``judges.conservative_at``); severity and freedom are measured from it. ``lean``: maps
+    (severity or freedom, conservative) to the value the factors grow with (the oracle leans them
+    towards a passenger's preference, ``preference.sureness``); None: as measured.
     """
     if not 0.0 < conservative_at < 1.0:
         raise ValueError(f"conservative_at must lie in (0, 1), got {conservative_at!r}")
@@ -155,6 +159,7 @@ def label(facts: SceneFacts, conservative_at: float = CONSERVATIVE_AT) -> dict[s
     if risk >= conservative_at:
         style = "conservative"
         c = (risk - conservative_at) / (1.0 - conservative_at)
+        c = lean(c, True) if lean else c
         adjust("w_coll", "I", 1.5 + 1.5 * c)
         adjust("w_lon", "I", 1.5 + 1.0 * c)
         adjust("w_dis", "III", 0.9 - 0.5 * c)
@@ -165,6 +170,7 @@ def label(facts: SceneFacts, conservative_at: float = CONSERVATIVE_AT) -> dict[s
     else:
         style = "aggressive"
         f = (conservative_at - risk) / conservative_at
+        f = lean(f, False) if lean else f
         adjust("w_speed", "I", 1.5 + 1.5 * f)
         adjust("w_dis", "II", 1.0 + 0.4 * f)
         overtake = facts.nearest_ahead_gap_m is not None and (

@@ -6,16 +6,20 @@ variable ``preference``) and that the offline judges honour.
 command line or the bus (the ``Preference`` message checks it on decoding); :func:`lean` reads
 which way a text leans: ``-1`` towards conservative ("relaxed", "no hurry", ...), ``+1`` towards
 aggressive ("in a hurry", "late", ...), ``0`` for anything else (a VLM still reads it in the
-prompt). The judges move their threshold by :data:`RISK_SHIFT` per step of lean: one step towards
-the style asked for, the factors still clamped to their level ranges.
+prompt). The judges move their threshold by :data:`RISK_SHIFT` per step of lean, one step towards
+the style asked for, and lean their factors the same way by :data:`SURENESS_SHIFT`
+(:func:`sureness`), still clamped to their level ranges.
 """
 
 from __future__ import annotations
 
 import re
 
-#: How far one step of lean moves the judges' risk threshold (``judges.conservative_at``).
+#: How far one step of lean moves the judges' risk threshold (``judges.conservative_at``) ...
 RISK_SHIFT = 0.25
+#: ... and how much surer it makes an answer of the style asked for (less sure one of the other):
+#: the severity / freedom (0..1) the factors grow with, still clamped to their level ranges.
+SURENESS_SHIFT = 0.5
 #: Words that lean towards a style, matched as whole words or phrases, case-insensitive. "no hurry"
 #: is checked before "hurry".
 CALM = ("relaxed", "relax", "calm", "gently", "gentle", "smooth", "comfortable", "no hurry",
@@ -35,3 +39,11 @@ def lean(text: str | None) -> int:
     if _has(text, CALM):
         return -1
     return 1 if _has(text, HURRY) else 0
+
+
+def sureness(value: float, conservative: bool, text: str | None) -> float:
+    """A judge's sureness ``value`` (0..1) of an answer (``conservative`` or aggressive) under the
+    preference ``text``: :data:`SURENESS_SHIFT` more per step of lean towards that answer's style,
+    less against it, within 0..1."""
+    towards = -lean(text) if conservative else lean(text)
+    return min(max(value + SURENESS_SHIFT * towards, 0.0), 1.0)
