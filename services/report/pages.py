@@ -117,12 +117,13 @@ PAGES: tuple[Page, ...] = (
                 "Each row's commit is in `measured_at`."),
     ), images=("ablation.png",)),
     Page("style.md", "Style stream and style authority", (
-        "The same seeds (1000–1049 for the diffusion planner, 1000–1009 for FTS) under each style regime: `base` "
-        "(base weights, no style: for the diffusion planner the closed-loop table's runs), the forced extreme "
-        "updates `aggressive` / `conservative`, or the style stream with a backend URL. THW = time headway to "
-        "the leader; lane ch./km = lane changes per km; RMS of the executed longitudinal acceleration and jerk."), (
-        Section("style_authority_diffusion.json", "Diffusion planner under the forced extremes", "style-authority",
-                baseline="closed_loop_diffusion.json"),
+        "The same seeds under each style regime (1000–1049 on highway-commute, 1000–1019 on the steady "
+        "scenarios, 1000–1009 for FTS): `base` (base weights, no style), the forced extreme updates "
+        "`aggressive` / `conservative`, or the style stream with a backend URL. THW = time headway to the "
+        "leader; lane ch./km = lane changes per km; RMS of the executed longitudinal acceleration and jerk."), (
+        Section("style_highways_diffusion.json",
+                "Diffusion planner on highway-4-2.0 and highway-5-2.5: base, the forced extremes and the stream",
+                "style-authority"),
         Section("style_authority_fts.json", "FTS under each regime", "style-authority",
                 note="10 seeds, at e38738a: before the rule that an episode off the road is no success."),
         Section("style_stream_diffusion.json", "Diffusion planner with the style stream (mock, oracle)", "style-stream",
@@ -131,17 +132,14 @@ PAGES: tuple[Page, ...] = (
         Section("style_commute_diffusion.json",
                 "highway-commute: base, the forced extremes and the steady stream, per part of the road",
                 "style-authority"),
-        Section("style_commute_lags_diffusion.json",
-                "highway-commute: how soon the stream follows a change of traffic (oracle, mock)", "style-authority",
-                note="The same episodes as the oracle and mock rows above on seeds 1000–1019, run again with the lag figure."),
-        Section("style_hallucination_diffusion.json", "A wrong VLM: mock://?wrong=0.2 and mock://?adversarial against base",
-                "style-authority"),
-        Section("style_hallucination_more_diffusion.json",
-                "A wrong VLM on the other benchmark scenarios (highway-5-3.0, merge, roundabout)", "style-authority"),
+        Section("style_hallucination_diffusion.json",
+                "A wrong VLM: mock://?wrong=0.2 and mock://?adversarial on every scenario",
+                "style-authority",
+                note="Base on the same seeds and commit: the highways, steady-stream and highway-commute tables."),
         Section("style_preference_diffusion.json", "A passenger's preference: \"relaxed\" and \"in a hurry\" (oracle)",
                 "style-authority"),
         Section("style_stream_steady_diffusion.json",
-                "The steady stream (hysteresis, a switch after two answers in a row) on the five scenarios",
+                "The steady stream on highway-5-3.0, merge and the roundabout",
                 "style-authority"),
         Section("set_speed.json", "Does the planned speed follow the set-speed condition?", "set-speed"),
         Section("prompts_eval_mock.json", "Prompt evaluation: mock://", "prompts-eval",
