@@ -99,6 +99,14 @@ def test_results_pages_show_intervals_and_paired_differences_of_results_without_
     assert "+1.00 [+1.00, +1.00]" in page  # its speed
     assert "Against base weights in `results/eval.json`." in page
     assert "| fts | highway-4-2.0 | conservative | base | 10 |" in page and "+1.00 [+1.00, +1.00]" in page
+    # base found in any of several files
+    (results / "other.json").write_text(json.dumps({"runs": [strip(_report("expert", [_episode(s) for s in seeds]))]}))
+    monkeypatch.setattr(report, "PAGES", (Page("p.md", "P", "intro", (
+        Section("eval.json", "Eval", "eval"), Section("other.json", "Other", "eval"),
+        Section("forced.json", "Forced", "style-authority", baseline=("other.json", "eval.json")))),))
+    page = report.render(results, out)["p.md"]
+    assert "Against base weights in `results/other.json`, `results/eval.json`." in page
+    assert "| fts | highway-4-2.0 | conservative | base | 10 |" in page
 
 
 def test_closed_loop_ablation_pairs_each_variant_with_the_first(monkeypatch) -> None:

@@ -42,10 +42,12 @@ def _section(results_dir: Path, section: Section) -> str:
     data = _load(results_dir, section.file)
     try:
         body = RENDERERS[section.kind](data)
-        if section.baseline:  # the regimes against base-weight runs of another file, same commit and seeds
-            paired = regimes_against_base(data, _load(results_dir, section.baseline))
+        if section.baseline:  # the regimes against base-weight runs of other files, same code and seeds
+            names = (section.baseline,) if isinstance(section.baseline, str) else section.baseline
+            paired = regimes_against_base(data, {"runs": [_load(results_dir, name) for name in names]})
             if paired:
-                body += f"\n\nAgainst base weights in `results/{section.baseline}`. {paired}"
+                where = ", ".join(f"`results/{name}`" for name in names)
+                body += f"\n\nAgainst base weights in {where}. {paired}"
     except (KeyError, TypeError, IndexError) as exc:
         raise ReportError(f"{results_dir / section.file}: not a {section.kind!r} result ({exc!r})") from None
     rows = data.get("open_loop") or list(data.get("variants", {}).values())

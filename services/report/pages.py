@@ -16,9 +16,10 @@ class Section:
     kind: str  # a key of render.RENDERERS
     reproduce: str | None = None
     note: str = ""
-    #: A results file of base-weight runs on the same commit and seeds: each style regime of this
-    #: one is shown against it as paired differences (``render.regimes_against_base``).
-    baseline: str | None = None
+    #: Results files of base-weight runs on the same code and seeds (one name or several): each
+    #: style regime of this one is shown against them as paired differences
+    #: (``render.regimes_against_base``).
+    baseline: str | tuple[str, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -135,7 +136,8 @@ PAGES: tuple[Page, ...] = (
         Section("style_hallucination_diffusion.json",
                 "A wrong VLM: mock://?wrong=0.2 and mock://?adversarial on every scenario",
                 "style-authority",
-                note="Base on the same seeds and commit: the highways, steady-stream and highway-commute tables."),
+                baseline=("style_highways_diffusion.json", "style_stream_steady_diffusion.json",
+                          "style_commute_diffusion.json")),
         Section("style_preference_diffusion.json", "A passenger's preference: \"relaxed\" and \"in a hurry\" (oracle)",
                 "style-authority"),
         Section("style_stream_steady_diffusion.json",
