@@ -157,23 +157,3 @@ def test_realtime_controls_brake_on_a_stale_plan_and_recover_when_planning_resum
                 assert recovered.accel_mps2 > -1.0
         finally:
             proposer.go.set()
-
-
-def test_the_warm_up_leaves_no_trace_in_an_episode() -> None:
-    """The planner's start-up cycles (``service.warm_up``) run on a synthetic scene and are
-    forgotten: an episode planned after them is the one planned without them."""
-    from services.planner.diffusion.demo import demo_scene
-    from services.planner.service import warm_up
-
-    scenes = [demo_scene(step=k) for k in range(3)]
-    scenes = [SceneState(**{**{f: getattr(s, f) for f in s.__struct_fields__}, "episode_id": "e1", "seed": 7})
-              for s in scenes]
-    plans = []
-    for warm in (False, True):
-        cycle = PlanningCycle(make_proposer("diffusion"))
-        if warm:
-            warm_up(cycle)
-            assert cycle.proposer._plans == {} and cycle.proposer.escape_side == 0
-        plans.append([cycle.run(s).plan for s in scenes])
-    for cold, warmed in zip(*plans):
-        assert np.array_equal(cold, warmed)

@@ -291,24 +291,7 @@ def build_cycle(args: argparse.Namespace) -> PlanningCycle:
         torch.set_num_threads(max(args.threads, 1))
         options = {"checkpoint": args.checkpoint, "threads": args.threads, "options": sampling_options(args)}
     proposer = make_proposer(args.planner, **options)
-    cycle = PlanningCycle(proposer, average_candidates=args.planner == "diffusion-avg")
-    warm_up(cycle)
-    return cycle
-
-
-def warm_up(cycle: PlanningCycle) -> None:
-    """Run the cycle once without a style and once with each, on a synthetic scene, then reset it:
-    the first cycles of a fresh process (torch's first calls, the style path's first use) run
-    before the bus is joined, not on an episode's first steps. The start noise is seeded per
-    cycle, so nothing of this reaches an episode."""
-    from services.common.weights import BASE_WEIGHTS
-    from services.planner.diffusion.demo import demo_scene
-
-    started = time.perf_counter()
-    for step, style in enumerate((None, "aggressive", "conservative")):
-        cycle.run(demo_scene(step=step), dict(BASE_WEIGHTS), style)
-    cycle.reset()
-    log.info("planner warmed up in %.0f ms", (time.perf_counter() - started) * 1000.0)
+    return PlanningCycle(proposer, average_candidates=args.planner == "diffusion-avg")
 
 
 def run(args: argparse.Namespace) -> int:
