@@ -119,6 +119,15 @@ def _cited_commands() -> set[str]:
     return found
 
 
+def test_a_recorded_command_runs_again_as_written() -> None:
+    from services.common import provenance
+
+    argv = ["bench", "style-authority", "--regimes", "oracle://#relaxed,oracle://#in a hurry", "--seeds", "2"]
+    line = provenance.record(argv)["command"]
+    assert shlex.split(line) == ["comdrive", *argv]
+    assert _parse(line.removeprefix("comdrive ")).regimes == "oracle://#relaxed,oracle://#in a hurry"
+
+
 def test_every_command_a_result_cites_still_parses() -> None:
     cited = _cited_commands()
     assert cited, "no result cites a command"

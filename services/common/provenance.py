@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import platform
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -30,6 +31,7 @@ def commit() -> str:
 
 def record(argv: list[str] | None = None) -> dict:
     """``{"machine", "command", "commit"}`` of this run; the command is ``comdrive`` and ``argv``
-    (default: this process's arguments)."""
+    (default: this process's arguments), quoted for a shell so that it runs again as written (a
+    regime such as ``oracle://#in a hurry`` keeps its spaces)."""
     args = sys.argv[1:] if argv is None else argv
-    return {"machine": machine(), "command": " ".join(["comdrive", *args]), "commit": commit()}
+    return {"machine": machine(), "command": shlex.join(["comdrive", *args]), "commit": commit()}
