@@ -120,13 +120,13 @@ def c_speed_style(points: np.ndarray, v_target: float, dt_s: float = DT_S,
     (Within a 3 s horizon the mean speed of a plan that closes a large gap to the target moves by
     half as much: too little to weigh against the acceleration it takes.)
 
-    ``v_path`` (N,): what each plan's path allows of the style's target (:func:`approach_speed`):
-    then |v_end − v_path| / v_path + (v* − v_path) / v*, so a plan matches its path's speed, and a
-    path that allows less than v* (behind a slow car) costs what it loses against a free one."""
+    ``v_path`` (N,): what each plan's path allows of the style's target, at most v*
+    (:func:`approach_speed`, clipped by the caller): then |v_end − v_path| / v_path + (v* − v_path)
+    / v*, so a plan matches its path's speed, and a path that allows less than v* (behind a slow
+    car) costs what it loses against a free one."""
     v_end = geo.speeds(geo.with_origin(points), dt_s)[:, -1]
     if v_path is None:
         return np.abs(v_end - v_target) / v_target
-    v_path = np.minimum(v_path, v_target)
     return np.abs(v_end - v_path) / v_path + (v_target - v_path) / v_target
 
 
