@@ -11,7 +11,8 @@ import pytest
 from services.style import judges, labelling
 from services.style.backends import BackendAnswer
 from services.style.prompting import PromptBuilder
-from services.style.stream import StyleStream
+from services.style.answer import parse_answer
+from services.style.stream import StyleStream, strength
 from tests.test_style_hallucination import _random_facts
 from tests.test_style_stream import scene, wait_result  # noqa: F401  (fixture)
 
@@ -39,7 +40,8 @@ def test_both_judges_keep_the_style_in_force_inside_the_hysteresis_band():
 
 
 class Scripted:
-    """Answers with the next style of a script and records the style in force it was told."""
+    """Answers with the next style of a script and records the style in force it was told: ``a`` and
+    ``c`` the extreme answers, ``m`` a mild call for caution (its factors low in level I)."""
 
     name = "scripted"
     reads_facts = True
@@ -52,18 +54,21 @@ class Scripted:
     def ask(self, image_jpeg, messages, schema, timeout_s, facts=None, in_force=None, preference=None):
         self.told.append(in_force)
         self.preferences.append(preference)
-        style = {"a": "aggressive", "c": "conservative"}[next(self.styles)]
-        answer = judges.extreme_answer(style)
+        letter = next(self.styles)
+        answer = judges.extreme_answer({"a": "aggressive", "c": "conservative", "m": "conservative"}[letter])
+        if letter == "m":
+            answer["adjustments"] = [{"weight": "w_coll", "level": "I", "factor": 1.8},
+                                     {"weight": "w_dis", "level": "III", "factor": 0.5}]
         return BackendAnswer(json.dumps(answer), 0.0, None, None, "scripted", "scripted")
 
     def close(self) -> None:
         pass
 
 
-def _run(scene, script: str, switch_after: int):
+def _run(scene, script: str, switch_after: int, min_dwell_s: float = 0.0):
     s, jpeg = scene
     backend = Scripted(script)
-    stream = StyleStream(backend, "scripted://", shots=0, switch_after=switch_after)
+    stream = StyleStream(backend, "scripted://", shots=0, switch_after=switch_after, min_dwell_s=min_dwell_s)
     out = []
     for k in range(len(script)):
         assert stream.tick(5.0 * k, s, jpeg)
@@ -85,6 +90,36 @@ def test_a_bolder_switch_waits_for_answers_in_a_row_caution_does_not_and_the_bac
     assert (status.held, status.switches) == (3, 4)
     stream.reset_clock()  # a new episode starts with no style in force
     assert stream.in_force is None
+
+
+def test_a_style_dwells_before_it_is_left_unless_caution_is_urgent(scene):
+    # answers every 5 s; dwell 15 s: the mild caution at 5 s is held (aggressive in force 5 s), the
+    # one at 15 s switches; the bolder answers at 20 and 25 s wait out the dwell, the one at 30 s
+    # switches; the urgent caution at 35 s switches at once
+    stream, _, out = _run(scene, "ammmaaaca", switch_after=2, min_dwell_s=15.0)
+    assert out == [("a", False, "a"), ("c", True, None), ("c", True, None), ("c", False, "c"),
+                   ("a", True, None), ("a", True, None), ("a", False, "a"), ("c", False, "c"),
+                   ("a", True, None)]
+    assert (stream.held, stream.switches) == (5, 3)
+    stream.reset_clock()  # a new episode: nothing dwells
+    assert stream.in_force is None and stream.in_force_since_s is None
+
+
+def test_strength_reads_the_level_i_factors():
+    f = _random_facts(random.Random(5))
+    mild = judges.driver_judgement(f)  # whichever style, its factors grow with the judge's sureness
+    extreme = parse_answer(json.dumps(judges.extreme_answer("conservative")))
+    assert strength(extreme) == 1.0
+    assert 0.0 <= strength(parse_answer(json.dumps(mild))) <= 1.0
+    no_level_i = parse_answer(json.dumps({"style": "conservative", "rationale": "r", "adjustments": [
+        {"weight": "w_dis", "level": "III", "factor": 0.5}]}))
+    assert strength(no_level_i) == 0.0
+
+
+@pytest.mark.parametrize("bad", [-1.0, float("inf"), float("nan")])
+def test_min_dwell_must_be_a_finite_number_from_zero(bad):
+    with pytest.raises(ValueError, match="min_dwell_s"):
+        StyleStream(Scripted(""), "scripted://", min_dwell_s=bad)
 
 
 def test_switch_after_one_takes_every_answer(scene):

@@ -178,6 +178,8 @@ class SimService:
                 if control is None:
                     misses += 1
                     consecutive += 1
+                    log.warning("step %d: no control for the scene by its deadline (miss %d this episode)",
+                                scene.step, misses)
                     if consecutive >= args.fallback_after:
                         if consecutive == args.fallback_after:
                             log.warning("no control for %d steps: safe fallback", consecutive)

@@ -26,6 +26,7 @@ from services.style.prompting import PromptBuilder, PromptTemplateError
 from services.style.stream import (
     DEFAULT_PERIOD_S,
     DEFAULT_SHOTS,
+    DEFAULT_MIN_DWELL_S,
     DEFAULT_SWITCH_AFTER,
     DEFAULT_TIMEOUT_S,
     StyleStream,
@@ -127,7 +128,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shots", type=int, default=DEFAULT_SHOTS, help="few-shot examples per prompt")
     parser.add_argument("--switch-after", type=int, default=DEFAULT_SWITCH_AFTER,
                         help="answers in a row that must call for the aggressive style before switching to it; "
-                             "a switch to conservative is taken at once (1: switch on every answer)")
+                             "a switch to conservative waits for no second answer (1: switch on every answer)")
+    parser.add_argument("--min-dwell-s", type=float, default=DEFAULT_MIN_DWELL_S,
+                        help="seconds a style stays in force before an answer may switch away from it, "
+                             "unless it calls for caution urgently (0: no dwell)")
     parser.add_argument("--preference", default=None,
                         help='the passenger\'s preference, e.g. "relaxed" or "in a hurry" (a prompt variable; '
                              "`comdrive prefer` changes it while the stack runs)")
@@ -150,6 +154,7 @@ def run(args: argparse.Namespace) -> int:
         stream = StyleStream(
             backend, args.backend, period_s=args.period_s, timeout_s=args.timeout_s,
             shots=args.shots, examples=examples, templates=templates, switch_after=args.switch_after,
+            min_dwell_s=args.min_dwell_s,
         )
         if args.preference is not None:
             stream.set_preference(args.preference)

@@ -15,9 +15,15 @@ judge can keep it unless the scene calls for the other one. An accepted answer c
 bolder style (:data:`BOLDER`) than the one in force is held back (a decision with ``held``, no
 update) until ``switch_after`` answers in a row call for it; the update in force stays until then.
 A driver does not take to pushing on one look: the judgement feeds back into the scene (an
-aggressive car closes on its leader), and taken at once it makes a cycle of switches. Caution is
-never held: an answer calling for the conservative style switches at once, since a queue or a car
-closing in does not wait for the next look.
+aggressive car closes on its leader), and taken at once it makes a cycle of switches. Caution
+waits for no second answer: a queue or a car closing in does not wait for the next look.
+
+A style also stays in force for at least ``min_dwell_s`` of sim time (:data:`DEFAULT_MIN_DWELL_S`)
+before an answer may switch away from it: each style drives the scene towards the other one's
+reading (an aggressive car closes to a gap the judge finds short, a conservative one opens a gap
+that looks free), so without a dwell the stream cycles between them with the period of that
+feedback. Only an urgent call for caution (:func:`strength` of the answer at least
+:data:`URGENT_AT`: its level-I factors in the upper half of their range) cuts the dwell short.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import threading
 import time
 from pathlib import Path
 
+from services.common import weights
 from services.common.contract.scene import SceneState
 from services.common.contract.style import StyleDecision, StyleStatus, WeightUpdate, check_preference_text
 from services.style.answer import Decision, Rejection, answer_schema, parse_answer
@@ -47,6 +54,10 @@ DEFAULT_SWITCH_AFTER = 2
 #: The style a switch to which waits for ``switch_after`` answers in a row; a switch to any other
 #: (the conservative style) is taken at once.
 BOLDER = "aggressive"
+#: Sim seconds a style stays in force before an answer may switch away from it (three periods) ...
+DEFAULT_MIN_DWELL_S = 15.0
+#: ... unless the answer calls for caution at least this strongly (:func:`strength`).
+URGENT_AT = 0.5
 DEFAULT_EXAMPLES = Path(__file__).resolve().parents[2] / "fewshot_dataset" / "curated"
 
 
@@ -73,9 +84,12 @@ class StyleStream:
         examples: list[Example] | None = None,
         templates: PromptBuilder | None = None,
         switch_after: int = DEFAULT_SWITCH_AFTER,
+        min_dwell_s: float = DEFAULT_MIN_DWELL_S,
     ) -> None:
         if period_s <= 0 or timeout_s <= 0 or shots < 0:
             raise ValueError("period_s and timeout_s must be positive, shots >= 0")
+        if not 0.0 <= min_dwell_s < float("inf"):
+            raise ValueError(f"min_dwell_s must be a finite number >= 0, got {min_dwell_s!r}")
         if isinstance(switch_after, bool) or not isinstance(switch_after, int) or switch_after < 1:
             raise ValueError(f"switch_after must be a whole number >= 1, got {switch_after!r}")
         self.backend = backend
@@ -94,7 +108,9 @@ class StyleStream:
         self.accepted = self.rejected = 0
         self.rejections: collections.Counter[str] = collections.Counter()
         self.switch_after = switch_after
+        self.min_dwell_s = float(min_dwell_s)
         self.in_force: str | None = None  # the style of the last update sent, this episode
+        self.in_force_since_s: float | None = None  # sim time of the update that took it
         self._calls_for_switch = 0  # accepted answers in a row calling for another style
         self.held = self.switches = 0
         #: The passenger's preference (``services.style.preference``), None without one.
@@ -112,7 +128,7 @@ class StyleStream:
     def reset_clock(self) -> None:
         """A new episode: tick again at its start, with no style in force."""
         self.next_tick_s = None
-        self.in_force = None
+        self.in_force = self.in_force_since_s = None
         self._calls_for_switch = 0
 
     def due(self, now_s: float) -> bool:
@@ -235,20 +251,21 @@ class StyleStream:
         self.accepted += 1
         switch = self.in_force is not None and decision.style != self.in_force
         self._calls_for_switch = self._calls_for_switch + 1 if switch else 0
-        held = switch and decision.style == BOLDER and self._calls_for_switch < self.switch_after
+        why = self._hold(decision, request.sim_time_s) if switch else ""
         message = self._message(
             request, raw, latency_s, model, style=decision.style,
             adjustments=list(decision.adjustments), rationale=decision.rationale, accepted=True,
-            held=held,
+            held=bool(why),
         )
-        if held:
+        if why:
             self.held += 1
-            log.info("style answer %d (%s) held: %d of %d answers in a row to switch from %s",
-                     request.seq, decision.style, self._calls_for_switch, self.switch_after, self.in_force)
+            log.info("style answer %d (%s) held: %s", request.seq, decision.style, why)
             return message, None
         if switch:
             self.switches += 1
             self._calls_for_switch = 0
+        if switch or self.in_force is None:
+            self.in_force_since_s = request.sim_time_s
         self.in_force = decision.style
         self.update_seq += 1
         update = WeightUpdate(
@@ -259,6 +276,16 @@ class StyleStream:
             source=f"style/{self.backend.name}",
         )
         return message, update
+
+    def _hold(self, decision: Decision, now_s: float) -> str:
+        """Why an accepted answer calling for a switch is held ("" if it switches)."""
+        if decision.style == BOLDER and self._calls_for_switch < self.switch_after:
+            return (f"{self._calls_for_switch} of {self.switch_after} answers in a row "
+                    f"to switch from {self.in_force}")
+        in_force_s = now_s - (self.in_force_since_s if self.in_force_since_s is not None else now_s)
+        if in_force_s + 1e-9 < self.min_dwell_s and not (decision.style != BOLDER and strength(decision) >= URGENT_AT):
+            return f"{self.in_force} in force for {in_force_s:.1f} of {self.min_dwell_s:.1f} s"
+        return ""
 
     def status(self, now_s: float) -> StyleStatus:
         return StyleStatus(
@@ -275,6 +302,15 @@ class StyleStream:
             switches=self.switches,
             preference=self.preference or "",
         )
+
+
+def strength(decision: Decision) -> float:
+    """How strongly an answer pushes its style, 0..1: the highest of its level-I factors as a share
+    of the level's range (0 without a level-I adjustment). The judges grow these factors with their
+    sureness; a VLM's answer says it the same way."""
+    low, high = weights.LEVEL_RANGES["I"]
+    shares = [(a.factor - low) / (high - low) for a in decision.adjustments if a.level == "I"]
+    return min(max(max(shares, default=0.0), 0.0), 1.0)
 
 
 def load_default_examples(directory: Path | str | None) -> list[Example]:
