@@ -23,6 +23,7 @@ slower one would fit again (``realtime.Degrader``); each plan message names its 
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import sys
@@ -304,6 +305,12 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"comdrive planner: {exc}") from None
     if args.max_plan_age_s <= 0 or args.cycle_budget_ms <= 0:
         raise SystemExit("comdrive planner: --max-plan-age-s and --cycle-budget-ms must be positive")
+    # Everything loaded so far (torch, the model, highway-env) lives as long as the process: out of
+    # the collector's way, so that a full collection on the 10 Hz path walks only what the cycles
+    # allocate. Unfrozen, the first one came about 1 s into the first episode and held the GIL
+    # for ~160 ms: a deadline miss (docs/design/bus.md, "Clock: lockstep and real time").
+    gc.collect()
+    gc.freeze()
     degrader = None
     proposer = cycle.proposer
     if args.mode == "realtime" and not args.no_degrade and hasattr(proposer, "mode"):

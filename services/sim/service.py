@@ -178,8 +178,9 @@ class SimService:
                 if control is None:
                     misses += 1
                     consecutive += 1
-                    log.warning("step %d: no control for the scene by its deadline (miss %d this episode)",
-                                scene.step, misses)
+                    log.warning("step %d: no control for the scene by its deadline (miss %d this episode; "
+                                "published %.0f ms before the tick)", scene.step, misses,
+                                (next_tick - published) * 1000.0 if args.mode != "lockstep" else math.nan)
                     if consecutive >= args.fallback_after:
                         if consecutive == args.fallback_after:
                             log.warning("no control for %d steps: safe fallback", consecutive)
