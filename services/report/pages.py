@@ -182,6 +182,11 @@ PAGES: tuple[Page, ...] = (
                 "comdrive bench episode-profile --scenarios highway-4-2.0 --seeds 2 --out results/bench_episode_profile.json"),
         Section("bench_realtime.json", "Real time against lockstep", "realtime",
                 "comdrive bench realtime --seeds 3 --out results/bench_realtime.json"),
+        Section("bench_realtime_highways.json", "Real time on the two dense highways, 3 seeds each", "realtime",
+                "comdrive bench realtime --scenarios highway-4-2.0,highway-5-2.5 --seeds 3 "
+                "--out results/bench_realtime_highways.json",
+                "Measured beside a `nice -n 19` style-authority benchmark on both cores (see the load average): "
+                "the stack's processes run at niceness 0 (planner, sim) and 10 (style, viz)."),
         Section("bench_realtime_repeat.json", "Real time against lockstep, repeated at a higher load", "realtime",
                 "comdrive bench realtime --seeds 3 --out results/bench_realtime_repeat.json"),
         Section("soak_lockstep_10min.json", "Soak, lockstep, 10 minutes", "soak",
