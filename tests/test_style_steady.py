@@ -188,3 +188,15 @@ def test_relaxed_leans_one_step_towards_conservative_and_hurry_the_other_way_wit
                             push = 1 if asked["style"] == towards else -1
                             assert push * (a["factor"] - factor[a["weight"]]) >= 0, (preference, a)
     assert moved["relaxed"] > 0 and moved["in a hurry"] > 0
+
+
+def test_the_benchmark_hands_the_steadiness_options_to_its_stream_and_refuses_bad_ones():
+    from services.eval.style_authority import hook_factory
+
+    hook = hook_factory("mock://", switch_after=3, min_dwell_s=0.0)()
+    assert (hook.stream.switch_after, hook.stream.min_dwell_s) == (3, 0.0)
+    plain = hook_factory("mock://")()
+    assert (plain.stream.switch_after, plain.stream.min_dwell_s) == (2, 15.0)  # the service's defaults
+    for bad in ({"switch_after": 0}, {"min_dwell_s": float("nan")}, {"min_dwell_s": "5"}):
+        with pytest.raises(ValueError, match="switch_after|min_dwell_s"):
+            hook_factory("mock://", **bad)

@@ -22,8 +22,9 @@ SEED_START = 1000
 
 def run_style_authority(planners: list[str], scenarios: list[str], regimes: list[str], seeds: int,
                         workers: int = 1, seed_start: int = SEED_START, executor: str = "local",
-                        ray_address: str | None = None) -> dict:
-    """Every planner × scenario × regime on seeds ``seed_start …``; rows, ratios and the reports."""
+                        ray_address: str | None = None, stream_options: dict | None = None) -> dict:
+    """Every planner × scenario × regime on seeds ``seed_start …``; rows, ratios and the reports.
+    ``stream_options``: the stream regimes' ``switch_after`` / ``min_dwell_s`` (default: the stream's)."""
     for planner in planners:
         if planner not in PLANNERS or planner == "expert":
             raise SystemExit(f"comdrive bench style-authority: unknown planner {planner!r}; valid: "
@@ -35,7 +36,7 @@ def run_style_authority(planners: list[str], scenarios: list[str], regimes: list
     if seeds < 1 or workers < 1:
         raise SystemExit("comdrive bench style-authority: --seeds and --workers must be >= 1")
     try:
-        hooks = {regime: style_authority.hook_factory(regime) for regime in regimes}
+        hooks = {regime: style_authority.hook_factory(regime, **(stream_options or {})) for regime in regimes}
     except ValueError as err:
         raise SystemExit(f"comdrive bench style-authority: {err}") from None
     seed_list = list(range(seed_start, seed_start + seeds))

@@ -157,14 +157,21 @@ def _add_authority(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=int, default=10, help="episodes per regime")
     p.add_argument("--seed-start", type=int, default=1000, help="the first seed")
     p.add_argument("--workers", type=int, default=1, help="parallel episode processes")
+    p.add_argument("--switch-after", type=int, default=None,
+                   help="the stream regimes' answers in a row before a bolder switch (default: the style service's)")
+    p.add_argument("--min-dwell-s", type=float, default=None,
+                   help="the stream regimes' dwell in s before a style may be left (default: the style service's)")
     add_executor_arguments(p)
 
 
 def _run_authority(args: argparse.Namespace) -> dict:
     from services.bench.authority import print_report, run_style_authority
 
+    stream_options = {name: value for name, value in (("switch_after", args.switch_after),
+                                                      ("min_dwell_s", args.min_dwell_s)) if value is not None}
     authority = run_style_authority(args.planners.split(","), args.scenarios.split(","), args.regimes.split(","),
-                                    args.seeds, args.workers, args.seed_start, args.executor, args.ray_address)
+                                    args.seeds, args.workers, args.seed_start, args.executor, args.ray_address,
+                                    stream_options=stream_options)
     print_report(authority)
     return {"style_authority": authority}
 

@@ -53,9 +53,10 @@ class ForcedStyle:
         return dict(self.weights), self.style
 
 
-def hook_factory(regime: str) -> Callable | None:
+def hook_factory(regime: str, **stream_options) -> Callable | None:
     """A picklable StyleHook factory for ``regime``: None for base, a forced update, or the style
-    stream with the backend URL ``regime``."""
+    stream with the backend URL ``regime`` (``stream_options``: ``switch_after``, ``min_dwell_s`` of
+    its :class:`~services.style.stream.StyleStream`, checked here)."""
     if regime == "base":
         return None
     if regime in FORCED:
@@ -64,12 +65,14 @@ def hook_factory(regime: str) -> Callable | None:
         from services.common.contract.style import check_preference_text
         from services.eval.style_hook import InProcessStyle
         from services.style.backends import make_backend
+        from services.style.stream import check_steadiness
 
         url, _, preference = regime.partition("#")
         make_backend(url).close()  # a bad URL fails here, with its reason
         if preference:
             check_preference_text(preference)
-        return functools.partial(InProcessStyle, url, preference=preference or None)
+        check_steadiness(**stream_options)  # bad options fail here, with their reason
+        return functools.partial(InProcessStyle, url, preference=preference or None, **stream_options)
     raise ValueError(f"unknown regime {regime!r}; valid: {', '.join(REGIME_NAMES)} or a backend URL (mock://)")
 
 

@@ -10,17 +10,18 @@ from services.common.contract.scene import EpisodeTracker, SceneState
 from services.planner.style_gate import DEFAULT_TTL_S, StyleGate
 from services.sim.adapter import HighwaySim
 from services.style.backends import make_backend
-from services.style.stream import DEFAULT_SWITCH_AFTER, StyleStream, load_default_examples
+from services.style.stream import DEFAULT_MIN_DWELL_S, DEFAULT_SWITCH_AFTER, StyleStream, load_default_examples
 
 
 class InProcessStyle:
     """A closed_loop StyleHook: every ``period_s`` of sim time ask the backend and wait."""
 
     def __init__(self, backend_url: str, period_s: float = 5.0, shots: int = 3, ttl_s: float = DEFAULT_TTL_S,
-                 switch_after: int = DEFAULT_SWITCH_AFTER, preference: str | None = None) -> None:
+                 switch_after: int = DEFAULT_SWITCH_AFTER, preference: str | None = None,
+                 min_dwell_s: float = DEFAULT_MIN_DWELL_S) -> None:
         self.stream = StyleStream(
             make_backend(backend_url), backend_url, period_s=period_s, shots=shots,
-            examples=load_default_examples(None), switch_after=switch_after,
+            examples=load_default_examples(None), switch_after=switch_after, min_dwell_s=min_dwell_s,
         )
         self.stream.set_preference(preference)
         self.gate = StyleGate(ttl_s)

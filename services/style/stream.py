@@ -61,6 +61,16 @@ URGENT_AT = 0.5
 DEFAULT_EXAMPLES = Path(__file__).resolve().parents[2] / "fewshot_dataset" / "curated"
 
 
+def check_steadiness(switch_after: int = DEFAULT_SWITCH_AFTER, min_dwell_s: float = DEFAULT_MIN_DWELL_S) -> None:
+    """Refuse (ValueError) a ``switch_after`` that is not a whole number >= 1 or a ``min_dwell_s``
+    that is not a finite number >= 0."""
+    if isinstance(switch_after, bool) or not isinstance(switch_after, int) or switch_after < 1:
+        raise ValueError(f"switch_after must be a whole number >= 1, got {switch_after!r}")
+    if isinstance(min_dwell_s, bool) or not isinstance(min_dwell_s, (int, float)) \
+            or not 0.0 <= min_dwell_s < float("inf"):
+        raise ValueError(f"min_dwell_s must be a finite number >= 0, got {min_dwell_s!r}")
+
+
 @dataclasses.dataclass
 class _Request:
     seq: int
@@ -88,10 +98,7 @@ class StyleStream:
     ) -> None:
         if period_s <= 0 or timeout_s <= 0 or shots < 0:
             raise ValueError("period_s and timeout_s must be positive, shots >= 0")
-        if not 0.0 <= min_dwell_s < float("inf"):
-            raise ValueError(f"min_dwell_s must be a finite number >= 0, got {min_dwell_s!r}")
-        if isinstance(switch_after, bool) or not isinstance(switch_after, int) or switch_after < 1:
-            raise ValueError(f"switch_after must be a whole number >= 1, got {switch_after!r}")
+        check_steadiness(switch_after, min_dwell_s)
         self.backend = backend
         self.backend_url = redact_url(backend_url)  # published on the bus: never a credential
         self.period_s = period_s
