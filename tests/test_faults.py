@@ -92,7 +92,7 @@ def test_style_killed_planner_misses_no_cycle_and_returns_to_base_weights(tmp_pa
     tap = Tap(bus)
     planner = spawn("planner", endpoint, "--weights-ttl-s", str(ttl), log_path=tmp_path / "planner.log")
     # every answer applied at once (the paper's stream): the test follows each decision to the planner
-    style = spawn("style", endpoint, "--backend", "mock://", "--switch-after", "1", log_path=tmp_path / "style.log")
+    style = spawn("style", endpoint, "--backend", "mock://", "--switch-after", "1", "--min-dwell-s", "0", log_path=tmp_path / "style.log")
     sim = None
     killed_at = None
     try:

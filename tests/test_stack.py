@@ -188,7 +188,7 @@ def test_style_decisions_reach_the_planner_and_expire_when_style_dies(tmp_path):
     bus.subscribe(SIM_SCENE, lambda s: latest.append(s), maxsize=4096)
     planner = spawn("planner", endpoint, "--weights-ttl-s", str(ttl), log_path=tmp_path / "planner.log")
     # every answer applied at once (the paper's stream): the test follows each decision to the planner
-    style = spawn("style", endpoint, "--backend", "mock://", "--switch-after", "1", log_path=tmp_path / "style.log")
+    style = spawn("style", endpoint, "--backend", "mock://", "--switch-after", "1", "--min-dwell-s", "0", log_path=tmp_path / "style.log")
     sim = None
     killed_at = None
     try:

@@ -128,7 +128,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shots", type=int, default=DEFAULT_SHOTS, help="few-shot examples per prompt")
     parser.add_argument("--switch-after", type=int, default=DEFAULT_SWITCH_AFTER,
                         help="answers in a row that must call for the aggressive style before switching to it; "
-                             "a switch to conservative waits for no second answer (1: switch on every answer)")
+                             "a switch to conservative waits for no second answer (1 with --min-dwell-s 0: every answer taken)")
     parser.add_argument("--min-dwell-s", type=float, default=DEFAULT_MIN_DWELL_S,
                         help="seconds a style stays in force before an answer may switch away from it, "
                              "unless it calls for caution urgently (0: no dwell)")
