@@ -70,3 +70,23 @@ def test_up_refuses_a_bad_preference_before_starting_anything(tmp_path: Path) ->
                            "--run-dir", str(tmp_path / "run")], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert done.returncode != 0 and "control characters" in done.stderr
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("flag, value, why", [("--min-dwell-s", "-1", "min_dwell_s must be a finite number"),
+                                              ("--switch-after", "0", "switch_after must be a whole number")])
+def test_up_refuses_bad_steadiness_options_before_starting_anything(tmp_path: Path, flag: str, value: str,
+                                                                    why: str) -> None:
+    done = subprocess.run([sys.executable, "-m", "services.cli", "up", flag, value, "--run-dir", str(tmp_path / "run")],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert done.returncode != 0 and why in done.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_up_hands_its_style_options_to_the_style_service_in_place_of_the_stack_files():
+    from services.launch.up import UpOptions, _service_args
+
+    options = UpOptions(switch_after=3, min_dwell_s=0.0, preference="relaxed")
+    argv = _service_args("style", ["--backend", "mock://", "--min-dwell-s", "20"], options, None)
+    assert argv[argv.index("--min-dwell-s") + 1] == "0.0" and argv.count("--min-dwell-s") == 1
+    assert argv[argv.index("--switch-after") + 1] == "3" and argv[argv.index("--preference") + 1] == "relaxed"
+    assert "--min-dwell-s" not in _service_args("planner", [], options, None)

@@ -63,6 +63,7 @@ class UpOptions:
     backend: str | None = None
     preference: str | None = None  # the passenger's, into the style prompt
     switch_after: int | None = None  # answers in a row before the style switches
+    min_dwell_s: float | None = None  # sim s a style stays in force before it may be left
     summary: str | None = None  # default RUN_DIR/summary.json
     run_dir: str | None = None  # default runs/<time>/
     overwrite: bool = False
@@ -127,14 +128,16 @@ def open_run(options: UpOptions) -> Launch:
     from services.sim.scenarios import ScenarioError, get_scenario
 
     from services.common.contract.style import check_preference_text
+    from services.style.stream import check_steadiness
 
     try:
         get_scenario(options.scenario)
         stack = load(options.stack)
         if options.preference is not None:
             check_preference_text(options.preference)
-        if options.switch_after is not None and options.switch_after < 1:
-            raise ValueError(f"--switch-after must be >= 1, got {options.switch_after}")
+        steadiness = {name: value for name, value in (("switch_after", options.switch_after),
+                                                      ("min_dwell_s", options.min_dwell_s)) if value is not None}
+        check_steadiness(**steadiness)
     except (ScenarioError, StackError, ValueError) as exc:
         raise SystemExit(f"comdrive up: {exc}") from None
     if options.no_viz:
@@ -358,6 +361,7 @@ def _service_args(name: str, base: list[str], options: UpOptions, recording: Pat
         override("--mode", options.mode)
         override("--preference", options.preference)
         override("--switch-after", options.switch_after)
+        override("--min-dwell-s", options.min_dwell_s)
     elif name == "viz" and recording is not None:
         override("--save", recording)
     return out
@@ -395,7 +399,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "`comdrive prefer` changes it while the stack runs)")
     parser.add_argument("--switch-after", type=int, default=None,
                         help="style answers in a row that must call for the aggressive style before it is taken "
-                             "(a switch to conservative is taken at once)")
+                             "(a switch to conservative waits for no second answer)")
+    parser.add_argument("--min-dwell-s", type=float, default=None,
+                        help="sim seconds a style stays in force before an answer may leave it, unless it calls "
+                             "for caution urgently (default: the style service's, 15; 0: no dwell)")
     parser.add_argument("--summary", default=None, help="summary JSON (default: RUN_DIR/summary.json)")
     parser.add_argument("--run-dir", default=None, help="default: runs/<time>/ (a new one)")
     parser.add_argument("--overwrite", action="store_true", help="reuse a --run-dir that is not empty")
