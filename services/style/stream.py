@@ -52,7 +52,7 @@ DEFAULT_SHOTS = 3
 #: Answers in a row that must call for the bolder style before the stream switches to it.
 DEFAULT_SWITCH_AFTER = 2
 #: The style a switch to which waits for ``switch_after`` answers in a row; a switch to any other
-#: (the conservative style) is taken at once.
+#: (the conservative style) needs no second answer (the dwell still applies to it).
 BOLDER = "aggressive"
 #: Sim seconds a style stays in force before an answer may switch away from it (three periods) ...
 DEFAULT_MIN_DWELL_S = 15.0
