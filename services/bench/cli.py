@@ -167,8 +167,12 @@ def _add_authority(p: argparse.ArgumentParser) -> None:
 def _run_authority(args: argparse.Namespace) -> dict:
     from services.bench.authority import print_report, run_style_authority
 
-    stream_options = {name: value for name, value in (("switch_after", args.switch_after),
-                                                      ("min_dwell_s", args.min_dwell_s)) if value is not None}
+    from services.style.stream import steadiness
+
+    try:
+        stream_options = steadiness(args.switch_after, args.min_dwell_s)
+    except ValueError as err:
+        raise SystemExit(f"comdrive bench style-authority: {err}") from None
     authority = run_style_authority(args.planners.split(","), args.scenarios.split(","), args.regimes.split(","),
                                     args.seeds, args.workers, args.seed_start, args.executor, args.ray_address,
                                     stream_options=stream_options)

@@ -128,16 +128,14 @@ def open_run(options: UpOptions) -> Launch:
     from services.sim.scenarios import ScenarioError, get_scenario
 
     from services.common.contract.style import check_preference_text
-    from services.style.stream import check_steadiness
+    from services.style.stream import steadiness
 
     try:
         get_scenario(options.scenario)
         stack = load(options.stack)
         if options.preference is not None:
             check_preference_text(options.preference)
-        steadiness = {name: value for name, value in (("switch_after", options.switch_after),
-                                                      ("min_dwell_s", options.min_dwell_s)) if value is not None}
-        check_steadiness(**steadiness)
+        steadiness(options.switch_after, options.min_dwell_s)
     except (ScenarioError, StackError, ValueError) as exc:
         raise SystemExit(f"comdrive up: {exc}") from None
     if options.no_viz:

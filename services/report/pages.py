@@ -22,6 +22,10 @@ class Section:
     baseline: str | tuple[str, ...] | None = None
 
 
+#: The note of a style result whose stream rows were measured before the stream's dwell.
+BEFORE_DWELL = "Its stream rows: the stream before the dwell (the commit above)."
+
+
 @dataclass(frozen=True)
 class Page:
     name: str  # file name under the output directory
@@ -125,7 +129,7 @@ PAGES: tuple[Page, ...] = (
         Section("style_highways_diffusion.json",
                 "Diffusion planner on highway-4-2.0 and highway-5-2.5: base, the forced extremes and the stream",
                 "style-authority",
-                note="Its stream rows: the stream before the dwell (the commit above)."),
+                note=BEFORE_DWELL),
         Section("style_authority_fts.json", "FTS under each regime", "style-authority",
                 note="10 seeds, at e38738a: before the rule that an episode off the road is no success."),
         Section("style_stream_diffusion.json", "Diffusion planner with the style stream (mock, oracle)", "style-stream",
@@ -134,7 +138,7 @@ PAGES: tuple[Page, ...] = (
         Section("style_commute_diffusion.json",
                 "highway-commute: base, the forced extremes and the steady stream, per part of the road",
                 "style-authority",
-                note="Its stream rows: the stream before the dwell (the commit above)."),
+                note=BEFORE_DWELL),
         Section("style_commute_dwell_diffusion.json",
                 "highway-commute: the stream with the 15-s dwell, per part of the road",
                 "style-authority", baseline="style_commute_diffusion.json"),
@@ -152,7 +156,7 @@ PAGES: tuple[Page, ...] = (
         Section("style_stream_steady_diffusion.json",
                 "The steady stream on highway-5-3.0, merge and the roundabout",
                 "style-authority",
-                note="Its stream rows: the stream before the dwell (the commit above)."),
+                note=BEFORE_DWELL),
         Section("set_speed.json", "Does the planned speed follow the set-speed condition?", "set-speed"),
         Section("prompts_eval_mock.json", "Prompt evaluation: mock://", "prompts-eval",
                 "comdrive prompts eval --backend mock:// --set fewshot_dataset/heldout --out results/prompts_eval_mock.json"),

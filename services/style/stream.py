@@ -71,6 +71,15 @@ def check_steadiness(switch_after: int = DEFAULT_SWITCH_AFTER, min_dwell_s: floa
         raise ValueError(f"min_dwell_s must be a finite number >= 0, got {min_dwell_s!r}")
 
 
+def steadiness(switch_after: int | None = None, min_dwell_s: float | None = None) -> dict:
+    """The steadiness options given (None: the stream's default) as :class:`StyleStream` keywords,
+    checked by :func:`check_steadiness` (ValueError)."""
+    given = {name: value for name, value in (("switch_after", switch_after), ("min_dwell_s", min_dwell_s))
+             if value is not None}
+    check_steadiness(**given)
+    return given
+
+
 @dataclasses.dataclass
 class _Request:
     seq: int
@@ -271,7 +280,7 @@ class StyleStream:
         if switch:
             self.switches += 1
             self._calls_for_switch = 0
-        if switch or self.in_force is None:
+        if decision.style != self.in_force:  # a switch, or the episode's first style
             self.in_force_since_s = request.sim_time_s
         self.in_force = decision.style
         self.update_seq += 1
@@ -289,8 +298,9 @@ class StyleStream:
         if decision.style == BOLDER and self._calls_for_switch < self.switch_after:
             return (f"{self._calls_for_switch} of {self.switch_after} answers in a row "
                     f"to switch from {self.in_force}")
-        in_force_s = now_s - (self.in_force_since_s if self.in_force_since_s is not None else now_s)
-        if in_force_s + 1e-9 < self.min_dwell_s and not (decision.style != BOLDER and strength(decision) >= URGENT_AT):
+        in_force_s = now_s - self.in_force_since_s  # set with the style in force
+        urgent = decision.style != BOLDER and strength(decision) >= URGENT_AT
+        if in_force_s + 1e-9 < self.min_dwell_s and not urgent:
             return f"{self.in_force} in force for {in_force_s:.1f} of {self.min_dwell_s:.1f} s"
         return ""
 
@@ -314,10 +324,10 @@ class StyleStream:
 def strength(decision: Decision) -> float:
     """How strongly an answer pushes its style, 0..1: the highest of its level-I factors as a share
     of the level's range (0 without a level-I adjustment). The judges grow these factors with their
-    sureness; a VLM's answer says it the same way."""
+    sureness; a VLM's answer says it the same way. An accepted answer's factors lie inside their
+    level's range (``parse_answer``), so the share does too."""
     low, high = weights.LEVEL_RANGES["I"]
-    shares = [(a.factor - low) / (high - low) for a in decision.adjustments if a.level == "I"]
-    return min(max(max(shares, default=0.0), 0.0), 1.0)
+    return max(((a.factor - low) / (high - low) for a in decision.adjustments if a.level == "I"), default=0.0)
 
 
 def load_default_examples(directory: Path | str | None) -> list[Example]:
