@@ -41,7 +41,7 @@ def test_fts_episode_report_has_the_documented_keys(tmp_path):
         "scenario", "planner", "episodes", "success_rate", "collision_rate", "offroad_rate",
         "mean_speed_mps", "progress_m", "comfort_rate_executed", "comfort_rate_plans",
         "comfort_metric", "temporal_consistency_m", "planner_latency_ms", "per_episode",
-        "fallback_rate", "escape_rate", "start_rate", "back_off_rate",
+        "fallback_rate", "escape_rate", "start_rate", "back_off_rate", "slower_rate",
     ):
         assert key in report
     assert report["start_rate"] == 0.0  # FTS has no start member

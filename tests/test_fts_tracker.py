@@ -60,6 +60,7 @@ def test_the_cycle_reports_when_it_takes_the_start_member():
         """Three plans that creep, then the start member (as a learned set near standstill)."""
 
         name, fallback_count, escape_count, escape_side, start_count = "creeping", 0, 0, 0, 1
+        slower_paces_mps2 = ()
         taken = None
 
         def reset(self):

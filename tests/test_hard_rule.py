@@ -6,7 +6,9 @@ collide, and the choice is collision-free wherever a collision-free candidate ex
 exceptions are the design's own: with no own candidate free at the full margin, an own candidate
 free at a narrower margin tier comes before a braking fallback; and an escape is a way out only
 where MOBIL wants its lane change (then it is taken free, or not at all) (docs/design/scorer.md,
-"Scale: collision-free first", "Margin tiers", "Escapes").
+"Scale: collision-free first", "Margin tiers", "Escapes"). The own paths driven slower join the
+set only where the choice would otherwise be a braking fallback (docs/design/diffusion.md,
+"Slower paths").
 """
 
 from __future__ import annotations
@@ -21,7 +23,9 @@ from services.planner import context
 from services.planner import collision
 from services.planner import fts
 from services.planner import scorer
-from services.planner.core import with_pace_variants
+from services.planner.core import choose, needs_slower_paths, with_pace_variants
+from services.planner.diffusion_proposer import SLOWER_PACES_MPS2 as DIFFUSION_SLOWER_PACES
+from services.planner.style_costs import pace_variants
 from tests.conftest import make_scene, straight_lanes
 
 LANE_WIDTH_M = 4.0
@@ -42,12 +46,13 @@ def adjustments(draw) -> list[W.Adjustment]:
 
 
 @st.composite
-def agents(draw, n_lanes: int, ego_lane: int, ego_speed: float) -> list[AgentState]:
-    """Cars anywhere on the road, some rolling back; often a leader close ahead in the ego's lane,
-    slower (no own candidate may keep the margin) or faster (free only at the opening tier)."""
+def agents(draw, n_lanes: int, ego_lane: int, ego_speed: float, leader: bool | None = None) -> list[AgentState]:
+    """Cars anywhere on the road, some rolling back; often (``leader``: always) a leader close ahead
+    in the ego's lane, slower (no own candidate may keep the margin) or faster (free only at the
+    opening tier)."""
     cars = []
-    leader = draw(st.booleans())
-    for i in range(draw(st.integers(0, 6))):
+    leader = draw(st.booleans()) if leader is None else leader
+    for i in range(draw(st.integers(1 if leader else 0, 6))):
         lane = draw(st.integers(0, n_lanes - 1))
         dx = draw(st.floats(-30.0, 90.0))
         speed = draw(st.one_of(st.floats(0.0, 32.0), st.floats(-3.0, 0.0)))  # some roll back
@@ -65,18 +70,21 @@ def agents(draw, n_lanes: int, ego_lane: int, ego_speed: float) -> list[AgentSta
 
 
 @st.composite
-def cases(draw):
+def cases(draw, closing: bool = False):
+    """A scene, own candidates, an update, a style and the set's layout. ``closing``: a leader
+    always, and a learned-like set (no hard braking among the own candidates)."""
     n_lanes = draw(st.integers(1, 4))
     ego_lane = draw(st.integers(0, n_lanes - 1))
     speed = draw(st.floats(0.0, 30.0))
     ego = EgoState(x_m=0.0, y_m=ego_lane * LANE_WIDTH_M + draw(st.floats(-0.8, 0.8)),
                    heading_rad=draw(st.floats(-0.1, 0.1)), speed_mps=speed, accel_mps2=draw(st.floats(-4.0, 2.0)))
-    scene = make_scene(ego=ego, agents=draw(agents(n_lanes, ego_lane, speed)), ego_lane=ego_lane,
+    scene = make_scene(ego=ego, agents=draw(agents(n_lanes, ego_lane, speed, leader=True if closing else None)),
+                       ego_lane=ego_lane,
                        lanes=straight_lanes(n_lanes, LANE_WIDTH_M, x0_m=-100.0, x1_m=400.0),
                        target_y_m=draw(st.integers(0, n_lanes - 1)) * LANE_WIDTH_M)
     # own candidates: some of the FTS set and a few more of the same kind (lane shift in lanes,
     # acceleration m/s²); half the time like a learned set, which seldom brakes and never hard
-    learned = draw(st.booleans())
+    learned = closing or draw(st.booleans())
     pool = [p for p in fts.PROFILES if not learned or p not in fts.SAFETY_PROFILES]
     chosen = draw(st.lists(st.sampled_from(pool), min_size=1, unique=True))
     extra = draw(st.lists(st.tuples(st.integers(-1, 1), st.floats(-1.0 if learned else -8.0, 3.0)), max_size=4))
@@ -140,3 +148,42 @@ def test_no_valid_weights_make_the_scorer_take_a_colliding_candidate_over_a_free
         assert proposed[selected] and not bare[selected]
     # whatever else: never a contact sooner than the latest one the rule could have had
     assert first[selected] >= first[proposed | fallback].max()
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(cases(closing=True))
+def test_slower_paths_come_only_before_a_fallback_and_are_taken_only_free(case):
+    """``core.choose`` with the own paths driven slower: they join the set only where the scorer's
+    first choice was a braking fallback or the tie-break, and then the choice keeps the hard rule
+    (a slower path or an escape that keeps it), never a colliding plan."""
+    scene = case["scene"]
+    ctx = context.ScoringContext.from_scene(scene)
+    speed = scene.ego.speed_mps
+    own = fts.propose(ctx, speed, LANE_WIDTH_M, profiles=case["profiles"])
+    escapes = fts.propose_escapes(ctx, speed, LANE_WIDTH_M) if case["escapes"] else own[:0]
+    fallbacks = fts.propose(ctx, speed, LANE_WIDTH_M, profiles=fts.SAFETY_PROFILES)
+
+    class Proposer:
+        escape_count, fallback_count = len(escapes), len(fallbacks)
+        escape_side = case["escape_side"] if len(escapes) else 0
+        slower_paces_mps2 = DIFFUSION_SLOWER_PACES
+
+    proposed = np.concatenate([own, escapes, fallbacks])
+    weights = W.apply(W.BASE_WEIGHTS, case["adjustments"])
+    choice = choose(proposed, ctx, Proposer, weights, case["style"])
+    first = choose(proposed, ctx, type("Plain", (Proposer,), {"slower_paces_mps2": ()}), weights, case["style"])
+    n_slower = choice.n_variants - choice.n_style_variants
+    event("slower paths added" if n_slower else "none added")
+    if not n_slower:
+        assert choice.result.selected == first.result.selected
+        return
+    assert needs_slower_paths(first.result, len(first.candidates), len(escapes), len(fallbacks))
+    assert n_slower == len(own)
+    begin = len(own) + choice.n_style_variants
+    block = choice.candidates[begin:begin + n_slower]
+    assert any(np.allclose(block, pace_variants(own, max(ctx.speed_max_mps, speed), (-p,)))
+               for p in DIFFUSION_SLOWER_PACES)
+    selected = choice.result.selected
+    assert collision.collision_check(choice.candidates[selected:selected + 1], ctx).c_coll[0] == 0 \
+        or choice.result.costs["c_coll"][selected] == 0  # an escape is judged at its leaving margin
+    event("a slower path taken" if begin <= selected < begin + n_slower else "an escape taken")

@@ -18,7 +18,7 @@ def _episode(seed: int, **figures) -> dict:
     base = {"seed": seed, "steps": 300, "success": True, "collision": False, "offroad": False,
             "mean_speed_mps": 18.0 + seed % 7, "progress_m": 540.0, "comfort_rate_executed": 0.97,
             "comfort_rate_plans": 0.9, "comfort_metric": 1.0, "temporal_consistency_m": 0.1, "fallback_rate": 0.0,
-            "escape_rate": 0.0, "start_rate": 0.0, "back_off_rate": 0.0, "time_headway_s_mean": 2.0,
+            "escape_rate": 0.0, "start_rate": 0.0, "back_off_rate": 0.0, "slower_rate": 0.0, "time_headway_s_mean": 2.0,
             "time_headway_s_p10": 1.2, "headway_under_1s_share": 0.01, "lane_changes_per_km": 1.0,
             "rms_accel_mps2": 1.0, "rms_jerk_mps3": 1.5}
     return {**base, **figures}

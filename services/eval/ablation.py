@@ -26,9 +26,8 @@ from pathlib import Path
 from services.common import jsonio
 from services.eval.collect import expert_samples
 from services.eval.open_loop import OPEN_LOOP_NOISE_PER, WARMUP_STEPS, _Totals, read_test_split, sample_metrics
-from services.planner.core import executed_plan
+from services.planner.core import choose, executed_plan
 from services.planner.context import ScoringContext
-from services.planner.scorer import score
 
 log = logging.getLogger(__name__)
 
@@ -115,8 +114,9 @@ def open_loop(variants: list[Variant], data_dir: str, stride: int, progress=None
                     candidates = p.propose(sample.scene, ctx)
                 else:
                     candidates = p.propose_from_features(sample.features, sample.scene, ctx)
-                result = score(candidates, ctx, fallback_count=p.fallback_count, escape_count=p.escape_count)
-                plan = executed_plan(sample.scene, candidates, result.selected, v.planner == "diffusion-avg")[0]
+                choice = choose(candidates, ctx, p)
+                plan = executed_plan(sample.scene, choice.candidates, choice.result.selected,
+                                     v.planner == "diffusion-avg")[0]
                 (cold if sample.step < warmup_steps else totals)[v.name].add(sample_metrics(plan, sample), expert)
         if progress:
             progress(done, len(jobs))

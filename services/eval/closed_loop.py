@@ -36,7 +36,8 @@ STYLE_FIGURES = ("time_headway_s_mean", "time_headway_s_p10", "headway_under_1s_
 
 #: What the planning cycle took, as (report key prefix, :class:`EpisodeRecord` counter): each is
 #: reported as ``<prefix>_rate``, the share of the episode's cycles.
-CYCLE_KINDS = (("fallback", "fallbacks"), ("escape", "escapes"), ("start", "starts"), ("back_off", "back_offs"))
+CYCLE_KINDS = (("fallback", "fallbacks"), ("escape", "escapes"), ("start", "starts"), ("back_off", "back_offs"),
+               ("slower", "slowers"))
 
 #: Called every step before planning; returns (weights, style) in force, or None to keep them.
 StyleHook = Callable[[SceneState, HighwaySim], "tuple[dict[str, float], str | None] | None"]
@@ -60,6 +61,7 @@ class EpisodeRecord:
     escapes: int = 0  # cycles whose selected plan was an escape (MOBIL-gated lane change)
     starts: int = 0  # cycles whose selected plan was the start member (``fts.start_members``)
     back_offs: int = 0  # cycles that backed off from a car reversing into the ego (``planner.backoff``)
+    slowers: int = 0  # cycles whose selected plan was an own one's path driven slower (``core.with_slower_paths``)
     crashed: bool = False
     offroad: bool = False
     steps: int = 0
@@ -208,6 +210,7 @@ def run_episode(
                 record.escapes += result.escape
                 record.starts += result.start
                 record.back_offs += result.back_off
+                record.slowers += result.slower
                 scene = sim.step(result.control)
             record.steps += 1
     finally:

@@ -55,10 +55,9 @@ from services.common import geometry as geo
 from services.eval import metrics
 from services.eval.collect import SCENARIO_NAMES, ExpertSample, expert_samples
 from services.planner.diffusion.features import HISTORY_OFFSETS_STEPS
-from services.planner.core import executed_plan, make_proposer
+from services.planner.core import choose, executed_plan, make_proposer
 from services.planner.collision import ego_boxes
 from services.planner.context import ScoringContext
-from services.planner.scorer import score
 
 log = logging.getLogger(__name__)
 
@@ -240,8 +239,8 @@ def _plan(proposer, planner: str, sample: ExpertSample) -> np.ndarray:
         candidates = proposer.propose(sample.scene, ctx)
     else:
         candidates = proposer.propose_from_features(sample.features, sample.scene, ctx)
-    result = score(candidates, ctx, fallback_count=proposer.fallback_count, escape_count=proposer.escape_count)
-    return executed_plan(sample.scene, candidates, result.selected, planner == "diffusion-avg")[0]
+    choice = choose(candidates, ctx, proposer)
+    return executed_plan(sample.scene, choice.candidates, choice.result.selected, planner == "diffusion-avg")[0]
 
 
 def _model_variant(proposer, n_anchors: int, mode: str) -> dict:

@@ -35,6 +35,7 @@ EVAL_COLUMNS: tuple[Column, ...] = (
     ("escape_rate", "escape", ".3f"),
     ("start_rate", "start", ".3f"),
     ("back_off_rate", "back-off", ".3f"),
+    ("slower_rate", "slower", ".3f"),
     ("planner_latency_ms.p50", "lat p50 ms", ".2f"),
     ("planner_latency_ms.p99", "lat p99 ms", ".2f"),
 )
@@ -53,7 +54,7 @@ def write_reports(reports: Sequence[dict], path: str | Path, meta: dict | None =
 RATE_FLAGS = {"success_rate": "success", "collision_rate": "collision", "offroad_rate": "offroad"}
 #: The figures the report averages over episodes that get a bootstrap interval over seeds.
 MEAN_FIGURES = ("mean_speed_mps", "progress_m", "comfort_rate_executed", "rms_jerk_mps3", "rms_accel_mps2",
-                "time_headway_s_mean", "fallback_rate", "escape_rate", "start_rate", "back_off_rate")
+                "time_headway_s_mean", "fallback_rate", "escape_rate", "start_rate", "back_off_rate", "slower_rate")
 #: The figures two runs on the same seeds are compared by (:func:`paired`), with their columns.
 PAIRED_COLUMNS: tuple[Column, ...] = (
     ("success_rate", "Δ success", "+.2f"),

@@ -19,7 +19,9 @@ Per cycle::
       ``safety_candidates=False``: the scorer always has a way out when every learned candidate
       collides (docs/design/scorer.md, "Braking fallbacks"). They are the proposer's ``fallback_count`` last candidates, which
       the scorer takes only then; the selected one becomes history like any other plan (so does
-      an escape).
+      an escape);
+    + before a braking fallback is taken, the own candidates' paths driven slower
+      (``SLOWER_PACES_MPS2``, ``core.with_slower_paths``) unless ``slower_paths=False``.
 
 History is what the data collector feeds in training (the expert's futures from 5 and 10 steps
 back, ``features.HISTORY_OFFSETS_STEPS``), made here from the plans the planning
@@ -88,6 +90,10 @@ DEFAULT_NOISE_PER = "episode"
 #: 0.8 / 0.8, plans half as far apart from cycle to cycle, and a selected plan 0.08 m nearer the
 #: expert's in open loop (docs/design/diffusion.md, "Sampling in the planning cycle").
 DEFAULT_NOISE_SCALE = 0.5
+#: Where no own candidate keeps the hard rule, they are offered again this much slower (m/s²,
+#: gentlest first) along their own paths before a braking fallback is taken
+#: (``core.with_slower_paths``; docs/design/diffusion.md, "Slower paths").
+SLOWER_PACES_MPS2: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
 TRAIN_HINT = "train one with `comdrive train --data DIR --out FILE.pt` (data from `comdrive collect`)"
 
 
@@ -128,8 +134,9 @@ class SamplingOptions:
     "episode" (one start noise for the whole episode) or "cycle" (fresh every cycle).
     ``history_hold_steps``: refresh the history slots every this many cycles (1: every cycle).
     ``safety_candidates``: append the FTS braking members to the model's candidates;
-    ``escape_candidates``: the escapes too (they need ``safety_candidates``). The module docstring
-    says why each default is what it is. Frozen, so hashable: the in-process evaluation caches one
+    ``escape_candidates``: the escapes too (they need ``safety_candidates``); ``slower_paths``: the
+    own candidates driven slower before a braking fallback (it needs ``safety_candidates``). The
+    module docstring says why each default is what it is. Frozen, so hashable: the in-process evaluation caches one
     cycle per (planner, options) in each worker process.
     """
 
@@ -140,6 +147,7 @@ class SamplingOptions:
     history_hold_steps: int = HISTORY_HOLD_STEPS
     safety_candidates: bool = True
     escape_candidates: bool = True
+    slower_paths: bool = True
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -207,6 +215,7 @@ class DiffusionProposer:
         self.safety_candidates = options.safety_candidates
         self.fallback_count = len(fts.SAFETY_PROFILES) if options.safety_candidates else 0
         self.escape_count = len(fts.ESCAPE_PROFILES) if options.safety_candidates and options.escape_candidates else 0
+        self.slower_paces_mps2 = SLOWER_PACES_MPS2 if options.safety_candidates and options.slower_paths else ()
         self._plans: dict[int, HistoryPlan] = {}  # step -> the plan selected at that step
         # lane change under way: (side, from lane, step begun, step last taken)
         self._escape: tuple[int, int, int, int] | None = None

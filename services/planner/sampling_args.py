@@ -12,7 +12,8 @@ if TYPE_CHECKING:  # the proposer imports torch, which a command's --help need n
 
 
 def add_diffusion_arguments(parser: argparse.ArgumentParser, history: bool = True) -> None:
-    """``--n-anchors``, ``--sampler``, ``--noise-scale``, ``--noise-per``, ``--no-escapes`` and,
+    """``--n-anchors``, ``--sampler``, ``--noise-scale``, ``--noise-per``, ``--no-escapes``,
+    ``--no-slower-paths`` and,
     where a command keeps a history between cycles (``history``), ``--history-hold``."""
     parser.add_argument("--n-anchors", type=int, default=8, help="diffusion candidates per cycle")
     parser.add_argument("--sampler", choices=("ddim", "truncated"), default="ddim")
@@ -25,6 +26,9 @@ def add_diffusion_arguments(parser: argparse.ArgumentParser, history: bool = Tru
                             help="refresh the diffusion history slots every STEPS cycles (default 5; 1: every cycle)")
     parser.add_argument("--no-escapes", action="store_true",
                         help="no MOBIL-gated lane-change escapes beside the diffusion candidates")
+    parser.add_argument("--no-slower-paths", action="store_true",
+                        help="where no diffusion candidate keeps the hard rule, take a braking fallback "
+                             "without first offering the candidates' own paths driven slower")
 
 
 def sampling_options(args: argparse.Namespace) -> SamplingOptions:
@@ -34,4 +38,5 @@ def sampling_options(args: argparse.Namespace) -> SamplingOptions:
 
     return SamplingOptions().replace(
         n_anchors=args.n_anchors, mode=args.sampler, noise_scale=args.noise_scale, noise_per=args.noise_per,
-        history_hold_steps=args.history_hold, escape_candidates=not args.no_escapes)
+        history_hold_steps=args.history_hold, escape_candidates=not args.no_escapes,
+        slower_paths=not args.no_slower_paths)
