@@ -95,6 +95,33 @@ def test_centerline_extrapolates_past_the_polyline_end():
     np.testing.assert_allclose(f["lane_centerline"][:, 0], FeatureSpec().lane_lookahead_m, atol=1e-4)
 
 
+def _junction_scene(target_y_m: float) -> SceneState:
+    """The ego at (100, 0) heading +x on a lane that ends at x = 120, where one lane turns left
+    (up to y = +60) and one turns right (down to y = -60); an unrelated lane elsewhere."""
+    def lane(id_, pts):
+        return LaneGeometry.from_points(id=id_, points=pts, width_m=W, speed_limit_mps=30.0)
+
+    lanes = [lane("a>b#0", [(0.0, 0.0), (120.0, 0.0)]),
+             lane("b>l#0", [(120.0, 0.0), (130.0, 10.0), (130.0, 60.0)]),
+             lane("b>r#0", [(120.0, 0.0), (130.0, -10.0), (130.0, -60.0)]),
+             lane("x>y#0", [(-50.0, 40.0), (50.0, 40.0)])]
+    ego = EgoState(x_m=100.0, y_m=0.0, heading_rad=0.0, speed_mps=10.0)
+    return make_scene(ego, [], lanes, ego_lane=0, target_x_m=130.0, target_y_m=target_y_m)
+
+
+def test_centerline_follows_the_route_past_the_lane_end_towards_the_target():
+    left, right = _junction_scene(60.0), _junction_scene(-60.0)
+    ahead_left = featurize(left)["lane_centerline"]  # ego frame: +y is to the ego's left
+    ahead_right = featurize(right)["lane_centerline"]
+    np.testing.assert_allclose(ahead_left[:2], [[5.0, 0.0], [15.0, 0.0]], atol=1e-4)  # still on its lane
+    # 20 m to the end, then along the lane it joins: 10 m up its diagonal, then up its straight part
+    np.testing.assert_allclose(ahead_left[2:], [[27.071, 7.071], [30.0, 25.858], [30.0, 55.858]], atol=1e-3)
+    np.testing.assert_allclose(ahead_right[:, 1], -ahead_left[:, 1], atol=1e-4)
+    straight_on = featurize(left, spec=FeatureSpec(lane_route=False))["lane_centerline"]
+    np.testing.assert_allclose(straight_on[:, 0], FeatureSpec().lane_lookahead_m, atol=1e-4)
+    np.testing.assert_allclose(straight_on[:, 1], 0.0, atol=1e-4)
+
+
 def test_no_lanes_is_graceful():
     f = featurize(scene(lanes=False, agents=[]))
     lane = dict(zip(LANE_FEATURES, f["lane"].tolist()))

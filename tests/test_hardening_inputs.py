@@ -260,6 +260,28 @@ def test_tampered_checkpoint_is_one_line(checkpoint: tuple[Path, dict], tmp_path
         assert expected in one_line(str(err.value)), (expected, err.value)
 
 
+def test_a_format_2_checkpoint_loads_with_the_centreline_its_data_had(checkpoint: tuple[Path, dict],
+                                                                       tmp_path: Path) -> None:
+    """A file written before ``lane_route`` (format 2) has no such config field: it loads with the
+    centreline ahead running straight on past the lane's end, as its data was featurized; a
+    format-3 file without the field is refused."""
+    from services.planner.diffusion.checkpoint import CheckpointError, _content_hash, load_checkpoint
+
+    path, _ = checkpoint
+    payload = torch.load(path, weights_only=True)
+    assert payload["format_version"] == 3 and payload["config"]["lane_route"] is True
+    config = {k: v for k, v in payload["config"].items() if k != "lane_route"}
+    digest = _content_hash(config, payload["data_hash"], payload["metrics"],
+                           {"model": payload["model"], "normalizer": payload["normalizer"]})
+    older = tmp_path / "format2.pt"
+    torch.save({**payload, "format_version": 2, "config": config, "content_sha256": digest}, older)
+    model = load_checkpoint(older)
+    assert model.config.lane_route is False and model.config.feature_spec().lane_route is False
+    torch.save({**payload, "config": config, "content_sha256": digest}, older)
+    with pytest.raises(CheckpointError, match="missing config field.*lane_route"):
+        load_checkpoint(older)
+
+
 def test_planner_service_exits_with_one_line_on_a_bad_checkpoint(tmp_path: Path) -> None:
     from services.planner import service as planner_service
 

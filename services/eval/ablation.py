@@ -100,29 +100,42 @@ def open_loop(variants: list[Variant], data_dir: str, stride: int, progress=None
     proposers = {v.name: v.proposer(OPEN_LOOP_NOISE_PER) for v in variants}  # one draw per sample
     totals = {v.name: _Totals() for v in variants}
     cold = {v.name: _Totals() for v in variants}
+    # the samples featurized as each checkpoint's data was (``FeatureSpec``): the same scenes for
+    # every variant, the expert's episode re-run once per distinct spec
+    by_spec: dict = {}
+    for v in variants:
+        by_spec.setdefault(getattr(proposers[v.name], "spec", None), []).append(v)
     for done, (scenario, seed) in enumerate(jobs, start=1):
         for p in proposers.values():
             p.reset()
-        for sample in expert_samples(scenario, seed):
-            if sample.step % stride:
-                continue
-            ctx = ScoringContext.from_scene(sample.scene)
-            expert = sample_metrics(sample.target, sample)["collision"]
-            for v in variants:
-                p = proposers[v.name]
-                if v.planner == "fts":
-                    candidates = p.propose(sample.scene, ctx)
-                else:
-                    candidates = p.propose_from_features(sample.features, sample.scene, ctx)
-                choice = choose(candidates, ctx, p)
-                plan = executed_plan(sample.scene, choice.candidates, choice.result.selected,
-                                     v.planner == "diffusion-avg")[0]
-                (cold if sample.step < warmup_steps else totals)[v.name].add(sample_metrics(plan, sample), expert)
+        for spec, group in by_spec.items():
+            _score_samples(group, proposers, expert_samples(scenario, seed, spec=spec), stride, warmup_steps,
+                           totals, cold)
         if progress:
             progress(done, len(jobs))
     return [{"variant": v.name, **dataclasses.asdict(v), "noise_per": getattr(proposers[v.name], "noise_per", None),
              **totals[v.name].report(), "warmup_steps": warmup_steps, "cold_start": cold[v.name].report()}
             for v in variants]
+
+
+def _score_samples(variants: list[Variant], proposers: dict, samples, stride: int, warmup_steps: int,
+                   totals: dict, cold: dict) -> None:
+    """Add every ``stride``-th sample's open-loop figures of each variant to its totals."""
+    for sample in samples:
+        if sample.step % stride:
+            continue
+        ctx = ScoringContext.from_scene(sample.scene)
+        expert = sample_metrics(sample.target, sample)["collision"]
+        for v in variants:
+            p = proposers[v.name]
+            if v.planner == "fts":
+                candidates = p.propose(sample.scene, ctx)
+            else:
+                candidates = p.propose_from_features(sample.features, sample.scene, ctx)
+            choice = choose(candidates, ctx, p)
+            plan = executed_plan(sample.scene, choice.candidates, choice.result.selected,
+                                 v.planner == "diffusion-avg")[0]
+            (cold if sample.step < warmup_steps else totals)[v.name].add(sample_metrics(plan, sample), expert)
 
 
 def closed_loop(variants: list[Variant], scenario: str, seeds: list[int], progress=None) -> list[dict]:

@@ -111,15 +111,16 @@ def _scenario_with_duration(scenario: str, duration_s: float | None) -> Scenario
 
 
 def expert_samples(
-    scenario: str, seed: int, duration_s: float | None = None
+    scenario: str, seed: int, duration_s: float | None = None, spec: FeatureSpec | None = None
 ) -> Iterator[ExpertSample]:
     """Roll out one expert episode and yield every step that has a full 3 s future, in order.
 
     Deterministic per (scenario, seed): the open-loop evaluation re-runs the test seeds with it
     to get back the scenes the dataset was made from. ``duration_s`` overrides the scenario's
-    episode length (short episodes for tests).
+    episode length (short episodes for tests); ``spec``: how the features are made (default
+    ``FeatureSpec()``, what ``comdrive collect`` writes; the open loop passes its checkpoint's).
     """
-    spec = FeatureSpec()
+    spec = spec or FeatureSpec()
     params = expert_params_for(scenario, seed)
     sim = HighwaySim(
         _scenario_with_duration(scenario, duration_s), seed, expert=True,
@@ -222,7 +223,8 @@ def _kept_splits(out_dir: Path, meta: dict, skipped: set[str]) -> dict:
         return {}
     if not isinstance(old, dict) or not isinstance(old.get("splits"), dict):
         return {}
-    if old.get("scenarios") != meta["scenarios"] or old.get("history_offsets_steps") != meta["history_offsets_steps"]:
+    if (old.get("scenarios") != meta["scenarios"] or old.get("history_offsets_steps") != meta["history_offsets_steps"]
+            or old.get("lane_route", False) != meta["lane_route"]):
         log.warning("%s is from another recipe: its other splits are no longer listed", path)
         return {}
     return {s: e for s, e in old["splits"].items() if s in skipped and (out_dir / f"{s}.npz").is_file()}
@@ -252,7 +254,8 @@ def collect(
     if not any(episodes_per_split.values()):
         raise ValueError("nothing to collect: every split has 0 episodes")
     out_dir.mkdir(parents=True, exist_ok=True)
-    meta: dict = {"scenarios": scenarios, "history_offsets_steps": list(HISTORY_OFFSETS_STEPS), "splits": {}}
+    meta: dict = {"scenarios": scenarios, "history_offsets_steps": list(HISTORY_OFFSETS_STEPS),
+                  "lane_route": FeatureSpec().lane_route, "splits": {}}
     meta["splits"] = _kept_splits(out_dir, meta, {s for s, n in episodes_per_split.items() if n == 0})
     pool = open_executor(executor, workers, ray_address, _process_pool, exit_with_parent)
     try:

@@ -289,7 +289,7 @@ def run_open_loop(
         progress(0, len(jobs), 0)
     for done, (scenario, seed) in enumerate(jobs, start=1):
         proposer.reset()
-        for sample in expert_samples(scenario, seed, duration_s):
+        for sample in expert_samples(scenario, seed, duration_s, getattr(proposer, "spec", None)):
             if sample.step % stride:
                 continue
             if stored is not None:

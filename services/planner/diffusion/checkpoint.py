@@ -3,7 +3,9 @@
 File layout (a ``torch.save`` dict, read back with ``torch.load(weights_only=True)``)::
 
     format          "comdrive.diffusion_planner"
-    format_version  2   (2: the set_speed condition; a version-1 file must be retrained)
+    format_version  3   (3: ``lane_route`` in the config; a version-2 file loads with the
+                        centreline ahead running straight on past the lane's end, as its data
+                        had it; 2: the set_speed condition, a version-1 file must be retrained)
     config          PlannerConfig.to_dict()  (ints, floats, bools, strings, lists)
     model           state dict of the planner without the normaliser (incl. the k-means anchors)
     normalizer      state dict of the Normalizer (target min/max, condition mean/std)
@@ -34,7 +36,9 @@ from services.planner.diffusion.normalizer import Normalizer
 from services.planner.diffusion.policy import DiffusionPlanner
 
 FORMAT = "comdrive.diffusion_planner"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
+#: Older versions still read, and the config fields they lack, with the value their data had.
+READABLE_VERSIONS = {2: {"lane_route": False}, 3: {}}
 REQUIRED = ("format", "format_version", "config", "model", "normalizer", "data_hash", "metrics",
             "content_sha256")
 
@@ -153,12 +157,16 @@ def load_checkpoint(path: str | os.PathLike) -> DiffusionPlanner:
         raise CheckpointError(f"{where}: missing key(s) {', '.join(missing)}")
     if payload["format"] != FORMAT:
         raise CheckpointError(f"{where}: format is {payload['format']!r}, expected {FORMAT!r}")
-    if payload["format_version"] != FORMAT_VERSION:
-        raise CheckpointError(f"{where}: format_version {payload['format_version']!r} "
-                              f"is not supported (expected {FORMAT_VERSION}; retrain it with "
+    version = payload["format_version"]
+    if not isinstance(version, int) or isinstance(version, bool) or version not in READABLE_VERSIONS:
+        raise CheckpointError(f"{where}: format_version {version!r} "
+                              f"is not supported (expected {', '.join(map(str, READABLE_VERSIONS))}; retrain it with "
                               "`comdrive train` on data from this version's `comdrive collect`)")
+    config_fields = payload["config"]
+    if isinstance(config_fields, dict):
+        config_fields = {**READABLE_VERSIONS[version], **config_fields}
     try:
-        config = PlannerConfig.from_dict(payload["config"])
+        config = PlannerConfig.from_dict(config_fields)
     except ConfigError as exc:
         raise CheckpointError(f"{where}: {exc}") from None
     if not isinstance(payload["data_hash"], str):

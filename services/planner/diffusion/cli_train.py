@@ -150,7 +150,10 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(args.threads, 1))
     overrides = dict(TINY_OVERRIDES) if args.tiny else {}
     overrides.update(use_scene=not args.no_scene, use_history=not args.no_history,
-                     use_kinematics=not args.no_kinematics)
+                     use_kinematics=not args.no_kinematics,
+                     # the centreline ahead as the data has it: a collection before `lane_route`
+                     # (or without a meta.json) ran it straight on past the lane's end
+                     lane_route=bool(_meta(data).get("lane_route", False)))
     if args.channels:
         try:
             overrides["down_dims"] = tuple(int(c) for c in args.channels.split(","))

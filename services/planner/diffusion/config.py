@@ -45,6 +45,7 @@ class PlannerConfig:
     agent_radius_m: float = 80.0
     n_history: int = 2
     lane_lookahead_m: tuple[float, ...] = field(default=(5.0, 15.0, 30.0, 50.0, 80.0))
+    lane_route: bool = True  # the centreline ahead follows the route past the lane's end
 
     # --- encoders
     agent_embed_dim: int = 64
@@ -95,6 +96,7 @@ class PlannerConfig:
         return FeatureSpec(
             n_agents=self.n_agents, agent_radius_m=self.agent_radius_m, n_history=self.n_history,
             horizon=self.horizon, dt_s=self.dt_s, lane_lookahead_m=tuple(self.lane_lookahead_m),
+            lane_route=self.lane_route,
         )
 
     def truncated_timesteps(self) -> list[int]:

@@ -16,7 +16,10 @@ Keys (shapes for the default spec; ``N = n_agents = 12``, ``K_h = n_history = 2`
                               centre to the left (towards lane 0) and right road edge (m), lane
                               width (m), lane speed limit (m/s)
     lane_centerline (5, 2)    ego lane centreline at 5, 15, 30, 50, 80 m of arc length ahead of the
-                              ego's projection, ego frame (m); zeros without a lane
+                              ego's projection, ego frame (m); zeros without a lane. Past the
+                              lane's end it goes on along the route (``lane_route``,
+                              :func:`route_centerline`: the lane that begins where it ends, towards
+                              the navigation target); without ``lane_route``, straight on
     target_point    (2,)      navigation target, ego frame (m)
     set_speed       (1,)      the set (cruise) speed the planner is asked to hold on a free road (m/s):
                               in the data the expert's own IDM target speed (it varies per episode, see
@@ -76,6 +79,9 @@ class FeatureSpec:
     horizon: int = 6
     dt_s: float = 0.5
     lane_lookahead_m: tuple[float, ...] = field(default=(5.0, 15.0, 30.0, 50.0, 80.0))
+    #: The centreline ahead follows the route past the ego lane's end (:func:`route_centerline`);
+    #: False: it runs straight on past the end (the data of checkpoints before format 3).
+    lane_route: bool = True
 
     def shapes(self) -> dict[str, tuple[int, ...]]:
         """Per-sample shape of every feature key (a dataset prepends the sample axis N)."""
@@ -155,6 +161,41 @@ def _points_at(poly: np.ndarray, s_m: np.ndarray) -> np.ndarray:
     return poly[i] + ((s_m - cum[i]) / seg_len[i])[:, None] * seg[i]
 
 
+#: A lane continues into one whose centreline begins within this distance of its end (m).
+JOIN_TOLERANCE_M = 1.0
+#: At most this many lanes are chained after the ego lane (a roundabout's quarter ring is ~30 m).
+MAX_ROUTE_LANES = 6
+
+
+def route_centerline(scene: SceneState, poly: np.ndarray, length_m: float) -> np.ndarray:
+    """The ego lane's centreline ``poly`` (M, 2), world frame, continued past its end along the
+    route until it is ``length_m`` long: into the lane of ``scene.lanes`` that begins where the
+    last one ends (within ``JOIN_TOLERANCE_M``), of several the one ending nearest the navigation
+    target. *Why:* a roundabout's lanes are quarter rings; run straight on past the end, the
+    centreline ahead pointed off the ring, and the model's plans left the road there
+    (docs/design/diffusion.md, "The route ahead")."""
+    if not scene.lanes:
+        return poly
+    starts = np.array([lane.centerline[0] for lane in scene.lanes])  # (L, 2)
+    ends = np.array([lane.centerline[-1] for lane in scene.lanes])
+    target = np.array([scene.target_x_m, scene.target_y_m])
+    parts = [poly]
+    length = float(np.linalg.norm(np.diff(poly, axis=0), axis=1).sum())
+    for _ in range(MAX_ROUTE_LANES):
+        if length >= length_m:
+            break
+        end = parts[-1][-1]
+        joins = np.flatnonzero(np.linalg.norm(starts - end, axis=1) <= JOIN_TOLERANCE_M)
+        joins = [j for j in joins if np.linalg.norm(ends[j] - end) > JOIN_TOLERANCE_M]  # not itself
+        if not joins:
+            break
+        nxt = min(joins, key=lambda j: (float(np.linalg.norm(ends[j] - target)), j))
+        line = np.asarray(scene.lanes[nxt].centerline, dtype=np.float64)
+        parts.append(line[1:])
+        length += float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum())
+    return np.concatenate(parts, axis=0)
+
+
 def _lane_features(scene: SceneState, spec: FeatureSpec, ego_xy: np.ndarray, ego_h: float
                    ) -> tuple[np.ndarray, np.ndarray]:
     lane = np.zeros(len(LANE_FEATURES), dtype=np.float64)
@@ -178,7 +219,10 @@ def _lane_features(scene: SceneState, spec: FeatureSpec, ego_xy: np.ndarray, ego
         w,
         geom.speed_limit_mps,
     )
-    ahead = _points_at(poly, s + np.asarray(spec.lane_lookahead_m, dtype=np.float64))
+    reach = s + np.asarray(spec.lane_lookahead_m, dtype=np.float64)
+    if spec.lane_route:
+        poly = route_centerline(scene, poly, float(reach.max()))
+    ahead = _points_at(poly, reach)
     centre = world_to_ego(ahead, ego_xy, ego_h)
     return lane, centre
 
