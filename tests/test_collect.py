@@ -21,6 +21,7 @@ def short_episodes(monkeypatch):
 def test_a_zero_split_is_skipped_and_an_earlier_one_stays(tmp_path, short_episodes):
     meta = C.collect(tmp_path, ["merge"], {"train": 1, "val": 0, "test": 1})
     assert set(meta["splits"]) == {"train", "test"}
+    assert meta["lane_route"] is True  # how the centreline ahead was featurized (train follows it)
     assert (tmp_path / "train.npz").is_file() and not (tmp_path / "val.npz").exists()
     train_entry = meta["splits"]["train"]
     assert train_entry["seeds"] == [0, 0] and train_entry["samples"] > 0

@@ -23,7 +23,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 def data_dir(tmp_path_factory):
     """DIR/{train,val}.npz + meta.json: one 6 s merge episode each (~30 samples)."""
     out = tmp_path_factory.mktemp("expert")
-    meta = {"scenarios": ["merge"], "splits": {}}
+    meta = {"scenarios": ["merge"], "lane_route": True, "splits": {}}  # as `comdrive collect` writes it
     for split, seed in (("train", 0), ("val", 800)):
         arrays = collect_episode("merge", seed, duration_s=6.0)
         np.savez_compressed(out / f"{split}.npz", **arrays)
@@ -54,6 +54,7 @@ def test_tiny_training_end_to_end(data_dir, tmp_path, capsys):
     assert m["train_samples"] == len(train_arrays["target"])
     assert m["collect_sha256_train"] == "collector-train" and m["tiny"] is True
     assert model.config.down_dims == (16, 32) and bool(model.anchors_fitted)
+    assert model.config.lane_route is True  # the centreline ahead as the data's meta.json says
     plans = model.predict({k: train_arrays[k][0] for k in FEATURE_KEYS}, generator=0)
     assert plans.shape == (1, 8, 6, 2)
 

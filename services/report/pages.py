@@ -45,8 +45,9 @@ PAGES: tuple[Page, ...] = (
         "shipped planner, 10 for the other tables). Success = no collision in the episode and on the road throughout; comfort exec / plans = share of the executed motion / "
         "of the selected plans inside nuPlan's comfort bounds; comfort metric = the paper's metric of the "
         "executed motion against the expert's on the same seed (lower is better); consistency = mean distance "
-        "between consecutive plans over their overlap; fallback / escape / start / back-off = share of the "
-        "cycles that took a braking fallback, a lane-change escape, the start member, the back-off; latency = one "
+        "between consecutive plans over their overlap; fallback / escape / start / back-off / slower = share of the "
+        "cycles that took a braking fallback, a lane-change escape, the start member, the back-off, a slower path "
+        "(an own candidate's path driven slower); latency = one "
         "planner cycle."), (
         Section("closed_loop_diffusion.json", "Diffusion planner (shipped checkpoint) and the expert", "eval",
                 "comdrive eval --scenario all --planner expert,diffusion --seeds 50 --workers 2 "
@@ -57,6 +58,14 @@ PAGES: tuple[Page, ...] = (
                 "Diffusion planner and the expert, the same evaluation repeated at a clean commit", "eval",
                 note="The table above was measured on a tree with uncommitted changes (its commit ends in -dirty); "
                      "this one on a clean checkout. The style tables pair with the one above (the same tree)."),
+        Section("closed_loop_diffusion_slower.json",
+                "Diffusion planner with slower paths before the braking fallbacks, and the expert", "eval",
+                "comdrive eval --scenario all --planner expert,diffusion --seeds 50 --workers 2 "
+                "--out results/closed_loop_diffusion_slower.json",
+                "The shipped checkpoint; where no own candidate keeps the hard rule, their own paths driven "
+                "0.5 / 1 / 2 / 4 m/s² slower come before a braking fallback (slower = share of the cycles that "
+                "took one). The fallback, start and slower shares are means over episodes: a 5-3.0 episode "
+                "lost at the spawn counts its one cycle as a whole episode's."),
         Section("closed_loop_fts.json", "Fixed trajectory set (FTS + DATS) and the expert", "eval",
                 "comdrive eval --scenario all --planner expert,fts --seeds 10 --out results/closed_loop_fts.json",
                 "Measured at f3e4280, before the turning-circle rule; the next table is FTS with it."),
