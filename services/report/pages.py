@@ -49,7 +49,13 @@ PAGES: tuple[Page, ...] = (
         "cycles that took a braking fallback, a lane-change escape, the start member, the back-off, a slower path "
         "(an own candidate's path driven slower); latency = one "
         "planner cycle."), (
-        Section("closed_loop_diffusion.json", "Diffusion planner (shipped checkpoint) and the expert", "eval",
+        Section("closed_loop_diffusion_route.json",
+                "Diffusion planner (shipped checkpoint: the centreline ahead follows the route) and the expert",
+                "eval", "comdrive eval --scenario all --planner expert,diffusion --seeds 50 --workers 2 "
+                "--out results/closed_loop_diffusion_route.json",
+                "The shipped checkpoint (format 3), with the slower paths before the braking fallbacks. "
+                "The tables below it: the format-2 checkpoint that was shipped before it."),
+        Section("closed_loop_diffusion.json", "Diffusion planner (format-2 checkpoint) and the expert", "eval",
                 "comdrive eval --scenario all --planner expert,diffusion --seeds 50 --workers 2 "
                 "--out results/closed_loop_diffusion.json",
                 "DDIM-10 × 8 at noise scale 0.5, one start noise per episode, history held 5 cycles, escapes, "
@@ -62,7 +68,7 @@ PAGES: tuple[Page, ...] = (
                 "Diffusion planner with slower paths before the braking fallbacks, and the expert", "eval",
                 "comdrive eval --scenario all --planner expert,diffusion --seeds 50 --workers 2 "
                 "--out results/closed_loop_diffusion_slower.json",
-                "The shipped checkpoint; where no own candidate keeps the hard rule, their own paths driven "
+                "The format-2 checkpoint; where no own candidate keeps the hard rule, their own paths driven "
                 "0.5 / 1 / 2 / 4 m/s² slower come before a braking fallback (slower = share of the cycles that "
                 "took one). The fallback, start and slower shares are means over episodes: a 5-3.0 episode "
                 "lost at the spawn counts its one cycle as a whole episode's."),
