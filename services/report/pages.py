@@ -126,7 +126,13 @@ PAGES: tuple[Page, ...] = (
         "Held-out expert data (test split, seeds 900–914, every 20th step): the plan DATS selects against the "
         "expert's next 3 s. L2 at 1/2/3 s and averaged; collisions of the plan with the agents' true futures; "
         "the first 10 steps of every episode are reported apart as a cold start."), (
-        Section("open_loop_diffusion.json", "Diffusion planner (shipped checkpoint)", "open-loop",
+        Section("open_loop_route.json", "Diffusion planner (shipped checkpoint), slower paths", "open-loop",
+                "comdrive eval --open-loop --planner diffusion --data data/expert --stride 20 "
+                "--out results/open_loop_route.json",
+                "The shipped checkpoint (its centreline ahead follows the route) on a fresh collection of the "
+                "test split (`comdrive collect --out data/expert --train 0 --val 0 --test 15`), choosing as the "
+                "planning cycle does (slower paths before a braking fallback)."),
+        Section("open_loop_diffusion.json", "Diffusion planner (format-2 checkpoint)", "open-loop",
                 "comdrive eval --open-loop --planner diffusion --data data/expert --stride 20 "
                 "--out results/open_loop_diffusion.json",
                 "Data: `comdrive collect --out data/expert --train 110 --val 10 --test 15 --workers 2` (only the "
@@ -145,6 +151,13 @@ PAGES: tuple[Page, ...] = (
                 "Diffusion planner on highway-4-2.0 and highway-5-2.5: base, the forced extremes and the stream",
                 "style-authority",
                 note=BEFORE_DWELL),
+        Section("style_forced_route_diffusion.json",
+                "The forced extremes with the shipped checkpoint (the route ahead, slower paths), highway-4-2.0",
+                "style-authority",
+                "comdrive bench style-authority --planners diffusion --scenarios highway-4-2.0 "
+                "--regimes base,aggressive,conservative --seeds 20 --workers 1 "
+                "--out results/style_forced_route_diffusion.json",
+                "Run beside the open-loop evaluation (one worker each)."),
         Section("style_authority_fts.json", "FTS under each regime", "style-authority",
                 note="10 seeds, at e38738a: before the rule that an episode off the road is no success."),
         Section("style_stream_diffusion.json", "Diffusion planner with the style stream (mock, oracle)", "style-stream",
@@ -206,6 +219,16 @@ PAGES: tuple[Page, ...] = (
                 "--out results/bench_realtime_highways.json",
                 "Measured beside a `nice -n 19` style-authority benchmark on both cores (see the load average): "
                 "the stack's processes run at niceness 0 (planner, sim) and 10 (style, viz)."),
+        Section("bench_realtime_route.json",
+                "Real time on the two dense highways: the shipped checkpoint with the slower paths", "realtime",
+                "comdrive bench realtime --scenarios highway-4-2.0,highway-5-2.5 --seeds 3 "
+                "--out results/bench_realtime_route.json",
+                "Run right after the next table, on the same idle machine."),
+        Section("bench_realtime_route_baseline.json",
+                "Real time on the two dense highways: the planner before the slower paths and the route ahead",
+                "realtime", "comdrive bench realtime --scenarios highway-4-2.0,highway-5-2.5 --seeds 3 "
+                "--out results/bench_realtime_route_baseline.json",
+                "At cdca2a7 (the format-2 checkpoint, no slower paths), run just before the table above."),
         Section("bench_realtime_repeat.json", "Real time against lockstep, repeated at a higher load", "realtime",
                 "comdrive bench realtime --seeds 3 --out results/bench_realtime_repeat.json"),
         Section("soak_lockstep_10min.json", "Soak, lockstep, 10 minutes", "soak",
