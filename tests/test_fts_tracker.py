@@ -124,9 +124,9 @@ def test_tracker_rate_limits_jerk_but_never_hard_braking():
     assert track(mild, 20.0, accel_now_mps2=1.0).accel_mps2 == pytest.approx(0.6)
     hard = np.stack([20 * t - 0.5 * 6.0 * t**2, np.zeros(6)], -1)  # -6 m/s²: safety, not comfort
     assert track(hard, 20.0, accel_now_mps2=1.0).accel_mps2 == pytest.approx(-6.0, abs=0.1)
-    # steering: the implied yaw rate moves at most min(1.8 rad/s², 5 m/s³ / v) × 0.1 s from the
-    # measured one: 0.18 rad/s at 2.5 m/s, 0.025 rad/s at 20 m/s (lateral jerk v·ψ̈ = 5 m/s³)
-    for v, step in ((2.5, 0.18), (20.0, 0.025)):
+    # steering: the implied yaw rate moves at most min(1.8 rad/s², 8 m/s³ / v) × 0.1 s from the
+    # measured one: 0.18 rad/s at 2.5 m/s, 0.04 rad/s at 20 m/s (lateral jerk v·ψ̈ = 8 m/s³)
+    for v, step in ((2.5, 0.18), (20.0, 0.04)):
         curve = np.stack([v * t, 0.4 * v * t**2], -1)
         wanted = track(curve, v).steering_rad
         got = track(curve, v, yaw_rate_now_radps=0.0).steering_rad

@@ -43,7 +43,7 @@ class TrackerConfig:
     control_dt_s: float = 0.1  # one control step (the sim's 10 Hz)
     max_jerk_mps3: float = 4.0
     max_yaw_accel_radps2: float = 1.8
-    max_lat_jerk_mps3: float = 5.0  # lateral jerk ≈ v·(yaw acceleration): the yaw limit tightens with speed
+    max_lat_jerk_mps3: float = 8.0  # lateral jerk ≈ v·(yaw acceleration): the yaw limit tightens with speed
     max_accel_mps2: float = 2.0  # commanded acceleration cap, inside nuPlan's 2.40 m/s² bound
     hard_brake_mps2: float = -4.0  # a command below this is never rate-limited
 

@@ -55,6 +55,12 @@ PAGES: tuple[Page, ...] = (
                 "--out results/closed_loop_diffusion_route.json",
                 "The shipped checkpoint (format 3), with the slower paths before the braking fallbacks. "
                 "The tables below it: the format-2 checkpoint that was shipped before it."),
+        Section("closed_loop_diffusion_latjerk8.json",
+                "Diffusion planner (shipped checkpoint), the tracker's lateral-jerk limit at 8 m/s³", "eval",
+                "comdrive eval --scenario all --planner diffusion --seeds 50 --workers 2 "
+                "--out results/closed_loop_diffusion_latjerk8.json",
+                "Measured on 0004068 with the limit's default changed from 5 to 8 m/s³ (the one-line change "
+                "committed after it); pair it with the table above."),
         Section("closed_loop_diffusion.json", "Diffusion planner (format-2 checkpoint) and the expert", "eval",
                 "comdrive eval --scenario all --planner expert,diffusion --seeds 50 --workers 2 "
                 "--out results/closed_loop_diffusion.json",
