@@ -25,9 +25,8 @@ from pathlib import Path
 
 from services.common import jsonio
 from services.eval.collect import expert_samples
-from services.eval.open_loop import OPEN_LOOP_NOISE_PER, WARMUP_STEPS, _Totals, read_test_split, sample_metrics
-from services.planner.core import choose, executed_plan
-from services.planner.context import ScoringContext
+from services.eval.open_loop import (OPEN_LOOP_NOISE_PER, WARMUP_STEPS, _Totals, plan_for_sample, read_test_split,
+                                     sample_metrics)
 
 log = logging.getLogger(__name__)
 
@@ -124,17 +123,9 @@ def _score_samples(variants: list[Variant], proposers: dict, samples, stride: in
     for sample in samples:
         if sample.step % stride:
             continue
-        ctx = ScoringContext.from_scene(sample.scene)
         expert = sample_metrics(sample.target, sample)["collision"]
         for v in variants:
-            p = proposers[v.name]
-            if v.planner == "fts":
-                candidates = p.propose(sample.scene, ctx)
-            else:
-                candidates = p.propose_from_features(sample.features, sample.scene, ctx)
-            choice = choose(candidates, ctx, p)
-            plan = executed_plan(sample.scene, choice.candidates, choice.result.selected,
-                                 v.planner == "diffusion-avg")[0]
+            plan = plan_for_sample(proposers[v.name], v.planner, sample)
             (cold if sample.step < warmup_steps else totals)[v.name].add(sample_metrics(plan, sample), expert)
 
 

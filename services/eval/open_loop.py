@@ -231,7 +231,7 @@ def _proposer(planner: str, checkpoint: str | Path | None, n_anchors: int, mode:
     return make_proposer(planner, options, checkpoint=checkpoint)
 
 
-def _plan(proposer, planner: str, sample: ExpertSample) -> np.ndarray:
+def plan_for_sample(proposer, planner: str, sample: ExpertSample) -> np.ndarray:
     """The plan (6, 2) DATS executes for ``sample``: FTS proposes from the scene, a learned
     proposer from the sample's features (the expert's history)."""
     ctx = ScoringContext.from_scene(sample.scene)
@@ -297,7 +297,7 @@ def run_open_loop(
                 checked += 1
                 if ref is None or float(np.abs(ref - sample.target).max()) > REGEN_TOLERANCE_M:
                     mismatched += 1
-            m = sample_metrics(_plan(proposer, planner, sample), sample)
+            m = sample_metrics(plan_for_sample(proposer, planner, sample), sample)
             expert = sample_metrics(sample.target, sample)["collision"]
             if sample.step < warmup_steps:
                 cold.add(m, expert)

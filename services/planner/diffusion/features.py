@@ -174,13 +174,13 @@ def route_centerline(scene: SceneState, poly: np.ndarray, length_m: float) -> np
     target. *Why:* a roundabout's lanes are quarter rings; run straight on past the end, the
     centreline ahead pointed off the ring, and the model's plans left the road there
     (docs/design/diffusion.md, "The route ahead")."""
-    if not scene.lanes:
-        return poly
+    length = float(np.linalg.norm(np.diff(poly, axis=0), axis=1).sum())
+    if length >= length_m or not scene.lanes:
+        return poly  # long enough (every highway cycle): no lane table built on the 10 Hz path
     starts = np.array([lane.centerline[0] for lane in scene.lanes])  # (L, 2)
     ends = np.array([lane.centerline[-1] for lane in scene.lanes])
     target = np.array([scene.target_x_m, scene.target_y_m])
     parts = [poly]
-    length = float(np.linalg.norm(np.diff(poly, axis=0), axis=1).sum())
     for _ in range(MAX_ROUTE_LANES):
         if length >= length_m:
             break
